@@ -1,0 +1,12 @@
+//! GaussVLA: the geometry-aware vision-language-action policy of the paper, on candle.
+//!
+//! Data flows one way: frozen-encoder features ([`PolicyInputs`]) → Gaussian Spatial Tokenizer
+//! ([`gst`]) → DA-CoT ([`dacot`]) → token embedding ([`embed`]) → Mamba backbone ([`mamba`]) →
+//! action decoder ([`decoder`]) → velocity and CoT heads, trained by flow matching ([`flow`]).
+
+pub mod config;
+pub mod error;
+pub mod ops;
+
+pub use config::{GaussVlaConfig, Switch, VisualTokens};
+pub use error::{ModelError, Result};

@@ -1,0 +1,117 @@
+//! Fused CPU kernels with hand-written backward passes, as candle custom ops.
+//!
+//! candle's fused `layer_norm`, `rms_norm` and `softmax_last_dim` have no backward (their
+//! gradients are silently absent; see `shared/notes/candle-0.11.md`), and per-step loops under
+//! autograd are quadratic. Each op here has a CPU forward and backward and, on other devices,
+//! falls back to an equivalent composition of differentiable tensor ops.
+
+pub mod conv;
+pub mod norm;
+pub mod scan;
+pub mod softmax;
+#[cfg(test)]
+pub(crate) mod testing;
+
+use candle_core::backend::BackendStorage;
+use candle_core::{bail, CpuStorage, Layout, Result, Shape, Tensor};
+
+pub use conv::causal_depthwise_conv1d;
+pub use norm::{layer_norm, rms_norm};
+pub use scan::selective_scan;
+pub use softmax::softmax_last_dim;
+
+/// The contiguous f32 data of a CPU tensor argument.
+pub(crate) fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let data = match s {
+        CpuStorage::F32(v) => v.as_slice(),
+        other => bail!("{op}: expects f32 tensors, got {:?}", other.dtype()),
+    };
+    match l.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => bail!("{op}: expects contiguous tensors"),
+    }
+}
+
+/// Wraps a vector as an op result.
+pub(crate) fn f32_result(v: Vec<f32>, shape: impl Into<Shape>) -> Result<(CpuStorage, Shape)> {
+    Ok((CpuStorage::F32(v), shape.into()))
+}
+
+/// Splits a flat packed tensor into pieces of the given shapes (views, no copies).
+pub(crate) fn unpack(packed: &Tensor, shapes: &[&Shape]) -> Result<Vec<Tensor>> {
+    let mut offset = 0;
+    let mut out = Vec::with_capacity(shapes.len());
+    for s in shapes {
+        let n = s.elem_count();
+        out.push(packed.narrow(0, offset, n)?.reshape(*s)?);
+        offset += n;
+    }
+    Ok(out)
+}
+
+/// A raw pointer that rayon tasks may share to write disjoint parts of one buffer.
+#[derive(Clone, Copy)]
+pub(crate) struct SharedMut(pub *mut f32);
+// SAFETY: every user writes index sets that are disjoint between tasks.
+unsafe impl Send for SharedMut {}
+unsafe impl Sync for SharedMut {}
+
+/// exp(x) for f32, branch-free so that loops over it vectorise; relative error ≲ 2e-7.
+#[inline(always)]
+pub fn fast_exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + 0.5).floor();
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r / 5040.0))))));
+    let bits = ((n as i32 + 127) as u32) << 23;
+    p * f32::from_bits(bits)
+}
+
+/// softplus(x) = log(1 + exp(x)), stable for large |x|.
+#[inline(always)]
+pub fn softplus_f32(x: f32) -> f32 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+/// sigmoid(x), the derivative of softplus.
+#[inline(always)]
+pub fn sigmoid_f32(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Differentiable softplus from tensor ops: relu(x) + log(1 + exp(-|x|)).
+pub fn softplus(x: &Tensor) -> Result<Tensor> {
+    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
+/// log(sigmoid(x)) = -softplus(-x), without rounding sigmoid first.
+pub fn log_sigmoid(x: &Tensor) -> Result<Tensor> {
+    softplus(&x.neg()?)?.neg()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_exp_matches_std() {
+        let mut worst = 0f32;
+        let mut x = -80.0f32;
+        while x < 80.0 {
+            let rel = ((fast_exp(x) - x.exp()) / x.exp()).abs();
+            worst = worst.max(rel);
+            x += 0.0137;
+        }
+        assert!(worst < 5e-7, "worst relative error {worst}");
+        let tiny = fast_exp(-1000.0);
+        assert!(tiny.is_finite() && tiny < 1e-37);
+        assert!(fast_exp(1000.0).is_finite());
+    }
+}

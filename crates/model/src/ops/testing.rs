@@ -1,0 +1,28 @@
+//! Helpers for the kernel tests.
+
+use candle_core::{bail, Result, Tensor, Var};
+
+/// Fails unless max |a − b| ≤ tol · max(1, max |b|).
+pub fn assert_close(a: &Tensor, b: &Tensor, tol: f32) -> Result<()> {
+    if a.dims() != b.dims() {
+        bail!("shape {:?} vs {:?}", a.dims(), b.dims());
+    }
+    let diff = (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+    let scale = b.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?.max(1.0);
+    if !(diff <= tol * scale) {
+        bail!("max abs difference {diff} exceeds {tol} × {scale}");
+    }
+    Ok(())
+}
+
+/// Gradients of a scalar with respect to the given variables (errors when one is absent).
+pub fn grads_of(loss: &Tensor, vars: &[&Var]) -> Result<Vec<Tensor>> {
+    let grads = loss.backward()?;
+    vars.iter()
+        .enumerate()
+        .map(|(i, v)| match grads.get(v.as_tensor()) {
+            Some(g) => Ok(g.clone()),
+            None => bail!("no gradient for variable {i}"),
+        })
+        .collect()
+}
