@@ -10,3 +10,19 @@ pub mod ops;
 
 pub use config::{GaussVlaConfig, Switch, VisualTokens};
 pub use error::{ModelError, Result};
+
+pub mod dacot;
+pub mod decoder;
+pub mod embed;
+pub mod flat;
+pub mod flow;
+pub mod gst;
+pub mod mamba;
+pub mod nn;
+pub mod policy;
+
+pub use policy::{GaussVla, Losses, ObservationCache, PolicyInputs, VelocityOutput};
+pub mod init;
+pub mod checkpoint;
+pub mod interface;
+pub mod synthetic;

@@ -1,1 +1,10 @@
-pub fn x(){}
+//! Training of GaussVLA: AdamW with decoupled weight decay and gradient clipping, the
+//! warm-up + cosine learning-rate schedule, and the training step over the total loss.
+
+pub mod adamw;
+pub mod schedule;
+pub mod trainer;
+
+pub use adamw::{AdamW, AdamWConfig};
+pub use schedule::LrSchedule;
+pub use trainer::{StepStats, TrainBatch, Trainer};

@@ -1,0 +1,146 @@
+//! Checkpoints (MODEL.md §8): a directory with `model.safetensors` (f32 or bf16) and
+//! `config.json`, as in Hugging Face model repositories. Writes are atomic; loading names every
+//! missing, unexpected, mis-shaped or non-finite tensor.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::config::GaussVlaConfig;
+use crate::error::{ModelError, Result};
+use crate::init::parameter_specs;
+use crate::policy::GaussVla;
+
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+pub const CONFIG_FILE: &str = "config.json";
+
+/// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
+pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let dir = path.parent().unwrap_or_else(|| Path::new("."));
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");
+    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let result = write(&tmp).and_then(|()| {
+        std::fs::rename(&tmp, path).map_err(|e| ModelError::Io { path: path.display().to_string(), source: e })
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// Saves tensors to a safetensors file atomically.
+pub fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<()> {
+    write_atomic(path, |tmp| {
+        candle_core::safetensors::save(tensors, tmp)
+            .map_err(|e| ModelError::Checkpoint(format!("writing {}: {e}", path.display())))
+    })
+}
+
+/// Saves a checkpoint directory; `dtype` is F32 or BF16.
+pub fn save(dir: &Path, cfg: &GaussVlaConfig, weights: &HashMap<String, Tensor>, dtype: DType) -> Result<()> {
+    if !matches!(dtype, DType::F32 | DType::BF16) {
+        return Err(ModelError::Checkpoint(format!("cannot save as {dtype:?}: use f32 or bf16")));
+    }
+    std::fs::create_dir_all(dir).map_err(|e| ModelError::Io { path: dir.display().to_string(), source: e })?;
+    let converted = weights
+        .iter()
+        .map(|(k, v)| Ok((k.clone(), v.to_dtype(dtype)?)))
+        .collect::<Result<HashMap<_, _>>>()?;
+    save_tensors(&dir.join(WEIGHTS_FILE), &converted)?;
+    let config_path = dir.join(CONFIG_FILE);
+    write_atomic(&config_path, |tmp| {
+        std::fs::write(tmp, cfg.to_json_string() + "\n")
+            .map_err(|e| ModelError::Io { path: config_path.display().to_string(), source: e })
+    })
+}
+
+/// Checks `weights` against the parameters `cfg` needs; every problem is listed.
+pub fn validate(cfg: &GaussVlaConfig, weights: &HashMap<String, Tensor>, file: &Path) -> Result<()> {
+    let specs = parameter_specs(cfg)?;
+    let mut problems = Vec::new();
+    for spec in &specs {
+        match weights.get(&spec.name) {
+            None => problems.push(format!("missing tensor `{}` (expected shape {:?})", spec.name, spec.shape.dims())),
+            Some(t) if t.dims() != spec.shape.dims() => problems.push(format!(
+                "tensor `{}` has shape {:?}, expected {:?}",
+                spec.name,
+                t.dims(),
+                spec.shape.dims()
+            )),
+            Some(t) if !matches!(t.dtype(), DType::F32 | DType::BF16 | DType::F16) => {
+                problems.push(format!("tensor `{}` has dtype {:?}, expected f32 or bf16", spec.name, t.dtype()))
+            }
+            Some(_) => {}
+        }
+    }
+    let expected: std::collections::HashSet<&str> = specs.iter().map(|s| s.name.as_str()).collect();
+    let mut unexpected: Vec<&String> = weights.keys().filter(|k| !expected.contains(k.as_str())).collect();
+    unexpected.sort();
+    for name in unexpected {
+        problems.push(format!("unexpected tensor `{name}` (not part of this configuration)"));
+    }
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(ModelError::Checkpoint(format!(
+            "{} does not match its config ({} problem{}):\n  {}",
+            file.display(),
+            problems.len(),
+            if problems.len() == 1 { "" } else { "s" },
+            problems.join("\n  ")
+        )))
+    }
+}
+
+/// A loaded checkpoint: its configuration and f32 weights.
+#[derive(Debug, Clone)]
+pub struct Checkpoint {
+    pub dir: PathBuf,
+    pub config: GaussVlaConfig,
+    pub weights: HashMap<String, Tensor>,
+}
+
+impl Checkpoint {
+    /// Reads and validates `DIR/config.json` and `DIR/model.safetensors`.
+    pub fn load(dir: &Path, device: &Device) -> Result<Self> {
+        let config_path = dir.join(CONFIG_FILE);
+        if !config_path.is_file() {
+            return Err(ModelError::Checkpoint(format!("{} not found", config_path.display())));
+        }
+        let config = GaussVlaConfig::load(&config_path)?;
+        let weights_path = dir.join(WEIGHTS_FILE);
+        if !weights_path.is_file() {
+            return Err(ModelError::Checkpoint(format!("{} not found", weights_path.display())));
+        }
+        let raw = candle_core::safetensors::load(&weights_path, device).map_err(|e| {
+            ModelError::Checkpoint(format!("{}: not a readable safetensors file: {e}", weights_path.display()))
+        })?;
+        validate(&config, &raw, &weights_path)?;
+        let mut weights = HashMap::with_capacity(raw.len());
+        for (name, t) in raw {
+            let t = t.to_dtype(DType::F32)?;
+            let finite = t.flatten_all()?.to_vec1::<f32>()?.iter().all(|v| v.is_finite());
+            if !finite {
+                return Err(ModelError::Checkpoint(format!(
+                    "{}: tensor `{name}` holds NaN or infinite values",
+                    weights_path.display()
+                )));
+            }
+            weights.insert(name, t);
+        }
+        Ok(Self { dir: dir.to_path_buf(), config, weights })
+    }
+
+    /// The policy with these weights (constants: no autograd graph).
+    pub fn policy(&self, device: &Device) -> Result<GaussVla> {
+        policy_from_weights(&self.config, &self.weights, device)
+    }
+}
+
+/// Builds the policy from a map of f32 weights.
+pub fn policy_from_weights(cfg: &GaussVlaConfig, weights: &HashMap<String, Tensor>, device: &Device) -> Result<GaussVla> {
+    let vb = VarBuilder::from_tensors(weights.clone(), DType::F32, device);
+    Ok(GaussVla::new(cfg, vb)?)
+}

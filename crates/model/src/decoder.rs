@@ -1,0 +1,49 @@
+//! Action decoder (paper Eq. 18, MODEL.md §5): the action states cross-attend to the context
+//! states and the reasoning tokens; `X = LN₁(X + MHCA(X, Mem, Mem))`, `X = LN₂(X + FFN(X))`.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::config::GaussVlaConfig;
+use crate::nn::{Ffn, LayerNorm, MultiHeadAttention};
+
+#[derive(Debug, Clone)]
+struct DecoderLayer {
+    cross_attn: MultiHeadAttention,
+    norm1: LayerNorm,
+    ffn: Ffn,
+    norm2: LayerNorm,
+}
+
+#[derive(Debug, Clone)]
+pub struct ActionDecoder {
+    layers: Vec<DecoderLayer>,
+}
+
+impl ActionDecoder {
+    pub fn new(cfg: &GaussVlaConfig, vb: VarBuilder) -> Result<Self> {
+        let d_b = cfg.d_model;
+        let layers = (0..cfg.decoder_layers)
+            .map(|j| {
+                let lvb = vb.pp("layers").pp(j);
+                Ok(DecoderLayer {
+                    cross_attn: MultiHeadAttention::new(d_b, cfg.decoder_heads, lvb.pp("cross_attn"))?,
+                    norm1: LayerNorm::new(d_b, lvb.pp("norm1"))?,
+                    ffn: Ffn::new(d_b, cfg.ffn_mult, lvb.pp("ffn"))?,
+                    norm2: LayerNorm::new(d_b, lvb.pp("norm2"))?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { layers })
+    }
+
+    /// `actions` = Y_act + e_τ (B, H, d_b); `memory` = [Y_ctx ; R̄] (B, L_m, d_b).
+    pub fn forward(&self, actions: &Tensor, memory: &Tensor) -> Result<Tensor> {
+        let mut x = actions.clone();
+        for layer in &self.layers {
+            x = layer.norm1.forward(&(&x + layer.cross_attn.forward(&x, memory, None)?)?)?;
+            x = layer.norm2.forward(&(&x + layer.ffn.forward(&x)?)?)?;
+        }
+        Ok(x)
+    }
+}

@@ -1,0 +1,169 @@
+//! Gaussian Spatial Tokenizer (paper §3.3, MODEL.md §3): lifts patch features and depth into
+//! 3D Gaussian primitives and pools them with learned queries into N_g tokens per image.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::config::GaussVlaConfig;
+use crate::nn::{embedding_param, linear, Ffn, LayerNorm, Linear, MultiHeadAttention};
+use crate::ops::log_sigmoid;
+
+/// What the tokenizer produces for a batch.
+#[derive(Debug, Clone)]
+pub struct GstOutput {
+    /// Z_GST (B, T_o·M·N_g, d_z), flattened in (t, m, j) order.
+    pub tokens: Tensor,
+    /// Gaussian means μ (B, T_o, M, P, 3).
+    pub mu: Tensor,
+    /// Confidences α (B, T_o, M, P).
+    pub alpha: Tensor,
+    /// L_GST (scalar).
+    pub loss: Tensor,
+}
+
+#[derive(Debug, Clone)]
+pub struct GaussianSpatialTokenizer {
+    depth_scale: Tensor,
+    depth_shift: Tensor,
+    param_head: Ffn,
+    in_proj: Linear,
+    queries: Tensor,
+    query_norm: LayerNorm,
+    attn: MultiHeadAttention,
+    norm2: LayerNorm,
+    ffn: Ffn,
+    norm3: LayerNorm,
+    fourier_bands: usize,
+    workspace_radius: f64,
+    confidence_bias: bool,
+}
+
+impl GaussianSpatialTokenizer {
+    pub fn new(cfg: &GaussVlaConfig, vb: VarBuilder) -> Result<Self> {
+        let d_p = cfg.d_gst;
+        Ok(Self {
+            depth_scale: vb.get_with_hints(1, "depth_scale", Init::Const(1.0))?,
+            depth_shift: vb.get_with_hints(1, "depth_shift", Init::Const(0.0))?,
+            param_head: Ffn::with_dims(cfg.d_sem, d_p, 7, vb.pp("param_head"))?,
+            in_proj: linear(cfg.d_geo(), d_p, vb.pp("in_proj"))?,
+            queries: embedding_param((cfg.gst_queries, d_p), "queries", &vb)?,
+            query_norm: LayerNorm::new(d_p, vb.pp("query_norm"))?,
+            attn: MultiHeadAttention::new(d_p, cfg.gst_heads, vb.pp("attn"))?,
+            norm2: LayerNorm::new(d_p, vb.pp("norm2"))?,
+            ffn: Ffn::new(d_p, cfg.ffn_mult, vb.pp("ffn"))?,
+            norm3: LayerNorm::new(d_p, vb.pp("norm3"))?,
+            fourier_bands: cfg.fourier_bands,
+            workspace_radius: cfg.workspace_radius,
+            confidence_bias: cfg.confidence_bias.is_on(),
+        })
+    }
+
+    /// `semantic` (B, T, M, P, d_s), `depth` (B, T, M, P), `rays` = K⁻¹·u_r (B, M, P, 3).
+    pub fn forward(&self, semantic: &Tensor, depth: &Tensor, rays: &Tensor) -> Result<GstOutput> {
+        let (b, t, m, p, _) = semantic.dims5()?;
+        // Eq. 3: d̃ = λ_d·d + β_d
+        let depth_corr = depth.broadcast_mul(&self.depth_scale)?.broadcast_add(&self.depth_shift)?;
+        // Eq. 4: c = d̃·K⁻¹u
+        let centres = depth_corr.unsqueeze(4)?.broadcast_mul(&rays.unsqueeze(1)?)?;
+        // Eq. 5: (Δμ, η, a) = f_par(f)
+        let params = self.param_head.forward(semantic)?;
+        let delta_mu = params.narrow(4, 0, 3)?;
+        let eta = params.narrow(4, 3, 3)?;
+        let log_alpha = log_sigmoid(&params.narrow(4, 6, 1)?.squeeze(4)?)?;
+        let alpha = log_alpha.exp()?; // α = sigmoid(a)
+        // Eq. 7: μ = c + ρ·tanh(Δμ)
+        let mu = (centres + (delta_mu.tanh()? * self.workspace_radius)?)?;
+        // Eq. 8 (σ = exp(η)) enters the tokens through η itself.
+        // Eq. 10: g = [f ⊕ γ(μ) ⊕ η]; G̃ = G·W_in
+        let geo = Tensor::cat(&[semantic, &self.fourier_encoding(&mu)?, &eta], 4)?;
+        let images = b * t * m;
+        let geo = self.in_proj.forward(&geo.reshape((images, p, ()))?)?;
+        // Eq. 11: Ẑ = softmax(LN₁(Q)W_Q (G̃W_K)ᵀ/√d + 1·log αᵀ) G̃W_V
+        let queries = self
+            .attn
+            .project_queries(&self.query_norm.forward(&self.queries)?.unsqueeze(0)?)?;
+        let queries = queries.broadcast_as((images, queries.dim(1)?, queries.dim(2)?, queries.dim(3)?))?;
+        let key_bias = if self.confidence_bias {
+            Some(log_alpha.reshape((images, p))?)
+        } else {
+            None
+        };
+        let kv = self.attn.project_key_values(&geo)?;
+        let pooled = self.attn.attend(&queries.contiguous()?, &kv, key_bias.as_ref())?;
+        // Z = LN₃(X + FFN(X)), X = LN₂(Q + Ẑ)
+        let x = self.norm2.forward(&pooled.broadcast_add(&self.queries)?)?;
+        let z = self.norm3.forward(&(&x + self.ffn.forward(&x)?)?)?;
+        let tokens = z.reshape((b, t * m * z.dim(1)?, z.dim(2)?))?;
+        let loss = gst_loss(&mu, &depth_corr, &alpha)?;
+        Ok(GstOutput { tokens, mu, alpha, loss })
+    }
+
+    /// Eq. 9: γ(μ) = [sin(2⁰πμ), cos(2⁰πμ), …, sin(2^{L−1}πμ), cos(2^{L−1}πμ)] (… , 6L).
+    fn fourier_encoding(&self, mu: &Tensor) -> Result<Tensor> {
+        let bands = self.fourier_bands;
+        let freqs: Vec<f32> = (0..bands)
+            .map(|l| (2f64.powi(l as i32) * std::f64::consts::PI) as f32)
+            .collect();
+        let freqs = Tensor::from_vec(freqs, (bands, 1), mu.device())?;
+        let args = mu.unsqueeze(mu.rank() - 1)?.broadcast_mul(&freqs)?; // (…, L, 3)
+        let enc = Tensor::stack(&[args.sin()?, args.cos()?], args.rank() - 1)?; // (…, L, 2, 3)
+        let mut dims = mu.dims().to_vec();
+        *dims.last_mut().expect("μ has a last axis") = 6 * bands;
+        enc.reshape(dims)
+    }
+}
+
+/// Eq. 21: L_GST = Σ α·|μ_z − d̃| / Σ α over every patch of every image.
+pub fn gst_loss(mu: &Tensor, depth_corr: &Tensor, alpha: &Tensor) -> Result<Tensor> {
+    let mu_z = mu.narrow(4, 2, 1)?.squeeze(4)?;
+    let weighted = ((mu_z - depth_corr)?.abs()? * alpha)?.sum_all()?;
+    weighted / alpha.sum_all()?
+}
+
+/// Patch centre of patch r = (row i, col j), row-major: `u_r = [(j + ½)·s, (i + ½)·s, 1]`.
+pub fn patch_centres(grid: usize, patch_size: usize) -> Vec<[f64; 3]> {
+    let s = patch_size as f64;
+    (0..grid * grid)
+        .map(|r| [((r % grid) as f64 + 0.5) * s, ((r / grid) as f64 + 0.5) * s, 1.0])
+        .collect()
+}
+
+/// Inverse of a 3×3 matrix, or `None` when it is singular or not finite.
+pub fn invert_3x3(k: &[f64; 9]) -> Option<[f64; 9]> {
+    let [a, b, c, d, e, f, g, h, i] = *k;
+    let co = [e * i - f * h, c * h - b * i, b * f - c * e, f * g - d * i, a * i - c * g, c * d - a * f, d * h - e * g, b * g - a * h, a * e - b * d];
+    let det = a * co[0] + b * co[3] + c * co[6];
+    let scale = k.iter().fold(0f64, |m, v| m.max(v.abs()));
+    if !det.is_finite() || det.abs() <= 1e-12 * scale.powi(3).max(f64::MIN_POSITIVE) {
+        return None;
+    }
+    Some(co.map(|v| v / det))
+}
+
+/// The rays K⁻¹·u_r of every patch of every camera: `intrinsics` (B, M, 3, 3) → (B, M, P, 3).
+pub fn patch_rays(intrinsics: &Tensor, grid: usize, patch_size: usize) -> Result<Tensor> {
+    let (b, m, _, _) = intrinsics.dims4()?;
+    let ks = intrinsics
+        .to_dtype(candle_core::DType::F64)?
+        .flatten_all()?
+        .to_vec1::<f64>()?;
+    let centres = patch_centres(grid, patch_size);
+    let mut rays = Vec::with_capacity(b * m * centres.len() * 3);
+    for (idx, k) in ks.chunks(9).enumerate() {
+        let k: [f64; 9] = k.try_into().expect("chunks of 9");
+        let inv = invert_3x3(&k).ok_or_else(|| {
+            candle_core::Error::Msg(format!(
+                "intrinsics of batch {} camera {} are singular: {k:?}",
+                idx / m,
+                idx % m
+            ))
+        })?;
+        for u in &centres {
+            for row in 0..3 {
+                let v = inv[3 * row] * u[0] + inv[3 * row + 1] * u[1] + inv[3 * row + 2] * u[2];
+                rays.push(v as f32);
+            }
+        }
+    }
+    Tensor::from_vec(rays, (b, m, centres.len(), 3), intrinsics.device())
+}

@@ -1,0 +1,160 @@
+//! The deterministic interfaces of MODEL.md §9: policy inputs read from a safetensors file,
+//! validated tensor by tensor, and the outputs of `forward` and `sample` as named tensors.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::config::GaussVlaConfig;
+use crate::error::{ModelError, Result};
+use crate::flow::target_from_interpolant;
+use crate::policy::{GaussVla, PolicyInputs};
+
+/// Reads every tensor of a safetensors file.
+pub fn read_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    if !path.is_file() {
+        return Err(ModelError::Input(format!("{}: file not found", path.display())));
+    }
+    candle_core::safetensors::load(path, device)
+        .map_err(|e| ModelError::Input(format!("{}: not a readable safetensors file: {e}", path.display())))
+}
+
+/// Reads and checks named input tensors.
+pub struct InputReader<'a> {
+    file: String,
+    tensors: &'a HashMap<String, Tensor>,
+}
+
+impl<'a> InputReader<'a> {
+    pub fn new(file: &Path, tensors: &'a HashMap<String, Tensor>) -> Self {
+        Self { file: file.display().to_string(), tensors }
+    }
+
+    fn fail(&self, msg: String) -> ModelError {
+        ModelError::Input(format!("{}: {msg}", self.file))
+    }
+
+    /// The tensor `name` as f32, with exactly the shape `expected`, and finite.
+    pub fn tensor(&self, name: &str, expected: &[usize]) -> Result<Tensor> {
+        let t = self
+            .tensors
+            .get(name)
+            .ok_or_else(|| self.fail(format!("missing tensor `{name}` (expected shape {expected:?})")))?;
+        if t.dims() != expected {
+            return Err(self.fail(format!("tensor `{name}` has shape {:?}, expected {expected:?}", t.dims())));
+        }
+        self.finite_f32(name, t)
+    }
+
+    fn finite_f32(&self, name: &str, t: &Tensor) -> Result<Tensor> {
+        if !matches!(t.dtype(), DType::F32 | DType::F16 | DType::BF16 | DType::F64) {
+            return Err(self.fail(format!("tensor `{name}` has dtype {:?}, expected a float type (f32)", t.dtype())));
+        }
+        let t = t.to_dtype(DType::F32)?;
+        let values = t.flatten_all()?.to_vec1::<f32>()?;
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(self.fail(format!(
+                "tensor `{name}` (shape {:?}) holds a non-finite value ({}) at flat index {i}",
+                t.dims(),
+                values[i]
+            )));
+        }
+        Ok(t)
+    }
+
+    /// The batch size, from the leading dimension of `semantic`.
+    pub fn batch(&self, cfg: &GaussVlaConfig) -> Result<usize> {
+        let expected = [cfg.t_obs, cfg.num_cameras, cfg.num_patches(), cfg.d_sem];
+        let t = self.tensors.get("semantic").ok_or_else(|| {
+            self.fail(format!("missing tensor `semantic` (expected shape [B, {}])", dims_list(&expected)))
+        })?;
+        match t.dims() {
+            [b, rest @ ..] if rest == expected && *b >= 1 => Ok(*b),
+            other => Err(self.fail(format!(
+                "tensor `semantic` has shape {other:?}, expected [B, {}] with B ≥ 1",
+                dims_list(&expected)
+            ))),
+        }
+    }
+
+    /// The policy inputs of MODEL.md §2. `intrinsics` may be (M, 3, 3) (shared by the batch)
+    /// and `language` (d_l) when B = 1 or shared.
+    pub fn policy_inputs(&self, cfg: &GaussVlaConfig) -> Result<(PolicyInputs, usize)> {
+        let b = self.batch(cfg)?;
+        let (t, m, p) = (cfg.t_obs, cfg.num_cameras, cfg.num_patches());
+        let semantic = self.tensor("semantic", &[b, t, m, p, cfg.d_sem])?;
+        let depth = self.tensor("depth", &[b, t, m, p])?;
+        let intrinsics = self.shared_or_batched("intrinsics", b, &[m, 3, 3])?;
+        let language = self.shared_or_batched("language", b, &[cfg.d_lang])?;
+        Ok((PolicyInputs { semantic, depth, intrinsics, language }, b))
+    }
+
+    fn shared_or_batched(&self, name: &str, b: usize, item: &[usize]) -> Result<Tensor> {
+        let batched: Vec<usize> = std::iter::once(b).chain(item.iter().copied()).collect();
+        match self.tensors.get(name) {
+            Some(t) if t.dims() == item => {
+                let t = self.finite_f32(name, t)?;
+                Ok(t.unsqueeze(0)?.broadcast_as(batched)?.contiguous()?)
+            }
+            Some(t) if t.dims() != batched.as_slice() => Err(self.fail(format!(
+                "tensor `{name}` has shape {:?}, expected {batched:?} (or {item:?} shared by the batch)",
+                t.dims()
+            ))),
+            _ => self.tensor(name, &batched),
+        }
+    }
+}
+
+fn dims_list(d: &[usize]) -> String {
+    d.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(", ")
+}
+
+/// `forward`: one velocity evaluation with its losses, as the named outputs of MODEL.md §9.
+pub fn run_forward(model: &GaussVla, reader: &InputReader) -> Result<HashMap<String, Tensor>> {
+    let cfg = model.config();
+    let (inputs, b) = reader.policy_inputs(cfg)?;
+    let action_shape = [b, cfg.horizon, cfg.action_dim];
+    let tau = reader.tensor("tau", &[b])?;
+    let bad_tau = tau.to_vec1::<f32>()?.into_iter().position(|t| !(t > 0.0 && t <= 1.0));
+    if let Some(i) = bad_tau {
+        return Err(reader.fail(format!("tensor `tau` must lie in (0, 1]; entry {i} does not")));
+    }
+    let z_tau = reader.tensor("z_tau", &action_shape)?;
+    let actions = reader.tensor("actions", &action_shape)?;
+    let obs = model.observe(&inputs)?;
+    let out = model.velocity(&obs, &z_tau, &tau)?;
+    let target = target_from_interpolant(&z_tau, &actions, &tau)?;
+    let losses = model.losses(&obs, &out, &target, None)?;
+
+    let mut named = HashMap::new();
+    named.insert("velocity".to_string(), out.velocity);
+    named.insert("gst.tokens".to_string(), obs.visual_tokens.clone());
+    named.insert("loss.fm".to_string(), losses.fm);
+    if let Some(g) = &obs.gst {
+        named.insert("gst.mu".to_string(), g.mu.clone());
+        named.insert("gst.alpha".to_string(), g.alpha.clone());
+    }
+    if let Some(l) = losses.gst {
+        named.insert("loss.gst".to_string(), l);
+    }
+    if let Some(c) = out.cot_velocity {
+        named.insert("cot_velocity".to_string(), c);
+    }
+    if let Some(r) = out.dacot_tokens {
+        named.insert("dacot.tokens".to_string(), r);
+    }
+    if let Some(l) = losses.cot {
+        named.insert("loss.cot".to_string(), l);
+    }
+    Ok(named)
+}
+
+/// `sample`: actions from the Euler sampler, starting at the given `noise`.
+pub fn run_sample(model: &GaussVla, reader: &InputReader) -> Result<HashMap<String, Tensor>> {
+    let cfg = model.config();
+    let (inputs, b) = reader.policy_inputs(cfg)?;
+    let noise = reader.tensor("noise", &[b, cfg.horizon, cfg.action_dim])?;
+    let actions = model.sample(&inputs, &noise)?;
+    Ok(HashMap::from([("actions".to_string(), actions)]))
+}

@@ -1,0 +1,176 @@
+//! The Mamba-1 backbone (MODEL.md §5): `x ← x + Mixer(RMSNorm(x))` per layer, then `norm_f`.
+//! The mixer is `mamba_ssm`'s `Mamba` block with the selective scan as one fused op.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::config::GaussVlaConfig;
+use crate::nn::{linear, linear_no_bias, Linear, RmsNorm};
+use crate::ops::{causal_depthwise_conv1d, selective_scan};
+
+#[derive(Debug, Clone)]
+pub struct MambaMixer {
+    in_proj: Linear,
+    conv_weight: Tensor,
+    conv_bias: Tensor,
+    x_proj: Linear,
+    dt_proj: Linear,
+    a_log: Tensor,
+    d_skip: Tensor,
+    out_proj: Linear,
+    d_inner: usize,
+    d_state: usize,
+    dt_rank: usize,
+}
+
+impl MambaMixer {
+    pub fn new(cfg: &GaussVlaConfig, vb: VarBuilder) -> Result<Self> {
+        let (d_b, d_in, n, r, k) = (cfg.d_model, cfg.d_inner, cfg.d_state, cfg.dt_rank, cfg.d_conv);
+        let conv_bound = 1.0 / (k as f64).sqrt();
+        let conv_init = Init::Uniform { lo: -conv_bound, up: conv_bound };
+        // A_log, D and dt_proj.bias get the Mamba initialisation in `crate::init`.
+        Ok(Self {
+            in_proj: linear_no_bias(d_b, 2 * d_in, vb.pp("in_proj"))?,
+            conv_weight: vb.pp("conv1d").get_with_hints((d_in, 1, k), "weight", conv_init)?,
+            conv_bias: vb.pp("conv1d").get_with_hints(d_in, "bias", conv_init)?,
+            x_proj: linear_no_bias(d_in, r + 2 * n, vb.pp("x_proj"))?,
+            dt_proj: linear(r, d_in, vb.pp("dt_proj"))?,
+            a_log: vb.get_with_hints((d_in, n), "A_log", Init::Const(0.0))?,
+            d_skip: vb.get_with_hints(d_in, "D", Init::Const(1.0))?,
+            out_proj: linear_no_bias(d_in, d_b, vb.pp("out_proj"))?,
+            d_inner: d_in,
+            d_state: n,
+            dt_rank: r,
+        })
+    }
+
+    /// The mixer on `xz = in_proj(RMSNorm(x))` (B, L, 2·d_inner).
+    pub fn forward_projected(&self, xz: &Tensor) -> Result<Tensor> {
+        let (d_in, n, r) = (self.d_inner, self.d_state, self.dt_rank);
+        let x = xz.narrow(2, 0, d_in)?;
+        let z = xz.narrow(2, d_in, d_in)?;
+        // Causal depthwise conv (width d_conv, with bias), then SiLU.
+        let conv_w = self.conv_weight.squeeze(1)?;
+        let u = causal_depthwise_conv1d(&x, &conv_w)?.broadcast_add(&self.conv_bias)?.silu()?;
+        // x_proj → [dt | B | C]; dt = softplus(dt_proj(dt)) (the softplus is inside the scan).
+        let x_dbl = self.x_proj.forward(&u)?;
+        let dt = self.dt_proj.forward(&x_dbl.narrow(2, 0, r)?)?;
+        let b = x_dbl.narrow(2, r, n)?.contiguous()?;
+        let c = x_dbl.narrow(2, r + n, n)?.contiguous()?;
+        // A = −exp(A_log); h_t = exp(δ_t A) h_{t−1} + δ_t B_t x_t; y_t = C_t h_t + D x_t
+        let a = self.a_log.exp()?.neg()?;
+        let y = (selective_scan(&u, &dt, &a, &b, &c)? + u.broadcast_mul(&self.d_skip)?)?;
+        self.out_proj.forward(&(y * z.silu()?)?)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct MambaLayer {
+    norm: RmsNorm,
+    mixer: MambaMixer,
+}
+
+/// Rows of the first layer's `in_proj(RMSNorm(x))` computed ahead of time, because those input
+/// rows do not depend on τ: `projected` (B, n, 2·d_inner) are rows `start .. start + n`.
+#[derive(Debug, Clone)]
+pub struct PrecomputedRows {
+    pub start: usize,
+    pub projected: Tensor,
+}
+
+impl MambaLayer {
+    /// `in_proj(RMSNorm(x))` for the given rows of `x` (B, L, d_b).
+    pub fn project(&self, x: &Tensor) -> Result<Tensor> {
+        self.mixer.in_proj.forward(&self.norm.forward(x)?)
+    }
+
+    fn forward(&self, x: &Tensor, precomputed: Option<&PrecomputedRows>) -> Result<Tensor> {
+        let xz = match precomputed {
+            None => self.project(x)?,
+            Some(rows) => {
+                let len = x.dim(1)?;
+                let n = rows.projected.dim(1)?;
+                let end = rows.start + n;
+                let before = self.project(&x.narrow(1, 0, rows.start)?)?;
+                let after = self.project(&x.narrow(1, end, len - end)?)?;
+                Tensor::cat(&[&before, &rows.projected, &after], 1)?
+            }
+        };
+        x + self.mixer.forward_projected(&xz)?
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct MambaBackbone {
+    layers: Vec<MambaLayer>,
+    norm_f: RmsNorm,
+}
+
+impl MambaBackbone {
+    pub fn new(cfg: &GaussVlaConfig, vb: VarBuilder) -> Result<Self> {
+        let layers = (0..cfg.mamba_layers)
+            .map(|i| {
+                let lvb = vb.pp("layers").pp(i);
+                Ok(MambaLayer {
+                    norm: RmsNorm::new(cfg.d_model, lvb.pp("norm"))?,
+                    mixer: MambaMixer::new(cfg, lvb.pp("mixer"))?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { layers, norm_f: RmsNorm::new(cfg.d_model, vb.pp("norm_f"))? })
+    }
+
+    /// The first layer's `in_proj(RMSNorm(·))` of τ-independent rows, for [`Self::forward`].
+    pub fn precompute_rows(&self, rows: &Tensor, start: usize) -> Result<PrecomputedRows> {
+        Ok(PrecomputedRows { start, projected: self.layers[0].project(rows)? })
+    }
+
+    /// (B, L, d_b) → (B, L, d_b).
+    pub fn forward(&self, x: &Tensor, first_layer_rows: Option<&PrecomputedRows>) -> Result<Tensor> {
+        let mut x = x.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(&x, if i == 0 { first_layer_rows } else { None })?;
+        }
+        self.norm_f.forward(&x)
+    }
+}
+
+/// The Mamba initialisation of `mamba_ssm` for the tensors it treats specially, by name:
+/// `A_log[c, s] = log(s + 1)`; `dt_proj.weight ~ U(±dt_rank^−½)`; `dt_proj.bias` = softplus⁻¹(dt)
+/// with dt log-uniform in [1e-3, 1e-1] (floored at 1e-4); `out_proj.weight ~ U(±1/√d_inner)/√layers`
+/// (the pre-norm residual rescaling). Returns `None` for every other tensor.
+pub fn special_init<R: rand::Rng>(
+    name: &str,
+    numel: usize,
+    cfg: &GaussVlaConfig,
+    rng: &mut R,
+) -> Option<Vec<f32>> {
+    if !name.starts_with("backbone.layers.") {
+        return None;
+    }
+    let mut uniform = |bound: f64, n: usize| -> Vec<f32> {
+        (0..n).map(|_| (rng.random::<f64>() * 2.0 - 1.0) * bound).map(|v| v as f32).collect()
+    };
+    if name.ends_with(".mixer.A_log") {
+        let n = cfg.d_state;
+        Some((0..numel).map(|i| ((i % n) as f32 + 1.0).ln()).collect())
+    } else if name.ends_with(".mixer.dt_proj.weight") {
+        Some(uniform((cfg.dt_rank as f64).powf(-0.5), numel))
+    } else if name.ends_with(".mixer.dt_proj.bias") {
+        let (lo, hi) = (1e-3f64.ln(), 1e-1f64.ln());
+        Some(
+            uniform(1.0, numel)
+                .into_iter()
+                .map(|u| {
+                    let dt = (lo + (u as f64 + 1.0) / 2.0 * (hi - lo)).exp().max(1e-4);
+                    (dt + (-(-dt).exp_m1()).ln()) as f32
+                })
+                .collect(),
+        )
+    } else if name.ends_with(".mixer.out_proj.weight") {
+        let bound = 1.0 / (cfg.d_inner as f64).sqrt() / (cfg.mamba_layers as f64).sqrt();
+        Some(uniform(bound, numel))
+    } else {
+        None
+    }
+}

@@ -1,0 +1,252 @@
+//! Building blocks shared by the modules: linear layers, norms, FFN, attention, time embedding.
+//!
+//! Conventions of MODEL.md §1: LayerNorm eps 1e-5 with affine weight and bias, RMSNorm eps 1e-5
+//! (weight only), exact (erf) GELU, multi-head attention with separate biased q/k/v/out
+//! projections, `FFN(x) = Linear(d, 4d) → GELU → Linear(4d, d)`.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::ops;
+
+pub const NORM_EPS: f64 = 1e-5;
+
+/// PyTorch's default initialisation of `nn.Linear`: U(±1/√in) for weight and bias.
+fn default_uniform(fan_in: usize) -> Init {
+    let bound = 1.0 / (fan_in as f64).sqrt();
+    Init::Uniform { lo: -bound, up: bound }
+}
+
+/// `y = x·Wᵀ + b` over the last axis of an input of any rank.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let in_dim = dims[dims.len() - 1];
+        let rows = x.elem_count() / in_dim.max(1);
+        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out_dims = dims.to_vec();
+        *out_dims.last_mut().expect("rank ≥ 1") = self.weight.dim(0)?;
+        y.reshape(out_dims)
+    }
+}
+
+/// A biased linear layer `NAME.weight` (out, in), `NAME.bias` (out).
+pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    let init = default_uniform(in_dim);
+    let weight = vb.get_with_hints((out_dim, in_dim), "weight", init)?;
+    let bias = vb.get_with_hints(out_dim, "bias", init)?;
+    Ok(Linear::new(weight, Some(bias)))
+}
+
+/// A linear layer without bias.
+pub fn linear_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    let weight = vb.get_with_hints((out_dim, in_dim), "weight", default_uniform(in_dim))?;
+    Ok(Linear::new(weight, None))
+}
+
+/// A learned parameter drawn from N(0, 0.02²) (queries, positions).
+pub fn embedding_param(shape: (usize, usize), name: &str, vb: &VarBuilder) -> Result<Tensor> {
+    vb.get_with_hints(shape, name, Init::Randn { mean: 0.0, stdev: 0.02 })
+}
+
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    pub fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(dim, "bias", Init::Const(0.0))?,
+        })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        ops::layer_norm(x, &self.weight, &self.bias, NORM_EPS)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct RmsNorm {
+    weight: Tensor,
+}
+
+impl RmsNorm {
+    pub fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))? })
+    }
+}
+
+impl Module for RmsNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        ops::rms_norm(x, &self.weight, NORM_EPS)
+    }
+}
+
+/// `FFN(x) = fc2(GELU(fc1(x)))`, hidden width `ffn_mult · dim`.
+#[derive(Debug, Clone)]
+pub struct Ffn {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Ffn {
+    pub fn new(dim: usize, mult: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: linear(dim, mult * dim, vb.pp("fc1"))?,
+            fc2: linear(mult * dim, dim, vb.pp("fc2"))?,
+        })
+    }
+
+    /// A two-layer MLP `fc2(GELU(fc1(x)))` with explicit widths (the GST parameter head).
+    pub fn with_dims(in_dim: usize, hidden: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: linear(in_dim, hidden, vb.pp("fc1"))?,
+            fc2: linear(hidden, out_dim, vb.pp("fc2"))?,
+        })
+    }
+}
+
+impl Module for Ffn {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+    }
+}
+
+/// `sincos(τ)` of width w (MODEL.md §4): `f_k = exp(−ln(10000)·k/(w/2))`, `arg = 1000·τ·f_k`,
+/// `[sin(arg) ⊕ cos(arg)]`. `tau` is (B); the result is (B, w).
+pub fn sincos_embedding(tau: &Tensor, width: usize) -> Result<Tensor> {
+    let half = width / 2;
+    let freqs: Vec<f32> = (0..half)
+        .map(|k| (-(10000f64.ln()) * k as f64 / half as f64).exp() as f32)
+        .collect();
+    let freqs = Tensor::from_vec(freqs, (1, half), tau.device())?;
+    let args = (tau.unsqueeze(1)?.broadcast_mul(&freqs)? * 1000.0)?;
+    Tensor::cat(&[args.sin()?, args.cos()?], 1)
+}
+
+/// `time_mlp = Linear(w, w) → SiLU → Linear(w, w)` over `sincos(τ)`.
+#[derive(Debug, Clone)]
+pub struct TimeMlp {
+    fc1: Linear,
+    fc2: Linear,
+    width: usize,
+}
+
+impl TimeMlp {
+    pub fn new(width: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: linear(width, width, vb.pp("fc1"))?,
+            fc2: linear(width, width, vb.pp("fc2"))?,
+            width,
+        })
+    }
+
+    /// (B) flow times → (B, w) embeddings.
+    pub fn forward(&self, tau: &Tensor) -> Result<Tensor> {
+        let emb = sincos_embedding(tau, self.width)?;
+        self.fc2.forward(&self.fc1.forward(&emb)?.silu()?)
+    }
+}
+
+/// Keys and values split into heads: (B, H, L_k, d_h) each.
+#[derive(Debug, Clone)]
+pub struct KeyValues {
+    pub keys: Tensor,
+    pub values: Tensor,
+}
+
+impl KeyValues {
+    /// Keys and values of `self` followed by those of `more` (along the key axis).
+    pub fn append(&self, more: &KeyValues) -> Result<KeyValues> {
+        Ok(KeyValues {
+            keys: Tensor::cat(&[&self.keys, &more.keys], 2)?,
+            values: Tensor::cat(&[&self.values, &more.values], 2)?,
+        })
+    }
+}
+
+/// Multi-head scaled dot-product attention with separate `q_proj`, `k_proj`, `v_proj`,
+/// `out_proj` (all biased). Projections are exposed so callers can cache what does not change.
+#[derive(Debug, Clone)]
+pub struct MultiHeadAttention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    out_proj: Linear,
+    heads: usize,
+    head_dim: usize,
+}
+
+impl MultiHeadAttention {
+    pub fn new(dim: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            q_proj: linear(dim, dim, vb.pp("q_proj"))?,
+            k_proj: linear(dim, dim, vb.pp("k_proj"))?,
+            v_proj: linear(dim, dim, vb.pp("v_proj"))?,
+            out_proj: linear(dim, dim, vb.pp("out_proj"))?,
+            heads,
+            head_dim: dim / heads,
+        })
+    }
+
+    /// (B, L, d) → (B, H, L, d_h).
+    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, l, _) = x.dims3()?;
+        x.reshape((b, l, self.heads, self.head_dim))?.transpose(1, 2)?.contiguous()
+    }
+
+    /// Queries split into heads and pre-scaled by 1/√d_h.
+    pub fn project_queries(&self, x: &Tensor) -> Result<Tensor> {
+        let q = self.split_heads(&self.q_proj.forward(x)?)?;
+        q * (1.0 / (self.head_dim as f64).sqrt())
+    }
+
+    pub fn project_key_values(&self, x: &Tensor) -> Result<KeyValues> {
+        Ok(KeyValues {
+            keys: self.split_heads(&self.k_proj.forward(x)?)?,
+            values: self.split_heads(&self.v_proj.forward(x)?)?,
+        })
+    }
+
+    /// softmax(q·kᵀ + bias)·v then `out_proj`. `queries` (B, H, L_q, d_h) from
+    /// [`Self::project_queries`]; `key_bias` (B, L_k) is added to every head's logits.
+    pub fn attend(&self, queries: &Tensor, kv: &KeyValues, key_bias: Option<&Tensor>) -> Result<Tensor> {
+        let mut logits = queries.matmul(&kv.keys.t()?)?;
+        if let Some(bias) = key_bias {
+            logits = logits.broadcast_add(&bias.unsqueeze(1)?.unsqueeze(1)?)?;
+        }
+        let weights = ops::softmax_last_dim(&logits)?;
+        let mixed = weights.matmul(&kv.values)?; // (B, H, L_q, d_h)
+        let (b, _, lq, _) = mixed.dims4()?;
+        let merged = mixed.transpose(1, 2)?.reshape((b, lq, self.heads * self.head_dim))?;
+        self.out_proj.forward(&merged)
+    }
+
+    /// Attention of `query_in` (B, L_q, d) over `kv_in` (B, L_k, d).
+    pub fn forward(&self, query_in: &Tensor, kv_in: &Tensor, key_bias: Option<&Tensor>) -> Result<Tensor> {
+        let q = self.project_queries(query_in)?;
+        let kv = self.project_key_values(kv_in)?;
+        self.attend(&q, &kv, key_bias)
+    }
+}

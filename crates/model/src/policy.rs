@@ -1,0 +1,232 @@
+//! The GaussVLA policy (paper §3.5–3.6): visual tokens → DA-CoT → Mamba backbone → action
+//! decoder → velocity and CoT heads. Everything that depends only on the observation is
+//! computed once by [`GaussVla::observe`]; [`GaussVla::velocity`] is the per-τ part.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::config::GaussVlaConfig;
+use crate::dacot::{DaCot, DaCotContext};
+use crate::decoder::ActionDecoder;
+use crate::embed::TokenEmbedding;
+use crate::flat::FlatPatchTokenizer;
+use crate::flow;
+use crate::gst::{patch_rays, GaussianSpatialTokenizer, GstOutput};
+use crate::mamba::{MambaBackbone, PrecomputedRows};
+use crate::nn::{linear, Linear};
+
+/// The policy's inputs (MODEL.md §2), batched.
+#[derive(Debug, Clone)]
+pub struct PolicyInputs {
+    /// (B, T_o, M, P, d_s) patch features.
+    pub semantic: Tensor,
+    /// (B, T_o, M, P) depth at the patch centres.
+    pub depth: Tensor,
+    /// (B, M, 3, 3) pinhole intrinsics in pixels of the encoder's image.
+    pub intrinsics: Tensor,
+    /// (B, d_l) instruction embedding.
+    pub language: Tensor,
+}
+
+#[derive(Debug, Clone)]
+enum VisualTokenizer {
+    Gst(GaussianSpatialTokenizer),
+    Flat(FlatPatchTokenizer),
+}
+
+/// The τ-independent state of one batch of observations.
+#[derive(Debug, Clone)]
+pub struct ObservationCache {
+    /// The visual tokens (B, N_vis, d_z): Z_GST or flat patch tokens.
+    pub visual_tokens: Tensor,
+    /// μ, α and L_GST (the `gst` variant only).
+    pub gst: Option<GstOutput>,
+    dacot: Option<DaCotContext>,
+    /// `[e_lang ; Z_obs] + pos`: rows 1 … 1 + N_vis of the backbone input.
+    observation_tokens: Tensor,
+    first_layer_rows: PrecomputedRows,
+}
+
+/// One velocity evaluation.
+#[derive(Debug, Clone)]
+pub struct VelocityOutput {
+    /// v_θ (B, H, d_a).
+    pub velocity: Tensor,
+    /// Û_CoT (B, H, d_a) (with DA-CoT on).
+    pub cot_velocity: Option<Tensor>,
+    /// R_τ (B, N_r, d_c) (with DA-CoT on).
+    pub dacot_tokens: Option<Tensor>,
+}
+
+/// The unweighted losses (scalars); `None` where the variant has no such term.
+#[derive(Debug, Clone)]
+pub struct Losses {
+    pub fm: Tensor,
+    pub gst: Option<Tensor>,
+    pub cot: Option<Tensor>,
+}
+
+impl Losses {
+    /// L = L_FM + λ_GST·L_GST + λ_CoT·L_CoT (Eq. 24 with the weights of Table 7).
+    pub fn total(&self, lambda_gst: f64, lambda_cot: f64) -> Result<Tensor> {
+        let mut total = self.fm.clone();
+        if let Some(g) = &self.gst {
+            total = (total + (g * lambda_gst)?)?;
+        }
+        if let Some(c) = &self.cot {
+            total = (total + (c * lambda_cot)?)?;
+        }
+        Ok(total)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct GaussVla {
+    cfg: GaussVlaConfig,
+    visual: VisualTokenizer,
+    dacot: Option<DaCot>,
+    embed: TokenEmbedding,
+    backbone: MambaBackbone,
+    decoder: ActionDecoder,
+    velocity_head: Linear,
+    cot_head: Option<Linear>,
+}
+
+impl GaussVla {
+    pub fn new(cfg: &GaussVlaConfig, vb: VarBuilder) -> Result<Self> {
+        let visual = if cfg.has_gst() {
+            VisualTokenizer::Gst(GaussianSpatialTokenizer::new(cfg, vb.pp("gst"))?)
+        } else {
+            VisualTokenizer::Flat(FlatPatchTokenizer::new(cfg, vb.pp("flat"))?)
+        };
+        let (dacot, cot_head) = if cfg.dacot.is_on() {
+            (
+                Some(DaCot::new(cfg, vb.pp("dacot"))?),
+                Some(linear(cfg.d_model, cfg.action_dim, vb.pp("cot_head"))?),
+            )
+        } else {
+            (None, None)
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            visual,
+            dacot,
+            embed: TokenEmbedding::new(cfg, vb.pp("embed"))?,
+            backbone: MambaBackbone::new(cfg, vb.pp("backbone"))?,
+            decoder: ActionDecoder::new(cfg, vb.pp("decoder"))?,
+            velocity_head: linear(cfg.d_model, cfg.action_dim, vb.pp("velocity_head"))?,
+            cot_head,
+        })
+    }
+
+    pub fn config(&self) -> &GaussVlaConfig {
+        &self.cfg
+    }
+
+    /// Everything that depends only on the observation: visual tokens, the DA-CoT context, the
+    /// embedded observation tokens and their first-layer projections.
+    pub fn observe(&self, inputs: &PolicyInputs) -> Result<ObservationCache> {
+        let (visual_tokens, gst) = match &self.visual {
+            VisualTokenizer::Gst(gst) => {
+                let rays = patch_rays(&inputs.intrinsics, self.cfg.patch_grid(), self.cfg.patch_size)?;
+                let out = gst.forward(&inputs.semantic, &inputs.depth, &rays)?;
+                (out.tokens.clone(), Some(out))
+            }
+            VisualTokenizer::Flat(flat) => (flat.forward(&inputs.semantic, &inputs.depth)?, None),
+        };
+        let dacot = self
+            .dacot
+            .as_ref()
+            .map(|d| d.prepare(&visual_tokens, &inputs.language))
+            .transpose()?;
+        let observation_tokens = self.embed.observation_tokens(&inputs.language, &visual_tokens)?;
+        let first_layer_rows = self.backbone.precompute_rows(&observation_tokens, 1)?;
+        Ok(ObservationCache { visual_tokens, gst, dacot, observation_tokens, first_layer_rows })
+    }
+
+    /// v_θ(Z_τ, O, l, τ) for `z_tau` (B, H, d_a) and `tau` (B).
+    pub fn velocity(&self, obs: &ObservationCache, z_tau: &Tensor, tau: &Tensor) -> Result<VelocityOutput> {
+        let e_tau = self.embed.time_token(tau)?;
+        let dacot_tokens = match (&self.dacot, &obs.dacot) {
+            (Some(d), Some(ctx)) => Some(d.forward(ctx, tau)?),
+            _ => None,
+        };
+        let reasoning = dacot_tokens
+            .as_ref()
+            .map(|r| self.embed.reasoning_tokens(r))
+            .transpose()?
+            .flatten();
+        // Eq. 17: Y_τ = f_mamba(e_τ ⊕ e_lang ⊕ Z̄_obs ⊕ R̄_τ ⊕ Z̄_act)
+        let sequence = self.embed.sequence(&e_tau, &obs.observation_tokens, reasoning.as_ref(), z_tau)?;
+        let states = self.backbone.forward(&sequence, Some(&obs.first_layer_rows))?;
+        let (len, horizon) = (states.dim(1)?, self.cfg.horizon);
+        let y_act = states.narrow(1, len - horizon, horizon)?;
+        let y_ctx = states.narrow(1, 0, len - horizon)?;
+        // Eq. 18: Ỹ_act = f_dec(Y_act + e_τ, [Y_ctx ; R̄_τ])
+        let memory = match &reasoning {
+            Some(r) => Tensor::cat(&[&y_ctx, r], 1)?,
+            None => y_ctx,
+        };
+        let decoded = self.decoder.forward(&y_act.broadcast_add(&e_tau)?, &memory)?;
+        // Eq. 19: v_θ = f_vel(Ỹ_act)
+        let velocity = self.velocity_head.forward(&decoded)?;
+        // Eq. 22: Û_CoT = f_CoT(Ỹ_act + 1_H·r̄_τᵀ)
+        let cot_velocity = match (&self.cot_head, &reasoning) {
+            (Some(head), Some(r)) => Some(head.forward(&decoded.broadcast_add(&r.mean_keepdim(1)?)?)?),
+            _ => None,
+        };
+        Ok(VelocityOutput { velocity, cot_velocity, dacot_tokens })
+    }
+
+    /// The losses against the target velocity `target` (B, H, d_a); `action_mask` (B, H), 1 for
+    /// real and 0 for padded steps, restricts L_FM and L_CoT to real steps.
+    pub fn losses(
+        &self,
+        obs: &ObservationCache,
+        out: &VelocityOutput,
+        target: &Tensor,
+        action_mask: Option<&Tensor>,
+    ) -> Result<Losses> {
+        // Eq. 20: L_FM = ‖v − U‖²  and  Eq. 23: L_CoT = ‖Û_CoT − U‖² / (H·d_a)
+        let fm = masked_mse(&out.velocity, target, action_mask)?;
+        let cot = out.cot_velocity.as_ref().map(|c| masked_mse(c, target, action_mask)).transpose()?;
+        let gst = obs.gst.as_ref().map(|g| g.loss.clone());
+        Ok(Losses { fm, gst, cot })
+    }
+
+    /// The weights used by training: L_CoT only with `cot_supervision` on.
+    pub fn training_loss(&self, losses: &Losses, lambda_gst: f64, lambda_cot: f64) -> Result<Tensor> {
+        let lambda_cot = if self.cfg.cot_supervision.is_on() { lambda_cot } else { 0.0 };
+        let kept = Losses {
+            fm: losses.fm.clone(),
+            gst: losses.gst.clone(),
+            cot: if lambda_cot > 0.0 { losses.cot.clone() } else { None },
+        };
+        kept.total(lambda_gst, lambda_cot)
+    }
+
+    /// Actions (B, H, d_a) by `euler_steps` Euler steps from `noise` at τ = 1.
+    pub fn sample(&self, inputs: &PolicyInputs, noise: &Tensor) -> Result<Tensor> {
+        let obs = self.observe(inputs)?;
+        let batch = noise.dim(0)?;
+        flow::euler_sample(noise, self.cfg.euler_steps, |z, tau| {
+            let tau = Tensor::full(tau as f32, batch, noise.device())?;
+            Ok(self.velocity(&obs, z, &tau)?.velocity)
+        })
+    }
+}
+
+/// Mean of (a − b)² over every element, or over the unmasked steps when a (B, H) mask is given.
+fn masked_mse(a: &Tensor, b: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    let sq = (a - b)?.sqr()?;
+    match mask {
+        None => sq.mean_all(),
+        Some(m) => {
+            let dims = sq.dim(2)? as f64;
+            let m = m.unsqueeze(2)?;
+            let num = sq.broadcast_mul(&m)?.sum_all()?;
+            let den = ((m.sum_all()? * dims)?.maximum(1.0))?;
+            num / den
+        }
+    }
+}

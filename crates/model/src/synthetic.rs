@@ -1,0 +1,40 @@
+//! Synthetic policy inputs of the right shapes (benchmarks, tests, smoke runs): Gaussian patch
+//! features, depths in [0.3, 2.0] m, a pinhole camera with a 90° field of view, Gaussian text.
+
+use candle_core::{Device, Result, Tensor};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::config::GaussVlaConfig;
+use crate::policy::PolicyInputs;
+
+/// The pinhole K of a square image of side `size` with focal length `size / 2` (90° fov).
+pub fn default_intrinsics(size: usize) -> [[f32; 3]; 3] {
+    let s = size as f32;
+    [[s / 2.0, 0.0, s / 2.0], [0.0, s / 2.0, s / 2.0], [0.0, 0.0, 1.0]]
+}
+
+fn normal(n: usize, rng: &mut StdRng) -> Vec<f32> {
+    (0..n).map(|_| StandardNormal.sample(rng)).collect()
+}
+
+/// Random inputs for `batch` samples, reproducible from `seed`.
+pub fn random_inputs(cfg: &GaussVlaConfig, batch: usize, seed: u64, device: &Device) -> Result<PolicyInputs> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let (t, m, p) = (cfg.t_obs, cfg.num_cameras, cfg.num_patches());
+    let semantic = Tensor::from_vec(normal(batch * t * m * p * cfg.d_sem, &mut rng), (batch, t, m, p, cfg.d_sem), device)?;
+    let depth: Vec<f32> = (0..batch * t * m * p).map(|_| rng.random_range(0.3..2.0)).collect();
+    let depth = Tensor::from_vec(depth, (batch, t, m, p), device)?;
+    let k = default_intrinsics(cfg.image_size);
+    let k_flat: Vec<f32> = (0..batch * m).flat_map(|_| k.iter().flatten().copied()).collect();
+    let intrinsics = Tensor::from_vec(k_flat, (batch, m, 3, 3), device)?;
+    let language = Tensor::from_vec(normal(batch * cfg.d_lang, &mut rng), (batch, cfg.d_lang), device)?;
+    Ok(PolicyInputs { semantic, depth, intrinsics, language })
+}
+
+/// Random N(0, 1) tensor of a shape, reproducible from `seed`.
+pub fn random_normal(shape: &[usize], seed: u64, device: &Device) -> Result<Tensor> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    Tensor::from_vec(normal(shape.iter().product(), &mut rng), shape, device)
+}

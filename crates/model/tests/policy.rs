@@ -1,0 +1,176 @@
+//! The policy end to end at the tiny configuration: output names and shapes for every variant,
+//! the observation cache, the sampler, and the variant switches.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{Device, Result, Tensor};
+use gaussvla_model::init::initial_weights;
+use gaussvla_model::interface::{run_forward, run_sample, InputReader};
+use gaussvla_model::synthetic::{random_inputs, random_normal};
+use gaussvla_model::{checkpoint, flow, GaussVla, GaussVlaConfig, Switch, VisualTokens};
+
+fn model(cfg: &GaussVlaConfig, seed: u64) -> Result<GaussVla> {
+    let w = initial_weights(cfg, seed, &Device::Cpu)?;
+    Ok(checkpoint::policy_from_weights(cfg, &w, &Device::Cpu).expect("policy"))
+}
+
+fn forward_inputs(cfg: &GaussVlaConfig, b: usize) -> Result<HashMap<String, Tensor>> {
+    let dev = Device::Cpu;
+    let inp = random_inputs(cfg, b, 1, &dev)?;
+    let actions = random_normal(&[b, cfg.horizon, cfg.action_dim], 2, &dev)?;
+    let noise = random_normal(&[b, cfg.horizon, cfg.action_dim], 3, &dev)?;
+    let tau = Tensor::from_vec((0..b).map(|i| 0.2 + 0.6 * i as f32 / b as f32).collect(), b, &dev)?;
+    let z_tau = flow::interpolate(&actions, &noise, &tau)?;
+    Ok(HashMap::from([
+        ("semantic".to_string(), inp.semantic),
+        ("depth".to_string(), inp.depth),
+        ("intrinsics".to_string(), inp.intrinsics),
+        ("language".to_string(), inp.language),
+        ("tau".to_string(), tau),
+        ("z_tau".to_string(), z_tau),
+        ("actions".to_string(), actions),
+        ("noise".to_string(), noise),
+    ]))
+}
+
+fn variants() -> Vec<GaussVlaConfig> {
+    let mut out = Vec::new();
+    for visual in [VisualTokens::Gst, VisualTokens::Flat2d, VisualTokens::Flat2dDepth] {
+        for dacot in [Switch::ON, Switch::OFF] {
+            out.push(GaussVlaConfig { visual_tokens: visual, dacot, ..GaussVlaConfig::tiny() });
+        }
+    }
+    out
+}
+
+#[test]
+fn forward_outputs_have_the_names_and_shapes_of_the_spec() -> Result<()> {
+    let b = 3;
+    for cfg in variants() {
+        let m = model(&cfg, 0)?;
+        let tensors = forward_inputs(&cfg, b)?;
+        let out = run_forward(&m, &InputReader::new(Path::new("in"), &tensors)).expect("forward");
+        let (h, a) = (cfg.horizon, cfg.action_dim);
+        let p = cfg.num_patches();
+        let mut expected: Vec<(&str, Vec<usize>)> = vec![
+            ("velocity", vec![b, h, a]),
+            ("gst.tokens", vec![b, cfg.num_visual_tokens(), cfg.d_gst]),
+            ("loss.fm", vec![]),
+        ];
+        if cfg.has_gst() {
+            expected.push(("gst.mu", vec![b, cfg.t_obs, cfg.num_cameras, p, 3]));
+            expected.push(("gst.alpha", vec![b, cfg.t_obs, cfg.num_cameras, p]));
+            expected.push(("loss.gst", vec![]));
+        }
+        if cfg.dacot.is_on() {
+            expected.push(("cot_velocity", vec![b, h, a]));
+            expected.push(("dacot.tokens", vec![b, cfg.cot_queries, cfg.d_cot]));
+            expected.push(("loss.cot", vec![]));
+        }
+        let mut names: Vec<&str> = out.keys().map(|k| k.as_str()).collect();
+        names.sort();
+        let mut want: Vec<&str> = expected.iter().map(|(n, _)| *n).collect();
+        want.sort();
+        assert_eq!(names, want, "{:?} dacot {:?}", cfg.visual_tokens, cfg.dacot);
+        for (name, shape) in expected {
+            assert_eq!(out[name].dims(), shape.as_slice(), "{name}");
+            let finite = out[name].flatten_all()?.to_vec1::<f32>()?.iter().all(|v| v.is_finite());
+            assert!(finite, "{name} is not finite");
+        }
+        let sampled = run_sample(&m, &InputReader::new(Path::new("in"), &tensors)).expect("sample");
+        assert_eq!(sampled["actions"].dims(), &[b, h, a]);
+    }
+    Ok(())
+}
+
+#[test]
+fn batch_elements_are_independent() -> Result<()> {
+    // Running a batch gives, row by row, what running each sample alone gives.
+    let cfg = GaussVlaConfig::tiny();
+    let m = model(&cfg, 4)?;
+    let all = forward_inputs(&cfg, 2)?;
+    let out = run_forward(&m, &InputReader::new(Path::new("in"), &all)).expect("forward");
+    for i in 0..2 {
+        let one: HashMap<String, Tensor> =
+            all.iter().map(|(k, v)| (k.clone(), v.narrow(0, i, 1).unwrap())).collect();
+        let single = run_forward(&m, &InputReader::new(Path::new("in"), &one)).expect("forward");
+        for name in ["velocity", "cot_velocity", "gst.tokens", "dacot.tokens", "gst.mu"] {
+            let diff = (out[name].narrow(0, i, 1)? - &single[name])?.abs()?.flatten_all()?.max(0)?;
+            assert!(diff.to_scalar::<f32>()? < 1e-5, "{name} row {i}");
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn sampling_reuses_the_observation_and_equals_recomputing_it_each_step() -> Result<()> {
+    let cfg = GaussVlaConfig::tiny();
+    let m = model(&cfg, 5)?;
+    let dev = Device::Cpu;
+    let inputs = random_inputs(&cfg, 2, 9, &dev)?;
+    let noise = random_normal(&[2, cfg.horizon, cfg.action_dim], 10, &dev)?;
+    let cached = m.sample(&inputs, &noise)?;
+    // Reference: the observation recomputed at every Euler step.
+    let mut z = noise.clone();
+    for tau in flow::euler_times(cfg.euler_steps) {
+        let obs = m.observe(&inputs)?;
+        let v = m.velocity(&obs, &z, &Tensor::full(tau as f32, 2, &dev)?)?.velocity;
+        z = (&z - (v * (1.0 / cfg.euler_steps as f64))?)?;
+    }
+    let diff = (cached - z)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+    assert_eq!(diff, 0.0);
+    Ok(())
+}
+
+#[test]
+fn the_sequence_length_follows_the_variant() {
+    let tiny = GaussVlaConfig::tiny();
+    assert_eq!(tiny.seq_len(), 2 + 2 * 8 + 2 + 4);
+    let flat = GaussVlaConfig { visual_tokens: VisualTokens::Flat2d, dacot: Switch::OFF, ..tiny };
+    assert_eq!(flat.seq_len(), 2 + 2 * 16 + 4);
+    assert_eq!(GaussVlaConfig::paper().seq_len(), 272);
+}
+
+#[test]
+fn confidence_bias_switch_changes_the_pooling_only() -> Result<()> {
+    let on = GaussVlaConfig::tiny();
+    let off = GaussVlaConfig { confidence_bias: Switch::OFF, ..on.clone() };
+    let weights = initial_weights(&on, 6, &Device::Cpu)?;
+    let m_on = checkpoint::policy_from_weights(&on, &weights, &Device::Cpu).unwrap();
+    let m_off = checkpoint::policy_from_weights(&off, &weights, &Device::Cpu).unwrap();
+    let inputs = random_inputs(&on, 1, 7, &Device::Cpu)?;
+    let (a, b) = (m_on.observe(&inputs)?, m_off.observe(&inputs)?);
+    let (ga, gb) = (a.gst.unwrap(), b.gst.unwrap());
+    let same_mu = (ga.mu - gb.mu)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+    assert_eq!(same_mu, 0.0);
+    let token_diff = (a.visual_tokens - b.visual_tokens)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+    assert!(token_diff > 1e-4, "log α bias had no effect");
+    Ok(())
+}
+
+#[test]
+fn cot_supervision_off_drops_the_cot_term_from_training_loss() -> Result<()> {
+    let on = GaussVlaConfig::tiny();
+    let off = GaussVlaConfig { cot_supervision: Switch::OFF, ..on.clone() };
+    let weights = initial_weights(&on, 8, &Device::Cpu)?;
+    let dev = Device::Cpu;
+    let inputs = random_inputs(&on, 2, 1, &dev)?;
+    let z = random_normal(&[2, on.horizon, on.action_dim], 2, &dev)?;
+    let tau = Tensor::new(&[0.3f32, 0.7], &dev)?;
+    let mut totals = Vec::new();
+    for cfg in [&on, &off] {
+        let m = checkpoint::policy_from_weights(cfg, &weights, &dev).unwrap();
+        let obs = m.observe(&inputs)?;
+        let out = m.velocity(&obs, &z, &tau)?;
+        let losses = m.losses(&obs, &out, &z, None)?;
+        let total = m.training_loss(&losses, 0.05, 0.1)?.to_scalar::<f32>()?;
+        let fm = losses.fm.to_scalar::<f32>()?;
+        let gst = losses.gst.unwrap().to_scalar::<f32>()?;
+        let cot = losses.cot.unwrap().to_scalar::<f32>()?;
+        totals.push((total, fm + 0.05 * gst, fm + 0.05 * gst + 0.1 * cot));
+    }
+    assert!((totals[0].0 - totals[0].2).abs() < 1e-5);
+    assert!((totals[1].0 - totals[1].1).abs() < 1e-5);
+    Ok(())
+}

@@ -1,0 +1,214 @@
+//! AdamW with decoupled weight decay (Loshchilov & Hutter), fused into one pass over each
+//! parameter, with global gradient-norm clipping.
+
+use std::sync::Mutex;
+
+use candle_core::backprop::GradStore;
+use candle_core::{CpuStorage, InplaceOp2, Layout, Result, Tensor, Var};
+use rayon::prelude::*;
+
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct AdamWConfig {
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+    /// Clip the global gradient L2 norm to this value (`None`: no clipping).
+    pub max_grad_norm: Option<f64>,
+}
+
+impl Default for AdamWConfig {
+    /// The paper's optimiser: weight decay 1e-4; PyTorch's betas and eps; clipping at 1.0.
+    fn default() -> Self {
+        Self { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 1e-4, max_grad_norm: Some(1.0) }
+    }
+}
+
+/// Optimiser state: first and second moments per parameter, and the step count.
+pub struct AdamW {
+    pub config: AdamWConfig,
+    params: Vec<(String, Var)>,
+    moments: Vec<(Vec<f32>, Vec<f32>)>,
+    step: u64,
+}
+
+/// What one optimiser step saw.
+#[derive(Debug, Clone, Copy)]
+pub struct StepReport {
+    /// Global gradient norm before clipping.
+    pub grad_norm: f64,
+    /// The factor the gradients were scaled by (1 when not clipped).
+    pub clip_scale: f64,
+}
+
+impl AdamW {
+    pub fn new(params: Vec<(String, Var)>, config: AdamWConfig) -> Self {
+        let moments = params.iter().map(|(_, v)| (vec![0f32; v.elem_count()], vec![0f32; v.elem_count()])).collect();
+        Self { config, params, moments, step: 0 }
+    }
+
+    pub fn params(&self) -> &[(String, Var)] {
+        &self.params
+    }
+
+    pub fn step_count(&self) -> u64 {
+        self.step
+    }
+
+    /// The moments by parameter name (for saving optimiser state).
+    pub fn moments(&self) -> impl Iterator<Item = (&str, &[f32], &[f32])> {
+        self.params.iter().zip(&self.moments).map(|((n, _), (m, v))| (n.as_str(), m.as_slice(), v.as_slice()))
+    }
+
+    /// Global L2 norm of the gradients present in `grads`.
+    pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
+        let mut total = 0f64;
+        for (_, var) in &self.params {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                total += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+            }
+        }
+        Ok(total.sqrt())
+    }
+
+    /// One update at learning rate `lr`. Parameters without a gradient are left unchanged.
+    pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<StepReport> {
+        let grad_norm = self.grad_norm(grads)?;
+        let clip_scale = match self.config.max_grad_norm {
+            Some(max) if grad_norm > max => max / (grad_norm + 1e-6),
+            _ => 1.0,
+        };
+        self.step += 1;
+        let c = self.config;
+        let update = Update {
+            lr: lr as f32,
+            beta1: c.beta1 as f32,
+            beta2: c.beta2 as f32,
+            eps: c.eps as f32,
+            decay: (1.0 - lr * c.weight_decay) as f32,
+            bias1: (1.0 - c.beta1.powi(self.step as i32)) as f32,
+            bias2: (1.0 - c.beta2.powi(self.step as i32)) as f32,
+            grad_scale: clip_scale as f32,
+        };
+        for ((_, var), (m, v)) in self.params.iter().zip(self.moments.iter_mut()) {
+            let Some(grad) = grads.get(var.as_tensor()) else { continue };
+            let grad = grad.to_dtype(candle_core::DType::F32)?.contiguous()?;
+            if var.device().is_cpu() {
+                let op = FusedUpdate { update, moments: Mutex::new((m.as_mut_slice(), v.as_mut_slice())) };
+                var.as_tensor().inplace_op2(&grad, &op)?;
+            } else {
+                let mut p = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+                let g = grad.flatten_all()?.to_vec1::<f32>()?;
+                update.apply(&mut p, &g, m, v);
+                var.set(&Tensor::from_vec(p, var.shape(), var.device())?)?;
+            }
+        }
+        Ok(StepReport { grad_norm, clip_scale })
+    }
+}
+
+#[derive(Clone, Copy)]
+struct Update {
+    lr: f32,
+    beta1: f32,
+    beta2: f32,
+    eps: f32,
+    decay: f32,
+    bias1: f32,
+    bias2: f32,
+    grad_scale: f32,
+}
+
+impl Update {
+    /// θ ← θ·(1 − lr·λ) − lr·m̂/(√v̂ + ε).
+    fn apply(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        const CHUNK: usize = 1 << 14;
+        p.par_chunks_mut(CHUNK)
+            .zip(g.par_chunks(CHUNK))
+            .zip(m.par_chunks_mut(CHUNK))
+            .zip(v.par_chunks_mut(CHUNK))
+            .for_each(|(((p, g), m), v)| {
+                for i in 0..p.len() {
+                    let gi = g[i] * self.grad_scale;
+                    m[i] = self.beta1 * m[i] + (1.0 - self.beta1) * gi;
+                    v[i] = self.beta2 * v[i] + (1.0 - self.beta2) * gi * gi;
+                    let m_hat = m[i] / self.bias1;
+                    let v_hat = v[i] / self.bias2;
+                    p[i] = p[i] * self.decay - self.lr * m_hat / (v_hat.sqrt() + self.eps);
+                }
+            });
+    }
+}
+
+struct FusedUpdate<'a> {
+    update: Update,
+    moments: Mutex<(&'a mut [f32], &'a mut [f32])>,
+}
+
+impl InplaceOp2 for FusedUpdate<'_> {
+    fn name(&self) -> &'static str {
+        "adamw_update"
+    }
+
+    fn cpu_fwd(&self, ps: &mut CpuStorage, pl: &Layout, gs: &CpuStorage, gl: &Layout) -> Result<()> {
+        let (Some((p0, p1)), Some((g0, g1))) = (pl.contiguous_offsets(), gl.contiguous_offsets()) else {
+            candle_core::bail!("adamw: parameters and gradients must be contiguous")
+        };
+        let (CpuStorage::F32(p), CpuStorage::F32(g)) = (ps, gs) else {
+            candle_core::bail!("adamw: parameters must be f32")
+        };
+        let mut guard = self.moments.lock().expect("moment lock");
+        let (m, v) = &mut *guard;
+        self.update.apply(&mut p[p0..p1], &g[g0..g1], m, v);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The fused update matches the textbook formulas, step by step.
+    #[test]
+    fn matches_reference_adamw() -> Result<()> {
+        let dev = Device::Cpu;
+        let init = [0.5f32, -1.0, 2.0];
+        let var = Var::new(&init, &dev)?;
+        let config = AdamWConfig { weight_decay: 0.1, max_grad_norm: None, ..Default::default() };
+        let mut opt = AdamW::new(vec![("w".into(), var.clone())], config);
+        let (mut p, mut m, mut v) = (init.map(|x| x as f64), [0f64; 3], [0f64; 3]);
+        for t in 1..=5 {
+            let loss = (var.as_tensor().sqr()?.sum_all()? * 0.5)?; // grad = w
+            let grads = loss.backward()?;
+            opt.step(&grads, 0.01)?;
+            for i in 0..3 {
+                let g = p[i];
+                m[i] = 0.9 * m[i] + 0.1 * g;
+                v[i] = 0.999 * v[i] + 0.001 * g * g;
+                let mh = m[i] / (1.0 - 0.9f64.powi(t));
+                let vh = v[i] / (1.0 - 0.999f64.powi(t));
+                p[i] = p[i] * (1.0 - 0.01 * 0.1) - 0.01 * mh / (vh.sqrt() + 1e-8);
+            }
+        }
+        let got = var.as_tensor().to_vec1::<f32>()?;
+        for i in 0..3 {
+            assert!((got[i] as f64 - p[i]).abs() < 1e-5, "{got:?} vs {p:?}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn clips_the_global_norm() -> Result<()> {
+        let dev = Device::Cpu;
+        let a = Var::new(&[3f32], &dev)?;
+        let b = Var::new(&[4f32], &dev)?;
+        let config = AdamWConfig { max_grad_norm: Some(1.0), ..Default::default() };
+        let mut opt = AdamW::new(vec![("a".into(), a.clone()), ("b".into(), b.clone())], config);
+        let loss = ((a.as_tensor().sqr()? + b.as_tensor().sqr()?)?.sum_all()? * 0.5)?;
+        let report = opt.step(&loss.backward()?, 1e-3)?;
+        assert!((report.grad_norm - 5.0).abs() < 1e-6);
+        assert!((report.clip_scale - 0.2).abs() < 1e-6);
+        Ok(())
+    }
+}
