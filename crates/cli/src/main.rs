@@ -1,1 +1,148 @@
-fn main(){}
+//! `gaussvla`: initialise, run, inspect and benchmark the GaussVLA policy.
+
+mod bench;
+mod info;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use candle_core::{DType, Device};
+use clap::{Parser, Subcommand, ValueEnum};
+use gaussvla_model::checkpoint::{self, Checkpoint};
+use gaussvla_model::init::initial_weights;
+use gaussvla_model::interface::{read_tensors, run_forward, run_sample, InputReader};
+use gaussvla_model::GaussVlaConfig;
+
+#[derive(Parser)]
+#[command(name = "gaussvla", version, about = "GaussVLA: geometry-aware vision-language-action policy")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum SaveDtype {
+    F32,
+    Bf16,
+}
+
+#[derive(clap::Args)]
+struct ConfigArgs {
+    /// Configuration preset.
+    #[arg(long, value_parser = ["paper", "tiny"])]
+    preset: Option<String>,
+    /// Override one configuration field, e.g. `--set visual_tokens=flat2d` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+}
+
+impl ConfigArgs {
+    fn config(&self, default_preset: &str) -> Result<GaussVlaConfig> {
+        let mut cfg = GaussVlaConfig::preset(self.preset.as_deref().unwrap_or(default_preset))?;
+        for s in &self.set {
+            cfg.set(s)?;
+        }
+        Ok(cfg)
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write a randomly initialised checkpoint (Mamba initialisation conventions).
+    Init {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Output checkpoint directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the initialisation.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Storage dtype of the weights.
+        #[arg(long, value_enum, default_value_t = SaveDtype::F32)]
+        dtype: SaveDtype,
+    },
+    /// One velocity evaluation with its losses on explicit inputs (MODEL.md §9).
+    Forward {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        inputs: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Sample actions with the Euler sampler from explicit noise (MODEL.md §9).
+    Sample {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        inputs: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Parameters per module, sequence length and FLOPs of a checkpoint or preset.
+    Info {
+        #[arg(long, conflicts_with = "preset")]
+        checkpoint: Option<PathBuf>,
+        #[command(flatten)]
+        config: ConfigArgs,
+    },
+    /// Benchmarks: sampling with a per-component breakdown, a training step, the scan, GEMM.
+    Bench(bench::BenchArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let device = Device::Cpu;
+    match cli.command {
+        Command::Init { config, out, seed, dtype } => {
+            let cfg = config.config("paper")?;
+            let weights = initial_weights(&cfg, seed, &device)?;
+            let dtype = match dtype {
+                SaveDtype::F32 => DType::F32,
+                SaveDtype::Bf16 => DType::BF16,
+            };
+            checkpoint::save(&out, &cfg, &weights, dtype)?;
+            let params: usize = weights.values().map(|t| t.elem_count()).sum();
+            println!("wrote {} ({} parameters, {} tensors, {dtype:?})", out.display(), params, weights.len());
+        }
+        Command::Forward { checkpoint, inputs, out } => run_io(&checkpoint, &inputs, &out, &device, false)?,
+        Command::Sample { checkpoint, inputs, out } => run_io(&checkpoint, &inputs, &out, &device, true)?,
+        Command::Info { checkpoint, config } => {
+            let (cfg, counts_from) = match checkpoint {
+                Some(dir) => {
+                    let ckpt = Checkpoint::load(&dir, &device)?;
+                    (ckpt.config, Some(ckpt.weights))
+                }
+                None => (config.config("paper")?, None),
+            };
+            print!("{}", info::report(&cfg, counts_from.as_ref())?);
+        }
+        Command::Bench(args) => bench::run(args, &device)?,
+    }
+    Ok(())
+}
+
+fn run_io(ckpt: &PathBuf, inputs: &PathBuf, out: &PathBuf, device: &Device, sample: bool) -> Result<()> {
+    let ckpt = Checkpoint::load(ckpt, device)?;
+    let model = ckpt.policy(device)?;
+    let tensors = read_tensors(inputs, device)?;
+    let reader = InputReader::new(inputs, &tensors);
+    let outputs = if sample { run_sample(&model, &reader)? } else { run_forward(&model, &reader)? };
+    checkpoint::save_tensors(out, &outputs).with_context(|| format!("writing {}", out.display()))?;
+    let mut names: Vec<_> = outputs.iter().map(|(k, v)| format!("{k} {:?}", v.dims())).collect();
+    names.sort();
+    println!("wrote {}: {}", out.display(), names.join(", "));
+    Ok(())
+}

@@ -26,3 +26,5 @@ pub mod init;
 pub mod checkpoint;
 pub mod interface;
 pub mod synthetic;
+pub mod flops;
+pub mod profile;

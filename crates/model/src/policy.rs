@@ -14,6 +14,7 @@ use crate::flow;
 use crate::gst::{patch_rays, GaussianSpatialTokenizer, GstOutput};
 use crate::mamba::{MambaBackbone, PrecomputedRows};
 use crate::nn::{linear, Linear};
+use crate::profile::{timed, Component};
 
 /// The policy's inputs (MODEL.md §2), batched.
 #[derive(Debug, Clone)]
@@ -128,37 +129,40 @@ impl GaussVla {
     pub fn observe(&self, inputs: &PolicyInputs) -> Result<ObservationCache> {
         let (visual_tokens, gst) = match &self.visual {
             VisualTokenizer::Gst(gst) => {
-                let rays = patch_rays(&inputs.intrinsics, self.cfg.patch_grid(), self.cfg.patch_size)?;
-                let out = gst.forward(&inputs.semantic, &inputs.depth, &rays)?;
+                let out = timed(Component::Gst, || {
+                    let rays = patch_rays(&inputs.intrinsics, self.cfg.patch_grid(), self.cfg.patch_size)?;
+                    gst.forward(&inputs.semantic, &inputs.depth, &rays)
+                })?;
                 (out.tokens.clone(), Some(out))
             }
-            VisualTokenizer::Flat(flat) => (flat.forward(&inputs.semantic, &inputs.depth)?, None),
+            VisualTokenizer::Flat(flat) => {
+                (timed(Component::Gst, || flat.forward(&inputs.semantic, &inputs.depth))?, None)
+            }
         };
-        let dacot = self
-            .dacot
-            .as_ref()
-            .map(|d| d.prepare(&visual_tokens, &inputs.language))
-            .transpose()?;
-        let observation_tokens = self.embed.observation_tokens(&inputs.language, &visual_tokens)?;
-        let first_layer_rows = self.backbone.precompute_rows(&observation_tokens, 1)?;
+        let dacot = timed(Component::DaCot, || {
+            self.dacot.as_ref().map(|d| d.prepare(&visual_tokens, &inputs.language)).transpose()
+        })?;
+        let observation_tokens =
+            timed(Component::Embed, || self.embed.observation_tokens(&inputs.language, &visual_tokens))?;
+        let first_layer_rows = timed(Component::Mamba, || self.backbone.precompute_rows(&observation_tokens, 1))?;
         Ok(ObservationCache { visual_tokens, gst, dacot, observation_tokens, first_layer_rows })
     }
 
     /// v_θ(Z_τ, O, l, τ) for `z_tau` (B, H, d_a) and `tau` (B).
     pub fn velocity(&self, obs: &ObservationCache, z_tau: &Tensor, tau: &Tensor) -> Result<VelocityOutput> {
-        let e_tau = self.embed.time_token(tau)?;
-        let dacot_tokens = match (&self.dacot, &obs.dacot) {
-            (Some(d), Some(ctx)) => Some(d.forward(ctx, tau)?),
-            _ => None,
-        };
-        let reasoning = dacot_tokens
-            .as_ref()
-            .map(|r| self.embed.reasoning_tokens(r))
-            .transpose()?
-            .flatten();
+        let e_tau = timed(Component::Embed, || self.embed.time_token(tau))?;
+        let dacot_tokens = timed(Component::DaCot, || match (&self.dacot, &obs.dacot) {
+            (Some(d), Some(ctx)) => d.forward(ctx, tau).map(Some),
+            _ => Ok(None),
+        })?;
         // Eq. 17: Y_τ = f_mamba(e_τ ⊕ e_lang ⊕ Z̄_obs ⊕ R̄_τ ⊕ Z̄_act)
-        let sequence = self.embed.sequence(&e_tau, &obs.observation_tokens, reasoning.as_ref(), z_tau)?;
-        let states = self.backbone.forward(&sequence, Some(&obs.first_layer_rows))?;
+        let (reasoning, sequence) = timed(Component::Embed, || -> Result<_> {
+            let reasoning =
+                dacot_tokens.as_ref().map(|r| self.embed.reasoning_tokens(r)).transpose()?.flatten();
+            let sequence = self.embed.sequence(&e_tau, &obs.observation_tokens, reasoning.as_ref(), z_tau)?;
+            Ok((reasoning, sequence))
+        })?;
+        let states = timed(Component::Mamba, || self.backbone.forward(&sequence, Some(&obs.first_layer_rows)))?;
         let (len, horizon) = (states.dim(1)?, self.cfg.horizon);
         let y_act = states.narrow(1, len - horizon, horizon)?;
         let y_ctx = states.narrow(1, 0, len - horizon)?;
@@ -167,14 +171,17 @@ impl GaussVla {
             Some(r) => Tensor::cat(&[&y_ctx, r], 1)?,
             None => y_ctx,
         };
-        let decoded = self.decoder.forward(&y_act.broadcast_add(&e_tau)?, &memory)?;
-        // Eq. 19: v_θ = f_vel(Ỹ_act)
-        let velocity = self.velocity_head.forward(&decoded)?;
-        // Eq. 22: Û_CoT = f_CoT(Ỹ_act + 1_H·r̄_τᵀ)
-        let cot_velocity = match (&self.cot_head, &reasoning) {
-            (Some(head), Some(r)) => Some(head.forward(&decoded.broadcast_add(&r.mean_keepdim(1)?)?)?),
-            _ => None,
-        };
+        let decoded = timed(Component::Decoder, || self.decoder.forward(&y_act.broadcast_add(&e_tau)?, &memory))?;
+        let (velocity, cot_velocity) = timed(Component::Heads, || -> Result<_> {
+            // Eq. 19: v_θ = f_vel(Ỹ_act)
+            let velocity = self.velocity_head.forward(&decoded)?;
+            // Eq. 22: Û_CoT = f_CoT(Ỹ_act + 1_H·r̄_τᵀ)
+            let cot_velocity = match (&self.cot_head, &reasoning) {
+                (Some(head), Some(r)) => Some(head.forward(&decoded.broadcast_add(&r.mean_keepdim(1)?)?)?),
+                _ => None,
+            };
+            Ok((velocity, cot_velocity))
+        })?;
         Ok(VelocityOutput { velocity, cot_velocity, dacot_tokens })
     }
 

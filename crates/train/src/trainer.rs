@@ -11,7 +11,8 @@ use gaussvla_model::{GaussVla, GaussVlaConfig, PolicyInputs};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
-use crate::adamw::{AdamW, AdamWConfig};
+use crate::adamw::{AdamW, AdamWConfig, StepReport};
+use candle_core::backprop::GradStore;
 use crate::schedule::LrSchedule;
 
 /// One batch of demonstrations: observations and normalised action chunks.
@@ -109,13 +110,18 @@ impl Trainer {
         Ok((total, losses))
     }
 
+    /// Clip and apply gradients at the scheduled learning rate; returns the report and the rate.
+    pub fn apply_gradients(&mut self, grads: &GradStore) -> Result<(StepReport, f64)> {
+        let lr = self.schedule.at(self.optimizer.step_count());
+        Ok((self.optimizer.step(grads, lr)?, lr))
+    }
+
     /// Forward, backward, clip and update.
     pub fn step(&mut self, batch: &TrainBatch) -> Result<StepStats> {
         let (total, losses) = self.loss(batch)?;
         let grads = total.backward()?;
         let step = self.optimizer.step_count();
-        let lr = self.schedule.at(step);
-        let report = self.optimizer.step(&grads, lr)?;
+        let (report, lr) = self.apply_gradients(&grads)?;
         let scalar = |t: &Tensor| -> Result<f64> { t.to_dtype(DType::F64)?.to_scalar::<f64>() };
         Ok(StepStats {
             step,

@@ -62,16 +62,43 @@ pub fn fast_exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
+    // Round to nearest through the 1.5·2²³ trick: no libm call, so loops vectorise on SSE2 too.
+    const ROUND: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + 0.5).floor();
+    let n = (x * LOG2E + ROUND) - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0
                     + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r / 5040.0))))));
-    let bits = ((n as i32 + 127) as u32) << 23;
-    p * f32::from_bits(bits)
+    // 2ⁿ without a float → int conversion (whose NaN handling would not vectorise): adding
+    // 2²³ + 127 puts n + 127 in the low mantissa bits; shifting moves them to the exponent.
+    const BIAS: f32 = 8_388_608.0 + 127.0;
+    p * f32::from_bits((n + BIAS).to_bits() << 23)
+}
+
+/// ln(1 + y) for y in [0, 1]: 2·atanh(z) with z = y/(2 + y) ≤ ⅓; relative error ≲ 1e-7.
+#[inline(always)]
+pub fn fast_ln_1p_unit(y: f32) -> f32 {
+    let z = y / (2.0 + y);
+    let z2 = z * z;
+    let series = 1.0
+        + z2 * (1.0 / 3.0
+            + z2 * (1.0 / 5.0 + z2 * (1.0 / 7.0 + z2 * (1.0 / 9.0 + z2 * (1.0 / 11.0 + z2 * (1.0 / 13.0))))));
+    2.0 * z * series
+}
+
+/// softplus(x) = ln(1 + exp(x)), branch-free with the fast exp and ln (used inside the scan).
+#[inline(always)]
+pub fn fast_softplus(x: f32) -> f32 {
+    x.max(0.0) + fast_ln_1p_unit(fast_exp(-x.abs()))
+}
+
+/// sigmoid(x) with the fast exp.
+#[inline(always)]
+pub fn fast_sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + fast_exp(-x))
 }
 
 /// softplus(x) = log(1 + exp(x)), stable for large |x|.
@@ -113,5 +140,16 @@ mod tests {
         let tiny = fast_exp(-1000.0);
         assert!(tiny.is_finite() && tiny < 1e-37);
         assert!(fast_exp(1000.0).is_finite());
+    }
+
+    #[test]
+    fn fast_softplus_and_sigmoid_match_std() {
+        let mut x = -30f32;
+        while x < 30.0 {
+            let (a, b) = (fast_softplus(x), softplus_f32(x));
+            assert!((a - b).abs() <= 1e-6 * b, "softplus({x}): {a} vs {b}");
+            assert!((fast_sigmoid(x) - sigmoid_f32(x)).abs() < 1e-6);
+            x += 0.013;
+        }
     }
 }

@@ -3,14 +3,13 @@
 //! `δ_t = softplus(dt_t)`, `h_t = exp(δ_t·A) ⊙ h_{t−1} + δ_t·B_t·x_t`, `y_t = C_t·h_t`
 //! per batch element and channel, left to right. The `D ⊙ x` skip is added by the caller.
 //! Work is split over batch × channel blocks; the backward recomputes each block's states.
+//! Inner loops run over channels, so they vectorise (AVX2 + FMA selected at run time).
 
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{f32_data, f32_result, fast_exp, sigmoid_f32, softplus_f32, unpack, SharedMut};
+use super::{f32_data, f32_result, fast_exp, unpack, SharedMut};
 
-/// Channels per task.
-const BLOCK: usize = 32;
 
 /// Selective scan: `u` (B, L, D) inputs, `dt` (B, L, D) before softplus, `a` (D, N) the
 /// (negative) state matrix, `b`, `c` (B, L, N). Returns `y` (B, L, D).
@@ -53,6 +52,257 @@ pub fn selective_scan_reference(
 
 struct SelectiveScan;
 
+/// Channels per task: a multiple of [`LANES`].
+const BLOCK: usize = 64;
+/// Vector width the inner loops are written for (8 f32 = one AVX2 register).
+const LANES: usize = 8;
+
+/// The shapes of one call and the contiguous data of its arguments.
+struct ScanArgs<'a> {
+    /// Forward: [u | dt] (B, L, 2D). Backward: [u | dt | grad_y] (B, L, 3D).
+    inputs: &'a [f32],
+    /// Width of one row of `inputs`: 2D or 3D.
+    row_width: usize,
+    /// A transposed to (N, D).
+    a_t: Vec<f32>,
+    /// [B | C] (B, L, 2N).
+    bc: &'a [f32],
+    batch: usize,
+    len: usize,
+    chans: usize,
+    state: usize,
+}
+
+impl ScanArgs<'_> {
+    fn blocks(&self) -> usize {
+        self.chans.div_ceil(BLOCK)
+    }
+
+    /// A of the block's channels, as (N, W8) rows zero-padded to a multiple of LANES.
+    fn block_a(&self, c0: usize, width: usize, w8: usize) -> Vec<f32> {
+        let mut a = vec![0f32; self.state * w8];
+        for s in 0..self.state {
+            a[s * w8..s * w8 + width].copy_from_slice(&self.a_t[s * self.chans + c0..][..width]);
+        }
+        a
+    }
+
+    /// δ = softplus(dt) and δ·x of row (bi, t) for the block's channels (padding stays 0).
+    #[inline(always)]
+    fn load_row(&self, bi: usize, t: usize, c0: usize, width: usize, delta: &mut [f32], x: &mut [f32]) {
+        let row = &self.inputs[(bi * self.len + t) * self.row_width..];
+        for c in 0..width {
+            delta[c] = super::fast_softplus(row[self.chans + c0 + c]);
+            x[c] = row[c0 + c];
+        }
+    }
+
+    fn bc_row(&self, bi: usize, t: usize) -> (&[f32], &[f32]) {
+        self.bc[(bi * self.len + t) * 2 * self.state..][..2 * self.state].split_at(self.state)
+    }
+}
+
+fn scan_args<'a>(inputs: &'a [f32], row_width: usize, a: &[f32], bc: &'a [f32], dims: &Dims) -> ScanArgs<'a> {
+    let (chans, state) = (dims.chans, dims.state);
+    let mut a_t = vec![0f32; chans * state];
+    for c in 0..chans {
+        for s in 0..state {
+            a_t[s * chans + c] = a[c * state + s];
+        }
+    }
+    ScanArgs { inputs, row_width, a_t, bc, batch: dims.batch, len: dims.len, chans, state }
+}
+
+/// Runs `f` compiled for AVX2 + FMA when the CPU has them (checked at run time).
+macro_rules! dispatch {
+    ($generic:ident, $avx2:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn $avx2($($arg: $ty),*) -> $ret {
+            $generic($($arg),*)
+        }
+
+        fn dispatched($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                // SAFETY: the features were detected above.
+                return unsafe { $avx2($($arg),*) };
+            }
+            $generic($($arg),*)
+        }
+    };
+}
+
+mod forward {
+    use super::*;
+
+    /// One (batch, channel block) task of the forward pass; writes its part of each row of y.
+    #[inline(always)]
+    fn block(args: &ScanArgs, task: usize, y: SharedMut) {
+        let (bi, c0) = (task / args.blocks(), (task % args.blocks()) * BLOCK);
+        let width = BLOCK.min(args.chans - c0);
+        let w8 = width.next_multiple_of(LANES);
+        let a = args.block_a(c0, width, w8);
+        let mut h = vec![0f32; args.state * w8];
+        let (mut delta, mut x, mut dx, mut acc) = (vec![0f32; w8], vec![0f32; w8], vec![0f32; w8], vec![0f32; w8]);
+        for t in 0..args.len {
+            args.load_row(bi, t, c0, width, &mut delta, &mut x);
+            for c in 0..w8 {
+                dx[c] = delta[c] * x[c];
+                acc[c] = 0.0;
+            }
+            let (b_t, c_t) = args.bc_row(bi, t);
+            for s in 0..args.state {
+                let (bs, cs) = (b_t[s], c_t[s]);
+                let h_row = &mut h[s * w8..(s + 1) * w8];
+                let a_row = &a[s * w8..(s + 1) * w8];
+                for c in 0..w8 {
+                    // h_t = exp(δ_t·A)·h_{t−1} + δ_t·B_t·x_t ;  y_t += C_t·h_t
+                    let hv = fast_exp(delta[c] * a_row[c]) * h_row[c] + dx[c] * bs;
+                    h_row[c] = hv;
+                    acc[c] += cs * hv;
+                }
+            }
+            // SAFETY: channels c0 .. c0 + width of row (bi, t) belong to this task only.
+            unsafe {
+                let dst = y.0.add((bi * args.len + t) * args.chans + c0);
+                std::ptr::copy_nonoverlapping(acc.as_ptr(), dst, width);
+            }
+        }
+    }
+
+    dispatch!(block, block_avx2, (args: &ScanArgs, task: usize, y: SharedMut) -> ());
+
+    pub(super) fn run(args: &ScanArgs) -> Vec<f32> {
+        let mut y = vec![0f32; args.batch * args.len * args.chans];
+        let ptr = SharedMut(y.as_mut_ptr());
+        (0..args.batch * args.blocks()).into_par_iter().for_each(|task| dispatched(args, task, ptr));
+        y
+    }
+}
+
+/// One task's reductions: dA of its channels (N, W8) and its share of d(B|C) (L, 2N).
+struct BlockGrads {
+    batch: usize,
+    c0: usize,
+    width: usize,
+    w8: usize,
+    d_a: Vec<f32>,
+    d_bc: Vec<f32>,
+}
+
+mod backward {
+    use super::*;
+
+    /// Sum of 8 lanes.
+    #[inline(always)]
+    fn lane_sum(l: &[f32; LANES]) -> f32 {
+        l.iter().sum()
+    }
+
+    /// One (batch, channel block) task of the backward pass. Writes d(u|dt) of its channels and
+    /// returns its reductions.
+    #[inline(always)]
+    fn block(args: &ScanArgs, task: usize, d_ud: SharedMut) -> BlockGrads {
+        let (bi, c0) = (task / args.blocks(), (task % args.blocks()) * BLOCK);
+        let width = BLOCK.min(args.chans - c0);
+        let w8 = width.next_multiple_of(LANES);
+        let (len, state, chans) = (args.len, args.state, args.chans);
+        let a = args.block_a(c0, width, w8);
+        // Recompute every state of the block: hs[t][s][c]; keep δ and x per step.
+        let mut hs = vec![0f32; (len + 1) * state * w8]; // hs[0] is h_{−1} = 0
+        let mut deltas = vec![0f32; len * w8];
+        let mut xs = vec![0f32; len * w8];
+        for t in 0..len {
+            let (delta, x) = (&mut deltas[t * w8..(t + 1) * w8], &mut xs[t * w8..(t + 1) * w8]);
+            args.load_row(bi, t, c0, width, delta, x);
+            let (b_t, _) = args.bc_row(bi, t);
+            let (prev, cur) = hs[t * state * w8..(t + 2) * state * w8].split_at_mut(state * w8);
+            for s in 0..state {
+                for c in 0..w8 {
+                    let i = s * w8 + c;
+                    cur[i] = fast_exp(delta[c] * a[i]) * prev[i] + delta[c] * x[c] * b_t[s];
+                }
+            }
+        }
+        let mut d_a = vec![0f32; state * w8];
+        let mut d_bc = vec![0f32; len * 2 * state];
+        let mut dh = vec![0f32; state * w8];
+        let (mut gy, mut d_delta, mut d_x) = (vec![0f32; w8], vec![0f32; w8], vec![0f32; w8]);
+        for t in (0..len).rev() {
+            let row = &args.inputs[(bi * len + t) * args.row_width..];
+            for c in 0..width {
+                gy[c] = row[2 * chans + c0 + c];
+            }
+            d_delta.fill(0.0);
+            d_x.fill(0.0);
+            let (delta, x) = (&deltas[t * w8..(t + 1) * w8], &xs[t * w8..(t + 1) * w8]);
+            let (b_t, c_t) = args.bc_row(bi, t);
+            let (d_b_t, d_c_t) = d_bc[t * 2 * state..(t + 1) * 2 * state].split_at_mut(state);
+            let h_prev_all = &hs[t * state * w8..(t + 1) * state * w8];
+            let h_cur_all = &hs[(t + 1) * state * w8..(t + 2) * state * w8];
+            for s in 0..state {
+                let (bs, cs) = (b_t[s], c_t[s]);
+                let (mut lanes_b, mut lanes_c) = ([0f32; LANES], [0f32; LANES]);
+                for k in 0..w8 / LANES {
+                    for l in 0..LANES {
+                        let c = k * LANES + l;
+                        let i = s * w8 + c;
+                        let decay = fast_exp(delta[c] * a[i]);
+                        // dL/dh_t = (carried from t+1) + g_y·C_t
+                        let g = dh[i] + gy[c] * cs;
+                        lanes_c[l] += gy[c] * h_cur_all[i];
+                        let g_decay = g * h_prev_all[i] * decay;
+                        d_delta[c] += g_decay * a[i] + g * bs * x[c];
+                        d_a[i] += g_decay * delta[c];
+                        lanes_b[l] += g * delta[c] * x[c];
+                        d_x[c] += g * delta[c] * bs;
+                        dh[i] = g * decay;
+                    }
+                }
+                d_b_t[s] += lane_sum(&lanes_b);
+                d_c_t[s] += lane_sum(&lanes_c);
+            }
+            let out_row = (bi * len + t) * 2 * chans;
+            for c in 0..width {
+                d_delta[c] *= super::super::fast_sigmoid(row[chans + c0 + c]);
+            }
+            // SAFETY: channels c0 .. c0 + width (and D + those) of row (bi, t) are this task's.
+            unsafe {
+                std::ptr::copy_nonoverlapping(d_x.as_ptr(), d_ud.0.add(out_row + c0), width);
+                std::ptr::copy_nonoverlapping(d_delta.as_ptr(), d_ud.0.add(out_row + chans + c0), width);
+            }
+        }
+        BlockGrads { batch: bi, c0, width, w8, d_a, d_bc }
+    }
+
+    dispatch!(block, block_avx2, (args: &ScanArgs, task: usize, d_ud: SharedMut) -> BlockGrads);
+
+    /// Packs [d(u|dt) (B, L, 2D), dA (D, N), d(B|C) (B, L, 2N)].
+    pub(super) fn run(args: &ScanArgs) -> Vec<f32> {
+        let (batch, len, chans, state) = (args.batch, args.len, args.chans, args.state);
+        let n_ud = batch * len * 2 * chans;
+        let mut out = vec![0f32; n_ud + chans * state + batch * len * 2 * state];
+        let ptr = SharedMut(out.as_mut_ptr());
+        let results: Vec<BlockGrads> =
+            (0..batch * args.blocks()).into_par_iter().map(|task| dispatched(args, task, ptr)).collect();
+        let (_, rest) = out.split_at_mut(n_ud);
+        let (d_a_out, d_bc_out) = rest.split_at_mut(chans * state);
+        for r in results {
+            for s in 0..state {
+                for c in 0..r.width {
+                    d_a_out[(r.c0 + c) * state + s] += r.d_a[s * r.w8 + c];
+                }
+            }
+            let dst = &mut d_bc_out[r.batch * len * 2 * state..(r.batch + 1) * len * 2 * state];
+            for (o, v) in dst.iter_mut().zip(&r.d_bc) {
+                *o += v;
+            }
+        }
+        out
+    }
+}
+
 /// Shapes of the packed arguments.
 struct Dims {
     batch: usize,
@@ -61,13 +311,13 @@ struct Dims {
     state: usize,
 }
 
-fn dims(udl: &Layout, al: &Layout, bcl: &Layout) -> Result<Dims> {
-    let (batch, len, d2) = udl.shape().dims3()?;
+fn dims(udl: &Layout, al: &Layout, bcl: &Layout, packed: usize) -> Result<Dims> {
+    let (batch, len, width) = udl.shape().dims3()?;
     let (chans, state) = al.shape().dims2()?;
     let (bb, bl, n2) = bcl.shape().dims3()?;
-    if d2 != 2 * chans || bb != batch || bl != len || n2 != 2 * state {
+    if width != packed * chans || bb != batch || bl != len || n2 != 2 * state {
         bail!(
-            "selective_scan: shapes u|dt {:?}, A {:?}, B|C {:?} do not agree",
+            "selective_scan: shapes of the packed inputs {:?}, A {:?}, B|C {:?} do not agree",
             udl.dims(),
             al.dims(),
             bcl.dims()
@@ -90,41 +340,15 @@ impl CustomOp3 for SelectiveScan {
         bcs: &CpuStorage,
         bcl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let ud = f32_data(uds, udl, "selective_scan")?;
-        let a = f32_data(as_, al, "selective_scan")?;
-        let bc = f32_data(bcs, bcl, "selective_scan")?;
-        let Dims { batch, len, chans, state } = dims(udl, al, bcl)?;
-        let mut y = vec![0f32; batch * len * chans];
-        let y_ptr = SharedMut(y.as_mut_ptr());
-        let blocks = chans.div_ceil(BLOCK);
-        (0..batch * blocks).into_par_iter().for_each(|task| {
-            let y_ptr = y_ptr;
-            let (bi, blk) = (task / blocks, task % blocks);
-            let c0 = blk * BLOCK;
-            let width = BLOCK.min(chans - c0);
-            let mut h = vec![0f32; width * state];
-            for t in 0..len {
-                let row = (bi * len + t) * 2 * chans;
-                let bc_row = &bc[(bi * len + t) * 2 * state..][..2 * state];
-                let (b_t, c_t) = bc_row.split_at(state);
-                for ci in 0..width {
-                    let ch = c0 + ci;
-                    let delta = softplus_f32(ud[row + chans + ch]);
-                    let dx = delta * ud[row + ch];
-                    let a_row = &a[ch * state..(ch + 1) * state];
-                    let h_row = &mut h[ci * state..(ci + 1) * state];
-                    let mut acc = 0f32;
-                    for s in 0..state {
-                        let hs = fast_exp(delta * a_row[s]) * h_row[s] + dx * b_t[s];
-                        h_row[s] = hs;
-                        acc += c_t[s] * hs;
-                    }
-                    // SAFETY: (bi, t, ch) is written by this task only.
-                    unsafe { *y_ptr.0.add((bi * len + t) * chans + ch) = acc };
-                }
-            }
-        });
-        f32_result(y, (batch, len, chans))
+        let d = dims(udl, al, bcl, 2)?;
+        let args = scan_args(
+            f32_data(uds, udl, "selective_scan")?,
+            2 * d.chans,
+            f32_data(as_, al, "selective_scan")?,
+            f32_data(bcs, bcl, "selective_scan")?,
+            &d,
+        );
+        f32_result(forward::run(&args), (d.batch, d.len, d.chans))
     }
 
     fn bwd(
@@ -142,16 +366,7 @@ impl CustomOp3 for SelectiveScan {
     }
 }
 
-/// Packs [d(u|dt) (B, L, 2D), dA (D, N), d(B|C) (B, L, 2N)].
 struct SelectiveScanBwd;
-
-/// One task's reductions: its channels' dA rows and its (L, 2N) share of d(B|C).
-struct BlockGrads {
-    batch: usize,
-    c0: usize,
-    d_a: Vec<f32>,
-    d_bc: Vec<f32>,
-}
 
 impl CustomOp3 for SelectiveScanBwd {
     fn name(&self) -> &'static str {
@@ -167,98 +382,15 @@ impl CustomOp3 for SelectiveScanBwd {
         bcs: &CpuStorage,
         bcl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let udg = f32_data(udgs, udgl, "selective_scan_bwd")?;
-        let a = f32_data(as_, al, "selective_scan_bwd")?;
-        let bc = f32_data(bcs, bcl, "selective_scan_bwd")?;
-        let (batch, len, d3) = udgl.shape().dims3()?;
-        let (chans, state) = al.shape().dims2()?;
-        if d3 != 3 * chans {
-            bail!("selective_scan_bwd: bad packed width {d3}");
-        }
-        let n_ud = batch * len * 2 * chans;
-        let n_bc = batch * len * 2 * state;
-        let mut out = vec![0f32; n_ud + chans * state + n_bc];
-        let dud_ptr = SharedMut(out.as_mut_ptr());
-        let blocks = chans.div_ceil(BLOCK);
-        let results: Vec<BlockGrads> = (0..batch * blocks)
-            .into_par_iter()
-            .map(|task| {
-                let dud_ptr = dud_ptr;
-                let (bi, blk) = (task / blocks, task % blocks);
-                let c0 = blk * BLOCK;
-                let width = BLOCK.min(chans - c0);
-                // Recompute and keep every state of the block: hs[t][ci][s].
-                let mut hs = vec![0f32; len * width * state];
-                for t in 0..len {
-                    let row = (bi * len + t) * 3 * chans;
-                    let b_t = &bc[(bi * len + t) * 2 * state..][..state];
-                    for ci in 0..width {
-                        let ch = c0 + ci;
-                        let delta = softplus_f32(udg[row + chans + ch]);
-                        let dx = delta * udg[row + ch];
-                        let a_row = &a[ch * state..(ch + 1) * state];
-                        let base = (t * width + ci) * state;
-                        for s in 0..state {
-                            let prev = if t == 0 { 0.0 } else { hs[base - width * state + s] };
-                            hs[base + s] = fast_exp(delta * a_row[s]) * prev + dx * b_t[s];
-                        }
-                    }
-                }
-                let mut d_a = vec![0f32; width * state];
-                let mut d_bc = vec![0f32; len * 2 * state];
-                let mut dh = vec![0f32; width * state];
-                for t in (0..len).rev() {
-                    let row = (bi * len + t) * 3 * chans;
-                    let bc_row = &bc[(bi * len + t) * 2 * state..][..2 * state];
-                    let (b_t, c_t) = bc_row.split_at(state);
-                    let (d_b_t, d_c_t) = d_bc[t * 2 * state..(t + 1) * 2 * state].split_at_mut(state);
-                    for ci in 0..width {
-                        let ch = c0 + ci;
-                        let raw_dt = udg[row + chans + ch];
-                        let delta = softplus_f32(raw_dt);
-                        let x = udg[row + ch];
-                        let gy = udg[row + 2 * chans + ch];
-                        let a_row = &a[ch * state..(ch + 1) * state];
-                        let base = (t * width + ci) * state;
-                        let dh_row = &mut dh[ci * state..(ci + 1) * state];
-                        let da_row = &mut d_a[ci * state..(ci + 1) * state];
-                        let mut d_delta = 0f32;
-                        let mut d_x = 0f32;
-                        for s in 0..state {
-                            let h_t = hs[base + s];
-                            let h_prev = if t == 0 { 0.0 } else { hs[base - width * state + s] };
-                            let decay = fast_exp(delta * a_row[s]);
-                            d_c_t[s] += gy * h_t;
-                            let g = dh_row[s] + gy * c_t[s];
-                            let g_decay = g * h_prev * decay;
-                            d_delta += g_decay * a_row[s] + g * b_t[s] * x;
-                            da_row[s] += g_decay * delta;
-                            d_b_t[s] += g * delta * x;
-                            d_x += g * delta * b_t[s];
-                            dh_row[s] = g * decay;
-                        }
-                        let out_row = (bi * len + t) * 2 * chans;
-                        // SAFETY: (bi, t, ch) and (bi, t, D + ch) belong to this task only.
-                        unsafe {
-                            *dud_ptr.0.add(out_row + ch) = d_x;
-                            *dud_ptr.0.add(out_row + chans + ch) = d_delta * sigmoid_f32(raw_dt);
-                        }
-                    }
-                }
-                BlockGrads { batch: bi, c0, d_a, d_bc }
-            })
-            .collect();
-        let (_, rest) = out.split_at_mut(n_ud);
-        let (d_a_out, d_bc_out) = rest.split_at_mut(chans * state);
-        for r in results {
-            for (o, v) in d_a_out[r.c0 * state..].iter_mut().zip(&r.d_a) {
-                *o += v;
-            }
-            let dst = &mut d_bc_out[r.batch * len * 2 * state..(r.batch + 1) * len * 2 * state];
-            for (o, v) in dst.iter_mut().zip(&r.d_bc) {
-                *o += v;
-            }
-        }
+        let d = dims(udgl, al, bcl, 3)?;
+        let args = scan_args(
+            f32_data(udgs, udgl, "selective_scan_bwd")?,
+            3 * d.chans,
+            f32_data(as_, al, "selective_scan_bwd")?,
+            f32_data(bcs, bcl, "selective_scan_bwd")?,
+            &d,
+        );
+        let out = backward::run(&args);
         let n = out.len();
         f32_result(out, n)
     }
@@ -282,8 +414,8 @@ mod tests {
 
     #[test]
     fn fused_scan_matches_tensor_op_scan() -> Result<()> {
-        // 70 channels: two full blocks and a partial one.
-        let [u, dt, a, bm, cm] = inputs(3, 13, 70, 5)?;
+        // 150 channels: two full blocks and a partial one that is not a multiple of 8.
+        let [u, dt, a, bm, cm] = inputs(3, 13, 150, 5)?;
         let fused = selective_scan(&u, &dt, &a, &bm, &cm)?;
         let reference = selective_scan_reference(&u, &dt, &a, &bm, &cm)?;
         assert_close(&fused, &reference, 1e-5)?;

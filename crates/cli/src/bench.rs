@@ -1,0 +1,218 @@
+//! `gaussvla bench`: medians of repeated runs, with achieved GFLOP/s against this machine's GEMM.
+
+use std::fmt::Write;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use candle_core::{Device, Var};
+use gaussvla_model::checkpoint::{policy_from_weights, write_atomic};
+use gaussvla_model::flops::{observation_flops, sampling_flops, velocity_flops};
+use gaussvla_model::init::initial_weights;
+use gaussvla_model::ops::scan::{selective_scan, selective_scan_reference};
+use gaussvla_model::profile::{self, Component};
+use gaussvla_model::synthetic::{random_inputs, random_normal};
+use gaussvla_train::{AdamWConfig, LrSchedule, TrainBatch, Trainer};
+
+use crate::ConfigArgs;
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Timed repetitions per benchmark (the median is reported).
+    #[arg(long, default_value_t = 7)]
+    iters: usize,
+    /// Batch size of the training-step benchmark.
+    #[arg(long, default_value_t = 8)]
+    train_batch: usize,
+    /// Which benchmarks to run (comma-separated): gemm, sample, train, scan.
+    #[arg(long, default_value = "gemm,sample,train,scan", value_delimiter = ',')]
+    only: Vec<String>,
+    /// Also write the report as markdown to this file (atomically).
+    #[arg(long)]
+    markdown: Option<PathBuf>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).expect("finite timings"));
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+}
+
+/// Median seconds of `iters` runs after one warm-up run.
+fn time_it(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let mut samples = Vec::with_capacity(iters);
+    for _ in 0..iters {
+        let start = Instant::now();
+        f()?;
+        samples.push(start.elapsed().as_secs_f64());
+    }
+    Ok(median(samples))
+}
+
+fn machine() -> String {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = cpuinfo
+        .lines()
+        .find_map(|l| l.strip_prefix("model name").map(|r| r.trim_start_matches([' ', '\t', ':']).to_string()))
+        .unwrap_or_else(|| "unknown CPU".into());
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    format!("{model}, {threads} threads, candle {} CPU backend (gemm crate), f32", "0.11")
+}
+
+pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
+    let cfg = args.config.config("paper")?;
+    let iters = args.iters.max(1);
+    let wants = |name: &str| args.only.iter().any(|o| o == name);
+    let mut md = String::new();
+    writeln!(md, "- machine: {}", machine())?;
+    writeln!(md, "- configuration: `{}` (sequence length {}), median of {iters} runs after a warm-up", args.config.preset.as_deref().unwrap_or("paper"), cfg.seq_len())?;
+    writeln!(md)?;
+    let mut gemm_peak = None;
+
+    if wants("gemm") {
+        writeln!(md, "### GEMM (candle matmul, f32)\n\n| shape (m×k·k×n) | median ms | GFLOP/s |\n|---|---|---|")?;
+        let mut best = 0f64;
+        for (m, k, n) in [(272usize, 512usize, 2048usize), (272, 1024, 512), (1024, 1024, 1024), (2176, 512, 2048)] {
+            let a = random_normal(&[m, k], 1, device)?;
+            let b = random_normal(&[k, n], 2, device)?;
+            let s = time_it(iters, || {
+                a.matmul(&b)?;
+                Ok(())
+            })?;
+            let gf = 2.0 * (m * k * n) as f64 / s / 1e9;
+            best = best.max(gf);
+            writeln!(md, "| {m}×{k}·{k}×{n} | {:.2} | {gf:.1} |", s * 1e3)?;
+        }
+        writeln!(md, "\nBest GEMM rate: **{best:.1} GFLOP/s** (the reference for the rates below).\n")?;
+        gemm_peak = Some(best);
+        println!("{md}");
+    }
+
+    let rate = |flops: f64, secs: f64| -> String {
+        let gf = flops / secs / 1e9;
+        match gemm_peak {
+            Some(p) => format!("{gf:.1} ({:.0}% of GEMM)", 100.0 * gf / p),
+            None => format!("{gf:.1}"),
+        }
+    };
+
+    if wants("sample") {
+        let start = md.len();
+        let weights = initial_weights(&cfg, 0, device)?;
+        let model = policy_from_weights(&cfg, &weights, device)?;
+        let inputs = random_inputs(&cfg, 1, 1, device)?;
+        let noise = random_normal(&[1, cfg.horizon, cfg.action_dim], 2, device)?;
+        model.sample(&inputs, &noise)?; // warm-up
+        let mut totals = Vec::new();
+        let mut parts: Vec<Vec<f64>> = vec![Vec::new(); Component::ALL.len()];
+        for _ in 0..iters {
+            profile::enable(true);
+            let t0 = Instant::now();
+            model.sample(&inputs, &noise)?;
+            totals.push(t0.elapsed().as_secs_f64());
+            for (i, (_, d)) in profile::totals().into_iter().enumerate() {
+                parts[i].push(d.as_secs_f64());
+            }
+            profile::enable(false);
+        }
+        let total = median(totals);
+        let (obs, vel, full) = (observation_flops(&cfg), velocity_flops(&cfg), sampling_flops(&cfg));
+        writeln!(md, "### Sampling: batch 1, {} Euler steps (observation encoded once)\n", cfg.euler_steps)?;
+        writeln!(md, "| component | median ms | share | GFLOP | GFLOP/s |\n|---|---|---|---|---|")?;
+        for (i, c) in Component::ALL.iter().enumerate() {
+            let ms = median(parts[i].clone());
+            writeln!(md, "| {} | {:.1} | {:.0}% | {:.3} | {} |", c.name(), ms * 1e3, 100.0 * ms / total, full.get(*c) / 1e9, rate(full.get(*c), ms))?;
+        }
+        writeln!(md, "| **total** | **{:.1}** | | {:.3} | {} |", total * 1e3, full.total() / 1e9, rate(full.total(), total))?;
+        writeln!(md, "\nFLOPs: observation {:.3} GFLOP once + {} × {:.3} GFLOP per velocity evaluation. \
+            Target ≤ 750 ms: {}.\n", obs.total() / 1e9, cfg.euler_steps, vel.total() / 1e9,
+            if total <= 0.75 { format!("met ({:.0} ms)", total * 1e3) } else { format!("missed by {:.0} ms", (total - 0.75) * 1e3) })?;
+        print!("{}", &md[start..]);
+    }
+
+    if wants("train") {
+        let start = md.len();
+        let b = args.train_batch;
+        let weights = initial_weights(&cfg, 0, device)?;
+        let schedule = LrSchedule { peak: 2.5e-5, warmup_steps: 10, total_steps: 1000, floor_fraction: 0.1 };
+        let mut trainer = Trainer::new(&cfg, &weights, AdamWConfig::default(), schedule, 100, 0, device)?;
+        let batch = TrainBatch {
+            inputs: random_inputs(&cfg, b, 3, device)?,
+            actions: random_normal(&[b, cfg.horizon, cfg.action_dim], 4, device)?,
+            action_mask: None,
+        };
+        let (mut fwd, mut bwd, mut opt, mut tot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for i in 0..=iters {
+            let t0 = Instant::now();
+            let (loss, _) = trainer.loss(&batch)?;
+            let t1 = Instant::now();
+            let grads = loss.backward()?;
+            let t2 = Instant::now();
+            trainer.apply_gradients(&grads)?;
+            let t3 = Instant::now();
+            drop(grads);
+            if i > 0 {
+                fwd.push((t1 - t0).as_secs_f64());
+                bwd.push((t2 - t1).as_secs_f64());
+                opt.push((t3 - t2).as_secs_f64());
+                tot.push((t3 - t0).as_secs_f64());
+            }
+        }
+        let one = observation_flops(&cfg).total() + velocity_flops(&cfg).total();
+        let step_flops = 3.0 * one * b as f64;
+        let total = median(tot);
+        writeln!(md, "### Training step: batch {b} (forward + backward + AdamW)\n")?;
+        writeln!(md, "| phase | median ms |\n|---|---|")?;
+        writeln!(md, "| forward | {:.0} |\n| backward | {:.0} |\n| AdamW (clip + update) | {:.0} |", median(fwd) * 1e3, median(bwd) * 1e3, median(opt) * 1e3)?;
+        writeln!(md, "| **step** | **{:.0}** |", total * 1e3)?;
+        writeln!(md, "\n≈ {:.1} GFLOP per step (3 × forward), {} GFLOP/s. Target ≤ 3 s: {}.\n", step_flops / 1e9, rate(step_flops, total),
+            if total <= 3.0 { format!("met ({:.2} s)", total) } else { format!("missed by {:.2} s", total - 3.0) })?;
+        print!("{}", &md[start..]);
+    }
+
+    if wants("scan") {
+        let start = md.len();
+        let (b, l, d, n) = (args.train_batch, cfg.seq_len(), cfg.d_inner, cfg.d_state);
+        let vars = [
+            Var::from_tensor(&random_normal(&[b, l, d], 1, device)?)?,
+            Var::from_tensor(&(random_normal(&[b, l, d], 2, device)? - 2.0)?)?,
+            Var::from_tensor(&random_normal(&[d, n], 3, device)?.abs()?.neg()?)?,
+            Var::from_tensor(&random_normal(&[b, l, n], 4, device)?)?,
+            Var::from_tensor(&random_normal(&[b, l, n], 5, device)?)?,
+        ];
+        let run_scan = |reference: bool, backward: bool| -> Result<()> {
+            let [u, dt, a, bb, cc] = &vars;
+            let y = if reference { selective_scan_reference(u, dt, a, bb, cc)? } else { selective_scan(u, dt, a, bb, cc)? };
+            if backward {
+                y.sum_all()?.backward()?;
+            }
+            Ok(())
+        };
+        let fwd = time_it(iters, || run_scan(false, false))?;
+        let both = time_it(iters, || run_scan(false, true))?;
+        let t0 = Instant::now();
+        run_scan(true, true)?;
+        let reference = t0.elapsed();
+        writeln!(md, "### Selective scan alone: B={b}, L={l}, D={d}, N={n}\n")?;
+        writeln!(md, "| variant | median ms |\n|---|---|")?;
+        writeln!(md, "| fused op, forward | {:.1} |\n| fused op, forward + backward | {:.1} |", fwd * 1e3, both * 1e3)?;
+        writeln!(md, "| per-step tensor ops, forward + backward (1 run) | {:.0} |", dur_ms(reference))?;
+        writeln!(md, "\nFused forward + backward is {:.0}× faster than the tensor-op loop.\n", reference.as_secs_f64() / both)?;
+        print!("{}", &md[start..]);
+    }
+
+    if let Some(path) = &args.markdown {
+        write_atomic(path, |tmp| {
+            std::fs::write(tmp, &md).map_err(|e| gaussvla_model::ModelError::Io { path: path.display().to_string(), source: e })
+        })?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+fn dur_ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}

@@ -1,0 +1,101 @@
+//! Training: every parameter gets a finite, non-zero gradient in every variant, and the tiny
+//! model overfits one fixed batch.
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+use candle_nn::VarBuilder;
+use gaussvla_model::flow;
+use gaussvla_model::init::initial_weights;
+use gaussvla_model::synthetic::{random_inputs, random_normal};
+use gaussvla_model::{GaussVla, GaussVlaConfig, Switch, VisualTokens};
+use gaussvla_train::{AdamWConfig, LrSchedule, TrainBatch, Trainer};
+
+/// Gradient of the total loss (auxiliary weights at their targets) for every parameter.
+fn check_gradients(cfg: &GaussVlaConfig) -> Result<()> {
+    let dev = Device::Cpu;
+    let weights = initial_weights(cfg, 3, &dev)?;
+    let mut vars = Vec::new();
+    let mut tensors = std::collections::HashMap::new();
+    for (name, t) in &weights {
+        let v = Var::from_tensor(t)?;
+        tensors.insert(name.clone(), v.as_tensor().clone());
+        vars.push((name.clone(), v));
+    }
+    let model = GaussVla::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, &dev))?;
+    let b = 2;
+    let inputs = random_inputs(cfg, b, 4, &dev)?;
+    let actions = random_normal(&[b, cfg.horizon, cfg.action_dim], 5, &dev)?;
+    let noise = random_normal(&[b, cfg.horizon, cfg.action_dim], 6, &dev)?;
+    let tau = Tensor::new(&[0.35f32, 0.8], &dev)?;
+    let obs = model.observe(&inputs)?;
+    let out = model.velocity(&obs, &flow::interpolate(&actions, &noise, &tau)?, &tau)?;
+    let losses = model.losses(&obs, &out, &flow::target_velocity(&actions, &noise)?, None)?;
+    let total = model.training_loss(&losses, flow::LAMBDA_GST, flow::LAMBDA_COT)?;
+    let grads = total.backward()?;
+    let mut bad = Vec::new();
+    for (name, var) in &vars {
+        // With cot_supervision off nothing trains the CoT head: it must receive no gradient.
+        let expect_none = !cfg.cot_supervision.is_on() && name.starts_with("cot_head");
+        match grads.get(var.as_tensor()) {
+            None if expect_none => {}
+            None => bad.push(format!("{name}: no gradient")),
+            Some(_) if expect_none => bad.push(format!("{name}: unexpected gradient")),
+            Some(g) => {
+                let v = g.flatten_all()?.to_vec1::<f32>()?;
+                if v.iter().any(|x| !x.is_finite()) {
+                    bad.push(format!("{name}: non-finite gradient"));
+                } else if v.iter().all(|x| *x == 0.0) {
+                    bad.push(format!("{name}: zero gradient"));
+                }
+            }
+        }
+    }
+    assert!(bad.is_empty(), "{:?} {:?}: {bad:#?}", cfg.visual_tokens, cfg.dacot);
+    Ok(())
+}
+
+#[test]
+fn every_parameter_gets_a_finite_nonzero_gradient_in_every_variant() -> Result<()> {
+    let tiny = GaussVlaConfig::tiny();
+    for visual in [VisualTokens::Gst, VisualTokens::Flat2d, VisualTokens::Flat2dDepth] {
+        for dacot in [Switch::ON, Switch::OFF] {
+            check_gradients(&GaussVlaConfig { visual_tokens: visual, dacot, ..tiny.clone() })?;
+        }
+    }
+    check_gradients(&GaussVlaConfig { cot_supervision: Switch::OFF, ..tiny.clone() })?;
+    check_gradients(&GaussVlaConfig { confidence_bias: Switch::OFF, ..tiny.clone() })?;
+    check_gradients(&GaussVlaConfig { t_obs: 2, num_cameras: 1, ..tiny })
+}
+
+#[test]
+fn tiny_model_overfits_one_batch() -> Result<()> {
+    let cfg = GaussVlaConfig::tiny();
+    let dev = Device::Cpu;
+    let weights = initial_weights(&cfg, 11, &dev)?;
+    let steps = 300;
+    let schedule = LrSchedule { peak: 3e-3, warmup_steps: 20, total_steps: steps, floor_fraction: 0.1 };
+    let opt = AdamWConfig { weight_decay: 0.0, ..Default::default() };
+    // steps_per_epoch = 1: the auxiliary weights reach their targets after 5 steps.
+    let mut trainer = Trainer::new(&cfg, &weights, opt, schedule, 1, 12, &dev)?;
+    let batch = TrainBatch {
+        inputs: random_inputs(&cfg, 4, 13, &dev)?,
+        actions: (random_normal(&[4, cfg.horizon, cfg.action_dim], 14, &dev)? * 0.5)?,
+        action_mask: None,
+    };
+    // Loss with a fixed set of τ, ε: the average over several draws, before and after.
+    let eval = |t: &mut Trainer| -> Result<f64> {
+        let mut sum = 0.0;
+        for _ in 0..16 {
+            sum += t.loss(&batch)?.0.to_scalar::<f32>()? as f64;
+        }
+        Ok(sum / 16.0)
+    };
+    let before = eval(&mut trainer)?;
+    for _ in 0..steps {
+        let s = trainer.step(&batch)?;
+        assert!(s.loss.is_finite() && s.grad_norm.is_finite());
+    }
+    let after = eval(&mut trainer)?;
+    eprintln!("overfit: total loss {before:.4} → {after:.4} in {steps} steps");
+    assert!(after * 10.0 < before, "total loss {before:.4} → {after:.4}: less than a 10× fall");
+    Ok(())
+}
