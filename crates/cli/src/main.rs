@@ -92,7 +92,17 @@ enum Command {
     Bench(bench::BenchArgs),
 }
 
+/// mimalloc reuses freed tensor buffers; glibc's allocator returns large ones to the kernel and
+/// pays page faults to get them back (measured: one Mamba layer 22 → 16 ms).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> ExitCode {
+    // candle's CPU barrier pool spins 25 000 times before parking a worker, which on a 2-core
+    // machine takes a core from the GEMM and kernel threads. Park sooner unless told otherwise.
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "1000");
+    }
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,

@@ -41,7 +41,8 @@ impl ActionDecoder {
     pub fn forward(&self, actions: &Tensor, memory: &Tensor) -> Result<Tensor> {
         let mut x = actions.clone();
         for layer in &self.layers {
-            x = layer.norm1.forward(&(&x + layer.cross_attn.forward(&x, memory, None)?)?)?;
+            // H action queries over ~N_vis memory rows: the query-side form of the attention.
+            x = layer.norm1.forward(&(&x + layer.cross_attn.forward_absorbed(&x, memory)?)?)?;
             x = layer.norm2.forward(&(&x + layer.ffn.forward(&x)?)?)?;
         }
         Ok(x)

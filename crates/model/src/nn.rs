@@ -18,15 +18,40 @@ fn default_uniform(fan_in: usize) -> Init {
 }
 
 /// `y = x·Wᵀ + b` over the last axis of an input of any rank.
+///
+/// A constant weight (inference) is transposed once into a contiguous (in, out) copy, which
+/// the GEMM reads faster; a trainable one is transposed (as a view) in every forward.
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
+    weight_t: Option<Tensor>,
 }
 
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias }
+        let weight_t = if weight.track_op() || weight.is_variable() {
+            None
+        } else {
+            weight.t().and_then(|t| t.contiguous()).ok()
+        };
+        Self { weight, bias, weight_t }
+    }
+
+    /// One layer computing several layers of the same input side by side: outputs concatenated.
+    pub fn concat(layers: &[&Linear]) -> Result<Linear> {
+        let weights: Vec<&Tensor> = layers.iter().map(|l| &l.weight).collect();
+        let weight = Tensor::cat(&weights, 0)?;
+        let bias = match layers.iter().map(|l| l.bias.as_ref()).collect::<Option<Vec<_>>>() {
+            Some(b) => Some(Tensor::cat(&b, 0)?),
+            None => None,
+        };
+        Ok(Linear::new(weight, bias))
+    }
+
+    /// Whether the weight is a trainable variable (or derived from one).
+    pub fn is_trainable(&self) -> bool {
+        self.weight_t.is_none()
     }
 }
 
@@ -35,7 +60,11 @@ impl Module for Linear {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
-        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
+        let rhs = match &self.weight_t {
+            Some(t) => t.clone(),
+            None => self.weight.t()?,
+        };
+        let y = x.reshape((rows, in_dim))?.matmul(&rhs)?;
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
             None => y,
@@ -194,17 +223,23 @@ pub struct MultiHeadAttention {
     k_proj: Linear,
     v_proj: Linear,
     out_proj: Linear,
+    /// `[k_proj ; v_proj]` as one GEMM, for constant weights.
+    kv_proj: Option<Linear>,
     heads: usize,
     head_dim: usize,
 }
 
 impl MultiHeadAttention {
     pub fn new(dim: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        let k_proj = linear(dim, dim, vb.pp("k_proj"))?;
+        let v_proj = linear(dim, dim, vb.pp("v_proj"))?;
+        let kv_proj = if k_proj.is_trainable() { None } else { Some(Linear::concat(&[&k_proj, &v_proj])?) };
         Ok(Self {
             q_proj: linear(dim, dim, vb.pp("q_proj"))?,
-            k_proj: linear(dim, dim, vb.pp("k_proj"))?,
-            v_proj: linear(dim, dim, vb.pp("v_proj"))?,
+            k_proj,
+            v_proj,
             out_proj: linear(dim, dim, vb.pp("out_proj"))?,
+            kv_proj,
             heads,
             head_dim: dim / heads,
         })
@@ -223,10 +258,15 @@ impl MultiHeadAttention {
     }
 
     pub fn project_key_values(&self, x: &Tensor) -> Result<KeyValues> {
-        Ok(KeyValues {
-            keys: self.split_heads(&self.k_proj.forward(x)?)?,
-            values: self.split_heads(&self.v_proj.forward(x)?)?,
-        })
+        let (keys, values) = match &self.kv_proj {
+            Some(kv) => {
+                let both = kv.forward(x)?;
+                let dim = self.heads * self.head_dim;
+                (both.narrow(2, 0, dim)?, both.narrow(2, dim, dim)?)
+            }
+            None => (self.k_proj.forward(x)?, self.v_proj.forward(x)?),
+        };
+        Ok(KeyValues { keys: self.split_heads(&keys)?, values: self.split_heads(&values)? })
     }
 
     /// softmax(q·kᵀ + bias)·v then `out_proj`. `queries` (B, H, L_q, d_h) from
@@ -243,10 +283,77 @@ impl MultiHeadAttention {
         self.out_proj.forward(&merged)
     }
 
+    /// The same attention as [`Self::forward`] without projecting the keys and values: with
+    /// few queries and many keys it is cheaper to move the projections to the query side.
+    /// Per head, `q·(M·W_kᵀ + b_k)ᵀ = (q·W_k)·Mᵀ + const` (the constant cancels in the
+    /// softmax) and `Σ p·(M·W_vᵀ + b_v) = (Σ p·M)·W_vᵀ + b_v` (the weights p sum to 1).
+    pub fn forward_absorbed(&self, query_in: &Tensor, memory: &Tensor) -> Result<Tensor> {
+        let (b, lq, dim) = query_in.dims3()?;
+        let (h, dh) = (self.heads, self.head_dim);
+        let q = self.project_queries(query_in)?; // (B, H, L_q, d_h), scaled
+        // (H, B·L_q, d_h) · (H, d_h, d) → (H, B·L_q, d)
+        let q_heads = q.transpose(0, 1)?.reshape((h, b * lq, dh))?;
+        let w_k = self.k_proj.weight.reshape((h, dh, dim))?;
+        let q_mem = q_heads.matmul(&w_k)?; // (H, B·L_q, d)
+        let q_mem = q_mem.reshape((h, b, lq, dim))?.transpose(0, 1)?.reshape((b, h * lq, dim))?;
+        let logits = q_mem.matmul(&memory.t()?)?; // (B, H·L_q, L_k)
+        let weights = ops::softmax_last_dim(&logits)?;
+        let mixed = weights.matmul(&memory.contiguous()?)?; // (B, H·L_q, d)
+        // (H, B·L_q, d) · (H, d, d_h) → (H, B·L_q, d_h), plus b_v
+        let mixed = mixed.reshape((b, h, lq, dim))?.transpose(0, 1)?.reshape((h, b * lq, dim))?;
+        let w_v_t = self.v_proj.weight.reshape((h, dh, dim))?.transpose(1, 2)?;
+        let mut values = mixed.matmul(&w_v_t)?; // (H, B·L_q, d_h)
+        if let Some(bias) = &self.v_proj.bias {
+            values = values.broadcast_add(&bias.reshape((h, 1, dh))?)?;
+        }
+        let merged = values.reshape((h, b, lq, dh))?.permute((1, 2, 0, 3))?.reshape((b, lq, dim))?;
+        self.out_proj.forward(&merged)
+    }
+
     /// Attention of `query_in` (B, L_q, d) over `kv_in` (B, L_k, d).
     pub fn forward(&self, query_in: &Tensor, kv_in: &Tensor, key_bias: Option<&Tensor>) -> Result<Tensor> {
         let q = self.project_queries(query_in)?;
         let kv = self.project_key_values(kv_in)?;
         self.attend(&q, &kv, key_bias)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn absorbed_attention_equals_standard_attention() -> Result<()> {
+        let dev = Device::Cpu;
+        let weights = std::collections::HashMap::from(
+            ["q_proj", "k_proj", "v_proj", "out_proj"].map(|n| {
+                (format!("{n}.weight"), Tensor::randn(0f32, 0.2, (16, 16), &dev).unwrap())
+            }),
+        );
+        let mut weights = weights;
+        for n in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+            weights.insert(format!("{n}.bias"), Tensor::randn(0f32, 0.5, 16, &dev)?);
+        }
+        let mha = MultiHeadAttention::new(16, 4, VarBuilder::from_tensors(weights, DType::F32, &dev))?;
+        let q = Tensor::randn(0f32, 1., (3, 5, 16), &dev)?;
+        let mem = Tensor::randn(0f32, 1., (3, 11, 16), &dev)?;
+        let standard = mha.forward(&q, &mem, None)?;
+        let absorbed = mha.forward_absorbed(&q, &mem)?;
+        let diff = (standard - absorbed)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(diff < 1e-5, "{diff}");
+        Ok(())
+    }
+
+    #[test]
+    fn sincos_embedding_follows_the_spec() -> Result<()> {
+        let tau = Tensor::new(&[0.25f32], &Device::Cpu)?;
+        let e = sincos_embedding(&tau, 8)?.to_vec2::<f32>()?;
+        for k in 0..4 {
+            let arg = 1000.0 * 0.25 * (-(10000f64.ln()) * k as f64 / 4.0).exp();
+            assert!((e[0][k] as f64 - arg.sin()).abs() < 1e-4, "sin {k}");
+            assert!((e[0][4 + k] as f64 - arg.cos()).abs() < 1e-4, "cos {k}");
+        }
+        Ok(())
     }
 }

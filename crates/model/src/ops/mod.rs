@@ -71,7 +71,7 @@ pub fn fast_exp(x: f32) -> f32 {
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0
-                    + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r / 5040.0))))));
+                    + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
     // 2ⁿ without a float → int conversion (whose NaN handling would not vectorise): adding
     // 2²³ + 127 puts n + 127 in the low mantissa bits; shifting moves them to the exponent.
     const BIAS: f32 = 8_388_608.0 + 127.0;

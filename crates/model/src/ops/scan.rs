@@ -91,10 +91,11 @@ impl ScanArgs<'_> {
     #[inline(always)]
     fn load_row(&self, bi: usize, t: usize, c0: usize, width: usize, delta: &mut [f32], x: &mut [f32]) {
         let row = &self.inputs[(bi * self.len + t) * self.row_width..];
-        for c in 0..width {
-            delta[c] = super::fast_softplus(row[self.chans + c0 + c]);
-            x[c] = row[c0 + c];
+        let dt = &row[self.chans + c0..self.chans + c0 + width];
+        for (d, &r) in delta[..width].iter_mut().zip(dt) {
+            *d = super::fast_softplus(r);
         }
+        x[..width].copy_from_slice(&row[c0..c0 + width]);
     }
 
     fn bc_row(&self, bi: usize, t: usize) -> (&[f32], &[f32]) {
@@ -122,7 +123,18 @@ macro_rules! dispatch {
             $generic($($arg),*)
         }
 
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+        unsafe fn avx512($($arg: $ty),*) -> $ret {
+            $generic($($arg),*)
+        }
+
         fn dispatched($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") {
+                // SAFETY: the features were detected above.
+                return unsafe { avx512($($arg),*) };
+            }
             #[cfg(target_arch = "x86_64")]
             if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
                 // SAFETY: the features were detected above.
