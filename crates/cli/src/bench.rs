@@ -179,13 +179,16 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         let vars = [
             Var::from_tensor(&random_normal(&[b, l, d], 1, device)?)?,
             Var::from_tensor(&(random_normal(&[b, l, d], 2, device)? - 2.0)?)?,
-            Var::from_tensor(&random_normal(&[d, n], 3, device)?.abs()?.neg()?)?,
-            Var::from_tensor(&random_normal(&[b, l, n], 4, device)?)?,
-            Var::from_tensor(&random_normal(&[b, l, n], 5, device)?)?,
+            Var::from_tensor(&random_normal(&[b, l, d], 3, device)?)?,
+            Var::from_tensor(&random_normal(&[d, n], 4, device)?.abs()?.neg()?)?,
+            Var::from_tensor(&random_normal(&[d], 5, device)?)?,
+            Var::from_tensor(&random_normal(&[b, l, n], 6, device)?)?,
+            Var::from_tensor(&random_normal(&[b, l, n], 7, device)?)?,
         ];
         let run_scan = |reference: bool, backward: bool| -> Result<()> {
-            let [u, dt, a, bb, cc] = &vars;
-            let y = if reference { selective_scan_reference(u, dt, a, bb, cc)? } else { selective_scan(u, dt, a, bb, cc)? };
+            let [u, dt, z, a, d_skip, bb, cc] = &vars;
+            let f = if reference { selective_scan_reference } else { selective_scan };
+            let y = f(u, dt, z, a, d_skip, bb, cc)?;
             if backward {
                 y.sum_all()?.backward()?;
             }
@@ -196,7 +199,7 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         let t0 = Instant::now();
         run_scan(true, true)?;
         let reference = t0.elapsed();
-        writeln!(md, "### Selective scan alone: B={b}, L={l}, D={d}, N={n}\n")?;
+        writeln!(md, "### Gated selective scan alone (`(C·h + D·x)·SiLU(z)`): B={b}, L={l}, D={d}, N={n}\n")?;
         writeln!(md, "| variant | median ms |\n|---|---|")?;
         writeln!(md, "| fused op, forward | {:.1} |\n| fused op, forward + backward | {:.1} |", fwd * 1e3, both * 1e3)?;
         writeln!(md, "| per-step tensor ops, forward + backward (1 run) | {:.0} |", dur_ms(reference))?;

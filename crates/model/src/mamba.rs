@@ -58,9 +58,10 @@ impl MambaMixer {
         let b = x_dbl.narrow(2, r, n)?.contiguous()?;
         let c = x_dbl.narrow(2, r + n, n)?.contiguous()?;
         // A = −exp(A_log); h_t = exp(δ_t A) h_{t−1} + δ_t B_t x_t; y_t = C_t h_t + D x_t
+        // y = (C_t h_t + D x_t)·SiLU(z), in one fused op
         let a = self.a_log.exp()?.neg()?;
-        let y = (selective_scan(&u, &dt, &a, &b, &c)? + u.broadcast_mul(&self.d_skip)?)?;
-        self.out_proj.forward(&(y * z.silu()?)?)
+        let y = selective_scan(&u, &dt, &z, &a, &self.d_skip, &b, &c)?;
+        self.out_proj.forward(&y)
     }
 }
 

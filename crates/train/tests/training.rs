@@ -35,8 +35,18 @@ fn check_gradients(cfg: &GaussVlaConfig) -> Result<()> {
     for (name, var) in &vars {
         // With cot_supervision off nothing trains the CoT head: it must receive no gradient.
         let expect_none = !cfg.cot_supervision.is_on() && name.starts_with("cot_head");
+        // A key bias adds q·b_k to all of one query's logits, which the softmax cancels: its
+        // true gradient is 0 in every attention block (float noise in a standard
+        // implementation, absent in the decoder's query-side form).
+        let key_bias = name.ends_with("k_proj.bias");
         match grads.get(var.as_tensor()) {
-            None if expect_none => {}
+            None if expect_none || key_bias => {}
+            Some(g) if key_bias => {
+                let max = g.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+                if max > 1e-4 {
+                    bad.push(format!("{name}: key-bias gradient {max} should vanish"));
+                }
+            }
             None => bad.push(format!("{name}: no gradient")),
             Some(_) if expect_none => bad.push(format!("{name}: unexpected gradient")),
             Some(g) => {

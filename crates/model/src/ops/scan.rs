@@ -1,34 +1,48 @@
-//! The selective scan of Mamba-1 as one fused op, with a hand-written backward.
+//! The selective scan of Mamba-1 with its output gate, as one fused op with a hand-written
+//! backward:
 //!
-//! `δ_t = softplus(dt_t)`, `h_t = exp(δ_t·A) ⊙ h_{t−1} + δ_t·B_t·x_t`, `y_t = C_t·h_t`
-//! per batch element and channel, left to right. The `D ⊙ x` skip is added by the caller.
-//! Work is split over batch × channel blocks; the backward recomputes each block's states.
-//! Inner loops run over channels, so they vectorise (AVX2 + FMA selected at run time).
+//! `δ_t = softplus(dt_t)`, `h_t = exp(δ_t·A) ⊙ h_{t−1} + δ_t·B_t·x_t`,
+//! `y_t = (C_t·h_t + D ⊙ x_t) ⊙ SiLU(z_t)`
+//!
+//! per batch element and channel, left to right. Work is split over batch × channel blocks;
+//! the backward recomputes each block's states. Inner loops run over channels so that they
+//! vectorise (AVX-512 or AVX2 + FMA, selected at run time).
 
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{f32_data, f32_result, fast_exp, unpack, SharedMut};
+use super::{f32_data, f32_result, fast_exp, fast_sigmoid, unpack, SharedMut};
 
-
-/// Selective scan: `u` (B, L, D) inputs, `dt` (B, L, D) before softplus, `a` (D, N) the
-/// (negative) state matrix, `b`, `c` (B, L, N). Returns `y` (B, L, D).
-pub fn selective_scan(u: &Tensor, dt: &Tensor, a: &Tensor, b: &Tensor, c: &Tensor) -> Result<Tensor> {
+/// The gated selective scan: `u` (B, L, D) inputs, `dt` (B, L, D) before softplus, `z`
+/// (B, L, D) gate, `a` (D, N) the (negative) state matrix, `d_skip` (D), `b`, `c` (B, L, N).
+/// Returns `y` (B, L, D).
+pub fn selective_scan(
+    u: &Tensor,
+    dt: &Tensor,
+    z: &Tensor,
+    a: &Tensor,
+    d_skip: &Tensor,
+    b: &Tensor,
+    c: &Tensor,
+) -> Result<Tensor> {
     if u.device().is_cpu() && u.dtype() == candle_core::DType::F32 {
-        let ud = Tensor::cat(&[u, dt], 2)?;
+        let inputs = Tensor::cat(&[u, dt, z], 2)?;
+        let ad = Tensor::cat(&[a, &d_skip.unsqueeze(1)?], 1)?;
         let bc = Tensor::cat(&[b, c], 2)?;
-        ud.apply_op3(&a.contiguous()?, &bc, SelectiveScan)
+        inputs.apply_op3(&ad, &bc, SelectiveScan)
     } else {
-        selective_scan_reference(u, dt, a, b, c)
+        selective_scan_reference(u, dt, z, a, d_skip, b, c)
     }
 }
 
-/// The same scan as a per-time-step loop of differentiable tensor ops (slow; tests and
-/// non-CPU devices).
+/// The same computation as a per-time-step loop of differentiable tensor ops (slow; tests
+/// and non-CPU devices).
 pub fn selective_scan_reference(
     u: &Tensor,
     dt: &Tensor,
+    z: &Tensor,
     a: &Tensor,
+    d_skip: &Tensor,
     b: &Tensor,
     c: &Tensor,
 ) -> Result<Tensor> {
@@ -47,24 +61,27 @@ pub fn selective_scan_reference(
         h = ((decay * h)? + inject)?;
         ys.push(h.broadcast_mul(&c_t)?.sum(2)?.unsqueeze(1)?);
     }
-    Tensor::cat(&ys, 1)
+    let y = (Tensor::cat(&ys, 1)? + u.broadcast_mul(d_skip)?)?;
+    y * z.silu()?
 }
 
 struct SelectiveScan;
 
 /// Channels per task: a multiple of [`LANES`].
 const BLOCK: usize = 64;
-/// Vector width the inner loops are written for (8 f32 = one AVX2 register).
-const LANES: usize = 8;
+/// Vector width the inner loops are written for (16 f32 = one AVX-512 register).
+const LANES: usize = 16;
 
 /// The shapes of one call and the contiguous data of its arguments.
 struct ScanArgs<'a> {
-    /// Forward: [u | dt] (B, L, 2D). Backward: [u | dt | grad_y] (B, L, 3D).
+    /// Forward: [u | dt | z] (B, L, 3D). Backward: [u | dt | z | grad_y] (B, L, 4D).
     inputs: &'a [f32],
-    /// Width of one row of `inputs`: 2D or 3D.
+    /// Width of one row of `inputs`: 3D or 4D.
     row_width: usize,
     /// A transposed to (N, D).
     a_t: Vec<f32>,
+    /// D (the skip weights).
+    d_skip: Vec<f32>,
     /// [B | C] (B, L, 2N).
     bc: &'a [f32],
     batch: usize,
@@ -73,117 +90,155 @@ struct ScanArgs<'a> {
     state: usize,
 }
 
+/// The channel block of one task.
+struct Block {
+    batch: usize,
+    c0: usize,
+    width: usize,
+    /// `width` rounded up to a multiple of LANES: the padded length of every block buffer.
+    w: usize,
+}
+
 impl ScanArgs<'_> {
     fn blocks(&self) -> usize {
         self.chans.div_ceil(BLOCK)
     }
 
-    /// A of the block's channels, as (N, W8) rows zero-padded to a multiple of LANES.
-    fn block_a(&self, c0: usize, width: usize, w8: usize) -> Vec<f32> {
-        let mut a = vec![0f32; self.state * w8];
-        for s in 0..self.state {
-            a[s * w8..s * w8 + width].copy_from_slice(&self.a_t[s * self.chans + c0..][..width]);
-        }
-        a
+    fn block(&self, task: usize) -> Block {
+        let (batch, c0) = (task / self.blocks(), (task % self.blocks()) * BLOCK);
+        let width = BLOCK.min(self.chans - c0);
+        Block { batch, c0, width, w: width.next_multiple_of(LANES) }
     }
 
-    /// δ = softplus(dt) and δ·x of row (bi, t) for the block's channels (padding stays 0).
+    /// A of the block's channels as (N, w) rows, and D, zero-padded (padding stays inert).
+    fn block_params(&self, blk: &Block) -> (Vec<f32>, Vec<f32>) {
+        let mut a = vec![0f32; self.state * blk.w];
+        for s in 0..self.state {
+            a[s * blk.w..s * blk.w + blk.width].copy_from_slice(&self.a_t[s * self.chans + blk.c0..][..blk.width]);
+        }
+        let mut d = vec![0f32; blk.w];
+        d[..blk.width].copy_from_slice(&self.d_skip[blk.c0..blk.c0 + blk.width]);
+        (a, d)
+    }
+
+    /// Row (bi, t) of `inputs`.
+    fn row(&self, blk: &Block, t: usize) -> &[f32] {
+        &self.inputs[(blk.batch * self.len + t) * self.row_width..][..self.row_width]
+    }
+
+    /// The block's channels of part `part` (0 = u, 1 = dt, 2 = z, 3 = grad_y) of row t.
+    fn part<'s>(&'s self, row: &'s [f32], blk: &Block, part: usize) -> &'s [f32] {
+        &row[part * self.chans + blk.c0..][..blk.width]
+    }
+
+    /// δ = softplus(dt) and x of row t (padding stays 0).
     #[inline(always)]
-    fn load_row(&self, bi: usize, t: usize, c0: usize, width: usize, delta: &mut [f32], x: &mut [f32]) {
-        let row = &self.inputs[(bi * self.len + t) * self.row_width..];
-        let dt = &row[self.chans + c0..self.chans + c0 + width];
-        for (d, &r) in delta[..width].iter_mut().zip(dt) {
+    fn load_row(&self, blk: &Block, t: usize, delta: &mut [f32], x: &mut [f32]) {
+        let row = self.row(blk, t);
+        for (d, &r) in delta[..blk.width].iter_mut().zip(self.part(row, blk, 1)) {
             *d = super::fast_softplus(r);
         }
-        x[..width].copy_from_slice(&row[c0..c0 + width]);
+        x[..blk.width].copy_from_slice(self.part(row, blk, 0));
     }
 
-    fn bc_row(&self, bi: usize, t: usize) -> (&[f32], &[f32]) {
-        self.bc[(bi * self.len + t) * 2 * self.state..][..2 * self.state].split_at(self.state)
+    fn bc_row(&self, blk: &Block, t: usize) -> (&[f32], &[f32]) {
+        self.bc[(blk.batch * self.len + t) * 2 * self.state..][..2 * self.state].split_at(self.state)
     }
 }
 
-fn scan_args<'a>(inputs: &'a [f32], row_width: usize, a: &[f32], bc: &'a [f32], dims: &Dims) -> ScanArgs<'a> {
+fn scan_args<'a>(inputs: &'a [f32], row_width: usize, ad: &[f32], bc: &'a [f32], dims: &Dims) -> ScanArgs<'a> {
     let (chans, state) = (dims.chans, dims.state);
     let mut a_t = vec![0f32; chans * state];
+    let mut d_skip = vec![0f32; chans];
     for c in 0..chans {
         for s in 0..state {
-            a_t[s * chans + c] = a[c * state + s];
+            a_t[s * chans + c] = ad[c * (state + 1) + s];
         }
+        d_skip[c] = ad[c * (state + 1) + state];
     }
-    ScanArgs { inputs, row_width, a_t, bc, batch: dims.batch, len: dims.len, chans, state }
+    ScanArgs { inputs, row_width, a_t, d_skip, bc, batch: dims.batch, len: dims.len, chans, state }
 }
 
-/// Runs `f` compiled for AVX2 + FMA when the CPU has them (checked at run time).
+/// Compiles `$generic` for AVX-512 and for AVX2 + FMA and picks one at run time.
 macro_rules! dispatch {
-    ($generic:ident, $avx2:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn $avx2($($arg: $ty),*) -> $ret {
-            $generic($($arg),*)
-        }
-
+    ($generic:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
         unsafe fn avx512($($arg: $ty),*) -> $ret {
             $generic($($arg),*)
         }
 
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2($($arg: $ty),*) -> $ret {
+            $generic($($arg),*)
+        }
+
         fn dispatched($($arg: $ty),*) -> $ret {
             #[cfg(target_arch = "x86_64")]
-            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") {
-                // SAFETY: the features were detected above.
-                return unsafe { avx512($($arg),*) };
-            }
-            #[cfg(target_arch = "x86_64")]
-            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-                // SAFETY: the features were detected above.
-                return unsafe { $avx2($($arg),*) };
+            {
+                if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") {
+                    // SAFETY: the features were detected above.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                    // SAFETY: the features were detected above.
+                    return unsafe { avx2($($arg),*) };
+                }
             }
             $generic($($arg),*)
         }
     };
 }
 
+/// SiLU(z) and its derivative.
+#[inline(always)]
+fn silu_and_grad(z: f32) -> (f32, f32) {
+    let s = fast_sigmoid(z);
+    (z * s, s * (1.0 + z * (1.0 - s)))
+}
+
 mod forward {
     use super::*;
 
-    /// One (batch, channel block) task of the forward pass; writes its part of each row of y.
+    /// One (batch, channel block) task; writes its channels of every row of y.
     #[inline(always)]
     fn block(args: &ScanArgs, task: usize, y: SharedMut) {
-        let (bi, c0) = (task / args.blocks(), (task % args.blocks()) * BLOCK);
-        let width = BLOCK.min(args.chans - c0);
-        let w8 = width.next_multiple_of(LANES);
-        let a = args.block_a(c0, width, w8);
-        let mut h = vec![0f32; args.state * w8];
-        let (mut delta, mut x, mut dx, mut acc) = (vec![0f32; w8], vec![0f32; w8], vec![0f32; w8], vec![0f32; w8]);
+        let blk = args.block(task);
+        let w = blk.w;
+        let (a, d_skip) = args.block_params(&blk);
+        let mut h = vec![0f32; args.state * w];
+        let (mut delta, mut x, mut acc) = (vec![0f32; w], vec![0f32; w], vec![0f32; w]);
         for t in 0..args.len {
-            args.load_row(bi, t, c0, width, &mut delta, &mut x);
-            for c in 0..w8 {
-                dx[c] = delta[c] * x[c];
-                acc[c] = 0.0;
+            args.load_row(&blk, t, &mut delta, &mut x);
+            let (b_t, c_t) = args.bc_row(&blk, t);
+            for c in 0..w {
+                acc[c] = d_skip[c] * x[c];
             }
-            let (b_t, c_t) = args.bc_row(bi, t);
             for s in 0..args.state {
                 let (bs, cs) = (b_t[s], c_t[s]);
-                let h_row = &mut h[s * w8..(s + 1) * w8];
-                let a_row = &a[s * w8..(s + 1) * w8];
-                for c in 0..w8 {
+                let h_row = &mut h[s * w..(s + 1) * w];
+                let a_row = &a[s * w..(s + 1) * w];
+                for c in 0..w {
                     // h_t = exp(δ_t·A)·h_{t−1} + δ_t·B_t·x_t ;  y_t += C_t·h_t
-                    let hv = fast_exp(delta[c] * a_row[c]) * h_row[c] + dx[c] * bs;
+                    let hv = fast_exp(delta[c] * a_row[c]) * h_row[c] + delta[c] * x[c] * bs;
                     h_row[c] = hv;
                     acc[c] += cs * hv;
                 }
             }
+            let z = args.part(args.row(&blk, t), &blk, 2);
+            for (o, &zc) in acc[..blk.width].iter_mut().zip(z) {
+                *o *= silu_and_grad(zc).0;
+            }
             // SAFETY: channels c0 .. c0 + width of row (bi, t) belong to this task only.
             unsafe {
-                let dst = y.0.add((bi * args.len + t) * args.chans + c0);
-                std::ptr::copy_nonoverlapping(acc.as_ptr(), dst, width);
+                let dst = y.0.add((blk.batch * args.len + t) * args.chans + blk.c0);
+                std::ptr::copy_nonoverlapping(acc.as_ptr(), dst, blk.width);
             }
         }
     }
 
-    dispatch!(block, block_avx2, (args: &ScanArgs, task: usize, y: SharedMut) -> ());
+    dispatch!(block, (args: &ScanArgs, task: usize, y: SharedMut) -> ());
 
     pub(super) fn run(args: &ScanArgs) -> Vec<f32> {
         let mut y = vec![0f32; args.batch * args.len * args.chans];
@@ -193,120 +248,146 @@ mod forward {
     }
 }
 
-/// One task's reductions: dA of its channels (N, W8) and its share of d(B|C) (L, 2N).
+/// One task's reductions: d(A|D) of its channels and its share of d(B|C) (L, 2N).
 struct BlockGrads {
-    batch: usize,
-    c0: usize,
-    width: usize,
-    w8: usize,
+    blk: Block,
     d_a: Vec<f32>,
+    d_d: Vec<f32>,
     d_bc: Vec<f32>,
 }
 
 mod backward {
     use super::*;
 
-    /// Sum of 8 lanes.
+    /// Σ a·b, in LANES independent partial sums so that it vectorises.
     #[inline(always)]
-    fn lane_sum(l: &[f32; LANES]) -> f32 {
-        l.iter().sum()
+    fn dot(a: &[f32], b: &[f32]) -> f32 {
+        let mut acc = [0f32; LANES];
+        for (ca, cb) in a.chunks_exact(LANES).zip(b.chunks_exact(LANES)) {
+            for l in 0..LANES {
+                acc[l] += ca[l] * cb[l];
+            }
+        }
+        acc.iter().sum()
     }
 
-    /// One (batch, channel block) task of the backward pass. Writes d(u|dt) of its channels and
-    /// returns its reductions.
+    /// One (batch, channel block) task. Writes d(u|dt|z) of its channels; returns reductions.
     #[inline(always)]
-    fn block(args: &ScanArgs, task: usize, d_ud: SharedMut) -> BlockGrads {
-        let (bi, c0) = (task / args.blocks(), (task % args.blocks()) * BLOCK);
-        let width = BLOCK.min(args.chans - c0);
-        let w8 = width.next_multiple_of(LANES);
-        let (len, state, chans) = (args.len, args.state, args.chans);
-        let a = args.block_a(c0, width, w8);
-        // Recompute every state of the block: hs[t][s][c]; keep δ and x per step.
-        let mut hs = vec![0f32; (len + 1) * state * w8]; // hs[0] is h_{−1} = 0
-        let mut deltas = vec![0f32; len * w8];
-        let mut xs = vec![0f32; len * w8];
+    fn block(args: &ScanArgs, task: usize, d_in: SharedMut) -> BlockGrads {
+        let blk = args.block(task);
+        let (w, len, state, chans) = (blk.w, args.len, args.state, args.chans);
+        let (a, d_skip) = args.block_params(&blk);
+        let sw = state * w;
+        // Recompute every state: hs[t + 1][s][c] = h_t (hs[0] = h_{−1} = 0); keep δ and x.
+        let mut hs = vec![0f32; (len + 1) * sw];
+        let mut deltas = vec![0f32; len * w];
+        let mut xs = vec![0f32; len * w];
         for t in 0..len {
-            let (delta, x) = (&mut deltas[t * w8..(t + 1) * w8], &mut xs[t * w8..(t + 1) * w8]);
-            args.load_row(bi, t, c0, width, delta, x);
-            let (b_t, _) = args.bc_row(bi, t);
-            let (prev, cur) = hs[t * state * w8..(t + 2) * state * w8].split_at_mut(state * w8);
+            let (delta, x) = (&mut deltas[t * w..(t + 1) * w], &mut xs[t * w..(t + 1) * w]);
+            args.load_row(&blk, t, delta, x);
+            let (b_t, _) = args.bc_row(&blk, t);
+            let (prev, cur) = hs[t * sw..(t + 2) * sw].split_at_mut(sw);
             for s in 0..state {
-                for c in 0..w8 {
-                    let i = s * w8 + c;
-                    cur[i] = fast_exp(delta[c] * a[i]) * prev[i] + delta[c] * x[c] * b_t[s];
+                let (p, q, a_s) = (&prev[s * w..(s + 1) * w], &mut cur[s * w..(s + 1) * w], &a[s * w..(s + 1) * w]);
+                let bs = b_t[s];
+                for c in 0..w {
+                    q[c] = fast_exp(delta[c] * a_s[c]) * p[c] + delta[c] * x[c] * bs;
                 }
             }
         }
-        let mut d_a = vec![0f32; state * w8];
+        let mut d_a = vec![0f32; sw];
+        let mut d_d = vec![0f32; w];
         let mut d_bc = vec![0f32; len * 2 * state];
-        let mut dh = vec![0f32; state * w8];
-        let (mut gy, mut d_delta, mut d_x) = (vec![0f32; w8], vec![0f32; w8], vec![0f32; w8]);
+        let mut dh = vec![0f32; sw];
+        let (mut gy, mut y_pre, mut dx) = (vec![0f32; w], vec![0f32; w], vec![0f32; w]);
+        let (mut g, mut d_delta, mut d_x, mut d_z) = (vec![0f32; w], vec![0f32; w], vec![0f32; w], vec![0f32; w]);
         for t in (0..len).rev() {
-            let row = &args.inputs[(bi * len + t) * args.row_width..];
-            for c in 0..width {
-                gy[c] = row[2 * chans + c0 + c];
+            let row = args.row(&blk, t);
+            let (delta, x) = (&deltas[t * w..(t + 1) * w], &xs[t * w..(t + 1) * w]);
+            let (b_t, c_t) = args.bc_row(&blk, t);
+            let h_cur_all = &hs[(t + 1) * sw..(t + 2) * sw];
+            // The gate: y = y_pre·SiLU(z), y_pre = C·h + D·x.
+            for c in 0..w {
+                y_pre[c] = d_skip[c] * x[c];
             }
-            d_delta.fill(0.0);
-            d_x.fill(0.0);
-            let (delta, x) = (&deltas[t * w8..(t + 1) * w8], &xs[t * w8..(t + 1) * w8]);
-            let (b_t, c_t) = args.bc_row(bi, t);
+            for s in 0..state {
+                let (h_s, cs) = (&h_cur_all[s * w..(s + 1) * w], c_t[s]);
+                for c in 0..w {
+                    y_pre[c] += cs * h_s[c];
+                }
+            }
+            let (z, g_out) = (args.part(row, &blk, 2), args.part(row, &blk, 3));
+            for c in 0..blk.width {
+                let (silu, silu_grad) = silu_and_grad(z[c]);
+                gy[c] = g_out[c] * silu;
+                d_z[c] = g_out[c] * y_pre[c] * silu_grad;
+            }
+            for c in 0..w {
+                d_d[c] += gy[c] * x[c];
+                d_x[c] = gy[c] * d_skip[c];
+                d_delta[c] = 0.0;
+                dx[c] = delta[c] * x[c];
+            }
             let (d_b_t, d_c_t) = d_bc[t * 2 * state..(t + 1) * 2 * state].split_at_mut(state);
-            let h_prev_all = &hs[t * state * w8..(t + 1) * state * w8];
-            let h_cur_all = &hs[(t + 1) * state * w8..(t + 2) * state * w8];
             for s in 0..state {
                 let (bs, cs) = (b_t[s], c_t[s]);
-                let (mut lanes_b, mut lanes_c) = ([0f32; LANES], [0f32; LANES]);
-                for k in 0..w8 / LANES {
-                    for l in 0..LANES {
-                        let c = k * LANES + l;
-                        let i = s * w8 + c;
-                        let decay = fast_exp(delta[c] * a[i]);
-                        // dL/dh_t = (carried from t+1) + g_y·C_t
-                        let g = dh[i] + gy[c] * cs;
-                        lanes_c[l] += gy[c] * h_cur_all[i];
-                        let g_decay = g * h_prev_all[i] * decay;
-                        d_delta[c] += g_decay * a[i] + g * bs * x[c];
-                        d_a[i] += g_decay * delta[c];
-                        lanes_b[l] += g * delta[c] * x[c];
-                        d_x[c] += g * delta[c] * bs;
-                        dh[i] = g * decay;
-                    }
+                let rows = s * w..(s + 1) * w;
+                let h_prev = &hs[t * sw..][rows.clone()];
+                let h_cur = &h_cur_all[rows.clone()];
+                let a_s = &a[rows.clone()];
+                let dh_s = &mut dh[rows.clone()];
+                let da_s = &mut d_a[rows];
+                for c in 0..w {
+                    let decay = fast_exp(delta[c] * a_s[c]);
+                    // dL/dh_t: carried from t + 1, plus g_y·C_t
+                    let gc = dh_s[c] + gy[c] * cs;
+                    let g_decay = gc * h_prev[c] * decay;
+                    d_delta[c] += g_decay * a_s[c] + gc * bs * x[c];
+                    da_s[c] += g_decay * delta[c];
+                    d_x[c] += gc * delta[c] * bs;
+                    dh_s[c] = gc * decay;
+                    g[c] = gc;
                 }
-                d_b_t[s] += lane_sum(&lanes_b);
-                d_c_t[s] += lane_sum(&lanes_c);
+                d_b_t[s] += dot(&g, &dx);
+                d_c_t[s] += dot(&gy, h_cur);
             }
-            let out_row = (bi * len + t) * 2 * chans;
-            for c in 0..width {
-                d_delta[c] *= super::super::fast_sigmoid(row[chans + c0 + c]);
+            for (d, &r) in d_delta[..blk.width].iter_mut().zip(args.part(row, &blk, 1)) {
+                *d *= fast_sigmoid(r);
             }
-            // SAFETY: channels c0 .. c0 + width (and D + those) of row (bi, t) are this task's.
+            let out_row = (blk.batch * len + t) * 3 * chans + blk.c0;
+            // SAFETY: the block's channels of row (bi, t), in each of the three parts, are this
+            // task's alone.
             unsafe {
-                std::ptr::copy_nonoverlapping(d_x.as_ptr(), d_ud.0.add(out_row + c0), width);
-                std::ptr::copy_nonoverlapping(d_delta.as_ptr(), d_ud.0.add(out_row + chans + c0), width);
+                std::ptr::copy_nonoverlapping(d_x.as_ptr(), d_in.0.add(out_row), blk.width);
+                std::ptr::copy_nonoverlapping(d_delta.as_ptr(), d_in.0.add(out_row + chans), blk.width);
+                std::ptr::copy_nonoverlapping(d_z.as_ptr(), d_in.0.add(out_row + 2 * chans), blk.width);
             }
         }
-        BlockGrads { batch: bi, c0, width, w8, d_a, d_bc }
+        BlockGrads { blk, d_a, d_d, d_bc }
     }
 
-    dispatch!(block, block_avx2, (args: &ScanArgs, task: usize, d_ud: SharedMut) -> BlockGrads);
+    dispatch!(block, (args: &ScanArgs, task: usize, d_in: SharedMut) -> BlockGrads);
 
-    /// Packs [d(u|dt) (B, L, 2D), dA (D, N), d(B|C) (B, L, 2N)].
+    /// Packs [d(u|dt|z) (B, L, 3D), d(A|D) (D, N + 1), d(B|C) (B, L, 2N)].
     pub(super) fn run(args: &ScanArgs) -> Vec<f32> {
         let (batch, len, chans, state) = (args.batch, args.len, args.chans, args.state);
-        let n_ud = batch * len * 2 * chans;
-        let mut out = vec![0f32; n_ud + chans * state + batch * len * 2 * state];
+        let n_in = batch * len * 3 * chans;
+        let mut out = vec![0f32; n_in + chans * (state + 1) + batch * len * 2 * state];
         let ptr = SharedMut(out.as_mut_ptr());
         let results: Vec<BlockGrads> =
             (0..batch * args.blocks()).into_par_iter().map(|task| dispatched(args, task, ptr)).collect();
-        let (_, rest) = out.split_at_mut(n_ud);
-        let (d_a_out, d_bc_out) = rest.split_at_mut(chans * state);
+        let (_, rest) = out.split_at_mut(n_in);
+        let (d_ad_out, d_bc_out) = rest.split_at_mut(chans * (state + 1));
         for r in results {
-            for s in 0..state {
-                for c in 0..r.width {
-                    d_a_out[(r.c0 + c) * state + s] += r.d_a[s * r.w8 + c];
+            let blk = &r.blk;
+            for c in 0..blk.width {
+                let dst = &mut d_ad_out[(blk.c0 + c) * (state + 1)..][..state + 1];
+                for s in 0..state {
+                    dst[s] += r.d_a[s * blk.w + c];
                 }
+                dst[state] += r.d_d[c];
             }
-            let dst = &mut d_bc_out[r.batch * len * 2 * state..(r.batch + 1) * len * 2 * state];
+            let dst = &mut d_bc_out[blk.batch * len * 2 * state..(blk.batch + 1) * len * 2 * state];
             for (o, v) in dst.iter_mut().zip(&r.d_bc) {
                 *o += v;
             }
@@ -323,19 +404,19 @@ struct Dims {
     state: usize,
 }
 
-fn dims(udl: &Layout, al: &Layout, bcl: &Layout, packed: usize) -> Result<Dims> {
-    let (batch, len, width) = udl.shape().dims3()?;
-    let (chans, state) = al.shape().dims2()?;
+fn dims(il: &Layout, adl: &Layout, bcl: &Layout, parts: usize) -> Result<Dims> {
+    let (batch, len, width) = il.shape().dims3()?;
+    let (chans, state1) = adl.shape().dims2()?;
     let (bb, bl, n2) = bcl.shape().dims3()?;
-    if width != packed * chans || bb != batch || bl != len || n2 != 2 * state {
+    if width != parts * chans || bb != batch || bl != len || n2 != 2 * (state1 - 1) {
         bail!(
-            "selective_scan: shapes of the packed inputs {:?}, A {:?}, B|C {:?} do not agree",
-            udl.dims(),
-            al.dims(),
+            "selective_scan: shapes of the packed inputs {:?}, A|D {:?}, B|C {:?} do not agree",
+            il.dims(),
+            adl.dims(),
             bcl.dims()
         );
     }
-    Ok(Dims { batch, len, chans, state })
+    Ok(Dims { batch, len, chans, state: state1 - 1 })
 }
 
 impl CustomOp3 for SelectiveScan {
@@ -345,18 +426,18 @@ impl CustomOp3 for SelectiveScan {
 
     fn cpu_fwd(
         &self,
-        uds: &CpuStorage,
-        udl: &Layout,
-        as_: &CpuStorage,
-        al: &Layout,
+        is: &CpuStorage,
+        il: &Layout,
+        ads: &CpuStorage,
+        adl: &Layout,
         bcs: &CpuStorage,
         bcl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let d = dims(udl, al, bcl, 2)?;
+        let d = dims(il, adl, bcl, 3)?;
         let args = scan_args(
-            f32_data(uds, udl, "selective_scan")?,
-            2 * d.chans,
-            f32_data(as_, al, "selective_scan")?,
+            f32_data(is, il, "selective_scan")?,
+            3 * d.chans,
+            f32_data(ads, adl, "selective_scan")?,
             f32_data(bcs, bcl, "selective_scan")?,
             &d,
         );
@@ -365,15 +446,15 @@ impl CustomOp3 for SelectiveScan {
 
     fn bwd(
         &self,
-        ud: &Tensor,
-        a: &Tensor,
+        inputs: &Tensor,
+        ad: &Tensor,
         bc: &Tensor,
         _y: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        // The backward reads [u | dt | grad_y] packed along the last dimension (B, L, 3D).
-        let packed = Tensor::cat(&[ud, grad], 2)?.apply_op3_no_bwd(a, bc, &SelectiveScanBwd)?;
-        let parts = unpack(&packed, &[ud.shape(), a.shape(), bc.shape()])?;
+        // The backward reads [u | dt | z | grad_y] packed along the last dimension (B, L, 4D).
+        let packed = Tensor::cat(&[inputs, grad], 2)?.apply_op3_no_bwd(ad, bc, &SelectiveScanBwd)?;
+        let parts = unpack(&packed, &[inputs.shape(), ad.shape(), bc.shape()])?;
         Ok((Some(parts[0].clone()), Some(parts[1].clone()), Some(parts[2].clone())))
     }
 }
@@ -387,18 +468,18 @@ impl CustomOp3 for SelectiveScanBwd {
 
     fn cpu_fwd(
         &self,
-        udgs: &CpuStorage,
-        udgl: &Layout,
-        as_: &CpuStorage,
-        al: &Layout,
+        is: &CpuStorage,
+        il: &Layout,
+        ads: &CpuStorage,
+        adl: &Layout,
         bcs: &CpuStorage,
         bcl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let d = dims(udgl, al, bcl, 3)?;
+        let d = dims(il, adl, bcl, 4)?;
         let args = scan_args(
-            f32_data(udgs, udgl, "selective_scan_bwd")?,
-            3 * d.chans,
-            f32_data(as_, al, "selective_scan_bwd")?,
+            f32_data(is, il, "selective_scan_bwd")?,
+            4 * d.chans,
+            f32_data(ads, adl, "selective_scan_bwd")?,
             f32_data(bcs, bcl, "selective_scan_bwd")?,
             &d,
         );
@@ -414,25 +495,33 @@ mod tests {
     use crate::ops::testing::{assert_close, grads_of};
     use candle_core::{Device, Var};
 
-    fn inputs(b: usize, l: usize, d: usize, n: usize) -> Result<[Var; 5]> {
+    fn inputs(b: usize, l: usize, d: usize, n: usize) -> Result<[Var; 7]> {
         let dev = Device::Cpu;
         let u = Var::from_tensor(&Tensor::randn(0f32, 1., (b, l, d), &dev)?)?;
         let dt = Var::from_tensor(&Tensor::randn(-1f32, 1., (b, l, d), &dev)?)?;
+        let z = Var::from_tensor(&Tensor::randn(0f32, 1.5, (b, l, d), &dev)?)?;
         let a = Var::from_tensor(&Tensor::rand(0.5f32, 3., (d, n), &dev)?.neg()?)?;
+        let d_skip = Var::from_tensor(&Tensor::randn(1f32, 0.5, d, &dev)?)?;
         let bm = Var::from_tensor(&Tensor::randn(0f32, 1., (b, l, n), &dev)?)?;
         let cm = Var::from_tensor(&Tensor::randn(0f32, 1., (b, l, n), &dev)?)?;
-        Ok([u, dt, a, bm, cm])
+        Ok([u, dt, z, a, d_skip, bm, cm])
+    }
+
+    fn scan(v: &[Tensor], reference: bool) -> Result<Tensor> {
+        let f = if reference { selective_scan_reference } else { selective_scan };
+        f(&v[0], &v[1], &v[2], &v[3], &v[4], &v[5], &v[6])
     }
 
     #[test]
     fn fused_scan_matches_tensor_op_scan() -> Result<()> {
         // 150 channels: two full blocks and a partial one that is not a multiple of 8.
-        let [u, dt, a, bm, cm] = inputs(3, 13, 150, 5)?;
-        let fused = selective_scan(&u, &dt, &a, &bm, &cm)?;
-        let reference = selective_scan_reference(&u, &dt, &a, &bm, &cm)?;
+        let vars = inputs(3, 13, 150, 5)?;
+        let vals: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let fused = scan(&vals, false)?;
+        let reference = scan(&vals, true)?;
         assert_close(&fused, &reference, 1e-5)?;
         let coeff = Tensor::randn(0f32, 1., fused.shape(), &Device::Cpu)?;
-        let vars = [&u, &dt, &a, &bm, &cm];
+        let vars: Vec<&Var> = vars.iter().collect();
         let gf = grads_of(&(fused * &coeff)?.sum_all()?, &vars)?;
         let gr = grads_of(&(reference * &coeff)?.sum_all()?, &vars)?;
         for (i, (f, r)) in gf.iter().zip(gr.iter()).enumerate() {
@@ -444,18 +533,18 @@ mod tests {
     #[test]
     fn fused_scan_gradients_match_finite_differences() -> Result<()> {
         let dev = Device::Cpu;
-        let [u, dt, a, bm, cm] = inputs(2, 6, 5, 3)?;
+        let owned = inputs(2, 6, 5, 3)?;
         let coeff = Tensor::randn(0f32, 1., (2, 6, 5), &dev)?;
-        let vars = [&u, &dt, &a, &bm, &cm];
+        let vars: Vec<&Var> = owned.iter().collect();
         let loss = |vals: &[Tensor]| -> Result<f64> {
-            let y = selective_scan(&vals[0], &vals[1], &vals[2], &vals[3], &vals[4])?;
+            let y = scan(vals, false)?;
             Ok((y.to_dtype(candle_core::DType::F64)? * coeff.to_dtype(candle_core::DType::F64)?)?
                 .sum_all()?
                 .to_scalar::<f64>()?)
         };
-        let y = selective_scan(&u, &dt, &a, &bm, &cm)?;
-        let grads = grads_of(&(y * &coeff)?.sum_all()?, &vars)?;
         let base: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let y = scan(&base, false)?;
+        let grads = grads_of(&(y * &coeff)?.sum_all()?, &vars)?;
         let eps = 1e-2f32;
         for (arg, grad) in grads.iter().enumerate() {
             let flat = base[arg].flatten_all()?.to_vec1::<f32>()?;
