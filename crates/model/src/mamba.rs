@@ -44,14 +44,28 @@ impl MambaMixer {
         })
     }
 
-    /// The mixer on `xz = in_proj(RMSNorm(x))` (B, L, 2·d_inner).
-    pub fn forward_projected(&self, xz: &Tensor) -> Result<Tensor> {
-        let (d_in, n, r) = (self.d_inner, self.d_state, self.dt_rank);
-        let x = xz.narrow(2, 0, d_in)?;
-        let z = xz.narrow(2, d_in, d_in)?;
-        // Causal depthwise conv (width d_conv, with bias), then SiLU.
-        let conv_w = self.conv_weight.squeeze(1)?;
-        let u = causal_depthwise_conv1d(&x, &conv_w)?.broadcast_add(&self.conv_bias)?.silu()?;
+    /// `in_proj(h)` split into (x, z), each (B, L, d_inner). Under autograd the backward of a
+    /// slice materialises a zero tensor of the whole product, so trainable weights run the two
+    /// halves as two products; constant ones run one product and take views.
+    pub fn in_proj(&self, h: &Tensor) -> Result<Projected> {
+        let d_in = self.d_inner;
+        if self.in_proj.is_trainable() {
+            let w = self.in_proj.weight();
+            let x = Linear::new(w.narrow(0, 0, d_in)?, None).forward(h)?;
+            let z = Linear::new(w.narrow(0, d_in, d_in)?, None).forward(h)?;
+            Ok(Projected { x, z })
+        } else {
+            let xz = self.in_proj.forward(h)?;
+            Ok(Projected { x: xz.narrow(2, 0, d_in)?, z: xz.narrow(2, d_in, d_in)? })
+        }
+    }
+
+    /// The mixer on the projected input.
+    pub fn forward_projected(&self, p: &Projected) -> Result<Tensor> {
+        let (n, r) = (self.d_state, self.dt_rank);
+        let Projected { x, z } = p;
+        // SiLU(causal depthwise conv (width d_conv, with bias)), fused
+        let u = causal_depthwise_conv1d(x, &self.conv_weight.squeeze(1)?, &self.conv_bias)?;
         // x_proj → [dt | B | C]; dt = softplus(dt_proj(dt)) (the softplus is inside the scan).
         let x_dbl = self.x_proj.forward(&u)?;
         let dt = self.dt_proj.forward(&x_dbl.narrow(2, 0, r)?)?;
@@ -60,7 +74,7 @@ impl MambaMixer {
         // A = −exp(A_log); h_t = exp(δ_t A) h_{t−1} + δ_t B_t x_t; y_t = C_t h_t + D x_t
         // y = (C_t h_t + D x_t)·SiLU(z), in one fused op
         let a = self.a_log.exp()?.neg()?;
-        let y = selective_scan(&u, &dt, &z, &a, &self.d_skip, &b, &c)?;
+        let y = selective_scan(&u, &dt, z, &a, &self.d_skip, &b, &c)?;
         self.out_proj.forward(&y)
     }
 }
@@ -71,33 +85,47 @@ pub struct MambaLayer {
     mixer: MambaMixer,
 }
 
+/// The two halves of `in_proj(RMSNorm(x))`: x (conv branch) and z (gate), (B, L, d_inner) each.
+#[derive(Debug, Clone)]
+pub struct Projected {
+    pub x: Tensor,
+    pub z: Tensor,
+}
+
+impl Projected {
+    fn cat(parts: &[&Projected]) -> Result<Projected> {
+        let xs: Vec<&Tensor> = parts.iter().map(|p| &p.x).collect();
+        let zs: Vec<&Tensor> = parts.iter().map(|p| &p.z).collect();
+        Ok(Projected { x: Tensor::cat(&xs, 1)?, z: Tensor::cat(&zs, 1)? })
+    }
+}
+
 /// Rows of the first layer's `in_proj(RMSNorm(x))` computed ahead of time, because those input
-/// rows do not depend on τ: `projected` (B, n, 2·d_inner) are rows `start .. start + n`.
+/// rows do not depend on τ: `projected` are rows `start .. start + n`.
 #[derive(Debug, Clone)]
 pub struct PrecomputedRows {
     pub start: usize,
-    pub projected: Tensor,
+    pub projected: Projected,
 }
 
 impl MambaLayer {
     /// `in_proj(RMSNorm(x))` for the given rows of `x` (B, L, d_b).
-    pub fn project(&self, x: &Tensor) -> Result<Tensor> {
-        self.mixer.in_proj.forward(&self.norm.forward(x)?)
+    pub fn project(&self, x: &Tensor) -> Result<Projected> {
+        self.mixer.in_proj(&self.norm.forward(x)?)
     }
 
     fn forward(&self, x: &Tensor, precomputed: Option<&PrecomputedRows>) -> Result<Tensor> {
-        let xz = match precomputed {
+        let projected = match precomputed {
             None => self.project(x)?,
             Some(rows) => {
                 let len = x.dim(1)?;
-                let n = rows.projected.dim(1)?;
-                let end = rows.start + n;
+                let end = rows.start + rows.projected.x.dim(1)?;
                 let before = self.project(&x.narrow(1, 0, rows.start)?)?;
                 let after = self.project(&x.narrow(1, end, len - end)?)?;
-                Tensor::cat(&[&before, &rows.projected, &after], 1)?
+                Projected::cat(&[&before, &rows.projected, &after])?
             }
         };
-        x + self.mixer.forward_projected(&xz)?
+        x + self.mixer.forward_projected(&projected)?
     }
 }
 

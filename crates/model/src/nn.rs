@@ -49,6 +49,10 @@ impl Linear {
         Ok(Linear::new(weight, bias))
     }
 
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
     /// Whether the weight is a trainable variable (or derived from one).
     pub fn is_trainable(&self) -> bool {
         self.weight_t.is_none()
