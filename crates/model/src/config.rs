@@ -177,7 +177,21 @@ impl GaussVlaConfig {
 
     /// Parses JSON: unknown fields are rejected by name, missing fields take paper defaults.
     pub fn from_json_str(text: &str) -> Result<Self> {
-        let cfg: Self = serde_json::from_str(text).map_err(|e| ModelError::Config(e.to_string()))?;
+        let cfg: Self = serde_json::from_str(text).map_err(|e| {
+            // serde names unknown fields but not the field of a type error: find it.
+            let field = serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(text)
+                .ok()
+                .and_then(|map| {
+                    map.into_iter().find(|(k, v)| {
+                        let one = serde_json::Value::Object([(k.clone(), v.clone())].into_iter().collect());
+                        serde_json::from_value::<Self>(one).is_err()
+                    })
+                });
+            match field {
+                Some((k, v)) => ModelError::Config(format!("field `{k}` = {v}: {e}")),
+                None => ModelError::Config(e.to_string()),
+            }
+        })?;
         cfg.validate()?;
         Ok(cfg)
     }

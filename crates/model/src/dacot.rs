@@ -84,3 +84,34 @@ impl DaCot {
         self.norm3.forward(&(&y2 + self.ffn.forward(&y2)?)?)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::initial_weights;
+    use candle_core::{DType, Device};
+
+    /// The cached context gives exactly Eq. 13–16 computed from scratch.
+    #[test]
+    fn cached_context_equals_the_equations_from_scratch() -> Result<()> {
+        let cfg = GaussVlaConfig::tiny();
+        let dev = Device::Cpu;
+        let w = initial_weights(&cfg, 2, &dev)?;
+        let d = DaCot::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &dev).pp("dacot"))?;
+        let z = crate::synthetic::random_normal(&[2, 16, cfg.d_gst], 1, &dev)?;
+        let l = crate::synthetic::random_normal(&[2, cfg.d_lang], 2, &dev)?;
+        let tau = Tensor::new(&[0.2f32, 0.9], &dev)?;
+        let cached = d.forward(&d.prepare(&z, &l)?, &tau)?;
+        let context = Tensor::cat(
+            &[&d.gst_proj.forward(&z)?, &d.lang_proj.forward(&l.unsqueeze(1)?)?, &d.time_mlp.forward(&tau)?.unsqueeze(1)?],
+            1,
+        )?;
+        let y0 = d.queries.unsqueeze(0)?.broadcast_as((2, cfg.cot_queries, cfg.d_cot))?.contiguous()?;
+        let y1 = d.norm1.forward(&(&y0 + d.self_attn.forward(&y0, &y0, None)?)?)?;
+        let y2 = d.norm2.forward(&(&y1 + d.cross_attn.forward(&y1, &context, None)?)?)?;
+        let r = d.norm3.forward(&(&y2 + d.ffn.forward(&y2)?)?)?;
+        let diff = (cached - r)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(diff < 1e-5, "{diff}");
+        Ok(())
+    }
+}

@@ -167,3 +167,89 @@ pub fn patch_rays(intrinsics: &Tensor, grid: usize, patch_size: usize) -> Result
     }
     Tensor::from_vec(rays, (b, m, centres.len(), 3), intrinsics.device())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::initial_weights;
+    use candle_core::{DType, Device};
+
+    fn k(f: f64, cx: f64, cy: f64) -> [f64; 9] {
+        [f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0]
+    }
+
+    #[test]
+    fn rays_are_the_inverse_pinhole_projection_of_patch_centres() -> Result<()> {
+        let intr = Tensor::new(&[[[[100f32, 0., 28.], [0., 80., 20.], [0., 0., 1.]]]], &Device::Cpu)?;
+        let rays = patch_rays(&intr, 4, 14)?.squeeze(0)?.to_dtype(DType::F64)?.to_vec3::<f64>()?;
+        // Patch r = (row i, col j) has centre u = ((j + ½)·14, (i + ½)·14).
+        for (r, ray) in rays[0].iter().enumerate() {
+            let (i, j) = ((r / 4) as f64, (r % 4) as f64);
+            let (u, v) = ((j + 0.5) * 14.0, (i + 0.5) * 14.0);
+            assert!((ray[0] - (u - 28.0) / 100.0).abs() < 1e-6);
+            assert!((ray[1] - (v - 20.0) / 80.0).abs() < 1e-6);
+            assert!((ray[2] - 1.0).abs() < 1e-6);
+        }
+        let inv = invert_3x3(&k(50.0, 10.0, 12.0)).unwrap();
+        assert!((inv[0] - 0.02).abs() < 1e-12 && (inv[2] + 0.2).abs() < 1e-12);
+        assert!(invert_3x3(&[1.0, 2.0, 3.0, 2.0, 4.0, 6.0, 0.0, 0.0, 1.0]).is_none());
+        assert!(invert_3x3(&[f64::NAN, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]).is_none());
+        Ok(())
+    }
+
+    #[test]
+    fn fourier_encoding_is_band_major_sin_then_cos() -> Result<()> {
+        let cfg = GaussVlaConfig::tiny();
+        let w = initial_weights(&cfg, 0, &Device::Cpu)?;
+        let gst = GaussianSpatialTokenizer::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &Device::Cpu).pp("gst"))?;
+        let mu = [0.1f32, -0.3, 0.7];
+        let enc = gst.fourier_encoding(&Tensor::new(&[mu], &Device::Cpu)?)?.to_vec2::<f32>()?;
+        assert_eq!(enc[0].len(), 6 * cfg.fourier_bands);
+        for l in 0..cfg.fourier_bands {
+            let f = 2f32.powi(l as i32) * std::f32::consts::PI;
+            for a in 0..3 {
+                assert!((enc[0][6 * l + a] - (f * mu[a]).sin()).abs() < 1e-5);
+                assert!((enc[0][6 * l + 3 + a] - (f * mu[a]).cos()).abs() < 1e-5);
+            }
+        }
+        Ok(())
+    }
+
+    /// With a zero parameter head, Δμ = 0 and a = 0: μ = d̃·K⁻¹u exactly, α = ½ and L_GST = 0;
+    /// the learnable affine depth correction moves μ as Eq. 3 says.
+    #[test]
+    fn means_are_back_projected_corrected_depth_when_offsets_vanish() -> Result<()> {
+        let cfg = GaussVlaConfig::tiny();
+        let dev = Device::Cpu;
+        let mut w = initial_weights(&cfg, 0, &dev)?;
+        for name in ["gst.param_head.fc2.weight", "gst.param_head.fc2.bias"] {
+            w.insert(name.into(), w[name].zeros_like()?);
+        }
+        w.insert("gst.depth_scale".into(), Tensor::new(&[2f32], &dev)?);
+        w.insert("gst.depth_shift".into(), Tensor::new(&[0.1f32], &dev)?);
+        let gst = GaussianSpatialTokenizer::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &dev).pp("gst"))?;
+        let inputs = crate::synthetic::random_inputs(&cfg, 1, 3, &dev)?;
+        let rays = patch_rays(&inputs.intrinsics, cfg.patch_grid(), cfg.patch_size)?;
+        let out = gst.forward(&inputs.semantic, &inputs.depth, &rays)?;
+        let expected = ((inputs.depth * 2.0)? + 0.1)?.unsqueeze(4)?.broadcast_mul(&rays.unsqueeze(1)?)?;
+        let diff = (&out.mu - expected)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(diff < 1e-6, "{diff}");
+        let alpha = out.alpha.flatten_all()?.to_vec1::<f32>()?;
+        assert!(alpha.iter().all(|a| (a - 0.5).abs() < 1e-7));
+        assert!(out.loss.to_scalar::<f32>()?.abs() < 1e-6);
+        assert_eq!(out.tokens.dims(), &[1, cfg.num_images() * cfg.gst_queries, cfg.d_gst]);
+        Ok(())
+    }
+
+    #[test]
+    fn gst_loss_is_the_alpha_weighted_mean_depth_error() -> Result<()> {
+        let dev = Device::Cpu;
+        let mu = Tensor::new(&[0f32, 0., 1.5, 0., 0., 2.0, 0., 0., 0.2], &dev)?.reshape((1, 1, 1, 3, 3))?;
+        let depth = Tensor::new(&[1f32, 2.0, 1.0], &dev)?.reshape((1, 1, 1, 3))?;
+        let alpha = Tensor::new(&[0.5f32, 0.25, 0.25], &dev)?.reshape((1, 1, 1, 3))?;
+        let loss = gst_loss(&mu, &depth, &alpha)?.to_scalar::<f32>()?;
+        // (0.5·0.5 + 0.25·0 + 0.25·0.8) / 1.0
+        assert!((loss - 0.45).abs() < 1e-6);
+        Ok(())
+    }
+}

@@ -203,3 +203,61 @@ pub fn special_init<R: rand::Rng>(
         None
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::initial_weights;
+    use candle_core::{DType, Device};
+
+    fn backbone(cfg: &GaussVlaConfig) -> Result<MambaBackbone> {
+        let w = initial_weights(cfg, 1, &Device::Cpu)?;
+        MambaBackbone::new(cfg, VarBuilder::from_tensors(w, DType::F32, &Device::Cpu).pp("backbone"))
+    }
+
+    #[test]
+    fn precomputed_first_layer_rows_change_nothing() -> Result<()> {
+        let cfg = GaussVlaConfig::tiny();
+        let bb = backbone(&cfg)?;
+        let x = crate::synthetic::random_normal(&[2, 12, cfg.d_model], 2, &Device::Cpu)?;
+        let rows = bb.precompute_rows(&x.narrow(1, 3, 5)?, 3)?;
+        let full = bb.forward(&x, None)?;
+        let cached = bb.forward(&x, Some(&rows))?;
+        let diff = (full - cached)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert_eq!(diff, 0.0);
+        Ok(())
+    }
+
+    #[test]
+    fn the_backbone_is_causal() -> Result<()> {
+        let cfg = GaussVlaConfig::tiny();
+        let bb = backbone(&cfg)?;
+        let x = crate::synthetic::random_normal(&[1, 10, cfg.d_model], 3, &Device::Cpu)?;
+        let x2 = Tensor::cat(&[&x.narrow(1, 0, 6)?, &(x.narrow(1, 6, 4)? * 3.0)?], 1)?;
+        let (y, y2) = (bb.forward(&x, None)?, bb.forward(&x2, None)?);
+        let before = (y.narrow(1, 0, 6)? - y2.narrow(1, 0, 6)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        let after = (y.narrow(1, 6, 4)? - y2.narrow(1, 6, 4)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(before < 1e-6, "{before}");
+        assert!(after > 1e-3);
+        Ok(())
+    }
+
+    #[test]
+    fn mamba_initialisation_follows_the_conventions() -> Result<()> {
+        let cfg = GaussVlaConfig::tiny();
+        let w = initial_weights(&cfg, 4, &Device::Cpu)?;
+        let a_log = w["backbone.layers.1.mixer.A_log"].to_vec2::<f32>()?;
+        for row in &a_log {
+            for (s, v) in row.iter().enumerate() {
+                assert!((v - ((s + 1) as f32).ln()).abs() < 1e-6);
+            }
+        }
+        assert!(w["backbone.layers.0.mixer.D"].to_vec1::<f32>()?.iter().all(|&d| d == 1.0));
+        let bias = w["backbone.layers.0.mixer.dt_proj.bias"].to_vec1::<f32>()?;
+        for b in bias {
+            let dt = crate::ops::softplus_f32(b);
+            assert!((1e-3 * 0.999..=1e-1 * 1.001).contains(&dt), "softplus(dt bias) = {dt}");
+        }
+        Ok(())
+    }
+}
