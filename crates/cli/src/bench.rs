@@ -37,7 +37,11 @@ pub struct BenchArgs {
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).expect("finite timings"));
     let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
 }
 
 /// Median seconds of `iters` runs after one warm-up run.
@@ -56,7 +60,9 @@ fn machine() -> String {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let model = cpuinfo
         .lines()
-        .find_map(|l| l.strip_prefix("model name").map(|r| r.trim_start_matches([' ', '\t', ':']).to_string()))
+        .find_map(|l| {
+            l.strip_prefix("model name").map(|r| r.trim_start_matches([' ', '\t', ':']).to_string())
+        })
         .unwrap_or_else(|| "unknown CPU".into());
     let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     format!("{model}, {threads} threads, candle {} CPU backend (gemm crate), f32", "0.11")
@@ -68,14 +74,24 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
     let wants = |name: &str| args.only.iter().any(|o| o == name);
     let mut md = String::new();
     writeln!(md, "- machine: {}", machine())?;
-    writeln!(md, "- configuration: `{}` (sequence length {}), median of {iters} runs after a warm-up", args.config.preset.as_deref().unwrap_or("paper"), cfg.seq_len())?;
+    writeln!(
+        md,
+        "- configuration: `{}` (sequence length {}), median of {iters} runs after a warm-up",
+        args.config.preset.as_deref().unwrap_or("paper"),
+        cfg.seq_len()
+    )?;
     writeln!(md)?;
     let mut gemm_peak = None;
 
     if wants("gemm") {
-        writeln!(md, "### GEMM (candle matmul, f32)\n\n| shape (m×k·k×n) | median ms | GFLOP/s |\n|---|---|---|")?;
+        writeln!(
+            md,
+            "### GEMM (candle matmul, f32)\n\n| shape (m×k·k×n) | median ms | GFLOP/s |\n|---|---|---|"
+        )?;
         let mut best = 0f64;
-        for (m, k, n) in [(272usize, 512usize, 2048usize), (272, 1024, 512), (1024, 1024, 1024), (2176, 512, 2048)] {
+        for (m, k, n) in
+            [(272usize, 512usize, 2048usize), (272, 1024, 512), (1024, 1024, 1024), (2176, 512, 2048)]
+        {
             let a = random_normal(&[m, k], 1, device)?;
             let b = random_normal(&[k, n], 2, device)?;
             let s = time_it(iters, || {
@@ -124,12 +140,36 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         writeln!(md, "| component | median ms | share | GFLOP | GFLOP/s |\n|---|---|---|---|---|")?;
         for (i, c) in Component::ALL.iter().enumerate() {
             let ms = median(parts[i].clone());
-            writeln!(md, "| {} | {:.1} | {:.0}% | {:.3} | {} |", c.name(), ms * 1e3, 100.0 * ms / total, full.get(*c) / 1e9, rate(full.get(*c), ms))?;
+            writeln!(
+                md,
+                "| {} | {:.1} | {:.0}% | {:.3} | {} |",
+                c.name(),
+                ms * 1e3,
+                100.0 * ms / total,
+                full.get(*c) / 1e9,
+                rate(full.get(*c), ms)
+            )?;
         }
-        writeln!(md, "| **total** | **{:.1}** | | {:.3} | {} |", total * 1e3, full.total() / 1e9, rate(full.total(), total))?;
-        writeln!(md, "\nFLOPs: observation {:.3} GFLOP once + {} × {:.3} GFLOP per velocity evaluation. \
-            Target ≤ 750 ms: {}.\n", obs.total() / 1e9, cfg.euler_steps, vel.total() / 1e9,
-            if total <= 0.75 { format!("met ({:.0} ms)", total * 1e3) } else { format!("missed by {:.0} ms", (total - 0.75) * 1e3) })?;
+        writeln!(
+            md,
+            "| **total** | **{:.1}** | | {:.3} | {} |",
+            total * 1e3,
+            full.total() / 1e9,
+            rate(full.total(), total)
+        )?;
+        writeln!(
+            md,
+            "\nFLOPs: observation {:.3} GFLOP once + {} × {:.3} GFLOP per velocity evaluation. \
+            Target ≤ 750 ms: {}.\n",
+            obs.total() / 1e9,
+            cfg.euler_steps,
+            vel.total() / 1e9,
+            if total <= 0.75 {
+                format!("met ({:.0} ms)", total * 1e3)
+            } else {
+                format!("missed by {:.0} ms", (total - 0.75) * 1e3)
+            }
+        )?;
         print!("{}", &md[start..]);
     }
 
@@ -166,10 +206,25 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         let total = median(tot);
         writeln!(md, "### Training step: batch {b} (forward + backward + AdamW)\n")?;
         writeln!(md, "| phase | median ms |\n|---|---|")?;
-        writeln!(md, "| forward | {:.0} |\n| backward | {:.0} |\n| AdamW (clip + update) | {:.0} |", median(fwd) * 1e3, median(bwd) * 1e3, median(opt) * 1e3)?;
+        writeln!(
+            md,
+            "| forward | {:.0} |\n| backward | {:.0} |\n| AdamW (clip + update) | {:.0} |",
+            median(fwd) * 1e3,
+            median(bwd) * 1e3,
+            median(opt) * 1e3
+        )?;
         writeln!(md, "| **step** | **{:.0}** |", total * 1e3)?;
-        writeln!(md, "\n≈ {:.1} GFLOP per step (3 × forward), {} GFLOP/s. Target ≤ 3 s: {}.\n", step_flops / 1e9, rate(step_flops, total),
-            if total <= 3.0 { format!("met ({:.2} s)", total) } else { format!("missed by {:.2} s", total - 3.0) })?;
+        writeln!(
+            md,
+            "\n≈ {:.1} GFLOP per step (3 × forward), {} GFLOP/s. Target ≤ 3 s: {}.\n",
+            step_flops / 1e9,
+            rate(step_flops, total),
+            if total <= 3.0 {
+                format!("met ({:.2} s)", total)
+            } else {
+                format!("missed by {:.2} s", total - 3.0)
+            }
+        )?;
         print!("{}", &md[start..]);
     }
 
@@ -201,15 +256,25 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         let reference = t0.elapsed();
         writeln!(md, "### Gated selective scan alone (`(C·h + D·x)·SiLU(z)`): B={b}, L={l}, D={d}, N={n}\n")?;
         writeln!(md, "| variant | median ms |\n|---|---|")?;
-        writeln!(md, "| fused op, forward | {:.1} |\n| fused op, forward + backward | {:.1} |", fwd * 1e3, both * 1e3)?;
+        writeln!(
+            md,
+            "| fused op, forward | {:.1} |\n| fused op, forward + backward | {:.1} |",
+            fwd * 1e3,
+            both * 1e3
+        )?;
         writeln!(md, "| per-step tensor ops, forward + backward (1 run) | {:.0} |", dur_ms(reference))?;
-        writeln!(md, "\nFused forward + backward is {:.0}× faster than the tensor-op loop.\n", reference.as_secs_f64() / both)?;
+        writeln!(
+            md,
+            "\nFused forward + backward is {:.0}× faster than the tensor-op loop.\n",
+            reference.as_secs_f64() / both
+        )?;
         print!("{}", &md[start..]);
     }
 
     if let Some(path) = &args.markdown {
         write_atomic(path, |tmp| {
-            std::fs::write(tmp, &md).map_err(|e| gaussvla_model::ModelError::Io { path: path.display().to_string(), source: e })
+            std::fs::write(tmp, &md)
+                .map_err(|e| gaussvla_model::ModelError::Io { path: path.display().to_string(), source: e })
         })?;
         println!("wrote {}", path.display());
     }

@@ -31,10 +31,22 @@ pub fn report(cfg: &GaussVlaConfig, weights: Option<&HashMap<String, Tensor>>) -
     }
     let total: usize = counts.iter().map(|(_, n)| n).sum();
     let mut out = String::new();
-    writeln!(out, "configuration: visual_tokens={:?} dacot={} cot_supervision={} confidence_bias={}",
-        cfg.visual_tokens, on_off(cfg.dacot.is_on()), on_off(cfg.cot_supervision.is_on()), on_off(cfg.confidence_bias.is_on()))?;
-    writeln!(out, "sequence length: {} (2 + {} visual + {} reasoning + {} action tokens)",
-        cfg.seq_len(), cfg.num_visual_tokens(), cfg.num_reasoning_tokens(), cfg.horizon)?;
+    writeln!(
+        out,
+        "configuration: visual_tokens={:?} dacot={} cot_supervision={} confidence_bias={}",
+        cfg.visual_tokens,
+        on_off(cfg.dacot.is_on()),
+        on_off(cfg.cot_supervision.is_on()),
+        on_off(cfg.confidence_bias.is_on())
+    )?;
+    writeln!(
+        out,
+        "sequence length: {} (2 + {} visual + {} reasoning + {} action tokens)",
+        cfg.seq_len(),
+        cfg.num_visual_tokens(),
+        cfg.num_reasoning_tokens(),
+        cfg.horizon
+    )?;
     writeln!(out, "\nparameters per module:")?;
     for (module, n) in &per_module {
         writeln!(out, "  {module:<24} {n:>12}  ({:.2} M)", *n as f64 / 1e6)?;
@@ -42,18 +54,49 @@ pub fn report(cfg: &GaussVlaConfig, weights: Option<&HashMap<String, Tensor>>) -
     writeln!(out, "  {:<24} {total:>12}  ({:.2} M)", "total", total as f64 / 1e6)?;
     let (obs, vel, full) = (observation_flops(cfg), velocity_flops(cfg), sampling_flops(cfg));
     writeln!(out, "\nFLOPs (matrix products and scan; multiply-add = 2):")?;
-    writeln!(out, "  {:<24} {:>14} {:>14} {:>16}", "component", "observation", "per velocity", "full sampling")?;
+    writeln!(
+        out,
+        "  {:<24} {:>14} {:>14} {:>16}",
+        "component", "observation", "per velocity", "full sampling"
+    )?;
     for c in Component::ALL {
-        writeln!(out, "  {:<24} {:>14} {:>14} {:>16}", c.name(), gflops(obs.get(c)), gflops(vel.get(c)), gflops(full.get(c)))?;
+        writeln!(
+            out,
+            "  {:<24} {:>14} {:>14} {:>16}",
+            c.name(),
+            gflops(obs.get(c)),
+            gflops(vel.get(c)),
+            gflops(full.get(c))
+        )?;
     }
-    writeln!(out, "  {:<24} {:>14} {:>14} {:>16}", "total", gflops(obs.total()), gflops(vel.total()), gflops(full.total()))?;
-    writeln!(out, "\none velocity evaluation from scratch (observation + one step): {}", gflops(obs.total() + vel.total()))?;
-    writeln!(out, "full sampling ({} Euler steps, observation once): {}", cfg.euler_steps, gflops(full.total()))?;
+    writeln!(
+        out,
+        "  {:<24} {:>14} {:>14} {:>16}",
+        "total",
+        gflops(obs.total()),
+        gflops(vel.total()),
+        gflops(full.total())
+    )?;
+    writeln!(
+        out,
+        "\none velocity evaluation from scratch (observation + one step): {}",
+        gflops(obs.total() + vel.total())
+    )?;
+    writeln!(
+        out,
+        "full sampling ({} Euler steps, observation once): {}",
+        cfg.euler_steps,
+        gflops(full.total())
+    )?;
     Ok(out)
 }
 
 fn on_off(b: bool) -> &'static str {
-    if b { "on" } else { "off" }
+    if b {
+        "on"
+    } else {
+        "off"
+    }
 }
 
 pub fn gflops(f: f64) -> String {

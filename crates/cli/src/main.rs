@@ -3,7 +3,7 @@
 mod bench;
 mod info;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
@@ -144,7 +144,7 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
-fn run_io(ckpt: &PathBuf, inputs: &PathBuf, out: &PathBuf, device: &Device, sample: bool) -> Result<()> {
+fn run_io(ckpt: &Path, inputs: &Path, out: &Path, device: &Device, sample: bool) -> Result<()> {
     let ckpt = Checkpoint::load(ckpt, device)?;
     let model = ckpt.policy(device)?;
     let tensors = read_tensors(inputs, device)?;

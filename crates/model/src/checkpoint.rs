@@ -22,7 +22,8 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Res
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
     let result = write(&tmp).and_then(|()| {
-        std::fs::rename(&tmp, path).map_err(|e| ModelError::Io { path: path.display().to_string(), source: e })
+        std::fs::rename(&tmp, path)
+            .map_err(|e| ModelError::Io { path: path.display().to_string(), source: e })
     });
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
@@ -43,7 +44,8 @@ pub fn save(dir: &Path, cfg: &GaussVlaConfig, weights: &HashMap<String, Tensor>,
     if !matches!(dtype, DType::F32 | DType::BF16) {
         return Err(ModelError::Checkpoint(format!("cannot save as {dtype:?}: use f32 or bf16")));
     }
-    std::fs::create_dir_all(dir).map_err(|e| ModelError::Io { path: dir.display().to_string(), source: e })?;
+    std::fs::create_dir_all(dir)
+        .map_err(|e| ModelError::Io { path: dir.display().to_string(), source: e })?;
     let converted = weights
         .iter()
         .map(|(k, v)| Ok((k.clone(), v.to_dtype(dtype)?)))
@@ -62,16 +64,22 @@ pub fn validate(cfg: &GaussVlaConfig, weights: &HashMap<String, Tensor>, file: &
     let mut problems = Vec::new();
     for spec in &specs {
         match weights.get(&spec.name) {
-            None => problems.push(format!("missing tensor `{}` (expected shape {:?})", spec.name, spec.shape.dims())),
+            None => problems.push(format!(
+                "missing tensor `{}` (expected shape {:?})",
+                spec.name,
+                spec.shape.dims()
+            )),
             Some(t) if t.dims() != spec.shape.dims() => problems.push(format!(
                 "tensor `{}` has shape {:?}, expected {:?}",
                 spec.name,
                 t.dims(),
                 spec.shape.dims()
             )),
-            Some(t) if !matches!(t.dtype(), DType::F32 | DType::BF16 | DType::F16) => {
-                problems.push(format!("tensor `{}` has dtype {:?}, expected f32 or bf16", spec.name, t.dtype()))
-            }
+            Some(t) if !matches!(t.dtype(), DType::F32 | DType::BF16 | DType::F16) => problems.push(format!(
+                "tensor `{}` has dtype {:?}, expected f32 or bf16",
+                spec.name,
+                t.dtype()
+            )),
             Some(_) => {}
         }
     }
@@ -115,7 +123,10 @@ impl Checkpoint {
             return Err(ModelError::Checkpoint(format!("{} not found", weights_path.display())));
         }
         let raw = candle_core::safetensors::load(&weights_path, device).map_err(|e| {
-            ModelError::Checkpoint(format!("{}: not a readable safetensors file: {e}", weights_path.display()))
+            ModelError::Checkpoint(format!(
+                "{}: not a readable safetensors file: {e}",
+                weights_path.display()
+            ))
         })?;
         validate(&config, &raw, &weights_path)?;
         let mut weights = HashMap::with_capacity(raw.len());
@@ -140,7 +151,11 @@ impl Checkpoint {
 }
 
 /// Builds the policy from a map of f32 weights.
-pub fn policy_from_weights(cfg: &GaussVlaConfig, weights: &HashMap<String, Tensor>, device: &Device) -> Result<GaussVla> {
+pub fn policy_from_weights(
+    cfg: &GaussVlaConfig,
+    weights: &HashMap<String, Tensor>,
+    device: &Device,
+) -> Result<GaussVla> {
     let vb = VarBuilder::from_tensors(weights.clone(), DType::F32, device);
     Ok(GaussVla::new(cfg, vb)?)
 }

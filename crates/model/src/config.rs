@@ -44,9 +44,7 @@ impl<'de> Deserialize<'de> for Switch {
             serde_json::Value::Bool(b) => Ok(Switch(b)),
             serde_json::Value::String(s) if s == "on" => Ok(Switch(true)),
             serde_json::Value::String(s) if s == "off" => Ok(Switch(false)),
-            other => Err(de::Error::custom(format!(
-                "expected \"on\" or \"off\", got {other}"
-            ))),
+            other => Err(de::Error::custom(format!("expected \"on\" or \"off\", got {other}"))),
         }
     }
 }
@@ -169,9 +167,9 @@ impl GaussVlaConfig {
         match name {
             "paper" => Ok(Self::paper()),
             "tiny" => Ok(Self::tiny()),
-            other => Err(ModelError::Config(format!(
-                "unknown preset `{other}` (expected `paper` or `tiny`)"
-            ))),
+            other => {
+                Err(ModelError::Config(format!("unknown preset `{other}` (expected `paper` or `tiny`)")))
+            }
         }
     }
 
@@ -209,9 +207,9 @@ impl GaussVlaConfig {
 
     /// Sets one field from `key=value` text (the value is JSON, or a bare string).
     pub fn set(&mut self, assignment: &str) -> Result<()> {
-        let (key, value) = assignment.split_once('=').ok_or_else(|| {
-            ModelError::Config(format!("`{assignment}`: expected key=value"))
-        })?;
+        let (key, value) = assignment
+            .split_once('=')
+            .ok_or_else(|| ModelError::Config(format!("`{assignment}`: expected key=value")))?;
         let key = key.trim();
         let value = value.trim();
         let mut json = serde_json::to_value(&*self).expect("config serialises");
@@ -265,7 +263,7 @@ impl GaussVlaConfig {
                 return err(format!("`{name}` must be at least 1"));
             }
         }
-        if self.image_size % self.patch_size != 0 {
+        if !self.image_size.is_multiple_of(self.patch_size) {
             return err(format!(
                 "`image_size` ({}) must be a multiple of `patch_size` ({})",
                 self.image_size, self.patch_size

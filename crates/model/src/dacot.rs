@@ -51,10 +51,7 @@ impl DaCot {
     pub fn prepare(&self, visual_tokens: &Tensor, language: &Tensor) -> Result<DaCotContext> {
         // Eq. 13 without the time token: [f_gst(Z̄) ; l_cot]
         let context = Tensor::cat(
-            &[
-                &self.gst_proj.forward(visual_tokens)?,
-                &self.lang_proj.forward(&language.unsqueeze(1)?)?,
-            ],
+            &[&self.gst_proj.forward(visual_tokens)?, &self.lang_proj.forward(&language.unsqueeze(1)?)?],
             1,
         )?;
         let static_kv = self.cross_attn.project_key_values(&context)?;
@@ -103,7 +100,11 @@ mod tests {
         let tau = Tensor::new(&[0.2f32, 0.9], &dev)?;
         let cached = d.forward(&d.prepare(&z, &l)?, &tau)?;
         let context = Tensor::cat(
-            &[&d.gst_proj.forward(&z)?, &d.lang_proj.forward(&l.unsqueeze(1)?)?, &d.time_mlp.forward(&tau)?.unsqueeze(1)?],
+            &[
+                &d.gst_proj.forward(&z)?,
+                &d.lang_proj.forward(&l.unsqueeze(1)?)?,
+                &d.time_mlp.forward(&tau)?.unsqueeze(1)?,
+            ],
             1,
         )?;
         let y0 = d.queries.unsqueeze(0)?.broadcast_as((2, cfg.cot_queries, cfg.d_cot))?.contiguous()?;

@@ -20,11 +20,8 @@ pub struct TokenEmbedding {
 impl TokenEmbedding {
     pub fn new(cfg: &GaussVlaConfig, vb: VarBuilder) -> Result<Self> {
         let d_b = cfg.d_model;
-        let cot_proj = if cfg.dacot.is_on() {
-            Some(linear(cfg.d_cot, d_b, vb.pp("cot_proj"))?)
-        } else {
-            None
-        };
+        let cot_proj =
+            if cfg.dacot.is_on() { Some(linear(cfg.d_cot, d_b, vb.pp("cot_proj"))?) } else { None };
         Ok(Self {
             time_mlp: TimeMlp::new(d_b, vb.pp("time_mlp"))?,
             lang_proj: linear(cfg.d_lang, d_b, vb.pp("lang_proj"))?,

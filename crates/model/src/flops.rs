@@ -68,15 +68,20 @@ pub fn observation_flops(cfg: &GaussVlaConfig) -> Flops {
 pub fn velocity_flops(cfg: &GaussVlaConfig) -> Flops {
     let mut f = Flops::default();
     let (db, di, n, r, k) = (cfg.d_model, cfg.d_inner, cfg.d_state, cfg.dt_rank, cfg.d_conv);
-    let (h, len, n_vis, nr) = (cfg.horizon, cfg.seq_len(), cfg.num_visual_tokens(), cfg.num_reasoning_tokens());
+    let (h, len, n_vis, nr) =
+        (cfg.horizon, cfg.seq_len(), cfg.num_visual_tokens(), cfg.num_reasoning_tokens());
     let mult = cfg.ffn_mult;
     f.add(Component::Embed, 2.0 * lin(1, db, db) + lin(h, cfg.action_dim, db) + lin(nr, cfg.d_cot, db));
     if cfg.dacot.is_on() {
         let dc = cfg.d_cot;
         f.add(
             Component::DaCot,
-            2.0 * lin(1, dc, dc) + 2.0 * lin(1, dc, dc) + attn(nr, n_vis + 2, dc) + lin(nr, dc, dc)
-                + lin(nr, dc, mult * dc) + lin(nr, mult * dc, dc),
+            2.0 * lin(1, dc, dc)
+                + 2.0 * lin(1, dc, dc)
+                + attn(nr, n_vis + 2, dc)
+                + lin(nr, dc, dc)
+                + lin(nr, dc, mult * dc)
+                + lin(nr, mult * dc, dc),
         );
     }
     let per_layer = |rows_in_proj: usize| {
@@ -91,7 +96,11 @@ pub fn velocity_flops(cfg: &GaussVlaConfig) -> Flops {
     mamba += (cfg.mamba_layers.saturating_sub(1)) as f64 * per_layer(len);
     f.add(Component::Mamba, mamba);
     let mem = len - h + nr;
-    let dec_layer = 2.0 * lin(h, db, db) + 2.0 * lin(mem, db, db) + attn(h, mem, db) + lin(h, db, mult * db) + lin(h, mult * db, db);
+    let dec_layer = 2.0 * lin(h, db, db)
+        + 2.0 * lin(mem, db, db)
+        + attn(h, mem, db)
+        + lin(h, db, mult * db)
+        + lin(h, mult * db, db);
     f.add(Component::Decoder, cfg.decoder_layers as f64 * dec_layer);
     let heads = if cfg.dacot.is_on() { 2.0 } else { 1.0 };
     f.add(Component::Heads, heads * lin(h, db, cfg.action_dim));

@@ -71,7 +71,7 @@ impl GaussianSpatialTokenizer {
         let eta = params.narrow(4, 3, 3)?;
         let log_alpha = log_sigmoid(&params.narrow(4, 6, 1)?.squeeze(4)?)?;
         let alpha = log_alpha.exp()?; // α = sigmoid(a)
-        // Eq. 7: μ = c + ρ·tanh(Δμ)
+                                      // Eq. 7: μ = c + ρ·tanh(Δμ)
         let mu = (centres + (delta_mu.tanh()? * self.workspace_radius)?)?;
         // Eq. 8 (σ = exp(η)) enters the tokens through η itself.
         // Eq. 10: g = [f ⊕ γ(μ) ⊕ η]; G̃ = G·W_in
@@ -79,15 +79,9 @@ impl GaussianSpatialTokenizer {
         let images = b * t * m;
         let geo = self.in_proj.forward(&geo.reshape((images, p, ()))?)?;
         // Eq. 11: Ẑ = softmax(LN₁(Q)W_Q (G̃W_K)ᵀ/√d + 1·log αᵀ) G̃W_V
-        let queries = self
-            .attn
-            .project_queries(&self.query_norm.forward(&self.queries)?.unsqueeze(0)?)?;
+        let queries = self.attn.project_queries(&self.query_norm.forward(&self.queries)?.unsqueeze(0)?)?;
         let queries = queries.broadcast_as((images, queries.dim(1)?, queries.dim(2)?, queries.dim(3)?))?;
-        let key_bias = if self.confidence_bias {
-            Some(log_alpha.reshape((images, p))?)
-        } else {
-            None
-        };
+        let key_bias = if self.confidence_bias { Some(log_alpha.reshape((images, p))?) } else { None };
         let kv = self.attn.project_key_values(&geo)?;
         let pooled = self.attn.attend(&queries.contiguous()?, &kv, key_bias.as_ref())?;
         // Z = LN₃(X + FFN(X)), X = LN₂(Q + Ẑ)
@@ -101,9 +95,8 @@ impl GaussianSpatialTokenizer {
     /// Eq. 9: γ(μ) = [sin(2⁰πμ), cos(2⁰πμ), …, sin(2^{L−1}πμ), cos(2^{L−1}πμ)] (… , 6L).
     fn fourier_encoding(&self, mu: &Tensor) -> Result<Tensor> {
         let bands = self.fourier_bands;
-        let freqs: Vec<f32> = (0..bands)
-            .map(|l| (2f64.powi(l as i32) * std::f64::consts::PI) as f32)
-            .collect();
+        let freqs: Vec<f32> =
+            (0..bands).map(|l| (2f64.powi(l as i32) * std::f64::consts::PI) as f32).collect();
         let freqs = Tensor::from_vec(freqs, (bands, 1), mu.device())?;
         let args = mu.unsqueeze(mu.rank() - 1)?.broadcast_mul(&freqs)?; // (…, L, 3)
         let enc = Tensor::stack(&[args.sin()?, args.cos()?], args.rank() - 1)?; // (…, L, 2, 3)
@@ -123,15 +116,23 @@ pub fn gst_loss(mu: &Tensor, depth_corr: &Tensor, alpha: &Tensor) -> Result<Tens
 /// Patch centre of patch r = (row i, col j), row-major: `u_r = [(j + ½)·s, (i + ½)·s, 1]`.
 pub fn patch_centres(grid: usize, patch_size: usize) -> Vec<[f64; 3]> {
     let s = patch_size as f64;
-    (0..grid * grid)
-        .map(|r| [((r % grid) as f64 + 0.5) * s, ((r / grid) as f64 + 0.5) * s, 1.0])
-        .collect()
+    (0..grid * grid).map(|r| [((r % grid) as f64 + 0.5) * s, ((r / grid) as f64 + 0.5) * s, 1.0]).collect()
 }
 
 /// Inverse of a 3×3 matrix, or `None` when it is singular or not finite.
 pub fn invert_3x3(k: &[f64; 9]) -> Option<[f64; 9]> {
     let [a, b, c, d, e, f, g, h, i] = *k;
-    let co = [e * i - f * h, c * h - b * i, b * f - c * e, f * g - d * i, a * i - c * g, c * d - a * f, d * h - e * g, b * g - a * h, a * e - b * d];
+    let co = [
+        e * i - f * h,
+        c * h - b * i,
+        b * f - c * e,
+        f * g - d * i,
+        a * i - c * g,
+        c * d - a * f,
+        d * h - e * g,
+        b * g - a * h,
+        a * e - b * d,
+    ];
     let det = a * co[0] + b * co[3] + c * co[6];
     let scale = k.iter().fold(0f64, |m, v| m.max(v.abs()));
     if !det.is_finite() || det.abs() <= 1e-12 * scale.powi(3).max(f64::MIN_POSITIVE) {
@@ -143,10 +144,7 @@ pub fn invert_3x3(k: &[f64; 9]) -> Option<[f64; 9]> {
 /// The rays K⁻¹·u_r of every patch of every camera: `intrinsics` (B, M, 3, 3) → (B, M, P, 3).
 pub fn patch_rays(intrinsics: &Tensor, grid: usize, patch_size: usize) -> Result<Tensor> {
     let (b, m, _, _) = intrinsics.dims4()?;
-    let ks = intrinsics
-        .to_dtype(candle_core::DType::F64)?
-        .flatten_all()?
-        .to_vec1::<f64>()?;
+    let ks = intrinsics.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
     let centres = patch_centres(grid, patch_size);
     let mut rays = Vec::with_capacity(b * m * centres.len() * 3);
     for (idx, k) in ks.chunks(9).enumerate() {
@@ -201,7 +199,10 @@ mod tests {
     fn fourier_encoding_is_band_major_sin_then_cos() -> Result<()> {
         let cfg = GaussVlaConfig::tiny();
         let w = initial_weights(&cfg, 0, &Device::Cpu)?;
-        let gst = GaussianSpatialTokenizer::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &Device::Cpu).pp("gst"))?;
+        let gst = GaussianSpatialTokenizer::new(
+            &cfg,
+            VarBuilder::from_tensors(w, DType::F32, &Device::Cpu).pp("gst"),
+        )?;
         let mu = [0.1f32, -0.3, 0.7];
         let enc = gst.fourier_encoding(&Tensor::new(&[mu], &Device::Cpu)?)?.to_vec2::<f32>()?;
         assert_eq!(enc[0].len(), 6 * cfg.fourier_bands);
@@ -227,7 +228,8 @@ mod tests {
         }
         w.insert("gst.depth_scale".into(), Tensor::new(&[2f32], &dev)?);
         w.insert("gst.depth_shift".into(), Tensor::new(&[0.1f32], &dev)?);
-        let gst = GaussianSpatialTokenizer::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &dev).pp("gst"))?;
+        let gst =
+            GaussianSpatialTokenizer::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &dev).pp("gst"))?;
         let inputs = crate::synthetic::random_inputs(&cfg, 1, 3, &dev)?;
         let rays = patch_rays(&inputs.intrinsics, cfg.patch_grid(), cfg.patch_size)?;
         let out = gst.forward(&inputs.semantic, &inputs.depth, &rays)?;

@@ -65,7 +65,7 @@ impl SimpleBackend for SeededInit {
         let n = s.elem_count();
         let values = match mamba::special_init(name, n, &self.cfg, &mut *rng) {
             Some(v) => v,
-            None => sample_hint(h, n, &mut *rng)?,
+            None => sample_hint(h, n, &mut rng)?,
         };
         let t = Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?;
         self.tensors.lock().expect("init lock").push((name.to_string(), t.clone()));

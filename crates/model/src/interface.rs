@@ -49,7 +49,9 @@ impl<'a> InputReader<'a> {
 
     fn finite_f32(&self, name: &str, t: &Tensor) -> Result<Tensor> {
         if !matches!(t.dtype(), DType::F32 | DType::F16 | DType::BF16 | DType::F64) {
-            return Err(self.fail(format!("tensor `{name}` has dtype {:?}, expected a float type (f32)", t.dtype())));
+            return Err(
+                self.fail(format!("tensor `{name}` has dtype {:?}, expected a float type (f32)", t.dtype()))
+            );
         }
         let t = t.to_dtype(DType::F32)?;
         let values = t.flatten_all()?.to_vec1::<f32>()?;

@@ -22,9 +22,9 @@ pub mod nn;
 pub mod policy;
 
 pub use policy::{GaussVla, Losses, ObservationCache, PolicyInputs, VelocityOutput};
-pub mod init;
 pub mod checkpoint;
-pub mod interface;
-pub mod synthetic;
 pub mod flops;
+pub mod init;
+pub mod interface;
 pub mod profile;
+pub mod synthetic;

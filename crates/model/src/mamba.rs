@@ -235,8 +235,10 @@ mod tests {
         let x = crate::synthetic::random_normal(&[1, 10, cfg.d_model], 3, &Device::Cpu)?;
         let x2 = Tensor::cat(&[&x.narrow(1, 0, 6)?, &(x.narrow(1, 6, 4)? * 3.0)?], 1)?;
         let (y, y2) = (bb.forward(&x, None)?, bb.forward(&x2, None)?);
-        let before = (y.narrow(1, 0, 6)? - y2.narrow(1, 0, 6)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-        let after = (y.narrow(1, 6, 4)? - y2.narrow(1, 6, 4)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        let before =
+            (y.narrow(1, 0, 6)? - y2.narrow(1, 0, 6)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        let after =
+            (y.narrow(1, 6, 4)? - y2.narrow(1, 6, 4)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
         assert!(before < 1e-6, "{before}");
         assert!(after > 1e-3);
         Ok(())

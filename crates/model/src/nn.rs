@@ -145,18 +145,12 @@ pub struct Ffn {
 
 impl Ffn {
     pub fn new(dim: usize, mult: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            fc1: linear(dim, mult * dim, vb.pp("fc1"))?,
-            fc2: linear(mult * dim, dim, vb.pp("fc2"))?,
-        })
+        Ok(Self { fc1: linear(dim, mult * dim, vb.pp("fc1"))?, fc2: linear(mult * dim, dim, vb.pp("fc2"))? })
     }
 
     /// A two-layer MLP `fc2(GELU(fc1(x)))` with explicit widths (the GST parameter head).
     pub fn with_dims(in_dim: usize, hidden: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            fc1: linear(in_dim, hidden, vb.pp("fc1"))?,
-            fc2: linear(hidden, out_dim, vb.pp("fc2"))?,
-        })
+        Ok(Self { fc1: linear(in_dim, hidden, vb.pp("fc1"))?, fc2: linear(hidden, out_dim, vb.pp("fc2"))? })
     }
 }
 
@@ -170,9 +164,8 @@ impl Module for Ffn {
 /// `[sin(arg) ⊕ cos(arg)]`. `tau` is (B); the result is (B, w).
 pub fn sincos_embedding(tau: &Tensor, width: usize) -> Result<Tensor> {
     let half = width / 2;
-    let freqs: Vec<f32> = (0..half)
-        .map(|k| (-(10000f64.ln()) * k as f64 / half as f64).exp() as f32)
-        .collect();
+    let freqs: Vec<f32> =
+        (0..half).map(|k| (-(10000f64.ln()) * k as f64 / half as f64).exp() as f32).collect();
     let freqs = Tensor::from_vec(freqs, (1, half), tau.device())?;
     let args = (tau.unsqueeze(1)?.broadcast_mul(&freqs)? * 1000.0)?;
     Tensor::cat(&[args.sin()?, args.cos()?], 1)
@@ -188,11 +181,7 @@ pub struct TimeMlp {
 
 impl TimeMlp {
     pub fn new(width: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            fc1: linear(width, width, vb.pp("fc1"))?,
-            fc2: linear(width, width, vb.pp("fc2"))?,
-            width,
-        })
+        Ok(Self { fc1: linear(width, width, vb.pp("fc1"))?, fc2: linear(width, width, vb.pp("fc2"))?, width })
     }
 
     /// (B) flow times → (B, w) embeddings.
@@ -295,7 +284,7 @@ impl MultiHeadAttention {
         let (b, lq, dim) = query_in.dims3()?;
         let (h, dh) = (self.heads, self.head_dim);
         let q = self.project_queries(query_in)?; // (B, H, L_q, d_h), scaled
-        // (H, B·L_q, d_h) · (H, d_h, d) → (H, B·L_q, d)
+                                                 // (H, B·L_q, d_h) · (H, d_h, d) → (H, B·L_q, d)
         let q_heads = q.transpose(0, 1)?.reshape((h, b * lq, dh))?;
         let w_k = self.k_proj.weight.reshape((h, dh, dim))?;
         let q_mem = q_heads.matmul(&w_k)?; // (H, B·L_q, d)
@@ -303,7 +292,7 @@ impl MultiHeadAttention {
         let logits = q_mem.matmul(&memory.t()?)?; // (B, H·L_q, L_k)
         let weights = ops::softmax_last_dim(&logits)?;
         let mixed = weights.matmul(&memory.contiguous()?)?; // (B, H·L_q, d)
-        // (H, B·L_q, d) · (H, d, d_h) → (H, B·L_q, d_h), plus b_v
+                                                            // (H, B·L_q, d) · (H, d, d_h) → (H, B·L_q, d_h), plus b_v
         let mixed = mixed.reshape((b, h, lq, dim))?.transpose(0, 1)?.reshape((h, b * lq, dim))?;
         let w_v_t = self.v_proj.weight.reshape((h, dh, dim))?.transpose(1, 2)?;
         let mut values = mixed.matmul(&w_v_t)?; // (H, B·L_q, d_h)
@@ -331,9 +320,8 @@ mod tests {
     fn absorbed_attention_equals_standard_attention() -> Result<()> {
         let dev = Device::Cpu;
         let weights = std::collections::HashMap::from(
-            ["q_proj", "k_proj", "v_proj", "out_proj"].map(|n| {
-                (format!("{n}.weight"), Tensor::randn(0f32, 0.2, (16, 16), &dev).unwrap())
-            }),
+            ["q_proj", "k_proj", "v_proj", "out_proj"]
+                .map(|n| (format!("{n}.weight"), Tensor::randn(0f32, 0.2, (16, 16), &dev).unwrap())),
         );
         let mut weights = weights;
         for n in ["q_proj", "k_proj", "v_proj", "out_proj"] {

@@ -31,7 +31,7 @@ pub struct PolicyInputs {
 
 #[derive(Debug, Clone)]
 enum VisualTokenizer {
-    Gst(GaussianSpatialTokenizer),
+    Gst(Box<GaussianSpatialTokenizer>),
     Flat(FlatPatchTokenizer),
 }
 
@@ -96,7 +96,7 @@ pub struct GaussVla {
 impl GaussVla {
     pub fn new(cfg: &GaussVlaConfig, vb: VarBuilder) -> Result<Self> {
         let visual = if cfg.has_gst() {
-            VisualTokenizer::Gst(GaussianSpatialTokenizer::new(cfg, vb.pp("gst"))?)
+            VisualTokenizer::Gst(Box::new(GaussianSpatialTokenizer::new(cfg, vb.pp("gst"))?))
         } else {
             VisualTokenizer::Flat(FlatPatchTokenizer::new(cfg, vb.pp("flat"))?)
         };
@@ -144,7 +144,8 @@ impl GaussVla {
         })?;
         let observation_tokens =
             timed(Component::Embed, || self.embed.observation_tokens(&inputs.language, &visual_tokens))?;
-        let first_layer_rows = timed(Component::Mamba, || self.backbone.precompute_rows(&observation_tokens, 1))?;
+        let first_layer_rows =
+            timed(Component::Mamba, || self.backbone.precompute_rows(&observation_tokens, 1))?;
         Ok(ObservationCache { visual_tokens, gst, dacot, observation_tokens, first_layer_rows })
     }
 
@@ -162,7 +163,8 @@ impl GaussVla {
             let sequence = self.embed.sequence(&e_tau, &obs.observation_tokens, reasoning.as_ref(), z_tau)?;
             Ok((reasoning, sequence))
         })?;
-        let states = timed(Component::Mamba, || self.backbone.forward(&sequence, Some(&obs.first_layer_rows)))?;
+        let states =
+            timed(Component::Mamba, || self.backbone.forward(&sequence, Some(&obs.first_layer_rows)))?;
         let (len, horizon) = (states.dim(1)?, self.cfg.horizon);
         let y_act = states.narrow(1, len - horizon, horizon)?;
         let y_ctx = states.narrow(1, 0, len - horizon)?;
@@ -171,7 +173,8 @@ impl GaussVla {
             Some(r) => Tensor::cat(&[&y_ctx, r], 1)?,
             None => y_ctx,
         };
-        let decoded = timed(Component::Decoder, || self.decoder.forward(&y_act.broadcast_add(&e_tau)?, &memory))?;
+        let decoded =
+            timed(Component::Decoder, || self.decoder.forward(&y_act.broadcast_add(&e_tau)?, &memory))?;
         let (velocity, cot_velocity) = timed(Component::Heads, || -> Result<_> {
             // Eq. 19: v_θ = f_vel(Ỹ_act)
             let velocity = self.velocity_head.forward(&decoded)?;

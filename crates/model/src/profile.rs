@@ -20,8 +20,14 @@ pub enum Component {
 }
 
 impl Component {
-    pub const ALL: [Component; 6] =
-        [Component::Gst, Component::DaCot, Component::Embed, Component::Mamba, Component::Decoder, Component::Heads];
+    pub const ALL: [Component; 6] = [
+        Component::Gst,
+        Component::DaCot,
+        Component::Embed,
+        Component::Mamba,
+        Component::Decoder,
+        Component::Heads,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {

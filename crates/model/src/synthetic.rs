@@ -23,7 +23,11 @@ fn normal(n: usize, rng: &mut StdRng) -> Vec<f32> {
 pub fn random_inputs(cfg: &GaussVlaConfig, batch: usize, seed: u64, device: &Device) -> Result<PolicyInputs> {
     let mut rng = StdRng::seed_from_u64(seed);
     let (t, m, p) = (cfg.t_obs, cfg.num_cameras, cfg.num_patches());
-    let semantic = Tensor::from_vec(normal(batch * t * m * p * cfg.d_sem, &mut rng), (batch, t, m, p, cfg.d_sem), device)?;
+    let semantic = Tensor::from_vec(
+        normal(batch * t * m * p * cfg.d_sem, &mut rng),
+        (batch, t, m, p, cfg.d_sem),
+        device,
+    )?;
     let depth: Vec<f32> = (0..batch * t * m * p).map(|_| rng.random_range(0.3..2.0)).collect();
     let depth = Tensor::from_vec(depth, (batch, t, m, p), device)?;
     let k = default_intrinsics(cfg.image_size);

@@ -33,7 +33,8 @@ fn save_then_load_gives_bit_identical_outputs() -> anyhow_free::R {
     let after = outputs(&loaded.policy(&Device::Cpu)?, &cfg)?;
     assert_eq!(before, after);
     // No temporary files are left behind.
-    let names: Vec<String> = std::fs::read_dir(&dir)?.map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    let names: Vec<String> =
+        std::fs::read_dir(&dir)?.map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
     let mut names = names;
     names.sort();
     assert_eq!(names, vec![CONFIG_FILE.to_string(), WEIGHTS_FILE.to_string()]);

@@ -39,7 +39,11 @@ fn missing_tensors_are_named_with_their_expected_shape() {
     let (m, _, mut t) = setup();
     t.remove("depth");
     let msg = forward_err(&m, &t);
-    assert!(msg.contains("in.safetensors") && msg.contains("missing tensor `depth` (expected shape [2, 1, 2, 16])"), "{msg}");
+    assert!(
+        msg.contains("in.safetensors")
+            && msg.contains("missing tensor `depth` (expected shape [2, 1, 2, 16])"),
+        "{msg}"
+    );
     let (m, _, mut t) = setup();
     t.remove("semantic");
     let msg = forward_err(&m, &t);
@@ -59,7 +63,10 @@ fn wrong_shapes_are_named_with_both_shapes() {
     let (m, _, mut t) = setup();
     t.insert("semantic".into(), Tensor::zeros((2, 1, 2, 16, 31), DType::F32, &Device::Cpu).unwrap());
     let msg = forward_err(&m, &t);
-    assert!(msg.contains("tensor `semantic` has shape [2, 1, 2, 16, 31], expected [B, 1, 2, 16, 32]"), "{msg}");
+    assert!(
+        msg.contains("tensor `semantic` has shape [2, 1, 2, 16, 31], expected [B, 1, 2, 16, 32]"),
+        "{msg}"
+    );
     let (m, _, mut t) = setup();
     t.insert("intrinsics".into(), Tensor::zeros((3, 3, 3), DType::F32, &Device::Cpu).unwrap());
     let msg = forward_err(&m, &t);
@@ -76,7 +83,10 @@ fn non_finite_values_and_bad_dtypes_and_bad_tau_are_rejected() {
     lang[5] = f32::INFINITY;
     t.insert("language".into(), Tensor::from_vec(lang, (2, 16), &Device::Cpu).unwrap());
     let msg = forward_err(&m, &t);
-    assert!(msg.contains("tensor `language` (shape [2, 16]) holds a non-finite value (inf) at flat index 5"), "{msg}");
+    assert!(
+        msg.contains("tensor `language` (shape [2, 16]) holds a non-finite value (inf) at flat index 5"),
+        "{msg}"
+    );
     let (m, _, mut t) = setup();
     t.insert("tau".into(), Tensor::new(&[1u32, 2], &Device::Cpu).unwrap());
     let msg = forward_err(&m, &t);
@@ -102,7 +112,8 @@ fn shared_intrinsics_and_language_broadcast_over_the_batch() {
     let mut shared = t.clone();
     shared.insert("intrinsics".into(), t["intrinsics"].get(0).unwrap());
     let out = run_forward(&m, &InputReader::new(Path::new("in"), &shared)).unwrap();
-    let diff = (&full["velocity"] - &out["velocity"]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+    let diff =
+        (&full["velocity"] - &out["velocity"]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
     assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
     let _ = cfg;
 }

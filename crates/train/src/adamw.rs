@@ -43,7 +43,8 @@ pub struct StepReport {
 
 impl AdamW {
     pub fn new(params: Vec<(String, Var)>, config: AdamWConfig) -> Self {
-        let moments = params.iter().map(|(_, v)| (vec![0f32; v.elem_count()], vec![0f32; v.elem_count()])).collect();
+        let moments =
+            params.iter().map(|(_, v)| (vec![0f32; v.elem_count()], vec![0f32; v.elem_count()])).collect();
         Self { config, params, moments, step: 0 }
     }
 

@@ -12,8 +12,8 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 
 use crate::adamw::{AdamW, AdamWConfig, StepReport};
-use candle_core::backprop::GradStore;
 use crate::schedule::LrSchedule;
+use candle_core::backprop::GradStore;
 
 /// One batch of demonstrations: observations and normalised action chunks.
 #[derive(Debug, Clone)]
@@ -87,11 +87,7 @@ impl Trainer {
 
     /// The current weights (detached copies).
     pub fn weights(&self) -> Result<HashMap<String, Tensor>> {
-        self.optimizer
-            .params()
-            .iter()
-            .map(|(n, v)| Ok((n.clone(), v.as_tensor().detach().copy()?)))
-            .collect()
+        self.optimizer.params().iter().map(|(n, v)| Ok((n.clone(), v.as_tensor().detach().copy()?))).collect()
     }
 
     /// The total loss of a batch, with τ and ε drawn from the trainer's generator.

@@ -77,7 +77,13 @@ impl CustomOp2 for CausalConv {
         "causal_depthwise_conv1d_silu"
     }
 
-    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let x = f32_data(xs, xl, "causal_conv1d")?;
         let w = f32_data(ws, wl, "causal_conv1d")?;
         let (l, d, k) = conv_dims(xl, wl)?;
@@ -92,7 +98,13 @@ impl CustomOp2 for CausalConv {
         f32_result(y, xl.shape().clone())
     }
 
-    fn bwd(&self, x: &Tensor, wb: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wb: &Tensor,
+        _y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let packed = x.apply_op3_no_bwd(wb, &grad.contiguous()?, &CausalConvBwd)?;
         let parts = unpack(&packed, &[x.shape(), wb.shape()])?;
         Ok((Some(parts[0].clone()), Some(parts[1].clone())))

@@ -5,6 +5,9 @@
 //! autograd are quadratic. Each op here has a CPU forward and backward and, on other devices,
 //! falls back to an equivalent composition of differentiable tensor ops.
 
+// Index loops over equal-length buffers are how these kernels are written to vectorise.
+#![allow(clippy::needless_range_loop)]
+
 pub mod conv;
 pub mod norm;
 pub mod scan;

@@ -57,16 +57,14 @@ impl CustomOp3 for LayerNormOp {
         let b = f32_data(bs, bl, "layer_norm")?;
         let dim = xl.dims()[xl.dims().len() - 1];
         let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(dim * ROWS_PER_TASK)
-            .zip(x.par_chunks(dim * ROWS_PER_TASK))
-            .for_each(|(yc, xc)| {
-                for (yr, xr) in yc.chunks_mut(dim).zip(xc.chunks(dim)) {
-                    let (mean, rstd) = moments(xr, self.eps);
-                    for i in 0..dim {
-                        yr[i] = (xr[i] - mean) * rstd * w[i] + b[i];
-                    }
+        y.par_chunks_mut(dim * ROWS_PER_TASK).zip(x.par_chunks(dim * ROWS_PER_TASK)).for_each(|(yc, xc)| {
+            for (yr, xr) in yc.chunks_mut(dim).zip(xc.chunks(dim)) {
+                let (mean, rstd) = moments(xr, self.eps);
+                for i in 0..dim {
+                    yr[i] = (xr[i] - mean) * rstd * w[i] + b[i];
                 }
-            });
+            }
+        });
         f32_result(y, xl.shape().clone())
     }
 
@@ -173,16 +171,14 @@ impl CustomOp2 for RmsNormOp {
         let w = f32_data(ws, wl, "rms_norm")?;
         let dim = w.len();
         let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(dim * ROWS_PER_TASK)
-            .zip(x.par_chunks(dim * ROWS_PER_TASK))
-            .for_each(|(yc, xc)| {
-                for (yr, xr) in yc.chunks_mut(dim).zip(xc.chunks(dim)) {
-                    let rstd = rms_rstd(xr, self.eps);
-                    for i in 0..dim {
-                        yr[i] = xr[i] * rstd * w[i];
-                    }
+        y.par_chunks_mut(dim * ROWS_PER_TASK).zip(x.par_chunks(dim * ROWS_PER_TASK)).for_each(|(yc, xc)| {
+            for (yr, xr) in yc.chunks_mut(dim).zip(xc.chunks(dim)) {
+                let rstd = rms_rstd(xr, self.eps);
+                for i in 0..dim {
+                    yr[i] = xr[i] * rstd * w[i];
                 }
-            });
+            }
+        });
         f32_result(y, xl.shape().clone())
     }
 

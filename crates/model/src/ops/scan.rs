@@ -115,7 +115,8 @@ impl ScanArgs<'_> {
     fn block_params(&self, blk: &Block) -> (Vec<f32>, Vec<f32>) {
         let mut a = vec![0f32; self.state * blk.w];
         for s in 0..self.state {
-            a[s * blk.w..s * blk.w + blk.width].copy_from_slice(&self.a_t[s * self.chans + blk.c0..][..blk.width]);
+            a[s * blk.w..s * blk.w + blk.width]
+                .copy_from_slice(&self.a_t[s * self.chans + blk.c0..][..blk.width]);
         }
         let mut d = vec![0f32; blk.w];
         d[..blk.width].copy_from_slice(&self.d_skip[blk.c0..blk.c0 + blk.width]);
@@ -147,7 +148,13 @@ impl ScanArgs<'_> {
     }
 }
 
-fn scan_args<'a>(inputs: &'a [f32], row_width: usize, ad: &[f32], bc: &'a [f32], dims: &Dims) -> ScanArgs<'a> {
+fn scan_args<'a>(
+    inputs: &'a [f32],
+    row_width: usize,
+    ad: &[f32],
+    bc: &'a [f32],
+    dims: &Dims,
+) -> ScanArgs<'a> {
     let (chans, state) = (dims.chans, dims.state);
     let mut a_t = vec![0f32; chans * state];
     let mut d_skip = vec![0f32; chans];
@@ -289,7 +296,8 @@ mod backward {
             let (b_t, _) = args.bc_row(&blk, t);
             let (prev, cur) = hs[t * sw..(t + 2) * sw].split_at_mut(sw);
             for s in 0..state {
-                let (p, q, a_s) = (&prev[s * w..(s + 1) * w], &mut cur[s * w..(s + 1) * w], &a[s * w..(s + 1) * w]);
+                let (p, q, a_s) =
+                    (&prev[s * w..(s + 1) * w], &mut cur[s * w..(s + 1) * w], &a[s * w..(s + 1) * w]);
                 let bs = b_t[s];
                 for c in 0..w {
                     q[c] = fast_exp(delta[c] * a_s[c]) * p[c] + delta[c] * x[c] * bs;
@@ -301,7 +309,8 @@ mod backward {
         let mut d_bc = vec![0f32; len * 2 * state];
         let mut dh = vec![0f32; sw];
         let (mut gy, mut y_pre, mut dx) = (vec![0f32; w], vec![0f32; w], vec![0f32; w]);
-        let (mut g, mut d_delta, mut d_x, mut d_z) = (vec![0f32; w], vec![0f32; w], vec![0f32; w], vec![0f32; w]);
+        let (mut g, mut d_delta, mut d_x, mut d_z) =
+            (vec![0f32; w], vec![0f32; w], vec![0f32; w], vec![0f32; w]);
         for t in (0..len).rev() {
             let row = args.row(&blk, t);
             let (delta, x) = (&deltas[t * w..(t + 1) * w], &xs[t * w..(t + 1) * w]);
@@ -454,7 +463,8 @@ impl CustomOp3 for SelectiveScan {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         // The backward reads [u | dt | z | grad_y] packed along the last dimension (B, L, 4D).
-        let packed = Tensor::cat(&[inputs, grad], 2)?.contiguous()?.apply_op3_no_bwd(ad, bc, &SelectiveScanBwd)?;
+        let packed =
+            Tensor::cat(&[inputs, grad], 2)?.contiguous()?.apply_op3_no_bwd(ad, bc, &SelectiveScanBwd)?;
         let parts = unpack(&packed, &[inputs.shape(), ad.shape(), bc.shape()])?;
         Ok((Some(parts[0].clone()), Some(parts[1].clone()), Some(parts[2].clone())))
     }
@@ -539,9 +549,9 @@ mod tests {
         let vars: Vec<&Var> = owned.iter().collect();
         let loss = |vals: &[Tensor]| -> Result<f64> {
             let y = scan(vals, false)?;
-            Ok((y.to_dtype(candle_core::DType::F64)? * coeff.to_dtype(candle_core::DType::F64)?)?
+            (y.to_dtype(candle_core::DType::F64)? * coeff.to_dtype(candle_core::DType::F64)?)?
                 .sum_all()?
-                .to_scalar::<f64>()?)
+                .to_scalar::<f64>()
         };
         let base: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
         let y = scan(&base, false)?;

@@ -27,20 +27,18 @@ impl CustomOp1 for SoftmaxOp {
         let x = f32_data(s, l, "softmax")?;
         let dim = l.dims()[l.dims().len() - 1];
         let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(dim * ROWS_PER_TASK)
-            .zip(x.par_chunks(dim * ROWS_PER_TASK))
-            .for_each(|(yc, xc)| {
-                for (yr, xr) in yc.chunks_mut(dim).zip(xc.chunks(dim)) {
-                    let max = xr.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    let mut sum = 0f32;
-                    for (o, v) in yr.iter_mut().zip(xr) {
-                        *o = super::fast_exp(v - max);
-                        sum += *o;
-                    }
-                    let inv = 1.0 / sum;
-                    yr.iter_mut().for_each(|o| *o *= inv);
+        y.par_chunks_mut(dim * ROWS_PER_TASK).zip(x.par_chunks(dim * ROWS_PER_TASK)).for_each(|(yc, xc)| {
+            for (yr, xr) in yc.chunks_mut(dim).zip(xc.chunks(dim)) {
+                let max = xr.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let mut sum = 0f32;
+                for (o, v) in yr.iter_mut().zip(xr) {
+                    *o = super::fast_exp(v - max);
+                    sum += *o;
                 }
-            });
+                let inv = 1.0 / sum;
+                yr.iter_mut().for_each(|o| *o *= inv);
+            }
+        });
         f32_result(y, l.shape().clone())
     }
 

@@ -9,7 +9,7 @@ pub fn assert_close(a: &Tensor, b: &Tensor, tol: f32) -> Result<()> {
     }
     let diff = (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
     let scale = b.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?.max(1.0);
-    if !(diff <= tol * scale) {
+    if diff.is_nan() || diff > tol * scale {
         bail!("max abs difference {diff} exceeds {tol} × {scale}");
     }
     Ok(())

@@ -1,0 +1,196 @@
+//! The `gaussvla` binary end to end: init → info → forward → sample, and clean failures.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use candle_core::{Device, Tensor};
+use gaussvla_model::synthetic::{random_inputs, random_normal};
+use gaussvla_model::GaussVlaConfig;
+
+fn gaussvla(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_gaussvla")).args(args).output().expect("run gaussvla")
+}
+
+fn ok(out: &Output) -> String {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "failed: {stderr}");
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn fails(out: &Output) -> String {
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "unexpected success");
+    assert!(!stderr.contains("panicked"), "panicked: {stderr}");
+    stderr
+}
+
+fn workdir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("gaussvla-cli-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn write_inputs(path: &Path, cfg: &GaussVlaConfig, b: usize) {
+    let dev = Device::Cpu;
+    let inp = random_inputs(cfg, b, 1, &dev).unwrap();
+    let shape = [b, cfg.horizon, cfg.action_dim];
+    let tensors = HashMap::from([
+        ("semantic".to_string(), inp.semantic),
+        ("depth".to_string(), inp.depth),
+        ("intrinsics".to_string(), inp.intrinsics),
+        ("language".to_string(), inp.language),
+        ("tau".to_string(), Tensor::full(0.4f32, b, &dev).unwrap()),
+        ("z_tau".to_string(), random_normal(&shape, 2, &dev).unwrap()),
+        ("actions".to_string(), random_normal(&shape, 3, &dev).unwrap()),
+        ("noise".to_string(), random_normal(&shape, 4, &dev).unwrap()),
+    ]);
+    candle_core::safetensors::save(&tensors, path).unwrap();
+}
+
+#[test]
+fn init_info_forward_sample_round_trip() {
+    let dir = workdir("e2e");
+    let ckpt = dir.join("ckpt");
+    let out = ok(&gaussvla(&[
+        "init",
+        "--preset",
+        "tiny",
+        "--set",
+        "horizon=5",
+        "--seed",
+        "3",
+        "--out",
+        ckpt.to_str().unwrap(),
+    ]));
+    assert!(out.contains("parameters"), "{out}");
+    let cfg = GaussVlaConfig::load(&ckpt.join("config.json")).unwrap();
+    assert_eq!(cfg.horizon, 5);
+
+    let info = ok(&gaussvla(&["info", "--checkpoint", ckpt.to_str().unwrap()]));
+    assert!(
+        info.contains("sequence length: 25") && info.contains("backbone.layers.1") && info.contains("total"),
+        "{info}"
+    );
+    assert!(info.contains("full sampling (10 Euler steps"), "{info}");
+
+    let inputs = dir.join("in.safetensors");
+    write_inputs(&inputs, &cfg, 2);
+    let fwd = dir.join("fwd.safetensors");
+    ok(&gaussvla(&[
+        "forward",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--inputs",
+        inputs.to_str().unwrap(),
+        "--out",
+        fwd.to_str().unwrap(),
+    ]));
+    let t = candle_core::safetensors::load(&fwd, &Device::Cpu).unwrap();
+    let mut names: Vec<&str> = t.keys().map(|k| k.as_str()).collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            "cot_velocity",
+            "dacot.tokens",
+            "gst.alpha",
+            "gst.mu",
+            "gst.tokens",
+            "loss.cot",
+            "loss.fm",
+            "loss.gst",
+            "velocity"
+        ]
+    );
+    assert_eq!(t["velocity"].dims(), &[2, 5, 3]);
+    assert_eq!(t["loss.fm"].dims(), &[] as &[usize]);
+
+    let smp = dir.join("sample.safetensors");
+    ok(&gaussvla(&[
+        "sample",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--inputs",
+        inputs.to_str().unwrap(),
+        "--out",
+        smp.to_str().unwrap(),
+    ]));
+    let s = candle_core::safetensors::load(&smp, &Device::Cpu).unwrap();
+    assert_eq!(s["actions"].dims(), &[2, 5, 3]);
+    // Deterministic: the same inputs give the same actions.
+    let smp2 = dir.join("sample2.safetensors");
+    ok(&gaussvla(&[
+        "sample",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--inputs",
+        inputs.to_str().unwrap(),
+        "--out",
+        smp2.to_str().unwrap(),
+    ]));
+    assert_eq!(std::fs::read(&smp).unwrap(), std::fs::read(&smp2).unwrap());
+}
+
+#[test]
+fn bad_inputs_fail_cleanly_with_a_named_error() {
+    let dir = workdir("bad");
+    let ckpt = dir.join("ckpt");
+    ok(&gaussvla(&["init", "--preset", "tiny", "--out", ckpt.to_str().unwrap()]));
+    let cfg = GaussVlaConfig::tiny();
+    // Inputs of another configuration (wrong d_sem).
+    let other = GaussVlaConfig { d_sem: 8, ..cfg };
+    let inputs = dir.join("in.safetensors");
+    write_inputs(&inputs, &other, 1);
+    let err = fails(&gaussvla(&[
+        "forward",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--inputs",
+        inputs.to_str().unwrap(),
+        "--out",
+        dir.join("o").to_str().unwrap(),
+    ]));
+    assert!(
+        err.contains("tensor `semantic` has shape [1, 1, 2, 16, 8], expected [B, 1, 2, 16, 32]"),
+        "{err}"
+    );
+    assert!(!dir.join("o").exists());
+    // Missing checkpoint.
+    let err = fails(&gaussvla(&[
+        "sample",
+        "--checkpoint",
+        dir.join("nope").to_str().unwrap(),
+        "--inputs",
+        inputs.to_str().unwrap(),
+        "--out",
+        dir.join("o").to_str().unwrap(),
+    ]));
+    assert!(err.contains("config.json not found"), "{err}");
+    // Unknown configuration field.
+    let err = fails(&gaussvla(&[
+        "init",
+        "--preset",
+        "tiny",
+        "--set",
+        "d_modle=4",
+        "--out",
+        dir.join("x").to_str().unwrap(),
+    ]));
+    assert!(err.contains("unknown field `d_modle`"), "{err}");
+}
+
+#[test]
+fn info_of_the_paper_preset_reports_size_and_flops() {
+    let info = ok(&gaussvla(&["info", "--preset", "paper"]));
+    assert!(
+        info.contains("sequence length: 272 (2 + 256 visual + 4 reasoning + 10 action tokens)"),
+        "{info}"
+    );
+    assert!(info.contains("GFLOP"), "{info}");
+    let flat =
+        ok(&gaussvla(&["info", "--preset", "paper", "--set", "visual_tokens=flat2d", "--set", "dacot=off"]));
+    assert!(flat.contains("sequence length: 524"), "{flat}");
+    assert!(flat.contains("flat ") && !flat.contains("dacot "), "{flat}");
+}
