@@ -3,7 +3,7 @@
 mod bench;
 mod info;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
@@ -47,6 +47,19 @@ impl ConfigArgs {
     }
 }
 
+#[derive(clap::Args)]
+struct IoArgs {
+    /// Checkpoint directory (config.json + model.safetensors).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Input tensors (safetensors) with the names of MODEL.md §9.
+    #[arg(long)]
+    inputs: PathBuf,
+    /// Output tensors (safetensors), written atomically.
+    #[arg(long)]
+    out: PathBuf,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Write a randomly initialised checkpoint (Mamba initialisation conventions).
@@ -64,23 +77,9 @@ enum Command {
         dtype: SaveDtype,
     },
     /// One velocity evaluation with its losses on explicit inputs (MODEL.md §9).
-    Forward {
-        #[arg(long)]
-        checkpoint: PathBuf,
-        #[arg(long)]
-        inputs: PathBuf,
-        #[arg(long)]
-        out: PathBuf,
-    },
+    Forward(IoArgs),
     /// Sample actions with the Euler sampler from explicit noise (MODEL.md §9).
-    Sample {
-        #[arg(long)]
-        checkpoint: PathBuf,
-        #[arg(long)]
-        inputs: PathBuf,
-        #[arg(long)]
-        out: PathBuf,
-    },
+    Sample(IoArgs),
     /// Parameters per module, sequence length and FLOPs of a checkpoint or preset.
     Info {
         #[arg(long, conflicts_with = "preset")]
@@ -127,8 +126,8 @@ fn run(cli: Cli) -> Result<()> {
             let params: usize = weights.values().map(|t| t.elem_count()).sum();
             println!("wrote {} ({} parameters, {} tensors, {dtype:?})", out.display(), params, weights.len());
         }
-        Command::Forward { checkpoint, inputs, out } => run_io(&checkpoint, &inputs, &out, &device, false)?,
-        Command::Sample { checkpoint, inputs, out } => run_io(&checkpoint, &inputs, &out, &device, true)?,
+        Command::Forward(io) => run_io(&io, &device, false)?,
+        Command::Sample(io) => run_io(&io, &device, true)?,
         Command::Info { checkpoint, config } => {
             let (cfg, counts_from) = match checkpoint {
                 Some(dir) => {
@@ -144,8 +143,9 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
-fn run_io(ckpt: &Path, inputs: &Path, out: &Path, device: &Device, sample: bool) -> Result<()> {
-    let ckpt = Checkpoint::load(ckpt, device)?;
+fn run_io(io: &IoArgs, device: &Device, sample: bool) -> Result<()> {
+    let (inputs, out) = (io.inputs.as_path(), io.out.as_path());
+    let ckpt = Checkpoint::load(&io.checkpoint, device)?;
     let model = ckpt.policy(device)?;
     let tensors = read_tensors(inputs, device)?;
     let reader = InputReader::new(inputs, &tensors);

@@ -82,6 +82,37 @@ impl CustomOp3 for LayerNormOp {
     }
 }
 
+/// Runs `row` over every row of (dx, x, g) in parallel chunks; each chunk accumulates its
+/// own `width`-long reduction, and the reductions are summed into the result's tail.
+fn rows_with_reduction(
+    x: &[f32],
+    g: &[f32],
+    dim: usize,
+    width: usize,
+    row: impl Fn(&mut [f32], &[f32], &[f32], &mut [f32]) + Sync,
+) -> Vec<f32> {
+    let mut out = vec![0f32; x.len() + width];
+    let (dx, tail) = out.split_at_mut(x.len());
+    let partials: Vec<Vec<f32>> = dx
+        .par_chunks_mut(dim * ROWS_PER_TASK)
+        .zip(x.par_chunks(dim * ROWS_PER_TASK))
+        .zip(g.par_chunks(dim * ROWS_PER_TASK))
+        .map(|((dxc, xc), gc)| {
+            let mut acc = vec![0f32; width];
+            for ((dxr, xr), gr) in dxc.chunks_mut(dim).zip(xc.chunks(dim)).zip(gc.chunks(dim)) {
+                row(dxr, xr, gr, &mut acc);
+            }
+            acc
+        })
+        .collect();
+    for p in partials {
+        for (o, v) in tail.iter_mut().zip(p) {
+            *o += v;
+        }
+    }
+    out
+}
+
 /// Backward of LayerNorm: packs [dx, dw, db] into one flat tensor.
 struct LayerNormBwd {
     eps: f32,
@@ -105,41 +136,25 @@ impl CustomOp3 for LayerNormBwd {
         let w = f32_data(ws, wl, "layer_norm_bwd")?;
         let g = f32_data(gs, gl, "layer_norm_bwd")?;
         let dim = w.len();
-        let mut out = vec![0f32; x.len() + 2 * dim];
-        let (dx, dwb) = out.split_at_mut(x.len());
-        let partials: Vec<Vec<f32>> = dx
-            .par_chunks_mut(dim * ROWS_PER_TASK)
-            .zip(x.par_chunks(dim * ROWS_PER_TASK))
-            .zip(g.par_chunks(dim * ROWS_PER_TASK))
-            .map(|((dxc, xc), gc)| {
-                let mut acc = vec![0f32; 2 * dim];
-                let (dw, db) = acc.split_at_mut(dim);
-                for ((dxr, xr), gr) in dxc.chunks_mut(dim).zip(xc.chunks(dim)).zip(gc.chunks(dim)) {
-                    let (mean, rstd) = moments(xr, self.eps);
-                    let mut sum_gw = 0f32;
-                    let mut sum_gw_xhat = 0f32;
-                    for i in 0..dim {
-                        let xhat = (xr[i] - mean) * rstd;
-                        let gw = gr[i] * w[i];
-                        sum_gw += gw;
-                        sum_gw_xhat += gw * xhat;
-                        dw[i] += gr[i] * xhat;
-                        db[i] += gr[i];
-                    }
-                    let n = dim as f32;
-                    for i in 0..dim {
-                        let xhat = (xr[i] - mean) * rstd;
-                        dxr[i] = rstd * (gr[i] * w[i] - sum_gw / n - xhat * sum_gw_xhat / n);
-                    }
-                }
-                acc
-            })
-            .collect();
-        for p in partials {
-            for (o, v) in dwb.iter_mut().zip(p) {
-                *o += v;
+        let out = rows_with_reduction(x, g, dim, 2 * dim, |dxr, xr, gr, acc| {
+            let (dw, db) = acc.split_at_mut(dim);
+            let (mean, rstd) = moments(xr, self.eps);
+            let mut sum_gw = 0f32;
+            let mut sum_gw_xhat = 0f32;
+            for i in 0..dim {
+                let xhat = (xr[i] - mean) * rstd;
+                let gw = gr[i] * w[i];
+                sum_gw += gw;
+                sum_gw_xhat += gw * xhat;
+                dw[i] += gr[i] * xhat;
+                db[i] += gr[i];
             }
-        }
+            let n = dim as f32;
+            for i in 0..dim {
+                let xhat = (xr[i] - mean) * rstd;
+                dxr[i] = rstd * (gr[i] * w[i] - sum_gw / n - xhat * sum_gw_xhat / n);
+            }
+        });
         let len = out.len();
         f32_result(out, len)
     }
@@ -218,35 +233,19 @@ impl CustomOp3 for RmsNormBwd {
         let w = f32_data(ws, wl, "rms_norm_bwd")?;
         let g = f32_data(gs, gl, "rms_norm_bwd")?;
         let dim = w.len();
-        let mut out = vec![0f32; x.len() + dim];
-        let (dx, dw_out) = out.split_at_mut(x.len());
-        let partials: Vec<Vec<f32>> = dx
-            .par_chunks_mut(dim * ROWS_PER_TASK)
-            .zip(x.par_chunks(dim * ROWS_PER_TASK))
-            .zip(g.par_chunks(dim * ROWS_PER_TASK))
-            .map(|((dxc, xc), gc)| {
-                let mut dw = vec![0f32; dim];
-                for ((dxr, xr), gr) in dxc.chunks_mut(dim).zip(xc.chunks(dim)).zip(gc.chunks(dim)) {
-                    let rstd = rms_rstd(xr, self.eps);
-                    let mut sum_gw_xhat = 0f32;
-                    for i in 0..dim {
-                        let xhat = xr[i] * rstd;
-                        sum_gw_xhat += gr[i] * w[i] * xhat;
-                        dw[i] += gr[i] * xhat;
-                    }
-                    let mean = sum_gw_xhat / dim as f32;
-                    for i in 0..dim {
-                        dxr[i] = rstd * (gr[i] * w[i] - xr[i] * rstd * mean);
-                    }
-                }
-                dw
-            })
-            .collect();
-        for p in partials {
-            for (o, v) in dw_out.iter_mut().zip(p) {
-                *o += v;
+        let out = rows_with_reduction(x, g, dim, dim, |dxr, xr, gr, dw| {
+            let rstd = rms_rstd(xr, self.eps);
+            let mut sum_gw_xhat = 0f32;
+            for i in 0..dim {
+                let xhat = xr[i] * rstd;
+                sum_gw_xhat += gr[i] * w[i] * xhat;
+                dw[i] += gr[i] * xhat;
             }
-        }
+            let mean = sum_gw_xhat / dim as f32;
+            for i in 0..dim {
+                dxr[i] = rstd * (gr[i] * w[i] - xr[i] * rstd * mean);
+            }
+        });
         let len = out.len();
         f32_result(out, len)
     }

@@ -148,6 +148,26 @@ impl ScanArgs<'_> {
     }
 }
 
+/// Checks and unpacks the three storages of either op; `parts` is 3 (forward) or 4 (backward).
+fn with_args<T>(
+    op: &str,
+    parts: usize,
+    (is, il): (&CpuStorage, &Layout),
+    (ads, adl): (&CpuStorage, &Layout),
+    (bcs, bcl): (&CpuStorage, &Layout),
+    run: impl FnOnce(&ScanArgs, &Dims) -> T,
+) -> Result<T> {
+    let d = dims(il, adl, bcl, parts)?;
+    let args = scan_args(
+        f32_data(is, il, op)?,
+        parts * d.chans,
+        f32_data(ads, adl, op)?,
+        f32_data(bcs, bcl, op)?,
+        &d,
+    );
+    Ok(run(&args, &d))
+}
+
 fn scan_args<'a>(
     inputs: &'a [f32],
     row_width: usize,
@@ -443,15 +463,10 @@ impl CustomOp3 for SelectiveScan {
         bcs: &CpuStorage,
         bcl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let d = dims(il, adl, bcl, 3)?;
-        let args = scan_args(
-            f32_data(is, il, "selective_scan")?,
-            3 * d.chans,
-            f32_data(ads, adl, "selective_scan")?,
-            f32_data(bcs, bcl, "selective_scan")?,
-            &d,
-        );
-        f32_result(forward::run(&args), (d.batch, d.len, d.chans))
+        let (y, d) = with_args("selective_scan", 3, (is, il), (ads, adl), (bcs, bcl), |args, d| {
+            (forward::run(args), (d.batch, d.len, d.chans))
+        })?;
+        f32_result(y, d)
     }
 
     fn bwd(
@@ -486,15 +501,9 @@ impl CustomOp3 for SelectiveScanBwd {
         bcs: &CpuStorage,
         bcl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let d = dims(il, adl, bcl, 4)?;
-        let args = scan_args(
-            f32_data(is, il, "selective_scan_bwd")?,
-            4 * d.chans,
-            f32_data(ads, adl, "selective_scan_bwd")?,
-            f32_data(bcs, bcl, "selective_scan_bwd")?,
-            &d,
-        );
-        let out = backward::run(&args);
+        let out = with_args("selective_scan_bwd", 4, (is, il), (ads, adl), (bcs, bcl), |args, _| {
+            backward::run(args)
+        })?;
         let n = out.len();
         f32_result(out, n)
     }
