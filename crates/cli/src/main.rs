@@ -80,6 +80,19 @@ enum Command {
     Forward(IoArgs),
     /// Sample actions with the Euler sampler from explicit noise (MODEL.md §9).
     Sample(IoArgs),
+    /// Write synthetic inputs of the right names and shapes for a checkpoint (for trying
+    /// `forward` and `sample` before real encoders are wired in).
+    Inputs {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Batch size.
+        #[arg(long, default_value_t = 1)]
+        batch: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Parameters per module, sequence length and FLOPs of a checkpoint or preset.
     Info {
         #[arg(long, conflicts_with = "preset")]
@@ -138,6 +151,13 @@ fn run(cli: Cli) -> Result<()> {
             };
             print!("{}", info::report(&cfg, counts_from.as_ref())?);
         }
+        Command::Inputs { checkpoint, batch, seed, out } => {
+            anyhow::ensure!(batch >= 1, "--batch must be at least 1");
+            let cfg = GaussVlaConfig::load(&checkpoint.join(checkpoint::CONFIG_FILE))?;
+            let tensors = synthetic_inputs(&cfg, batch, seed, &device)?;
+            checkpoint::save_tensors(&out, &tensors)?;
+            println!("wrote {} (synthetic inputs, batch {batch})", out.display());
+        }
         Command::Bench(args) => bench::run(args, &device)?,
     }
     Ok(())
@@ -155,4 +175,37 @@ fn run_io(io: &IoArgs, device: &Device, sample: bool) -> Result<()> {
     names.sort();
     println!("wrote {}: {}", out.display(), names.join(", "));
     Ok(())
+}
+
+/// Every input tensor of MODEL.md §9 for `forward` and `sample`, with synthetic values.
+fn synthetic_inputs(
+    cfg: &GaussVlaConfig,
+    batch: usize,
+    seed: u64,
+    device: &Device,
+) -> Result<std::collections::HashMap<String, candle_core::Tensor>> {
+    use gaussvla_model::synthetic::{random_inputs, random_normal};
+    let inputs = random_inputs(cfg, batch, seed, device)?;
+    let shape = [batch, cfg.horizon, cfg.action_dim];
+    let actions = (random_normal(&shape, seed + 1, device)? * 0.5)?;
+    let noise = random_normal(&shape, seed + 2, device)?;
+    let tau = candle_core::Tensor::from_vec(
+        (0..batch).map(|i| (i as f32 + 0.5) / batch as f32).collect::<Vec<_>>(),
+        batch,
+        device,
+    )?;
+    let z_tau = gaussvla_model::flow::interpolate(&actions, &noise, &tau)?;
+    Ok([
+        ("semantic", inputs.semantic),
+        ("depth", inputs.depth),
+        ("intrinsics", inputs.intrinsics),
+        ("language", inputs.language),
+        ("tau", tau),
+        ("z_tau", z_tau),
+        ("actions", actions),
+        ("noise", noise),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect())
 }

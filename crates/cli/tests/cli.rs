@@ -76,7 +76,15 @@ fn init_info_forward_sample_round_trip() {
     assert!(info.contains("full sampling (10 Euler steps"), "{info}");
 
     let inputs = dir.join("in.safetensors");
-    write_inputs(&inputs, &cfg, 2);
+    ok(&gaussvla(&[
+        "inputs",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--batch",
+        "2",
+        "--out",
+        inputs.to_str().unwrap(),
+    ]));
     let fwd = dir.join("fwd.safetensors");
     ok(&gaussvla(&[
         "forward",

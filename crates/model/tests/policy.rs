@@ -174,3 +174,22 @@ fn cot_supervision_off_drops_the_cot_term_from_training_loss() -> Result<()> {
     assert!((totals[1].0 - totals[1].1).abs() < 1e-5);
     Ok(())
 }
+
+#[test]
+fn the_paper_configuration_runs_at_full_size() -> Result<()> {
+    let cfg = GaussVlaConfig::paper();
+    let specs = gaussvla_model::init::parameter_specs(&cfg)?;
+    let params: usize = specs.iter().map(|s| s.shape.elem_count()).sum();
+    assert_eq!(params, 25_937_431);
+    let m = model(&cfg, 0)?;
+    let tensors = forward_inputs(&cfg, 1)?;
+    let out = run_forward(&m, &InputReader::new(Path::new("in"), &tensors)).expect("forward");
+    assert_eq!(out["gst.tokens"].dims(), &[1, 256, 512]);
+    assert_eq!(out["gst.mu"].dims(), &[1, 1, 2, 256, 3]);
+    assert_eq!(out["dacot.tokens"].dims(), &[1, 4, 512]);
+    assert_eq!(out["velocity"].dims(), &[1, 10, 7]);
+    for v in out.values() {
+        assert!(v.flatten_all()?.to_vec1::<f32>()?.iter().all(|x| x.is_finite()));
+    }
+    Ok(())
+}
