@@ -5,7 +5,7 @@ use std::fmt::Write;
 
 use anyhow::Result;
 use candle_core::Tensor;
-use gaussvla_model::flops::{observation_flops, sampling_flops, velocity_flops};
+use gaussvla_model::flops::{observation_flops, sampling_flops, standard_decoder_flops, velocity_flops};
 use gaussvla_model::init::parameter_specs;
 use gaussvla_model::profile::Component;
 use gaussvla_model::GaussVlaConfig;
@@ -76,6 +76,12 @@ pub fn report(cfg: &GaussVlaConfig, weights: Option<&HashMap<String, Tensor>>) -
         gflops(obs.total()),
         gflops(vel.total()),
         gflops(full.total())
+    )?;
+    writeln!(
+        out,
+        "(the action decoder's cross-attention runs in its query-side form; projecting the memory's keys \
+         and values, as a standard implementation does, would cost {} per velocity evaluation)",
+        gflops(standard_decoder_flops(cfg))
     )?;
     writeln!(
         out,

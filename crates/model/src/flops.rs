@@ -95,10 +95,14 @@ pub fn velocity_flops(cfg: &GaussVlaConfig) -> Flops {
     let mut mamba = per_layer(len - (1 + n_vis));
     mamba += (cfg.mamba_layers.saturating_sub(1)) as f64 * per_layer(len);
     f.add(Component::Mamba, mamba);
+    // The decoder's cross-attention runs in its query-side form (`forward_absorbed`): q_proj,
+    // q·W_k and (p·M)·W_vᵀ on the H queries, scores and mixing over the full memory width per
+    // head, out_proj. (Projecting the memory's keys and values instead, as a standard
+    // implementation does, costs more: see [`standard_decoder_flops`].)
     let mem = len - h + nr;
-    let dec_layer = 2.0 * lin(h, db, db)
-        + 2.0 * lin(mem, db, db)
-        + attn(h, mem, db)
+    let heads = cfg.decoder_heads;
+    let dec_layer = 4.0 * lin(h, db, db)
+        + heads as f64 * attn(h, mem, db)
         + lin(h, db, mult * db)
         + lin(h, mult * db, db);
     f.add(Component::Decoder, cfg.decoder_layers as f64 * dec_layer);
@@ -115,4 +119,17 @@ pub fn sampling_flops(cfg: &GaussVlaConfig) -> Flops {
         f.per_component[i] += cfg.euler_steps as f64 * vel.per_component[i];
     }
     f
+}
+
+/// The decoder's FLOPs per velocity evaluation as a standard implementation computes them
+/// (keys and values projected from every memory row).
+pub fn standard_decoder_flops(cfg: &GaussVlaConfig) -> f64 {
+    let (db, h, mult) = (cfg.d_model, cfg.horizon, cfg.ffn_mult);
+    let mem = cfg.seq_len() - h + cfg.num_reasoning_tokens();
+    let layer = 2.0 * lin(h, db, db)
+        + 2.0 * lin(mem, db, db)
+        + attn(h, mem, db)
+        + lin(h, db, mult * db)
+        + lin(h, mult * db, db);
+    cfg.decoder_layers as f64 * layer
 }
