@@ -116,7 +116,14 @@ fn main() -> ExitCode {
         std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "1000");
     }
     let cli = Cli::parse();
-    match run(cli) {
+    // Run on a worker of the thread pool, so that the sequential parts of the model share the
+    // cores with the parallel kernels instead of competing with spinning workers (measured: one
+    // paper-size Mamba layer 10.7 → 9.6 ms).
+    let result = match rayon::ThreadPoolBuilder::new().build() {
+        Ok(pool) => pool.install(|| run(cli)),
+        Err(_) => run(cli),
+    };
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");

@@ -2,18 +2,23 @@
 //!
 //! `y[b,t,d] = SiLU(bias[d] + Σ_k w[d,k] · x[b, t-(K-1)+k, d])` (zero before the sequence
 //! start): PyTorch's `Conv1d(groups=D, padding=K-1)` truncated to the first L outputs, then
-//! the activation, as in Mamba.
+//! the activation, as in Mamba. The input may be a slice of a wider tensor along its last
+//! axis (the x half of `in_proj`), read in place.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{f32_data, f32_result, fast_sigmoid, unpack};
+use super::{dispatch, f32_data, f32_result, fast_sigmoid, unpack, SharedMut};
+
+/// Output rows per task.
+const ROWS: usize = 16;
 
 /// SiLU(causal depthwise conv of `x` (B, L, D) with `weight` (D, K) plus `bias` (D)).
 pub fn causal_depthwise_conv1d(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
     if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
         let packed = Tensor::cat(&[weight, &bias.unsqueeze(1)?], 1)?.contiguous()?;
-        x.contiguous()?.apply_op2(&packed, CausalConv)
+        let x = if x.stride().last() == Some(&1) { x.clone() } else { x.contiguous()? };
+        x.apply_op2(&packed, CausalConv)
     } else {
         causal_depthwise_conv1d_reference(x, weight, bias)
     }
@@ -34,43 +39,96 @@ pub fn causal_depthwise_conv1d_reference(x: &Tensor, weight: &Tensor, bias: &Ten
 
 struct CausalConv;
 
-/// Taps from the packed (D, K + 1) [weight | bias] as (K, D), and the bias.
-fn taps_by_k(wb: &[f32], d: usize, k: usize) -> (Vec<f32>, Vec<f32>) {
-    let mut t = vec![0f32; d * k];
-    let mut bias = vec![0f32; d];
-    for c in 0..d {
-        for j in 0..k {
-            t[j * d + c] = wb[c * (k + 1) + j];
-        }
-        bias[c] = wb[c * (k + 1) + k];
-    }
-    (t, bias)
+/// A (B, L, D) f32 input whose rows are contiguous but may be spaced apart.
+struct Rows<'a> {
+    data: &'a [f32],
+    offset: usize,
+    batch_stride: usize,
+    row_stride: usize,
+    len: usize,
+    dim: usize,
 }
 
-/// The pre-activation of every row of one batch element: bias + Σ_k taps.
-fn pre_activation(xb: &[f32], taps: &[f32], bias: &[f32], l: usize, d: usize, k: usize, out: &mut [f32]) {
-    for t in 0..l {
-        let yr = &mut out[t * d..(t + 1) * d];
-        yr.copy_from_slice(bias);
-        for j in 0..k {
-            let Some(src) = (t + j).checked_sub(k - 1) else { continue };
-            let xr = &xb[src * d..(src + 1) * d];
-            let tr = &taps[j * d..(j + 1) * d];
-            for c in 0..d {
-                yr[c] += tr[c] * xr[c];
+impl<'a> Rows<'a> {
+    fn new(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<Self> {
+        let CpuStorage::F32(data) = s else { bail!("{op}: expects f32 tensors") };
+        let (_b, len, dim) = l.shape().dims3()?;
+        let st = l.stride();
+        if st[2] != 1 {
+            bail!("{op}: the channel axis must be contiguous");
+        }
+        Ok(Self { data, offset: l.start_offset(), batch_stride: st[0], row_stride: st[1], len, dim })
+    }
+
+    /// Row t of batch element b.
+    #[inline(always)]
+    fn row(&self, b: usize, t: usize) -> &'a [f32] {
+        &self.data[self.offset + b * self.batch_stride + t * self.row_stride..][..self.dim]
+    }
+}
+
+/// The taps of the packed (D, K + 1) [weight | bias] as (K, D) rows, and the bias.
+struct Taps {
+    taps: Vec<f32>,
+    bias: Vec<f32>,
+    k: usize,
+}
+
+impl Taps {
+    fn new(wb: &[f32], d: usize, k: usize) -> Self {
+        let mut taps = vec![0f32; d * k];
+        let mut bias = vec![0f32; d];
+        for c in 0..d {
+            for j in 0..k {
+                taps[j * d + c] = wb[c * (k + 1) + j];
+            }
+            bias[c] = wb[c * (k + 1) + k];
+        }
+        Self { taps, bias, k }
+    }
+
+    fn tap(&self, j: usize) -> &[f32] {
+        let d = self.bias.len();
+        &self.taps[j * d..(j + 1) * d]
+    }
+
+    /// The pre-activation of output row (b, t): bias + Σ_j tap_j ⊙ x[b, t − (K−1) + j].
+    #[inline(always)]
+    fn pre_activation(&self, x: &Rows, b: usize, t: usize, out: &mut [f32]) {
+        out.copy_from_slice(&self.bias);
+        for j in 0..self.k {
+            let Some(src) = (t + j).checked_sub(self.k - 1) else { continue };
+            let (xr, tr) = (x.row(b, src), self.tap(j));
+            for c in 0..out.len() {
+                out[c] += tr[c] * xr[c];
             }
         }
     }
 }
 
-fn conv_dims(xl: &Layout, wl: &Layout) -> Result<(usize, usize, usize)> {
-    let (_b, l, d) = xl.shape().dims3()?;
+fn conv_dims(xl: &Layout, wl: &Layout) -> Result<(usize, usize, usize, usize)> {
+    let (b, l, d) = xl.shape().dims3()?;
     let (wd, k1) = wl.shape().dims2()?;
     if wd != d || k1 < 2 {
-        candle_core::bail!("causal_conv1d: weight|bias {:?} does not fit input {:?}", wl.dims(), xl.dims());
+        bail!("causal_conv1d: weight|bias {:?} does not fit input {:?}", wl.dims(), xl.dims());
     }
-    Ok((l, d, k1 - 1))
+    Ok((b, l, d, k1 - 1))
 }
+
+/// Output rows `chunk·ROWS ..` of the forward: SiLU(pre-activation).
+#[inline(always)]
+fn forward_rows(x: &Rows, taps: &Taps, chunk: usize, out: &mut [f32]) {
+    let d = x.dim;
+    for (i, yr) in out.chunks_mut(d).enumerate() {
+        let row = chunk * ROWS + i;
+        taps.pre_activation(x, row / x.len, row % x.len, yr);
+        for v in yr.iter_mut() {
+            *v *= fast_sigmoid(*v);
+        }
+    }
+}
+
+dispatch!(fn forward_rows_dispatched = forward_rows, (x: &Rows, taps: &Taps, chunk: usize, out: &mut [f32]) -> ());
 
 impl CustomOp2 for CausalConv {
     fn name(&self) -> &'static str {
@@ -84,18 +142,14 @@ impl CustomOp2 for CausalConv {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_data(xs, xl, "causal_conv1d")?;
-        let w = f32_data(ws, wl, "causal_conv1d")?;
-        let (l, d, k) = conv_dims(xl, wl)?;
-        let (taps, bias) = taps_by_k(w, d, k);
-        let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(l * d).zip(x.par_chunks(l * d)).for_each(|(yb, xb)| {
-            pre_activation(xb, &taps, &bias, l, d, k, yb);
-            for v in yb.iter_mut() {
-                *v *= fast_sigmoid(*v);
-            }
-        });
-        f32_result(y, xl.shape().clone())
+        let x = Rows::new(xs, xl, "causal_conv1d")?;
+        let (b, l, d, k) = conv_dims(xl, wl)?;
+        let taps = Taps::new(f32_data(ws, wl, "causal_conv1d")?, d, k);
+        let mut y = vec![0f32; b * l * d];
+        y.par_chunks_mut(ROWS * d)
+            .enumerate()
+            .for_each(|(chunk, out)| forward_rows_dispatched(&x, &taps, chunk, out));
+        f32_result(y, (b, l, d))
     }
 
     fn bwd(
@@ -114,6 +168,72 @@ impl CustomOp2 for CausalConv {
 /// Packs [dx (B, L, D), d(weight|bias) (D, K + 1)].
 struct CausalConvBwd;
 
+mod backward {
+    use super::*;
+
+    /// Pass 1 over output rows: g_pre = g·SiLU'(pre) into `g_pre`, and this chunk's
+    /// [d taps (K, D) | d bias (D)].
+    #[inline(always)]
+    fn grad_rows(x: &Rows, taps: &Taps, g: &[f32], chunk: usize, g_pre: SharedMut) -> Vec<f32> {
+        let (d, k) = (x.dim, taps.k);
+        let mut acc = vec![0f32; (k + 1) * d];
+        let mut pre = vec![0f32; d];
+        let rows = (g.len() / d - chunk * ROWS).min(ROWS);
+        for i in 0..rows {
+            let row = chunk * ROWS + i;
+            let (b, t) = (row / x.len, row % x.len);
+            taps.pre_activation(x, b, t, &mut pre);
+            let gr = &g[row * d..(row + 1) * d];
+            for c in 0..d {
+                let s = fast_sigmoid(pre[c]);
+                pre[c] = gr[c] * s * (1.0 + pre[c] * (1.0 - s));
+            }
+            for (o, v) in acc[k * d..].iter_mut().zip(&pre) {
+                *o += v;
+            }
+            for j in 0..k {
+                let Some(src) = (t + j).checked_sub(k - 1) else { continue };
+                let xr = x.row(b, src);
+                let dw = &mut acc[j * d..(j + 1) * d];
+                for c in 0..d {
+                    dw[c] += pre[c] * xr[c];
+                }
+            }
+            // SAFETY: row `row` of g_pre is written by this chunk only.
+            unsafe { std::ptr::copy_nonoverlapping(pre.as_ptr(), g_pre.0.add(row * d), d) };
+        }
+        acc
+    }
+
+    dispatch!(pub(super) fn grad_rows_dispatched = grad_rows, (x: &Rows, taps: &Taps, g: &[f32], chunk: usize, g_pre: SharedMut) -> Vec<f32>);
+}
+
+mod backward_dx {
+    use super::*;
+
+    /// Pass 2 over input rows: dx[b, s] = Σ_j tap_j ⊙ g_pre[b, s + (K−1) − j].
+    #[inline(always)]
+    fn dx_rows(taps: &Taps, g_pre: &[f32], len: usize, chunk: usize, out: &mut [f32]) {
+        let (d, k) = (taps.bias.len(), taps.k);
+        for (i, dxr) in out.chunks_mut(d).enumerate() {
+            let row = chunk * ROWS + i;
+            let (b, s) = (row / len, row % len);
+            for j in 0..k {
+                let t = s + (k - 1) - j;
+                if t >= len {
+                    continue;
+                }
+                let (gr, tr) = (&g_pre[(b * len + t) * d..][..d], taps.tap(j));
+                for c in 0..d {
+                    dxr[c] += tr[c] * gr[c];
+                }
+            }
+        }
+    }
+
+    dispatch!(pub(super) fn dx_rows_dispatched = dx_rows, (taps: &Taps, g_pre: &[f32], len: usize, chunk: usize, out: &mut [f32]) -> ());
+}
+
 impl CustomOp3 for CausalConvBwd {
     fn name(&self) -> &'static str {
         "causal_depthwise_conv1d_silu_bwd"
@@ -128,49 +248,22 @@ impl CustomOp3 for CausalConvBwd {
         gs: &CpuStorage,
         gl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_data(xs, xl, "causal_conv1d_bwd")?;
-        let w = f32_data(ws, wl, "causal_conv1d_bwd")?;
+        let x = Rows::new(xs, xl, "causal_conv1d_bwd")?;
         let g = f32_data(gs, gl, "causal_conv1d_bwd")?;
-        let (l, d, k) = conv_dims(xl, wl)?;
-        let (taps, bias) = taps_by_k(w, d, k);
-        let mut out = vec![0f32; x.len() + d * (k + 1)];
-        let (dx, dw_out) = out.split_at_mut(x.len());
-        // Per batch element: [d taps (K, D) | d bias (D)], summed afterwards.
-        let partials: Vec<Vec<f32>> = dx
-            .par_chunks_mut(l * d)
-            .zip(x.par_chunks(l * d))
-            .zip(g.par_chunks(l * d))
-            .map(|((dxb, xb), gb)| {
-                // g_pre = g · SiLU'(pre)
-                let mut g_pre = vec![0f32; l * d];
-                pre_activation(xb, &taps, &bias, l, d, k, &mut g_pre);
-                for (p, &gv) in g_pre.iter_mut().zip(gb) {
-                    let s = fast_sigmoid(*p);
-                    *p = gv * s * (1.0 + *p * (1.0 - s));
-                }
-                let mut dw = vec![0f32; (k + 1) * d];
-                for t in 0..l {
-                    let gr = &g_pre[t * d..(t + 1) * d];
-                    for (o, v) in dw[k * d..].iter_mut().zip(gr) {
-                        *o += v;
-                    }
-                    for j in 0..k {
-                        let Some(src) = (t + j).checked_sub(k - 1) else { continue };
-                        let xr = &xb[src * d..(src + 1) * d];
-                        let tr = &taps[j * d..(j + 1) * d];
-                        let dwr = &mut dw[j * d..(j + 1) * d];
-                        for c in 0..d {
-                            dwr[c] += gr[c] * xr[c];
-                        }
-                        let dxr = &mut dxb[src * d..(src + 1) * d];
-                        for c in 0..d {
-                            dxr[c] += gr[c] * tr[c];
-                        }
-                    }
-                }
-                dw
-            })
+        let (b, l, d, k) = conv_dims(xl, wl)?;
+        let taps = Taps::new(f32_data(ws, wl, "causal_conv1d_bwd")?, d, k);
+        let n = b * l * d;
+        let mut g_pre = vec![0f32; n];
+        let ptr = SharedMut(g_pre.as_mut_ptr());
+        let partials: Vec<Vec<f32>> = (0..(b * l).div_ceil(ROWS))
+            .into_par_iter()
+            .map(|chunk| backward::grad_rows_dispatched(&x, &taps, g, chunk, ptr))
             .collect();
+        let mut out = vec![0f32; n + d * (k + 1)];
+        let (dx, dw_out) = out.split_at_mut(n);
+        dx.par_chunks_mut(ROWS * d)
+            .enumerate()
+            .for_each(|(chunk, rows)| backward_dx::dx_rows_dispatched(&taps, &g_pre, l, chunk, rows));
         for p in partials {
             for j in 0..=k {
                 for c in 0..d {
@@ -192,10 +285,10 @@ mod tests {
     #[test]
     fn conv_forward_and_backward_match_reference() -> Result<()> {
         let dev = Device::Cpu;
-        let x = Var::from_tensor(&Tensor::randn(0f32, 1., (3, 11, 6), &dev)?)?;
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1., (3, 21, 6), &dev)?)?;
         let w = Var::from_tensor(&Tensor::randn(0f32, 1., (6, 4), &dev)?)?;
         let b = Var::from_tensor(&Tensor::randn(0f32, 1., 6, &dev)?)?;
-        let coeff = Tensor::randn(0f32, 1., (3, 11, 6), &dev)?;
+        let coeff = Tensor::randn(0f32, 1., (3, 21, 6), &dev)?;
         let fused = causal_depthwise_conv1d(&x, &w, &b)?;
         let reference = causal_depthwise_conv1d_reference(&x, &w, &b)?;
         assert_close(&fused, &reference, 1e-5)?;
@@ -205,6 +298,18 @@ mod tests {
             assert_close(f, r, 1e-5)?;
         }
         Ok(())
+    }
+
+    #[test]
+    fn a_slice_of_a_wider_tensor_is_read_in_place() -> Result<()> {
+        let dev = Device::Cpu;
+        let wide = Tensor::randn(0f32, 1., (2, 37, 10), &dev)?;
+        let w = Tensor::randn(0f32, 1., (4, 3), &dev)?;
+        let b = Tensor::randn(0f32, 1., 4, &dev)?;
+        let view = wide.narrow(2, 5, 4)?;
+        let fused = causal_depthwise_conv1d(&view, &w, &b)?;
+        let reference = causal_depthwise_conv1d_reference(&view.contiguous()?, &w, &b)?;
+        assert_close(&fused, &reference, 1e-5)
     }
 
     #[test]

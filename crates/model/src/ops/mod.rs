@@ -8,6 +8,40 @@
 // Index loops over equal-length buffers are how these kernels are written to vectorise.
 #![allow(clippy::needless_range_loop)]
 
+/// Compiles `$generic` for AVX-512 and for AVX2 + FMA and picks one at run time.
+macro_rules! dispatch {
+    ($vis:vis fn $name:ident = $generic:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        $vis fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+            unsafe fn avx512($($arg: $ty),*) -> $ret {
+                $generic($($arg),*)
+            }
+
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2($($arg: $ty),*) -> $ret {
+                $generic($($arg),*)
+            }
+
+            #[cfg(target_arch = "x86_64")]
+            {
+                if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") {
+                    // SAFETY: the features were detected above.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                    // SAFETY: the features were detected above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $generic($($arg),*)
+        }
+    };
+}
+
+pub(crate) use dispatch;
+
 pub mod conv;
 pub mod norm;
 pub mod scan;

@@ -11,7 +11,7 @@
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{f32_data, f32_result, fast_exp, fast_sigmoid, unpack, SharedMut};
+use super::{dispatch, f32_data, f32_result, fast_exp, fast_sigmoid, unpack, SharedMut};
 
 /// The gated selective scan: `u` (B, L, D) inputs, `dt` (B, L, D) before softplus, `z`
 /// (B, L, D) gate, `a` (D, N) the (negative) state matrix, `d_skip` (D), `b`, `c` (B, L, N).
@@ -187,38 +187,6 @@ fn scan_args<'a>(
     ScanArgs { inputs, row_width, a_t, d_skip, bc, batch: dims.batch, len: dims.len, chans, state }
 }
 
-/// Compiles `$generic` for AVX-512 and for AVX2 + FMA and picks one at run time.
-macro_rules! dispatch {
-    ($generic:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-        unsafe fn avx512($($arg: $ty),*) -> $ret {
-            $generic($($arg),*)
-        }
-
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn avx2($($arg: $ty),*) -> $ret {
-            $generic($($arg),*)
-        }
-
-        fn dispatched($($arg: $ty),*) -> $ret {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") {
-                    // SAFETY: the features were detected above.
-                    return unsafe { avx512($($arg),*) };
-                }
-                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-                    // SAFETY: the features were detected above.
-                    return unsafe { avx2($($arg),*) };
-                }
-            }
-            $generic($($arg),*)
-        }
-    };
-}
-
 /// SiLU(z) and its derivative.
 #[inline(always)]
 fn silu_and_grad(z: f32) -> (f32, f32) {
@@ -266,7 +234,7 @@ mod forward {
         }
     }
 
-    dispatch!(block, (args: &ScanArgs, task: usize, y: SharedMut) -> ());
+    dispatch!(fn dispatched = block, (args: &ScanArgs, task: usize, y: SharedMut) -> ());
 
     pub(super) fn run(args: &ScanArgs) -> Vec<f32> {
         let mut y = vec![0f32; args.batch * args.len * args.chans];
@@ -396,7 +364,7 @@ mod backward {
         BlockGrads { blk, d_a, d_d, d_bc }
     }
 
-    dispatch!(block, (args: &ScanArgs, task: usize, d_in: SharedMut) -> BlockGrads);
+    dispatch!(fn dispatched = block, (args: &ScanArgs, task: usize, d_in: SharedMut) -> BlockGrads);
 
     /// Packs [d(u|dt|z) (B, L, 3D), d(A|D) (D, N + 1), d(B|C) (B, L, 2N)].
     pub(super) fn run(args: &ScanArgs) -> Vec<f32> {
