@@ -64,14 +64,26 @@ impl Module for Linear {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
-        let rhs = match &self.weight_t {
-            Some(t) => t.clone(),
-            None => self.weight.t()?,
-        };
-        let y = x.reshape((rows, in_dim))?.matmul(&rhs)?;
-        let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
+        let x2 = x.reshape((rows, in_dim))?;
+        let y = match (&self.weight_t, &self.bias) {
+            (Some(t), bias) => {
+                let y = x2.matmul(t)?;
+                match bias {
+                    Some(b) => y.broadcast_add(b)?,
+                    None => y,
+                }
+            }
+            // Trainable and on the CPU: the fused op with its own backward.
+            (None, bias) if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 => {
+                ops::linear::linear_2d(&x2, &self.weight, bias.as_ref())?
+            }
+            (None, bias) => {
+                let y = x2.matmul(&self.weight.t()?)?;
+                match bias {
+                    Some(b) => y.broadcast_add(b)?,
+                    None => y,
+                }
+            }
         };
         let mut out_dims = dims.to_vec();
         *out_dims.last_mut().expect("rank ≥ 1") = self.weight.dim(0)?;

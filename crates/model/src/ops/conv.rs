@@ -8,7 +8,7 @@
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{dispatch, f32_data, f32_result, fast_sigmoid, unpack, SharedMut};
+use super::{f32_data, f32_result, fast_sigmoid, unpack, SharedMut};
 
 /// Output rows per task.
 const ROWS: usize = 16;

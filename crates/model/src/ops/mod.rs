@@ -40,9 +40,8 @@ macro_rules! dispatch {
     };
 }
 
-pub(crate) use dispatch;
-
 pub mod conv;
+pub mod linear;
 pub mod norm;
 pub mod scan;
 pub mod softmax;

@@ -11,7 +11,7 @@
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{dispatch, f32_data, f32_result, fast_exp, fast_sigmoid, unpack, SharedMut};
+use super::{f32_data, f32_result, fast_exp, fast_sigmoid, unpack, SharedMut};
 
 /// The gated selective scan: `u` (B, L, D) inputs, `dt` (B, L, D) before softplus, `z`
 /// (B, L, D) gate, `a` (D, N) the (negative) state matrix, `d_skip` (D), `b`, `c` (B, L, N).
