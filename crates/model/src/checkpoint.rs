@@ -16,7 +16,8 @@ use crate::policy::GaussVla;
 pub const WEIGHTS_FILE: &str = "model.safetensors";
 pub const CONFIG_FILE: &str = "config.json";
 
-/// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
+/// Writes `path` through a temporary file in the same directory, then a rename: readers see
+/// the old file or the new one, never a partial one.
 pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let dir = path.parent().unwrap_or_else(|| Path::new("."));
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");

@@ -48,3 +48,31 @@ impl ActionDecoder {
         Ok(x)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::initial_weights;
+    use candle_core::{DType, Device, Tensor};
+
+    /// Cross-attention treats the memory as a set: permuting its rows changes nothing, while
+    /// changing one row changes the output.
+    #[test]
+    fn the_decoder_reads_its_memory_as_a_set() -> Result<()> {
+        let cfg = GaussVlaConfig::tiny();
+        let dev = Device::Cpu;
+        let w = initial_weights(&cfg, 3, &dev)?;
+        let dec = ActionDecoder::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &dev).pp("decoder"))?;
+        let actions = crate::synthetic::random_normal(&[2, cfg.horizon, cfg.d_model], 1, &dev)?;
+        let memory = crate::synthetic::random_normal(&[2, 9, cfg.d_model], 2, &dev)?;
+        let order = Tensor::new(&[4u32, 0, 8, 2, 7, 1, 3, 6, 5], &dev)?;
+        let permuted = memory.index_select(&order, 1)?;
+        let (a, b) = (dec.forward(&actions, &memory)?, dec.forward(&actions, &permuted)?);
+        let diff = (&a - &b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(diff < 1e-5, "{diff}");
+        let changed = Tensor::cat(&[&memory.narrow(1, 0, 8)?, &(memory.narrow(1, 8, 1)? + 1.0)?], 1)?;
+        let c = dec.forward(&actions, &changed)?;
+        assert!((a - c)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()? > 1e-4);
+        Ok(())
+    }
+}

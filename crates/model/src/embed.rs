@@ -74,3 +74,44 @@ impl TokenEmbedding {
         Tensor::cat(&parts, 1)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::initial_weights;
+    use candle_core::{DType, Device, Module};
+
+    /// S = [e_τ ; e_lang ; Z_obs ; R̄ ; Z_act] + pos, in that order, one position per row.
+    #[test]
+    fn the_sequence_is_laid_out_as_eq_17() -> Result<()> {
+        let cfg = GaussVlaConfig::tiny();
+        let dev = Device::Cpu;
+        let w = initial_weights(&cfg, 5, &dev)?;
+        let emb = TokenEmbedding::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &dev).pp("embed"))?;
+        let b = 2;
+        let lang = crate::synthetic::random_normal(&[b, cfg.d_lang], 1, &dev)?;
+        let vis = crate::synthetic::random_normal(&[b, cfg.num_visual_tokens(), cfg.d_gst], 2, &dev)?;
+        let r = crate::synthetic::random_normal(&[b, cfg.cot_queries, cfg.d_cot], 3, &dev)?;
+        let z = crate::synthetic::random_normal(&[b, cfg.horizon, cfg.action_dim], 4, &dev)?;
+        let tau = Tensor::new(&[0.3f32, 0.6], &dev)?;
+        let (e_tau, obs) = (emb.time_token(&tau)?, emb.observation_tokens(&lang, &vis)?);
+        let r_bar = emb.reasoning_tokens(&r)?.expect("dacot on");
+        let seq = emb.sequence(&e_tau, &obs, Some(&r_bar), &z)?;
+        assert_eq!(seq.dims(), &[b, cfg.seq_len(), cfg.d_model]);
+        let n = cfg.num_visual_tokens();
+        let parts = [
+            (0, e_tau.clone()),
+            (1, emb.lang_proj.forward(&lang.unsqueeze(1)?)?),
+            (2, emb.obs_proj.forward(&vis)?),
+            (2 + n, r_bar),
+            (2 + n + cfg.cot_queries, emb.action_proj.forward(&z)?),
+        ];
+        for (start, part) in parts {
+            let len = part.dim(1)?;
+            let expected = part.broadcast_add(&emb.pos.narrow(0, start, len)?)?;
+            let diff = (seq.narrow(1, start, len)? - expected)?.abs()?.flatten_all()?.max(0)?;
+            assert!(diff.to_scalar::<f32>()? < 1e-6, "rows {start}..{}", start + len);
+        }
+        Ok(())
+    }
+}
