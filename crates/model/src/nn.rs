@@ -4,8 +4,6 @@
 //! (weight only), exact (erf) GELU, multi-head attention with separate biased q/k/v/out
 //! projections, `FFN(x) = Linear(d, 4d) → GELU → Linear(4d, d)`.
 
-use std::sync::OnceLock;
-
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
@@ -21,27 +19,23 @@ fn default_uniform(fan_in: usize) -> Init {
 
 /// `y = x·Wᵀ + b` over the last axis of an input of any rank.
 ///
-/// A constant weight (inference) is transposed on first use into a contiguous (in, out) copy,
-/// which the GEMM reads faster; a trainable one goes through the fused linear op.
+/// A constant weight (inference) is transposed once into a contiguous (in, out) copy, which
+/// the GEMM reads faster; a trainable one is transposed (as a view) in every forward.
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
-    weight_t: OnceLock<Tensor>,
+    weight_t: Option<Tensor>,
 }
 
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias, weight_t: OnceLock::new() }
-    }
-
-    /// The contiguous transposed weight of a constant layer.
-    fn transposed(&self) -> Result<&Tensor> {
-        if let Some(t) = self.weight_t.get() {
-            return Ok(t);
-        }
-        let t = self.weight.t()?.contiguous()?;
-        Ok(self.weight_t.get_or_init(|| t))
+        let weight_t = if weight.track_op() || weight.is_variable() {
+            None
+        } else {
+            weight.t().and_then(|t| t.contiguous()).ok()
+        };
+        Self { weight, bias, weight_t }
     }
 
     /// One layer computing several layers of the same input side by side: outputs concatenated.
@@ -61,7 +55,7 @@ impl Linear {
 
     /// Whether the weight is a trainable variable (or derived from one).
     pub fn is_trainable(&self) -> bool {
-        self.weight.track_op() || self.weight.is_variable()
+        self.weight_t.is_none()
     }
 }
 
@@ -71,19 +65,24 @@ impl Module for Linear {
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
         let x2 = x.reshape((rows, in_dim))?;
-        let fused = self.is_trainable() && x.device().is_cpu() && x.dtype() == candle_core::DType::F32;
-        let y = if fused {
+        let y = match (&self.weight_t, &self.bias) {
+            (Some(t), bias) => {
+                let y = x2.matmul(t)?;
+                match bias {
+                    Some(b) => y.broadcast_add(b)?,
+                    None => y,
+                }
+            }
             // Trainable and on the CPU: the fused op with its own backward.
-            ops::linear::linear_2d(&x2, &self.weight, self.bias.as_ref())?
-        } else {
-            let y = if self.is_trainable() {
-                x2.matmul(&self.weight.t()?)?
-            } else {
-                x2.matmul(self.transposed()?)?
-            };
-            match &self.bias {
-                Some(b) => y.broadcast_add(b)?,
-                None => y,
+            (None, bias) if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 => {
+                ops::linear::linear_2d(&x2, &self.weight, bias.as_ref())?
+            }
+            (None, bias) => {
+                let y = x2.matmul(&self.weight.t()?)?;
+                match bias {
+                    Some(b) => y.broadcast_add(b)?,
+                    None => y,
+                }
             }
         };
         let mut out_dims = dims.to_vec();
@@ -229,8 +228,8 @@ pub struct MultiHeadAttention {
     k_proj: Linear,
     v_proj: Linear,
     out_proj: Linear,
-    /// `[k_proj ; v_proj]` as one GEMM, for constant weights (built on first use).
-    kv_proj: OnceLock<Linear>,
+    /// `[k_proj ; v_proj]` as one GEMM, for constant weights.
+    kv_proj: Option<Linear>,
     heads: usize,
     head_dim: usize,
 }
@@ -239,12 +238,13 @@ impl MultiHeadAttention {
     pub fn new(dim: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
         let k_proj = linear(dim, dim, vb.pp("k_proj"))?;
         let v_proj = linear(dim, dim, vb.pp("v_proj"))?;
+        let kv_proj = if k_proj.is_trainable() { None } else { Some(Linear::concat(&[&k_proj, &v_proj])?) };
         Ok(Self {
             q_proj: linear(dim, dim, vb.pp("q_proj"))?,
             k_proj,
             v_proj,
             out_proj: linear(dim, dim, vb.pp("out_proj"))?,
-            kv_proj: OnceLock::new(),
+            kv_proj,
             heads,
             head_dim: dim / heads,
         })
@@ -263,19 +263,13 @@ impl MultiHeadAttention {
     }
 
     pub fn project_key_values(&self, x: &Tensor) -> Result<KeyValues> {
-        let (keys, values) = if self.k_proj.is_trainable() {
-            (self.k_proj.forward(x)?, self.v_proj.forward(x)?)
-        } else {
-            let kv = match self.kv_proj.get() {
-                Some(kv) => kv,
-                None => {
-                    let kv = Linear::concat(&[&self.k_proj, &self.v_proj])?;
-                    self.kv_proj.get_or_init(|| kv)
-                }
-            };
-            let both = kv.forward(x)?;
-            let dim = self.heads * self.head_dim;
-            (both.narrow(2, 0, dim)?, both.narrow(2, dim, dim)?)
+        let (keys, values) = match &self.kv_proj {
+            Some(kv) => {
+                let both = kv.forward(x)?;
+                let dim = self.heads * self.head_dim;
+                (both.narrow(2, 0, dim)?, both.narrow(2, dim, dim)?)
+            }
+            None => (self.k_proj.forward(x)?, self.v_proj.forward(x)?),
         };
         Ok(KeyValues { keys: self.split_heads(&keys)?, values: self.split_heads(&values)? })
     }
