@@ -202,3 +202,27 @@ fn info_of_the_paper_preset_reports_size_and_flops() {
     assert!(flat.contains("sequence length: 524"), "{flat}");
     assert!(flat.contains("flat ") && !flat.contains("dacot "), "{flat}");
 }
+
+#[test]
+fn bench_runs_and_writes_its_report() {
+    let dir = workdir("bench");
+    let md = dir.join("bench.md");
+    let out = ok(&gaussvla(&[
+        "bench",
+        "--preset",
+        "tiny",
+        "--iters",
+        "1",
+        "--train-batch",
+        "2",
+        "--only",
+        "sample,train,scan",
+        "--markdown",
+        md.to_str().unwrap(),
+    ]));
+    assert!(out.contains("Sampling: batch 1") && out.contains("Training step: batch 2"), "{out}");
+    let report = std::fs::read_to_string(&md).unwrap();
+    for section in ["machine:", "| Mamba backbone |", "| **step** |", "fused op, forward + backward"] {
+        assert!(report.contains(section), "missing {section}: {report}");
+    }
+}
