@@ -239,8 +239,114 @@ mod forward {
     pub(super) fn run(args: &ScanArgs) -> Vec<f32> {
         let mut y = vec![0f32; args.batch * args.len * args.chans];
         let ptr = SharedMut(y.as_mut_ptr());
+        #[cfg(target_arch = "x86_64")]
+        if super::avx512_n16::applies(args) {
+            (0..args.batch * args.blocks()).into_par_iter().for_each(|task| {
+                // SAFETY: `applies` checked the CPU features and the shapes.
+                unsafe { super::avx512_n16::block(args, task, ptr) }
+            });
+            return y;
+        }
         (0..args.batch * args.blocks()).into_par_iter().for_each(|task| dispatched(args, task, ptr));
         y
+    }
+}
+
+/// The forward for N = 16 states (the paper's d_state) with AVX-512 intrinsics: the 16 states
+/// of 16 channels live in 16 registers for the whole sequence, so the inner loop touches
+/// memory only for A, B_t and C_t.
+#[cfg(target_arch = "x86_64")]
+mod avx512_n16 {
+    use std::arch::x86_64::*;
+
+    use super::{ScanArgs, SharedMut};
+
+    const N: usize = 16;
+    const W: usize = 16;
+
+    pub(super) fn applies(args: &ScanArgs) -> bool {
+        args.state == N
+            && args.chans.is_multiple_of(W)
+            && is_x86_feature_detected!("avx512f")
+            && std::env::var_os("GAUSSVLA_NO_AVX512_SCAN").is_none()
+    }
+
+    /// exp(x), the same range reduction and polynomial as `ops::fast_exp`, with 2ⁿ by `scalef`.
+    #[inline(always)]
+    unsafe fn exp(x: __m512) -> __m512 {
+        let x = _mm512_max_ps(_mm512_min_ps(x, _mm512_set1_ps(88.0)), _mm512_set1_ps(-87.0));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
+            x,
+            _mm512_set1_ps(std::f32::consts::LOG2_E),
+        ));
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), r);
+        let mut p = _mm512_set1_ps(1.0 / 5040.0);
+        for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+        }
+        _mm512_scalef_ps(p, n)
+    }
+
+    /// softplus(x) = max(x, 0) + ln(1 + e^{−|x|}), as `ops::fast_softplus`.
+    #[inline(always)]
+    unsafe fn softplus(x: __m512) -> __m512 {
+        let y = exp(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_abs_ps(x)));
+        let z = _mm512_div_ps(y, _mm512_add_ps(_mm512_set1_ps(2.0), y));
+        let z2 = _mm512_mul_ps(z, z);
+        let mut series = _mm512_set1_ps(1.0 / 13.0);
+        for c in [1.0 / 11.0, 1.0 / 9.0, 1.0 / 7.0, 1.0 / 5.0, 1.0 / 3.0, 1.0] {
+            series = _mm512_fmadd_ps(series, z2, _mm512_set1_ps(c));
+        }
+        let ln1p = _mm512_mul_ps(_mm512_add_ps(z, z), series);
+        _mm512_add_ps(_mm512_max_ps(x, _mm512_setzero_ps()), ln1p)
+    }
+
+    /// SiLU(z) = z / (1 + e^{−z}).
+    #[inline(always)]
+    unsafe fn silu(z: __m512) -> __m512 {
+        let e = exp(_mm512_sub_ps(_mm512_setzero_ps(), z));
+        _mm512_div_ps(z, _mm512_add_ps(_mm512_set1_ps(1.0), e))
+    }
+
+    /// One (batch, channel block) task, 16 channels at a time.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F and the shapes must pass [`applies`]; `y` must hold B·L·D.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn block(args: &ScanArgs, task: usize, y: SharedMut) {
+        let blk = args.block(task);
+        let (len, chans) = (args.len, args.chans);
+        for g in (0..blk.width).step_by(W) {
+            let c0 = blk.c0 + g;
+            let mut a = [_mm512_setzero_ps(); N];
+            for (s, a_s) in a.iter_mut().enumerate() {
+                *a_s = _mm512_loadu_ps(args.a_t[s * chans + c0..][..W].as_ptr());
+            }
+            let d_skip = _mm512_loadu_ps(args.d_skip[c0..][..W].as_ptr());
+            let mut h = [_mm512_setzero_ps(); N];
+            for t in 0..len {
+                let row = &args.inputs[(blk.batch * len + t) * args.row_width..][..args.row_width];
+                let x = _mm512_loadu_ps(row[c0..][..W].as_ptr());
+                let delta = softplus(_mm512_loadu_ps(row[chans + c0..][..W].as_ptr()));
+                let dx = _mm512_mul_ps(delta, x);
+                let bc = &args.bc[(blk.batch * len + t) * 2 * N..][..2 * N];
+                let mut acc = _mm512_mul_ps(d_skip, x);
+                // Unrolled by hand so that every h[s] stays in its own register.
+                macro_rules! state {
+                    ($($s:literal)*) => {$(
+                        // h_t = exp(δ_t·A)·h_{t−1} + δ_t·B_t·x_t ;  y_t += C_t·h_t
+                        let decay = exp(_mm512_mul_ps(delta, a[$s]));
+                        h[$s] = _mm512_fmadd_ps(decay, h[$s], _mm512_mul_ps(dx, _mm512_set1_ps(bc[$s])));
+                        acc = _mm512_fmadd_ps(h[$s], _mm512_set1_ps(bc[N + $s]), acc);
+                    )*};
+                }
+                state!(0 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15);
+                let gated = _mm512_mul_ps(acc, silu(_mm512_loadu_ps(row[2 * chans + c0..][..W].as_ptr())));
+                // SAFETY: channels c0 .. c0 + 16 of row (batch, t) belong to this task only.
+                _mm512_storeu_ps(y.0.add((blk.batch * len + t) * chans + c0), gated);
+            }
+        }
     }
 }
 
@@ -516,6 +622,14 @@ mod tests {
             assert_close(f, r, 1e-4).map_err(|e| candle_core::Error::Msg(format!("arg {i}: {e}")))?;
         }
         Ok(())
+    }
+
+    #[test]
+    fn the_sixteen_state_kernel_matches_the_tensor_op_scan() -> Result<()> {
+        // d_state = 16 and 16 | D: the register-resident AVX-512 kernel where the CPU has it.
+        let vars = inputs(2, 29, 48, 16)?;
+        let vals: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        assert_close(&scan(&vals, false)?, &scan(&vals, true)?, 1e-5)
     }
 
     #[test]
