@@ -85,16 +85,15 @@ impl DaCot {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::init::initial_weights;
-    use candle_core::{DType, Device};
+    use crate::init::seeded_var_builder;
+    use candle_core::Device;
 
     /// The cached context gives exactly Eq. 13–16 computed from scratch.
     #[test]
     fn cached_context_equals_the_equations_from_scratch() -> Result<()> {
         let cfg = GaussVlaConfig::tiny();
         let dev = Device::Cpu;
-        let w = initial_weights(&cfg, 2, &dev)?;
-        let d = DaCot::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &dev).pp("dacot"))?;
+        let d = DaCot::new(&cfg, seeded_var_builder(&cfg, 2)?.pp("dacot"))?;
         let z = crate::synthetic::random_normal(&[2, 16, cfg.d_gst], 1, &dev)?;
         let l = crate::synthetic::random_normal(&[2, cfg.d_lang], 2, &dev)?;
         let tau = Tensor::new(&[0.2f32, 0.9], &dev)?;

@@ -52,8 +52,8 @@ impl ActionDecoder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::init::initial_weights;
-    use candle_core::{DType, Device, Tensor};
+    use crate::init::seeded_var_builder;
+    use candle_core::{Device, Tensor};
 
     /// Cross-attention treats the memory as a set: permuting its rows changes nothing, while
     /// changing one row changes the output.
@@ -61,8 +61,7 @@ mod tests {
     fn the_decoder_reads_its_memory_as_a_set() -> Result<()> {
         let cfg = GaussVlaConfig::tiny();
         let dev = Device::Cpu;
-        let w = initial_weights(&cfg, 3, &dev)?;
-        let dec = ActionDecoder::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &dev).pp("decoder"))?;
+        let dec = ActionDecoder::new(&cfg, seeded_var_builder(&cfg, 3)?.pp("decoder"))?;
         let actions = crate::synthetic::random_normal(&[2, cfg.horizon, cfg.d_model], 1, &dev)?;
         let memory = crate::synthetic::random_normal(&[2, 9, cfg.d_model], 2, &dev)?;
         let order = Tensor::new(&[4u32, 0, 8, 2, 7, 1, 3, 6, 5], &dev)?;

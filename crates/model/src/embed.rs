@@ -78,16 +78,15 @@ impl TokenEmbedding {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::init::initial_weights;
-    use candle_core::{DType, Device, Module};
+    use crate::init::seeded_var_builder;
+    use candle_core::{Device, Module};
 
     /// S = [e_τ ; e_lang ; Z_obs ; R̄ ; Z_act] + pos, in that order, one position per row.
     #[test]
     fn the_sequence_is_laid_out_as_eq_17() -> Result<()> {
         let cfg = GaussVlaConfig::tiny();
         let dev = Device::Cpu;
-        let w = initial_weights(&cfg, 5, &dev)?;
-        let emb = TokenEmbedding::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &dev).pp("embed"))?;
+        let emb = TokenEmbedding::new(&cfg, seeded_var_builder(&cfg, 5)?.pp("embed"))?;
         let b = 2;
         let lang = crate::synthetic::random_normal(&[b, cfg.d_lang], 1, &dev)?;
         let vis = crate::synthetic::random_normal(&[b, cfg.num_visual_tokens(), cfg.d_gst], 2, &dev)?;

@@ -198,11 +198,7 @@ mod tests {
     #[test]
     fn fourier_encoding_is_band_major_sin_then_cos() -> Result<()> {
         let cfg = GaussVlaConfig::tiny();
-        let w = initial_weights(&cfg, 0, &Device::Cpu)?;
-        let gst = GaussianSpatialTokenizer::new(
-            &cfg,
-            VarBuilder::from_tensors(w, DType::F32, &Device::Cpu).pp("gst"),
-        )?;
+        let gst = GaussianSpatialTokenizer::new(&cfg, crate::init::seeded_var_builder(&cfg, 0)?.pp("gst"))?;
         let mu = [0.1f32, -0.3, 0.7];
         let enc = gst.fourier_encoding(&Tensor::new(&[mu], &Device::Cpu)?)?.to_vec2::<f32>()?;
         assert_eq!(enc[0].len(), 6 * cfg.fourier_bands);

@@ -118,3 +118,10 @@ impl<B: SimpleBackend> SimpleBackend for ArcBackend<B> {
         self.0.contains_tensor(name)
     }
 }
+
+/// A `VarBuilder` over seeded initial weights on the CPU (module tests).
+#[cfg(test)]
+pub(crate) fn seeded_var_builder(cfg: &GaussVlaConfig, seed: u64) -> Result<VarBuilder<'static>> {
+    let weights = initial_weights(cfg, seed, &Device::Cpu)?;
+    Ok(VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu))
+}

@@ -207,12 +207,11 @@ pub fn special_init<R: rand::Rng>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::init::initial_weights;
-    use candle_core::{DType, Device};
+    use crate::init::{initial_weights, seeded_var_builder};
+    use candle_core::Device;
 
     fn backbone(cfg: &GaussVlaConfig) -> Result<MambaBackbone> {
-        let w = initial_weights(cfg, 1, &Device::Cpu)?;
-        MambaBackbone::new(cfg, VarBuilder::from_tensors(w, DType::F32, &Device::Cpu).pp("backbone"))
+        MambaBackbone::new(cfg, seeded_var_builder(cfg, 1)?.pp("backbone"))
     }
 
     #[test]
