@@ -1,0 +1,17 @@
+//! Errors of the data crate: each names the file, episode and field at fault.
+
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    /// A malformed statistics or normalisation file, or a field within one.
+    #[error("{file}: {message}")]
+    Stats { file: String, message: String },
+    /// Episodes whose index ranges are empty, overlap or leave gaps.
+    #[error("episodes: {0}")]
+    Episodes(String),
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+pub type Result<T> = std::result::Result<T, DataError>;

@@ -1,0 +1,12 @@
+//! Data for training GaussVLA from robot demonstrations: per-dimension normalisation
+//! statistics (from a dataset's `stats.json` or one streaming pass) saved beside checkpoints as
+//! `normalization.json`, and the sample windows of an episode — T_o observation frames ending
+//! at t and the next H actions, padded at the episode's end with a pad mask.
+
+pub mod chunks;
+pub mod error;
+pub mod normalize;
+
+pub use chunks::{ChunkPlan, Episode, EpisodeIndex};
+pub use error::{DataError, Result};
+pub use normalize::{FeatureStats, NormMode, Normalization, Normalizer, StatsAccumulator};
