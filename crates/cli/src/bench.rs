@@ -187,7 +187,7 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         let (mut fwd, mut bwd, mut opt, mut tot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for i in 0..=iters {
             let t0 = Instant::now();
-            let (loss, _) = trainer.loss(&batch)?;
+            let (loss, _) = trainer.loss(&batch, &mut trainer.next_step_rng())?;
             let t1 = Instant::now();
             let grads = loss.backward()?;
             let t2 = Instant::now();

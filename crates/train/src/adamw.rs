@@ -61,6 +61,52 @@ impl AdamW {
         self.params.iter().zip(&self.moments).map(|((n, _), (m, v))| (n.as_str(), m.as_slice(), v.as_slice()))
     }
 
+    /// The state as named tensors: `step`, and `m.NAME`, `v.NAME` per parameter.
+    pub fn export_state(
+        &self,
+        device: &candle_core::Device,
+    ) -> Result<std::collections::HashMap<String, Tensor>> {
+        let mut out = std::collections::HashMap::new();
+        out.insert("step".to_string(), Tensor::new(&[self.step as f64], device)?);
+        for ((name, var), (m, v)) in self.params.iter().zip(&self.moments) {
+            out.insert(format!("m.{name}"), Tensor::from_slice(m, var.shape(), device)?);
+            out.insert(format!("v.{name}"), Tensor::from_slice(v, var.shape(), device)?);
+        }
+        Ok(out)
+    }
+
+    /// Restores [`Self::export_state`]; every missing or mis-shaped tensor is an error naming it.
+    pub fn import_state(
+        &mut self,
+        state: &std::collections::HashMap<String, Tensor>,
+        file: &str,
+    ) -> Result<()> {
+        let get = |key: &str, shape: &candle_core::Shape| -> Result<Vec<f32>> {
+            let t = state
+                .get(key)
+                .ok_or_else(|| candle_core::Error::Msg(format!("{file}: missing tensor `{key}`")))?;
+            if t.shape() != shape {
+                candle_core::bail!(
+                    "{file}: tensor `{key}` has shape {:?}, expected {:?}",
+                    t.dims(),
+                    shape.dims()
+                );
+            }
+            t.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()
+        };
+        let step = get("step", &candle_core::Shape::from(1))?[0];
+        if !(step >= 0.0 && step.fract() == 0.0) {
+            candle_core::bail!("{file}: `step` must be a whole number, got {step}");
+        }
+        let mut moments = Vec::with_capacity(self.params.len());
+        for (name, var) in &self.params {
+            moments.push((get(&format!("m.{name}"), var.shape())?, get(&format!("v.{name}"), var.shape())?));
+        }
+        self.moments = moments;
+        self.step = step as u64;
+        Ok(())
+    }
+
     /// Global L2 norm of the gradients present in `grads`.
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
         let mut total = 0f64;

@@ -2,9 +2,11 @@
 //! warm-up + cosine learning-rate schedule, and the training step over the total loss.
 
 pub mod adamw;
+pub mod ema;
 pub mod schedule;
 pub mod trainer;
 
 pub use adamw::{AdamW, AdamWConfig};
+pub use ema::Ema;
 pub use schedule::LrSchedule;
-pub use trainer::{StepStats, TrainBatch, Trainer};
+pub use trainer::{step_rng, StepStats, TrainBatch, Trainer, TRAINING_STATE_FILE};

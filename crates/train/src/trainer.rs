@@ -12,8 +12,12 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 
 use crate::adamw::{AdamW, AdamWConfig, StepReport};
+use crate::ema::Ema;
 use crate::schedule::LrSchedule;
 use candle_core::backprop::GradStore;
+use gaussvla_model::checkpoint::{self, Checkpoint};
+use gaussvla_model::interface::read_tensors;
+use std::path::Path;
 
 /// One batch of demonstrations: observations and normalised action chunks.
 #[derive(Debug, Clone)]
@@ -42,9 +46,24 @@ pub struct Trainer {
     optimizer: AdamW,
     schedule: LrSchedule,
     steps_per_epoch: u64,
-    rng: StdRng,
+    /// τ and ε of step k come from a generator seeded by (seed, k), so that a resumed run
+    /// draws exactly what the uninterrupted run would have.
+    seed: u64,
+    ema: Option<Ema>,
     device: Device,
 }
+
+/// The generator of one training step.
+pub fn step_rng(seed: u64, step: u64) -> StdRng {
+    // SplitMix64 of (seed, step): well-spread seeds for consecutive steps.
+    let mut z = seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    StdRng::seed_from_u64(z ^ (z >> 31))
+}
+
+/// File of a training checkpoint that holds the optimizer moments, the step and the EMA.
+pub const TRAINING_STATE_FILE: &str = "training_state.safetensors";
 
 impl Trainer {
     /// A trainer over trainable copies of `weights`.
@@ -72,9 +91,61 @@ impl Trainer {
             optimizer: AdamW::new(params, optimizer),
             schedule,
             steps_per_epoch: steps_per_epoch.max(1),
-            rng: StdRng::seed_from_u64(seed),
+            seed,
+            ema: None,
             device: device.clone(),
         })
+    }
+
+    /// Keeps an exponential moving average of the weights, updated after every step.
+    pub fn with_ema(mut self, decay: f64) -> Result<Self> {
+        self.ema = Some(Ema::new(decay, &self.weights()?)?);
+        Ok(self)
+    }
+
+    /// The moving average of the weights, when enabled.
+    pub fn ema(&self) -> Option<&Ema> {
+        self.ema.as_ref()
+    }
+
+    /// Writes a resumable training checkpoint: the weights and config (a loadable model
+    /// checkpoint) plus the optimizer state, step and EMA, each file written atomically.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let weights = self.weights()?;
+        checkpoint::save(dir, self.model.config(), &weights, DType::F32).map_err(to_candle)?;
+        let mut state = self.optimizer.export_state(&self.device)?;
+        if let Some(ema) = &self.ema {
+            for (name, t) in ema.weights(&self.device)? {
+                state.insert(format!("ema.{name}"), t);
+            }
+            state.insert("ema_decay".into(), Tensor::new(&[ema.decay], &self.device)?);
+        }
+        checkpoint::save_tensors(&dir.join(TRAINING_STATE_FILE), &state).map_err(to_candle)
+    }
+
+    /// Continues from a checkpoint written by [`Self::save`]; the schedule, epoch length and
+    /// seed must be those of the original run for the losses to repeat exactly.
+    pub fn resume(
+        dir: &Path,
+        optimizer: AdamWConfig,
+        schedule: LrSchedule,
+        steps_per_epoch: u64,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        let ckpt = Checkpoint::load(dir, device).map_err(to_candle)?;
+        let mut trainer =
+            Self::new(&ckpt.config, &ckpt.weights, optimizer, schedule, steps_per_epoch, seed, device)?;
+        let path = dir.join(TRAINING_STATE_FILE);
+        let state = read_tensors(&path, device).map_err(to_candle)?;
+        trainer.optimizer.import_state(&state, &path.display().to_string())?;
+        if let Some(decay) = state.get("ema_decay") {
+            let decay = decay.to_vec1::<f64>()?[0];
+            let mut ema = Ema::new(decay, &trainer.weights()?)?;
+            ema.import(&state, &path.display().to_string())?;
+            trainer.ema = Some(ema);
+        }
+        Ok(trainer)
     }
 
     pub fn model(&self) -> &GaussVla {
@@ -90,11 +161,11 @@ impl Trainer {
         self.optimizer.params().iter().map(|(n, v)| Ok((n.clone(), v.as_tensor().detach().copy()?))).collect()
     }
 
-    /// The total loss of a batch, with τ and ε drawn from the trainer's generator.
-    pub fn loss(&mut self, batch: &TrainBatch) -> Result<(Tensor, gaussvla_model::Losses)> {
+    /// The total loss of a batch, with τ and ε drawn from `rng`.
+    pub fn loss(&self, batch: &TrainBatch, rng: &mut StdRng) -> Result<(Tensor, gaussvla_model::Losses)> {
         let b = batch.actions.dim(0)?;
-        let tau = sample_tau(b, &mut self.rng, &self.device)?;
-        let noise = seeded_normal(batch.actions.dims(), &mut self.rng, &self.device)?;
+        let tau = sample_tau(b, rng, &self.device)?;
+        let noise = seeded_normal(batch.actions.dims(), rng, &self.device)?;
         let z_tau = interpolate(&batch.actions, &noise, &tau)?;
         let target = target_velocity(&batch.actions, &noise)?;
         let obs = self.model.observe(&batch.inputs)?;
@@ -106,15 +177,25 @@ impl Trainer {
         Ok((total, losses))
     }
 
-    /// Clip and apply gradients at the scheduled learning rate; returns the report and the rate.
+    /// The generator of the next step.
+    pub fn next_step_rng(&self) -> StdRng {
+        step_rng(self.seed, self.optimizer.step_count())
+    }
+
+    /// Clip and apply gradients at the scheduled learning rate, then update the EMA; returns
+    /// the report and the rate.
     pub fn apply_gradients(&mut self, grads: &GradStore) -> Result<(StepReport, f64)> {
         let lr = self.schedule.at(self.optimizer.step_count());
-        Ok((self.optimizer.step(grads, lr)?, lr))
+        let report = self.optimizer.step(grads, lr)?;
+        if let Some(ema) = &mut self.ema {
+            ema.update(self.optimizer.params())?;
+        }
+        Ok((report, lr))
     }
 
     /// Forward, backward, clip and update.
     pub fn step(&mut self, batch: &TrainBatch) -> Result<StepStats> {
-        let (total, losses) = self.loss(batch)?;
+        let (total, losses) = self.loss(batch, &mut self.next_step_rng())?;
         let grads = total.backward()?;
         let step = self.optimizer.step_count();
         let (report, lr) = self.apply_gradients(&grads)?;
@@ -135,4 +216,8 @@ impl Trainer {
 fn seeded_normal(shape: &[usize], rng: &mut StdRng, device: &Device) -> Result<Tensor> {
     use rand::Rng;
     gaussvla_model::synthetic::random_normal(shape, rng.random(), device)
+}
+
+fn to_candle(e: gaussvla_model::ModelError) -> candle_core::Error {
+    candle_core::Error::Msg(e.to_string())
 }

@@ -94,8 +94,8 @@ fn tiny_model_overfits_one_batch() -> Result<()> {
     // Loss with a fixed set of τ, ε: the average over several draws, before and after.
     let eval = |t: &mut Trainer| -> Result<f64> {
         let mut sum = 0.0;
-        for _ in 0..16 {
-            sum += t.loss(&batch)?.0.to_scalar::<f32>()? as f64;
+        for i in 0..16 {
+            sum += t.loss(&batch, &mut gaussvla_train::step_rng(1000, i))?.0.to_scalar::<f32>()? as f64;
         }
         Ok(sum / 16.0)
     };
@@ -107,5 +107,53 @@ fn tiny_model_overfits_one_batch() -> Result<()> {
     let after = eval(&mut trainer)?;
     eprintln!("overfit: total loss {before:.4} → {after:.4} in {steps} steps");
     assert!(after * 10.0 < before, "total loss {before:.4} → {after:.4}: less than a 10× fall");
+    Ok(())
+}
+
+/// A run saved after 3 steps and resumed gives, step for step, the losses of the run that was
+/// never interrupted (weights, AdamW moments, step count, EMA and per-step randomness).
+#[test]
+fn a_resumed_run_repeats_the_uninterrupted_one_exactly() -> Result<()> {
+    let cfg = GaussVlaConfig::tiny();
+    let dev = Device::Cpu;
+    let weights = initial_weights(&cfg, 21, &dev)?;
+    let schedule = LrSchedule { peak: 1e-3, warmup_steps: 2, total_steps: 6, floor_fraction: 0.1 };
+    let opt = AdamWConfig::default();
+    let batch = TrainBatch {
+        inputs: random_inputs(&cfg, 2, 22, &dev)?,
+        actions: random_normal(&[2, cfg.horizon, cfg.action_dim], 23, &dev)?,
+        action_mask: Some(Tensor::new(&[[1f32, 1., 1., 0.], [1., 1., 1., 1.]], &dev)?),
+    };
+    let new = || Trainer::new(&cfg, &weights, opt, schedule, 2, 24, &dev)?.with_ema(0.9);
+    let mut straight = new()?;
+    let full: Vec<f64> = (0..6).map(|_| straight.step(&batch).map(|s| s.loss)).collect::<Result<_>>()?;
+
+    let dir = std::env::temp_dir().join(format!("gaussvla-resume-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut first = new()?;
+    let mut resumed_losses: Vec<f64> =
+        (0..3).map(|_| first.step(&batch).map(|s| s.loss)).collect::<Result<_>>()?;
+    first.save(&dir)?;
+    drop(first);
+    let mut second = Trainer::resume(&dir, opt, schedule, 2, 24, &dev)?;
+    assert_eq!(second.optimizer().step_count(), 3);
+    for _ in 0..3 {
+        resumed_losses.push(second.step(&batch)?.loss);
+    }
+    assert_eq!(resumed_losses, full);
+    let (a, b) = (straight.ema().unwrap().weights(&dev)?, second.ema().unwrap().weights(&dev)?);
+    for (name, t) in &a {
+        let diff = (t - &b[name])?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert_eq!(diff, 0.0, "EMA of {name}");
+    }
+    // The checkpoint is also a plain model checkpoint.
+    gaussvla_model::checkpoint::Checkpoint::load(&dir, &dev).expect("loadable model checkpoint");
+    // A damaged training state is an error naming the file and tensor.
+    let state = dir.join(gaussvla_train::TRAINING_STATE_FILE);
+    let mut tensors = candle_core::safetensors::load(&state, &dev)?;
+    tensors.remove("m.velocity_head.weight");
+    candle_core::safetensors::save(&tensors, &state)?;
+    let err = Trainer::resume(&dir, opt, schedule, 2, 24, &dev).err().expect("should fail").to_string();
+    assert!(err.contains("training_state.safetensors") && err.contains("m.velocity_head.weight"), "{err}");
     Ok(())
 }
