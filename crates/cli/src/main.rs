@@ -1,6 +1,7 @@
 //! `gaussvla`: initialise, run, inspect and benchmark the GaussVLA policy.
 
 mod bench;
+mod dataset;
 mod info;
 
 use std::path::PathBuf;
@@ -61,6 +62,12 @@ struct IoArgs {
 }
 
 #[derive(Subcommand)]
+enum DatasetCommand {
+    /// Validate a dataset (metadata, episode ranges, every numeric feature) and summarise it.
+    Check { path: PathBuf },
+}
+
+#[derive(Subcommand)]
 enum Command {
     /// Write a randomly initialised checkpoint (Mamba initialisation conventions).
     Init {
@@ -102,6 +109,11 @@ enum Command {
     },
     /// Benchmarks: sampling with a per-component breakdown, a training step, the scan, GEMM.
     Bench(bench::BenchArgs),
+    /// LeRobot datasets (v3.0, v2.1).
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
 }
 
 /// mimalloc reuses freed tensor buffers; glibc's allocator returns large ones to the kernel and
@@ -166,6 +178,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("wrote {} (synthetic inputs, batch {batch})", out.display());
         }
         Command::Bench(args) => bench::run(args, &device)?,
+        Command::Dataset { command: DatasetCommand::Check { path } } => print!("{}", dataset::check(&path)?),
     }
     Ok(())
 }

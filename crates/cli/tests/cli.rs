@@ -226,3 +226,23 @@ fn bench_runs_and_writes_its_report() {
         assert!(report.contains(section), "missing {section}: {report}");
     }
 }
+
+#[test]
+fn dataset_check_summarises_good_data_and_names_bad_data() {
+    let root = gaussvla_data::synthetic::write_v30("cli-check", [(0, 5), (5, 8)], |_| {});
+    let out = ok(&gaussvla(&["dataset", "check", root.to_str().unwrap()]));
+    for needle in [
+        "LeRobot dataset v3.0",
+        "2 episodes, 8 frames, 10 fps",
+        "observation.images.top",
+        "action",
+        "mean ",
+        "check: ok",
+    ] {
+        assert!(out.contains(needle), "missing {needle}: {out}");
+    }
+    let bad =
+        gaussvla_data::synthetic::write_v30("cli-check-bad", [(0, 5), (5, 8)], |a| a[2][0] = f32::INFINITY);
+    let err = fails(&gaussvla(&["dataset", "check", bad.to_str().unwrap()]));
+    assert!(err.contains("episode 0, frame 2, field `action`: value 0 is inf"), "{err}");
+}

@@ -5,8 +5,11 @@
 
 pub mod chunks;
 pub mod error;
+pub mod lerobot;
 pub mod normalize;
+pub mod synthetic;
 
 pub use chunks::{ChunkPlan, Episode, EpisodeIndex};
 pub use error::{DataError, Result};
+pub use lerobot::{DatasetInfo, FeatureInfo, LeRobotDataset, Version};
 pub use normalize::{FeatureStats, NormMode, Normalization, Normalizer, StatsAccumulator};

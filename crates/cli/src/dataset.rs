@@ -1,0 +1,61 @@
+//! `gaussvla dataset check`: the validation training runs first, and a summary.
+
+use std::fmt::Write;
+use std::path::Path;
+
+use anyhow::Result;
+use gaussvla_data::{LeRobotDataset, StatsAccumulator, Version};
+
+/// Index columns every LeRobot frame carries; they are checked, not summarised.
+const INDEX_COLUMNS: [&str; 5] = ["timestamp", "frame_index", "episode_index", "index", "task_index"];
+
+fn fmt_values(v: &[f64]) -> String {
+    let shown: Vec<String> = v.iter().take(8).map(|x| format!("{x:.4}")).collect();
+    let more = if v.len() > 8 { format!(", … ({} in all)", v.len()) } else { String::new() };
+    format!("[{}{more}]", shown.join(", "))
+}
+
+pub fn check(path: &Path) -> Result<String> {
+    let ds = LeRobotDataset::open(path)?;
+    let info = &ds.info;
+    let mut out = String::new();
+    let version = match info.version {
+        Version::V30 => "v3.0",
+        Version::V21 => "v2.1",
+    };
+    writeln!(
+        out,
+        "LeRobot dataset {version} at {}: {} episodes, {} frames, {} fps, {} tasks",
+        path.display(),
+        ds.episodes.episodes().len(),
+        info.total_frames,
+        info.fps,
+        ds.tasks.len()
+    )?;
+    let lengths: Vec<usize> = ds.episodes.episodes().iter().map(|e| e.len()).collect();
+    let (min, max) = (lengths.iter().min().copied().unwrap_or(0), lengths.iter().max().copied().unwrap_or(0));
+    writeln!(out, "episode length: {min} to {max} frames")?;
+    writeln!(out, "\nfeatures:")?;
+    for (name, f) in &info.features {
+        let depth = if f.is_depth_map { " (depth map)" } else { "" };
+        writeln!(out, "  {name:<32} {:<8} {:?}{depth}", f.dtype, f.shape)?;
+    }
+    writeln!(out, "\nstatistics (one pass over the data files):")?;
+    for (name, f) in &info.features {
+        if f.is_visual() || INDEX_COLUMNS.contains(&name.as_str()) || !f.dtype.starts_with("float") {
+            continue;
+        }
+        let values = ds.read_feature(name)?;
+        let mut acc = StatsAccumulator::new(f.width());
+        for frame in values.chunks(f.width()) {
+            acc.push(frame);
+        }
+        let s = acc.finish();
+        writeln!(out, "  {name}")?;
+        for (label, v) in [("mean", &s.mean), ("std", &s.std), ("min", &s.min), ("max", &s.max)] {
+            writeln!(out, "    {label:<5} {}", fmt_values(v))?;
+        }
+    }
+    writeln!(out, "\ncheck: ok")?;
+    Ok(out)
+}

@@ -1,0 +1,436 @@
+//! LeRobot datasets (format v3.0 and v2.1) from a local directory: `meta/info.json`, the
+//! episode index, tasks, and the numeric features of the data parquet files, validated before
+//! any training starts. Every error names the file, and where it applies the episode and the
+//! field. (Images and videos are read by a later layer.)
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use arrow_array::{
+    Array, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray, RecordBatch,
+};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ProjectionMask;
+
+use crate::chunks::{Episode, EpisodeIndex};
+use crate::error::{DataError, Result};
+
+/// The dataset format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Version {
+    V30,
+    V21,
+}
+
+/// One feature of `info.json`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureInfo {
+    pub dtype: String,
+    pub shape: Vec<usize>,
+    pub is_depth_map: bool,
+}
+
+impl FeatureInfo {
+    /// Values per frame.
+    pub fn width(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    pub fn is_visual(&self) -> bool {
+        matches!(self.dtype.as_str(), "image" | "video")
+    }
+}
+
+/// `meta/info.json`.
+#[derive(Debug, Clone)]
+pub struct DatasetInfo {
+    pub version: Version,
+    pub fps: f64,
+    pub total_frames: usize,
+    pub total_episodes: usize,
+    pub chunks_size: usize,
+    pub data_path: String,
+    pub features: BTreeMap<String, FeatureInfo>,
+}
+
+/// A LeRobot dataset opened from `root`, with its metadata checked.
+#[derive(Debug, Clone)]
+pub struct LeRobotDataset {
+    pub root: PathBuf,
+    pub info: DatasetInfo,
+    pub episodes: EpisodeIndex,
+    pub tasks: Vec<String>,
+    /// The data files holding the frames, each once.
+    data_files: Vec<PathBuf>,
+}
+
+fn err(file: &Path, message: impl Into<String>) -> DataError {
+    DataError::Stats { file: file.display().to_string(), message: message.into() }
+}
+
+fn read_json(path: &Path) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+    serde_json::from_str(&text).map_err(|e| err(path, format!("not valid JSON: {e}")))
+}
+
+fn field<'a>(v: &'a serde_json::Value, name: &str, path: &Path) -> Result<&'a serde_json::Value> {
+    v.get(name).ok_or_else(|| err(path, format!("missing field `{name}`")))
+}
+
+fn usize_field(v: &serde_json::Value, name: &str, path: &Path) -> Result<usize> {
+    field(v, name, path)?
+        .as_u64()
+        .map(|n| n as usize)
+        .ok_or_else(|| err(path, format!("field `{name}` must be a whole number")))
+}
+
+/// Fills `{name}` and `{name:03d}`-style placeholders of a LeRobot path template.
+fn fill_template(template: &str, values: &[(&str, usize)]) -> String {
+    let mut out = template.to_string();
+    for (name, value) in values {
+        for width in [3usize, 6] {
+            out = out.replace(&format!("{{{name}:0{width}d}}"), &format!("{value:0width$}"));
+        }
+        out = out.replace(&format!("{{{name}}}"), &value.to_string());
+    }
+    out
+}
+
+impl DatasetInfo {
+    pub fn read(root: &Path) -> Result<Self> {
+        let path = root.join("meta/info.json");
+        let v = read_json(&path)?;
+        let version = match field(&v, "codebase_version", &path)?.as_str() {
+            Some("v3.0") => Version::V30,
+            Some("v2.1") => Version::V21,
+            other => {
+                return Err(err(
+                    &path,
+                    format!("`codebase_version` {other:?} is not supported (v3.0 or v2.1)"),
+                ))
+            }
+        };
+        let fps = field(&v, "fps", &path)?
+            .as_f64()
+            .filter(|f| *f > 0.0)
+            .ok_or_else(|| err(&path, "`fps` must be a positive number"))?;
+        let mut features = BTreeMap::new();
+        let map = field(&v, "features", &path)?
+            .as_object()
+            .ok_or_else(|| err(&path, "`features` must be an object"))?;
+        for (name, f) in map {
+            let dtype = f
+                .get("dtype")
+                .and_then(|d| d.as_str())
+                .ok_or_else(|| err(&path, format!("feature `{name}` has no `dtype`")))?;
+            let shape = f
+                .get("shape")
+                .and_then(|s| s.as_array())
+                .and_then(|s| s.iter().map(|d| d.as_u64().map(|d| d as usize)).collect::<Option<Vec<_>>>())
+                .ok_or_else(|| err(&path, format!("feature `{name}` has no integer `shape`")))?;
+            let is_depth_map = f.pointer("/info/is_depth_map").and_then(|b| b.as_bool()).unwrap_or(false);
+            features.insert(name.clone(), FeatureInfo { dtype: dtype.to_string(), shape, is_depth_map });
+        }
+        Ok(Self {
+            version,
+            fps,
+            total_frames: usize_field(&v, "total_frames", &path)?,
+            total_episodes: usize_field(&v, "total_episodes", &path)?,
+            chunks_size: usize_field(&v, "chunks_size", &path)?.max(1),
+            data_path: field(&v, "data_path", &path)?
+                .as_str()
+                .ok_or_else(|| err(&path, "`data_path` must be a string"))?
+                .to_string(),
+            features,
+        })
+    }
+}
+
+/// Reads the named columns of every row of a parquet file as record batches.
+fn read_batches(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>> {
+    let file = File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
+    let schema = builder.parquet_schema();
+    let arrow_schema = builder.schema().clone();
+    let mut roots = Vec::new();
+    for c in columns {
+        let i = arrow_schema.index_of(c).map_err(|_| err(path, format!("missing column `{c}`")))?;
+        roots.push(i);
+    }
+    let mask = ProjectionMask::roots(schema, roots);
+    let reader = builder.with_projection(mask).build().map_err(|e| err(path, e.to_string()))?;
+    reader
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| err(path, format!("unreadable (truncated?): {e}")))
+}
+
+fn int_column(batch: &RecordBatch, name: &str, path: &Path) -> Result<Vec<i64>> {
+    let col = batch.column_by_name(name).ok_or_else(|| err(path, format!("missing column `{name}`")))?;
+    let ints = col
+        .as_any()
+        .downcast_ref::<Int64Array>()
+        .ok_or_else(|| err(path, format!("column `{name}` must be int64, is {:?}", col.data_type())))?;
+    Ok(ints.values().to_vec())
+}
+
+/// The float values of a numeric feature column (scalars, fixed-size lists or lists), row-major.
+fn float_rows(col: &dyn Array) -> Option<(Vec<f32>, Vec<usize>)> {
+    fn floats(a: &dyn Array) -> Option<Vec<f32>> {
+        if let Some(f) = a.as_any().downcast_ref::<Float32Array>() {
+            return Some(f.values().to_vec());
+        }
+        a.as_any().downcast_ref::<Float64Array>().map(|f| f.values().iter().map(|v| *v as f32).collect())
+    }
+    if let Some(l) = col.as_any().downcast_ref::<FixedSizeListArray>() {
+        let w = l.value_length() as usize;
+        let values = floats(l.values().as_ref())?;
+        let offset = l.offset() * w;
+        return Some((values[offset..offset + l.len() * w].to_vec(), vec![w; l.len()]));
+    }
+    if let Some(l) = col.as_any().downcast_ref::<ListArray>() {
+        let values = floats(l.values().as_ref())?;
+        let offsets = l.value_offsets();
+        let widths = offsets.windows(2).map(|w| (w[1] - w[0]) as usize).collect();
+        let (a, b) = (offsets[0] as usize, offsets[offsets.len() - 1] as usize);
+        return Some((values[a..b].to_vec(), widths));
+    }
+    floats(col).map(|v| {
+        let n = v.len();
+        (v, vec![1; n])
+    })
+}
+
+impl LeRobotDataset {
+    /// Opens and checks the metadata: info, episodes (contiguous, non-overlapping index
+    /// ranges covering every frame) and tasks.
+    pub fn open(root: &Path) -> Result<Self> {
+        let info = DatasetInfo::read(root)?;
+        let (episodes, mut data_files, tasks) = match info.version {
+            Version::V30 => Self::episodes_v30(root, &info)?,
+            Version::V21 => Self::episodes_v21(root, &info)?,
+        };
+        if episodes.len() != info.total_episodes {
+            return Err(err(
+                &root.join("meta/info.json"),
+                format!(
+                    "`total_episodes` is {} but {} episodes are listed",
+                    info.total_episodes,
+                    episodes.len()
+                ),
+            ));
+        }
+        let index = EpisodeIndex::new(episodes, info.total_frames)?;
+        data_files.sort();
+        data_files.dedup();
+        Ok(Self { root: root.to_path_buf(), info, episodes: index, tasks, data_files })
+    }
+
+    fn episodes_v30(root: &Path, info: &DatasetInfo) -> Result<(Vec<Episode>, Vec<PathBuf>, Vec<String>)> {
+        let dir = root.join("meta/episodes");
+        let mut files = Vec::new();
+        for chunk in std::fs::read_dir(&dir)
+            .map_err(|e| DataError::Io { path: dir.display().to_string(), source: e })?
+        {
+            let chunk =
+                chunk.map_err(|e| DataError::Io { path: dir.display().to_string(), source: e })?.path();
+            for f in std::fs::read_dir(&chunk)
+                .map_err(|e| DataError::Io { path: chunk.display().to_string(), source: e })?
+            {
+                let f = f.map_err(|e| DataError::Io { path: chunk.display().to_string(), source: e })?.path();
+                if f.extension().is_some_and(|e| e == "parquet") {
+                    files.push(f);
+                }
+            }
+        }
+        files.sort();
+        let cols = [
+            "episode_index",
+            "length",
+            "dataset_from_index",
+            "dataset_to_index",
+            "data/chunk_index",
+            "data/file_index",
+        ];
+        let mut episodes = Vec::new();
+        let mut data = Vec::new();
+        for f in &files {
+            for batch in read_batches(f, &cols)? {
+                let c: Vec<Vec<i64>> =
+                    cols.iter().map(|n| int_column(&batch, n, f)).collect::<Result<_>>()?;
+                // One row per episode: the columns of `cols`, in order.
+                for r in (0..batch.num_rows()).map(|r| c.iter().map(|col| col[r]).collect::<Vec<i64>>()) {
+                    let (from, to) = (r[2] as usize, r[3] as usize);
+                    if r[1] as usize != to.saturating_sub(from) {
+                        return Err(err(
+                            f,
+                            format!(
+                                "episode {}: `length` {} disagrees with index range {from}..{to}",
+                                r[0], r[1]
+                            ),
+                        ));
+                    }
+                    let episode = Episode { index: r[0] as u64, from, to };
+                    let file = root.join(fill_template(
+                        &info.data_path,
+                        &[("chunk_index", r[4] as usize), ("file_index", r[5] as usize)],
+                    ));
+                    episodes.push(episode);
+                    data.push(file);
+                }
+            }
+        }
+        let tasks_path = root.join("meta/tasks.parquet");
+        let mut tasks = Vec::new();
+        if tasks_path.is_file() {
+            for batch in read_batches(&tasks_path, &["task_index"])? {
+                tasks.extend(
+                    int_column(&batch, "task_index", &tasks_path)?.into_iter().map(|i| format!("task {i}")),
+                );
+            }
+        }
+        Ok((episodes, data, tasks))
+    }
+
+    fn episodes_v21(root: &Path, info: &DatasetInfo) -> Result<(Vec<Episode>, Vec<PathBuf>, Vec<String>)> {
+        let path = root.join("meta/episodes.jsonl");
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+        let mut rows = Vec::new();
+        for (line_no, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let v: serde_json::Value =
+                serde_json::from_str(line).map_err(|e| err(&path, format!("line {}: {e}", line_no + 1)))?;
+            let idx = v
+                .get("episode_index")
+                .and_then(|x| x.as_u64())
+                .ok_or_else(|| err(&path, format!("line {}: missing `episode_index`", line_no + 1)))?;
+            let len = v.get("length").and_then(|x| x.as_u64()).ok_or_else(|| {
+                err(&path, format!("line {}: episode {idx}: missing `length`", line_no + 1))
+            })?;
+            rows.push((idx, len as usize));
+        }
+        rows.sort();
+        let mut from = 0;
+        let mut episodes = Vec::new();
+        let mut data = Vec::new();
+        for (idx, len) in rows {
+            let episode = Episode { index: idx, from, to: from + len };
+            let chunk = idx as usize / info.chunks_size;
+            let file = root.join(fill_template(
+                &info.data_path,
+                &[("episode_chunk", chunk), ("episode_index", idx as usize)],
+            ));
+            episodes.push(episode);
+            data.push(file);
+            from += len;
+        }
+        let tasks_path = root.join("meta/tasks.jsonl");
+        let tasks = match std::fs::read_to_string(&tasks_path) {
+            Ok(t) => t
+                .lines()
+                .filter(|l| !l.trim().is_empty())
+                .map(|l| {
+                    let v: serde_json::Value =
+                        serde_json::from_str(l).map_err(|e| err(&tasks_path, e.to_string()))?;
+                    Ok(v.get("task").and_then(|t| t.as_str()).unwrap_or_default().to_string())
+                })
+                .collect::<Result<Vec<_>>>()?,
+            Err(_) => Vec::new(),
+        };
+        Ok((episodes, data, tasks))
+    }
+
+    /// Every frame of a numeric feature (frames × width, row-major), checked: present, float,
+    /// of the width `info.json` gives, finite, and stored in frame order with the episode
+    /// indices of the episode table.
+    pub fn read_feature(&self, name: &str) -> Result<Vec<f32>> {
+        // (rows are placed by their `index`, so files may be read in any order)
+        let info_path = self.root.join("meta/info.json");
+        let feature =
+            self.info.features.get(name).ok_or_else(|| err(&info_path, format!("no feature `{name}`")))?;
+        if feature.is_visual() {
+            return Err(err(&info_path, format!("feature `{name}` is {}, not numeric", feature.dtype)));
+        }
+        let width = feature.width();
+        let mut out = vec![0f32; self.info.total_frames * width];
+        let mut seen = vec![false; self.info.total_frames];
+        for file in &self.data_files {
+            for batch in read_batches(file, &[name, "index", "episode_index"])? {
+                let index = int_column(&batch, "index", file)?;
+                let episode_index = int_column(&batch, "episode_index", file)?;
+                let col = batch
+                    .column_by_name(name)
+                    .ok_or_else(|| err(file, format!("missing column `{name}`")))?;
+                let (values, widths) = float_rows(col.as_ref()).ok_or_else(|| {
+                    err(file, format!("column `{name}` must hold floats, is {:?}", col.data_type()))
+                })?;
+                let mut offset = 0;
+                for (r, w) in widths.iter().enumerate() {
+                    let (frame, ep) = (index[r], episode_index[r]);
+                    let at = format!("episode {ep}, frame {frame}, field `{name}`");
+                    if *w != width {
+                        return Err(err(
+                            file,
+                            format!("{at}: {w} values, expected {width} (shape {:?})", feature.shape),
+                        ));
+                    }
+                    let row = &values[offset..offset + w];
+                    offset += w;
+                    if let Some(i) = row.iter().position(|v| !v.is_finite()) {
+                        return Err(err(file, format!("{at}: value {i} is {}", row[i])));
+                    }
+                    let frame = usize::try_from(frame)
+                        .ok()
+                        .filter(|f| *f < self.info.total_frames)
+                        .ok_or_else(|| {
+                            err(file, format!("{at}: `index` {frame} outside 0..{}", self.info.total_frames))
+                        })?;
+                    match self.episodes.episode_of(frame) {
+                        Some(e) if e.index as i64 == ep => {}
+                        _ => {
+                            return Err(err(
+                                file,
+                                format!(
+                                "{at}: frame {frame} does not belong to episode {ep} in the episode table"
+                            ),
+                            ))
+                        }
+                    }
+                    if std::mem::replace(&mut seen[frame], true) {
+                        return Err(err(file, format!("{at}: frame {frame} is stored twice")));
+                    }
+                    out[frame * width..(frame + 1) * width].copy_from_slice(row);
+                }
+            }
+        }
+        if let Some(frame) = seen.iter().position(|s| !s) {
+            let ep = self.episodes.episode_of(frame).map_or(0, |e| e.index);
+            return Err(err(
+                &self.root.join(&self.info.data_path),
+                format!("episode {ep}, frame {frame}, field `{name}`: no data file holds this frame"),
+            ));
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn path_templates_are_filled() {
+        let t = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+        assert_eq!(
+            fill_template(t, &[("chunk_index", 0), ("file_index", 12)]),
+            "data/chunk-000/file-012.parquet"
+        );
+        let t = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet";
+        assert_eq!(
+            fill_template(t, &[("episode_chunk", 1), ("episode_index", 1234)]),
+            "data/chunk-001/episode_001234.parquet"
+        );
+    }
+}

@@ -1,0 +1,111 @@
+//! LeRobot v3.0 and v2.1 datasets written here with the parquet writer, read back, and every
+//! malformation caught with an error naming the file, the episode and the field.
+
+use gaussvla_data::synthetic::{
+    action, all_frames, frame_columns, state, write_parquet, write_v21, write_v30, ACTION_DIM,
+};
+use gaussvla_data::{LeRobotDataset, Version};
+
+fn expected_actions() -> Vec<f32> {
+    (0..8).flat_map(action).collect()
+}
+
+#[test]
+fn a_v30_dataset_reads_back_exactly() {
+    let root = write_v30("v30", [(0, 5), (5, 8)], |_| {});
+    let ds = LeRobotDataset::open(&root).unwrap();
+    assert_eq!(ds.info.version, Version::V30);
+    assert_eq!(ds.info.fps, 10.0);
+    assert_eq!(
+        ds.episodes.episodes().iter().map(|e| (e.from, e.to)).collect::<Vec<_>>(),
+        vec![(0, 5), (5, 8)]
+    );
+    assert_eq!(ds.read_feature("action").unwrap(), expected_actions());
+    assert_eq!(ds.read_feature("observation.state").unwrap(), (0..8).flat_map(state).collect::<Vec<_>>());
+    assert!(ds.info.features["observation.images.top"].is_visual());
+    assert_eq!(ds.tasks.len(), 1);
+}
+
+#[test]
+fn a_v21_dataset_reads_back_exactly() {
+    let root = write_v21("v21");
+    let ds = LeRobotDataset::open(&root).unwrap();
+    assert_eq!(ds.info.version, Version::V21);
+    assert_eq!(ds.read_feature("action").unwrap(), expected_actions());
+    assert_eq!(ds.tasks, vec!["pick up the cube".to_string()]);
+}
+
+#[test]
+fn non_finite_values_name_file_episode_frame_and_field() {
+    let root = write_v30("nan", [(0, 5), (5, 8)], |a| a[6][1] = f32::NAN);
+    let e = LeRobotDataset::open(&root).unwrap().read_feature("action").unwrap_err().to_string();
+    assert!(
+        e.contains("file-000.parquet") && e.contains("episode 1, frame 6, field `action`: value 1 is NaN"),
+        "{e}"
+    );
+}
+
+#[test]
+fn wrong_widths_missing_features_and_bad_ranges_are_named() {
+    let root = write_v30("width", [(0, 5), (5, 8)], |_| {});
+    let info = std::fs::read_to_string(root.join("meta/info.json")).unwrap();
+    std::fs::write(
+        root.join("meta/info.json"),
+        info.replace(&format!("\"shape\": [{ACTION_DIM}]"), "\"shape\": [4]"),
+    )
+    .unwrap();
+    let e = LeRobotDataset::open(&root).unwrap().read_feature("action").unwrap_err().to_string();
+    assert!(e.contains("episode 0, frame 0, field `action`: 3 values, expected 4"), "{e}");
+
+    let root = write_v30("missing", [(0, 5), (5, 8)], |_| {});
+    let e =
+        LeRobotDataset::open(&root).unwrap().read_feature("observation.velocity").unwrap_err().to_string();
+    assert!(e.contains("info.json") && e.contains("no feature `observation.velocity`"), "{e}");
+    let e =
+        LeRobotDataset::open(&root).unwrap().read_feature("observation.images.top").unwrap_err().to_string();
+    assert!(e.contains("is video, not numeric"), "{e}");
+
+    // The episode table says 8 frames but one episode's file lacks its last frame.
+    let root = write_v21("short");
+    let frames: Vec<_> = all_frames().into_iter().filter(|f| f.1 == 1 && f.2 < 2).collect();
+    let actions = frames.iter().map(|f| action(f.0)).collect();
+    write_parquet(&root.join("data/chunk-000/episode_000001.parquet"), frame_columns(&frames, actions));
+    let e = LeRobotDataset::open(&root).unwrap().read_feature("action").unwrap_err().to_string();
+    assert!(e.contains("episode 1, frame 7, field `action`: no data file holds this frame"), "{e}");
+
+    let root = write_v30("overlap", [(0, 5), (4, 8)], |_| {});
+    let e = LeRobotDataset::open(&root).unwrap_err().to_string();
+    assert!(e.contains("episode 1 (frames 4..8) overlaps"), "{e}");
+    let root = write_v30("gap", [(0, 4), (5, 8)], |_| {});
+    let e = LeRobotDataset::open(&root).unwrap_err().to_string();
+    assert!(e.contains("frames 4..5 belong to no episode"), "{e}");
+}
+
+#[test]
+fn truncated_files_and_bad_metadata_are_named() {
+    let root = write_v30("truncated", [(0, 5), (5, 8)], |_| {});
+    let data = root.join("data/chunk-000/file-000.parquet");
+    let bytes = std::fs::read(&data).unwrap();
+    std::fs::write(&data, &bytes[..bytes.len() / 2]).unwrap();
+    let e = LeRobotDataset::open(&root).unwrap().read_feature("action").unwrap_err().to_string();
+    assert!(e.contains("file-000.parquet") && e.contains("not a readable parquet file"), "{e}");
+
+    let root = write_v21("badmeta");
+    let info = std::fs::read_to_string(root.join("meta/info.json")).unwrap();
+    std::fs::write(root.join("meta/info.json"), info.replace("\"v2.1\"", "\"v1.6\"")).unwrap();
+    let e = LeRobotDataset::open(&root).unwrap_err().to_string();
+    assert!(
+        e.contains("info.json") && e.contains("`codebase_version` Some(\"v1.6\") is not supported"),
+        "{e}"
+    );
+    std::fs::write(root.join("meta/info.json"), info.replace("\"fps\": 10,", "")).unwrap();
+    let e = LeRobotDataset::open(&root).unwrap_err().to_string();
+    assert!(e.contains("missing field `fps`"), "{e}");
+    std::fs::write(
+        root.join("meta/info.json"),
+        info.replace("\"total_episodes\": 2", "\"total_episodes\": 3"),
+    )
+    .unwrap();
+    let e = LeRobotDataset::open(&root).unwrap_err().to_string();
+    assert!(e.contains("`total_episodes` is 3 but 2 episodes are listed"), "{e}");
+}
