@@ -35,6 +35,12 @@ pub fn check(path: &Path) -> Result<String> {
     let lengths: Vec<usize> = ds.episodes.episodes().iter().map(|e| e.len()).collect();
     let (min, max) = (lengths.iter().min().copied().unwrap_or(0), lengths.iter().max().copied().unwrap_or(0));
     writeln!(out, "episode length: {min} to {max} frames")?;
+    for (i, task) in ds.tasks.iter().enumerate().take(5) {
+        writeln!(out, "task {i}: {task}")?;
+    }
+    if ds.tasks.len() > 5 {
+        writeln!(out, "… and {} more tasks", ds.tasks.len() - 5)?;
+    }
     writeln!(out, "\nfeatures:")?;
     for (name, f) in &info.features {
         let depth = if f.is_depth_map { " (depth map)" } else { "" };

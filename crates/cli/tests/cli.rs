@@ -234,6 +234,7 @@ fn dataset_check_summarises_good_data_and_names_bad_data() {
     for needle in [
         "LeRobot dataset v3.0",
         "2 episodes, 8 frames, 10 fps",
+        "task 0: pick up the cube",
         "observation.images.top",
         "action",
         "mean ",

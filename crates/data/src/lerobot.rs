@@ -167,6 +167,34 @@ fn read_batches(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>> {
         .map_err(|e| err(path, format!("unreadable (truncated?): {e}")))
 }
 
+/// Task texts of a v3.0 `meta/tasks.parquet`, in `task_index` order. pandas writes the text as
+/// the frame's index (`task` or `__index_level_0__`).
+fn read_tasks_v30(path: &Path) -> Result<Vec<String>> {
+    let file = File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
+    let text_column =
+        ["task", "__index_level_0__"].into_iter().find(|c| builder.schema().index_of(c).is_ok());
+    drop(builder);
+    let mut columns = vec!["task_index"];
+    columns.extend(text_column);
+    let mut tasks = Vec::new();
+    for batch in read_batches(path, &columns)? {
+        let index = int_column(&batch, "task_index", path)?;
+        let texts = text_column.and_then(|c| batch.column_by_name(c)).and_then(|c| {
+            c.as_any()
+                .downcast_ref::<arrow_array::StringArray>()
+                .map(|s| (0..s.len()).map(|i| s.value(i).to_string()).collect::<Vec<_>>())
+        });
+        for (row, i) in index.iter().enumerate() {
+            let text = texts.as_ref().map_or_else(|| format!("task {i}"), |t| t[row].clone());
+            tasks.push((*i, text));
+        }
+    }
+    tasks.sort();
+    Ok(tasks.into_iter().map(|(_, t)| t).collect())
+}
+
 fn int_column(batch: &RecordBatch, name: &str, path: &Path) -> Result<Vec<i64>> {
     let col = batch.column_by_name(name).ok_or_else(|| err(path, format!("missing column `{name}`")))?;
     let ints = col
@@ -283,14 +311,7 @@ impl LeRobotDataset {
             }
         }
         let tasks_path = root.join("meta/tasks.parquet");
-        let mut tasks = Vec::new();
-        if tasks_path.is_file() {
-            for batch in read_batches(&tasks_path, &["task_index"])? {
-                tasks.extend(
-                    int_column(&batch, "task_index", &tasks_path)?.into_iter().map(|i| format!("task {i}")),
-                );
-            }
-        }
+        let tasks = if tasks_path.is_file() { read_tasks_v30(&tasks_path)? } else { Vec::new() };
         Ok((episodes, data, tasks))
     }
 

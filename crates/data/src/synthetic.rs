@@ -122,7 +122,8 @@ pub fn write_v30(tag: &str, ranges: [(usize, usize); 2], edit: impl Fn(&mut Vec<
             ("data/file_index", ints(vec![0, 0])),
         ],
     );
-    write_parquet(&root.join("meta/tasks.parquet"), vec![("task_index", ints(vec![0]))]);
+    let task: ArrayRef = Arc::new(arrow_array::StringArray::from(vec!["pick up the cube"]));
+    write_parquet(&root.join("meta/tasks.parquet"), vec![("task_index", ints(vec![0])), ("task", task)]);
     let frames = all_frames();
     let mut actions: Vec<Vec<f32>> = frames.iter().map(|f| action(f.0)).collect();
     edit(&mut actions);

@@ -23,7 +23,7 @@ fn a_v30_dataset_reads_back_exactly() {
     assert_eq!(ds.read_feature("action").unwrap(), expected_actions());
     assert_eq!(ds.read_feature("observation.state").unwrap(), (0..8).flat_map(state).collect::<Vec<_>>());
     assert!(ds.info.features["observation.images.top"].is_visual());
-    assert_eq!(ds.tasks.len(), 1);
+    assert_eq!(ds.tasks, vec!["pick up the cube".to_string()]);
 }
 
 #[test]
