@@ -33,8 +33,8 @@ pub fn report(cfg: &GaussVlaConfig, weights: Option<&HashMap<String, Tensor>>) -
     let mut out = String::new();
     writeln!(
         out,
-        "configuration: visual_tokens={:?} dacot={} cot_supervision={} confidence_bias={}",
-        cfg.visual_tokens,
+        "configuration: visual_tokens={} dacot={} cot_supervision={} confidence_bias={}",
+        cfg.visual_tokens.name(),
         on_off(cfg.dacot.is_on()),
         on_off(cfg.cot_supervision.is_on()),
         on_off(cfg.confidence_bias.is_on())

@@ -20,6 +20,17 @@ pub enum VisualTokens {
     Flat2dDepth,
 }
 
+impl VisualTokens {
+    /// The configuration name: `gst`, `flat2d` or `flat2d_depth`.
+    pub fn name(self) -> &'static str {
+        match self {
+            VisualTokens::Gst => "gst",
+            VisualTokens::Flat2d => "flat2d",
+            VisualTokens::Flat2dDepth => "flat2d_depth",
+        }
+    }
+}
+
 /// An on/off switch. Written as `"on"` / `"off"`; `true` / `false` are accepted on reading.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Switch(pub bool);

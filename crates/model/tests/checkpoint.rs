@@ -148,6 +148,14 @@ fn config_json_missing_fields_take_paper_defaults() {
     let text = GaussVlaConfig::tiny().to_json_string();
     assert_eq!(GaussVlaConfig::from_json_str(&text).unwrap(), GaussVlaConfig::tiny());
     assert!(text.contains(r#""visual_tokens": "gst""#) && text.contains(r#""dacot": "on""#));
+    for v in [
+        gaussvla_model::VisualTokens::Gst,
+        gaussvla_model::VisualTokens::Flat2d,
+        gaussvla_model::VisualTokens::Flat2dDepth,
+    ] {
+        let json = serde_json_name(v);
+        assert_eq!(json, v.name());
+    }
     let err = GaussVlaConfig::from_json_str(r#"{"dacot": "maybe"}"#).unwrap_err().to_string();
     assert!(err.contains("expected \"on\" or \"off\""), "{err}");
     let mut cfg = GaussVlaConfig::tiny();
@@ -169,4 +177,13 @@ fn tempdir(tag: &str) -> std::path::PathBuf {
 /// Tests return errors of either crate.
 mod anyhow_free {
     pub type R = Result<(), Box<dyn std::error::Error>>;
+}
+
+/// The name serde writes for a variant.
+fn serde_json_name(v: gaussvla_model::VisualTokens) -> String {
+    let mut cfg = GaussVlaConfig::tiny();
+    cfg.visual_tokens = v;
+    let text = cfg.to_json_string();
+    let start = text.find("\"visual_tokens\": \"").unwrap() + "\"visual_tokens\": \"".len();
+    text[start..].split('"').next().unwrap().to_string()
 }
