@@ -81,19 +81,7 @@ impl AdamW {
         state: &std::collections::HashMap<String, Tensor>,
         file: &str,
     ) -> Result<()> {
-        let get = |key: &str, shape: &candle_core::Shape| -> Result<Vec<f32>> {
-            let t = state
-                .get(key)
-                .ok_or_else(|| candle_core::Error::Msg(format!("{file}: missing tensor `{key}`")))?;
-            if t.shape() != shape {
-                candle_core::bail!(
-                    "{file}: tensor `{key}` has shape {:?}, expected {:?}",
-                    t.dims(),
-                    shape.dims()
-                );
-            }
-            t.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()
-        };
+        let get = |key: &str, shape: &candle_core::Shape| state_values(state, key, shape, file);
         let step = get("step", &candle_core::Shape::from(1))?[0];
         if !(step >= 0.0 && step.fract() == 0.0) {
             candle_core::bail!("{file}: `step` must be a whole number, got {step}");
@@ -209,6 +197,21 @@ impl InplaceOp2 for FusedUpdate<'_> {
         self.update.apply(&mut p[p0..p1], &g[g0..g1], m, v);
         Ok(())
     }
+}
+
+/// The values of `state[key]`, which must exist with `shape`; errors name the file and key.
+pub(crate) fn state_values(
+    state: &std::collections::HashMap<String, Tensor>,
+    key: &str,
+    shape: &candle_core::Shape,
+    file: &str,
+) -> Result<Vec<f32>> {
+    let t =
+        state.get(key).ok_or_else(|| candle_core::Error::Msg(format!("{file}: missing tensor `{key}`")))?;
+    if t.shape() != shape {
+        candle_core::bail!("{file}: tensor `{key}` has shape {:?}, expected {:?}", t.dims(), shape.dims());
+    }
+    t.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()
 }
 
 #[cfg(test)]

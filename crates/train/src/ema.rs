@@ -51,18 +51,7 @@ impl Ema {
     /// Restores the shadow from `ema.NAME` tensors.
     pub fn import(&mut self, state: &HashMap<String, Tensor>, file: &str) -> Result<()> {
         for (name, shadow, shape) in &mut self.shadow {
-            let key = format!("ema.{name}");
-            let t = state
-                .get(&key)
-                .ok_or_else(|| candle_core::Error::Msg(format!("{file}: missing tensor `{key}`")))?;
-            if t.shape() != shape {
-                candle_core::bail!(
-                    "{file}: tensor `{key}` has shape {:?}, expected {:?}",
-                    t.dims(),
-                    shape.dims()
-                );
-            }
-            *shadow = t.flatten_all()?.to_vec1::<f32>()?;
+            *shadow = crate::adamw::state_values(state, &format!("ema.{name}"), shape, file)?;
         }
         Ok(())
     }
