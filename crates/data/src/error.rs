@@ -8,6 +8,9 @@ pub enum DataError {
     /// Episodes whose index ranges are empty, overlap or leave gaps.
     #[error("episodes: {0}")]
     Episodes(String),
+    /// A data config that does not fit the dataset or the model.
+    #[error("data config: {0}")]
+    Config(String),
     #[error("{path}: {source}")]
     Io { path: String, source: std::io::Error },
     #[error(transparent)]

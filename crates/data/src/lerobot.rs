@@ -1,14 +1,15 @@
 //! LeRobot datasets (format v3.0 and v2.1) from a local directory: `meta/info.json`, the
 //! episode index, tasks, and the numeric features of the data parquet files, validated before
 //! any training starts. Every error names the file, and where it applies the episode and the
-//! field. (Images and videos are read by a later layer.)
+//! field. Image features are read as their encoded bytes; decoding happens in the loader.
 
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use arrow_array::{
-    Array, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray, RecordBatch,
+    Array, BinaryArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, LargeBinaryArray,
+    ListArray, RecordBatch, StructArray,
 };
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
@@ -28,6 +29,8 @@ pub enum Version {
 pub struct FeatureInfo {
     pub dtype: String,
     pub shape: Vec<usize>,
+    /// Axis names (`["height", "width", "channel"]`), when `info.json` gives them.
+    pub names: Vec<String>,
     pub is_depth_map: bool,
 }
 
@@ -131,7 +134,13 @@ impl DatasetInfo {
                 .and_then(|s| s.iter().map(|d| d.as_u64().map(|d| d as usize)).collect::<Option<Vec<_>>>())
                 .ok_or_else(|| err(&path, format!("feature `{name}` has no integer `shape`")))?;
             let is_depth_map = f.pointer("/info/is_depth_map").and_then(|b| b.as_bool()).unwrap_or(false);
-            features.insert(name.clone(), FeatureInfo { dtype: dtype.to_string(), shape, is_depth_map });
+            let names = f
+                .get("names")
+                .and_then(|n| n.as_array())
+                .map(|n| n.iter().filter_map(|x| x.as_str().map(str::to_string)).collect())
+                .unwrap_or_default();
+            features
+                .insert(name.clone(), FeatureInfo { dtype: dtype.to_string(), shape, names, is_depth_map });
         }
         Ok(Self {
             version,
@@ -367,16 +376,111 @@ impl LeRobotDataset {
     /// of the width `info.json` gives, finite, and stored in frame order with the episode
     /// indices of the episode table.
     pub fn read_feature(&self, name: &str) -> Result<Vec<f32>> {
-        // (rows are placed by their `index`, so files may be read in any order)
-        let info_path = self.root.join("meta/info.json");
-        let feature =
-            self.info.features.get(name).ok_or_else(|| err(&info_path, format!("no feature `{name}`")))?;
+        let feature = self.feature(name)?;
         if feature.is_visual() {
-            return Err(err(&info_path, format!("feature `{name}` is {}, not numeric", feature.dtype)));
+            return Err(err(
+                &self.info_path(),
+                format!("feature `{name}` is {}, not numeric", feature.dtype),
+            ));
         }
         let width = feature.width();
-        let mut out = vec![0f32; self.info.total_frames * width];
-        let mut seen = vec![false; self.info.total_frames];
+        let rows = self.read_rows(name, |col| {
+            let (values, widths) = float_rows(col)
+                .ok_or_else(|| format!("column `{name}` must hold floats, is {:?}", col.data_type()))?;
+            let mut offset = 0;
+            Ok(widths
+                .iter()
+                .map(|w| {
+                    let row = &values[offset..offset + w];
+                    offset += w;
+                    if *w != width {
+                        return Err(format!("{w} values, expected {width} (shape {:?})", feature.shape));
+                    }
+                    match row.iter().position(|v| !v.is_finite()) {
+                        Some(i) => Err(format!("value {i} is {}", row[i])),
+                        None => Ok(row.to_vec()),
+                    }
+                })
+                .collect())
+        })?;
+        Ok(rows.concat())
+    }
+
+    /// The `task_index` of every frame, checked against the task table when there is one.
+    pub fn read_task_index(&self) -> Result<Vec<usize>> {
+        let tasks = self.tasks.len();
+        self.read_rows("task_index", |col| {
+            let ints = col
+                .as_any()
+                .downcast_ref::<Int64Array>()
+                .ok_or_else(|| format!("column `task_index` must be int64, is {:?}", col.data_type()))?;
+            Ok(ints
+                .values()
+                .iter()
+                .map(|&t| match usize::try_from(t) {
+                    Ok(t) if tasks == 0 || t < tasks => Ok(t),
+                    _ => Err(format!("`task_index` {t} is not one of the {tasks} tasks")),
+                })
+                .collect())
+        })
+    }
+
+    /// The encoded bytes (PNG, JPEG or TIFF) of every frame of an `image` feature, stored in
+    /// the parquet as a struct of `bytes` and `path` (or as plain binary).
+    pub fn read_image_bytes(&self, name: &str) -> Result<Vec<Vec<u8>>> {
+        let feature = self.feature(name)?;
+        if feature.dtype != "image" {
+            return Err(err(
+                &self.info_path(),
+                format!("feature `{name}` is {}, expected an `image` feature", feature.dtype),
+            ));
+        }
+        self.read_rows(name, |col| {
+            let binary = match col.as_any().downcast_ref::<StructArray>() {
+                Some(s) => s.column_by_name("bytes").ok_or_else(|| {
+                    format!("column `{name}` is a struct without a `bytes` field: {:?}", col.data_type())
+                })?,
+                None => col,
+            };
+            let rows: Vec<Option<&[u8]>> = if let Some(b) = binary.as_any().downcast_ref::<BinaryArray>() {
+                (0..b.len()).map(|i| b.is_valid(i).then(|| b.value(i))).collect()
+            } else if let Some(b) = binary.as_any().downcast_ref::<LargeBinaryArray>() {
+                (0..b.len()).map(|i| b.is_valid(i).then(|| b.value(i))).collect()
+            } else {
+                return Err(format!("column `{name}` must hold image bytes, is {:?}", col.data_type()));
+            };
+            Ok(rows
+                .into_iter()
+                .map(|r| match r {
+                    Some(bytes) if !bytes.is_empty() => Ok(bytes.to_vec()),
+                    _ => Err("no image bytes (null or empty)".to_string()),
+                })
+                .collect())
+        })
+    }
+
+    fn info_path(&self) -> PathBuf {
+        self.root.join("meta/info.json")
+    }
+
+    /// The feature `name` of `info.json`.
+    pub fn feature(&self, name: &str) -> Result<&FeatureInfo> {
+        self.info.features.get(name).ok_or_else(|| {
+            let known: Vec<&str> = self.info.features.keys().map(String::as_str).collect();
+            err(&self.info_path(), format!("no feature `{name}` (features: {})", known.join(", ")))
+        })
+    }
+
+    /// One value per frame of column `name`, from every data file: `extract` turns a batch's
+    /// column into one value (or a problem) per row; rows are placed by their `index`, which
+    /// must be in range, belong to the episode the row names, and occur exactly once.
+    fn read_rows<T>(
+        &self,
+        name: &str,
+        mut extract: impl FnMut(&dyn Array) -> std::result::Result<Vec<std::result::Result<T, String>>, String>,
+    ) -> Result<Vec<T>> {
+        let total = self.info.total_frames;
+        let mut out: Vec<Option<T>> = (0..total).map(|_| None).collect();
         for file in &self.data_files {
             for batch in read_batches(file, &[name, "index", "episode_index"])? {
                 let index = int_column(&batch, "index", file)?;
@@ -384,56 +488,44 @@ impl LeRobotDataset {
                 let col = batch
                     .column_by_name(name)
                     .ok_or_else(|| err(file, format!("missing column `{name}`")))?;
-                let (values, widths) = float_rows(col.as_ref()).ok_or_else(|| {
-                    err(file, format!("column `{name}` must hold floats, is {:?}", col.data_type()))
-                })?;
-                let mut offset = 0;
-                for (r, w) in widths.iter().enumerate() {
+                let values = extract(col.as_ref()).map_err(|m| err(file, m))?;
+                for (r, value) in values.into_iter().enumerate() {
                     let (frame, ep) = (index[r], episode_index[r]);
                     let at = format!("episode {ep}, frame {frame}, field `{name}`");
-                    if *w != width {
-                        return Err(err(
-                            file,
-                            format!("{at}: {w} values, expected {width} (shape {:?})", feature.shape),
-                        ));
-                    }
-                    let row = &values[offset..offset + w];
-                    offset += w;
-                    if let Some(i) = row.iter().position(|v| !v.is_finite()) {
-                        return Err(err(file, format!("{at}: value {i} is {}", row[i])));
-                    }
+                    let value = value.map_err(|m| err(file, format!("{at}: {m}")))?;
                     let frame = usize::try_from(frame)
                         .ok()
-                        .filter(|f| *f < self.info.total_frames)
-                        .ok_or_else(|| {
-                            err(file, format!("{at}: `index` {frame} outside 0..{}", self.info.total_frames))
-                        })?;
+                        .filter(|f| *f < total)
+                        .ok_or_else(|| err(file, format!("{at}: `index` {frame} outside 0..{total}")))?;
                     match self.episodes.episode_of(frame) {
                         Some(e) if e.index as i64 == ep => {}
                         _ => {
                             return Err(err(
                                 file,
                                 format!(
-                                "{at}: frame {frame} does not belong to episode {ep} in the episode table"
-                            ),
+                                    "{at}: frame {frame} does not belong to episode {ep} in the episode table"
+                                ),
                             ))
                         }
                     }
-                    if std::mem::replace(&mut seen[frame], true) {
+                    if out[frame].replace(value).is_some() {
                         return Err(err(file, format!("{at}: frame {frame} is stored twice")));
                     }
-                    out[frame * width..(frame + 1) * width].copy_from_slice(row);
                 }
             }
         }
-        if let Some(frame) = seen.iter().position(|s| !s) {
-            let ep = self.episodes.episode_of(frame).map_or(0, |e| e.index);
-            return Err(err(
-                &self.root.join(&self.info.data_path),
-                format!("episode {ep}, frame {frame}, field `{name}`: no data file holds this frame"),
-            ));
-        }
-        Ok(out)
+        out.into_iter()
+            .enumerate()
+            .map(|(frame, v)| {
+                v.ok_or_else(|| {
+                    let ep = self.episodes.episode_of(frame).map_or(0, |e| e.index);
+                    err(
+                        &self.root.join(&self.info.data_path),
+                        format!("episode {ep}, frame {frame}, field `{name}`: no data file holds this frame"),
+                    )
+                })
+            })
+            .collect()
     }
 }
 

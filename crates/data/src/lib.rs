@@ -3,10 +3,15 @@
 //! `normalization.json`, and the sample windows of an episode — T_o observation frames ending
 //! at t and the next H actions, padded at the episode's end with a pad mask.
 
+pub mod camera;
 pub mod chunks;
 pub mod error;
+pub mod generate;
+pub mod language;
 pub mod lerobot;
+pub mod loader;
 pub mod normalize;
+pub mod source;
 pub mod synthetic;
 
 pub use chunks::{ChunkPlan, Episode, EpisodeIndex};

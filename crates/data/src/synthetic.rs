@@ -2,13 +2,10 @@
 //! examples: two episodes (5 and 3 frames) of `action` (3) and `observation.state` (2) with
 //! known values, a video feature in the metadata, and the index columns.
 
-use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow_array::{ArrayRef, FixedSizeListArray, Float32Array, Int64Array, RecordBatch};
-use arrow_schema::{DataType, Field, Schema};
-use parquet::arrow::ArrowWriter;
+use arrow_array::{ArrayRef, Float32Array};
 
 pub const ACTION_DIM: usize = 3;
 pub const STATE_DIM: usize = 2;
@@ -24,25 +21,16 @@ pub fn state(frame: usize) -> Vec<f32> {
 }
 
 pub fn list(rows: Vec<Vec<f32>>, width: usize) -> ArrayRef {
-    let values = Float32Array::from(rows.concat());
-    let item = Arc::new(Field::new("item", DataType::Float32, true));
-    Arc::new(FixedSizeListArray::new(item, width as i32, Arc::new(values), None))
+    crate::generate::float_list(&rows, width)
 }
 
 pub fn ints(v: Vec<i64>) -> ArrayRef {
-    Arc::new(Int64Array::from(v))
+    crate::generate::int_column(v)
 }
 
 /// Writes one record batch of `columns` to `path` (creating its directory).
 pub fn write_parquet(path: &Path, columns: Vec<(&str, ArrayRef)>) {
-    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
-    let fields: Vec<Field> =
-        columns.iter().map(|(n, a)| Field::new(*n, a.data_type().clone(), true)).collect();
-    let schema = Arc::new(Schema::new(fields));
-    let batch = RecordBatch::try_new(schema.clone(), columns.into_iter().map(|(_, a)| a).collect()).unwrap();
-    let mut w = ArrowWriter::try_new(File::create(path).unwrap(), schema, None).unwrap();
-    w.write(&batch).unwrap();
-    w.close().unwrap();
+    crate::generate::write_parquet(path, columns).unwrap();
 }
 
 /// The frame columns of frames `frames` (global indices) with the given episode of each.

@@ -1,0 +1,266 @@
+//! Generated demonstration datasets in LeRobot format whose actions depend on the images: each
+//! episode shows a coloured square on a grey table plane, seen by two cameras (`top` upright,
+//! `side` stored upside-down as simulators render it) with planar depth in millimetres. The
+//! square drifts sideways at a speed set by its colour, and the action of frame t is the
+//! square's image position at t and its colour — all visible in one frame, so a policy that
+//! looks can predict the chunk and one that predicts the mean cannot.
+
+use std::fs::File;
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow_array::{ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray, StructArray};
+use arrow_schema::{DataType, Field, Fields, Schema};
+use image::{ImageBuffer, Luma, Rgb, RgbImage};
+use parquet::arrow::ArrowWriter;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+use crate::error::{DataError, Result};
+
+/// What to generate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GenerateSpec {
+    pub episodes: usize,
+    /// Frames per episode (each episode gets between ¾ and all of them).
+    pub frames: usize,
+    /// Side of the square images.
+    pub image_size: usize,
+    pub fps: u32,
+    pub seed: u64,
+    /// `v3.0` (one data file) or `v2.1` (one file per episode).
+    pub version: String,
+}
+
+impl Default for GenerateSpec {
+    fn default() -> Self {
+        Self { episodes: 8, frames: 20, image_size: 56, fps: 10, seed: 0, version: "v3.0".into() }
+    }
+}
+
+/// Field of view of both generated cameras (degrees).
+pub const FOVY_DEG: f64 = 60.0;
+/// Depth of the table plane and of the square, metres.
+pub const TABLE_DEPTH: f64 = 1.2;
+pub const SQUARE_DEPTH: f64 = 0.8;
+pub const ACTION_DIM: usize = 3;
+pub const TASK: &str = "follow the square";
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> DataError + '_ {
+    move |e| DataError::Io { path: path.display().to_string(), source: e }
+}
+
+fn other(path: &Path, e: impl std::fmt::Display) -> DataError {
+    DataError::Stats { file: path.display().to_string(), message: e.to_string() }
+}
+
+/// Writes one record batch of `columns` to `path` (creating its directory).
+pub fn write_parquet(path: &Path, columns: Vec<(&str, ArrayRef)>) -> Result<()> {
+    std::fs::create_dir_all(path.parent().unwrap_or(Path::new("."))).map_err(io(path))?;
+    let fields: Vec<Field> = columns.iter().map(|(n, a)| Field::new(*n, a.data_type().clone(), true)).collect();
+    let schema = Arc::new(Schema::new(fields));
+    let batch =
+        RecordBatch::try_new(schema.clone(), columns.into_iter().map(|(_, a)| a).collect()).map_err(|e| other(path, e))?;
+    let file = File::create(path).map_err(io(path))?;
+    let mut w = ArrowWriter::try_new(file, schema, None).map_err(|e| other(path, e))?;
+    w.write(&batch).map_err(|e| other(path, e))?;
+    w.close().map_err(|e| other(path, e))?;
+    Ok(())
+}
+
+/// A fixed-size list column of f32 rows.
+pub fn float_list(rows: &[Vec<f32>], width: usize) -> ArrayRef {
+    let values = Float32Array::from(rows.concat());
+    let item = Arc::new(Field::new("item", DataType::Float32, true));
+    Arc::new(FixedSizeListArray::new(item, width as i32, Arc::new(values), None))
+}
+
+pub fn int_column(v: Vec<i64>) -> ArrayRef {
+    Arc::new(Int64Array::from(v))
+}
+
+/// An image column as LeRobot stores it: a struct of `bytes` and `path`.
+pub fn image_column(images: &[Vec<u8>]) -> ArrayRef {
+    let bytes: ArrayRef = Arc::new(BinaryArray::from_iter_values(images.iter().map(|b| b.as_slice())));
+    let paths: ArrayRef = Arc::new(StringArray::from(vec![None::<&str>; images.len()]));
+    let fields = Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)]);
+    Arc::new(StructArray::new(fields, vec![bytes, paths], None))
+}
+
+fn png(img: &image::DynamicImage) -> Vec<u8> {
+    let mut out = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png).expect("PNG encoding into memory");
+    out
+}
+
+/// One episode's hidden state: square centre (fractions of the image), colour, drift.
+struct Square {
+    x: f64,
+    y: f64,
+    colour: f64,
+}
+
+impl Square {
+    fn at(&self, frame: usize) -> (f64, f64) {
+        // Drift of ±0.01 image widths per frame, set by the colour.
+        (self.x + (self.colour - 0.5) * 0.02 * frame as f64, self.y)
+    }
+
+    fn action(&self, frame: usize) -> Vec<f32> {
+        let (x, y) = self.at(frame);
+        vec![(2.0 * x - 1.0) as f32, (2.0 * y - 1.0) as f32, self.colour as f32]
+    }
+
+    /// RGB and depth (mm) of the view; `flip` stores it rotated by 180°.
+    fn render(&self, frame: usize, size: usize, flip: bool) -> (Vec<u8>, Vec<u8>) {
+        let (x, y) = self.at(frame);
+        let half = size as f64 * 0.12;
+        let (cx, cy) = (x * size as f64, y * size as f64);
+        let colour = Rgb([(255.0 * self.colour) as u8, 60, (255.0 * (1.0 - self.colour)) as u8]);
+        let mut rgb = RgbImage::from_pixel(size as u32, size as u32, Rgb([128, 128, 128]));
+        let table_mm = (TABLE_DEPTH * 1000.0) as u16;
+        let mut depth: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_pixel(size as u32, size as u32, Luma([table_mm]));
+        for v in 0..size {
+            for u in 0..size {
+                let inside = ((u as f64 + 0.5) - cx).abs() < half && ((v as f64 + 0.5) - cy).abs() < half;
+                if inside {
+                    let (pu, pv) = if flip { (size - 1 - u, size - 1 - v) } else { (u, v) };
+                    rgb.put_pixel(pu as u32, pv as u32, colour);
+                    depth.put_pixel(pu as u32, pv as u32, Luma([(SQUARE_DEPTH * 1000.0) as u16]));
+                }
+            }
+        }
+        (png(&image::DynamicImage::ImageRgb8(rgb)), png(&image::DynamicImage::ImageLuma16(depth)))
+    }
+}
+
+/// The image features of a generated dataset.
+pub const CAMERAS: [&str; 2] = ["observation.images.top", "observation.images.side"];
+pub const DEPTHS: [&str; 2] = ["observation.images.top_depth", "observation.images.side_depth"];
+
+/// Writes the dataset under `root` (which must not exist or be empty).
+pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
+    if spec.episodes == 0 || spec.frames == 0 || spec.image_size < 8 {
+        return Err(DataError::Config("generate: need ≥ 1 episode, ≥ 1 frame and images of ≥ 8 pixels".into()));
+    }
+    if root.exists() && std::fs::read_dir(root).map_err(io(root))?.next().is_some() {
+        return Err(DataError::Config(format!("{}: exists and is not empty", root.display())));
+    }
+    let v30 = match spec.version.as_str() {
+        "v3.0" => true,
+        "v2.1" => false,
+        v => return Err(DataError::Config(format!("generate: version `{v}` (expected v3.0 or v2.1)"))),
+    };
+    let mut rng = StdRng::seed_from_u64(spec.seed);
+    let lengths: Vec<usize> =
+        (0..spec.episodes).map(|_| rng.random_range((spec.frames * 3).div_ceil(4).max(1)..=spec.frames)).collect();
+    let squares: Vec<Square> = (0..spec.episodes)
+        .map(|_| Square { x: rng.random_range(0.3..0.7), y: rng.random_range(0.2..0.8), colour: rng.random_range(0.0..1.0) })
+        .collect();
+    let total: usize = lengths.iter().sum();
+    std::fs::create_dir_all(root.join("meta")).map_err(io(root))?;
+
+    let data_path = if v30 {
+        "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    } else {
+        "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+    };
+    let s = spec.image_size;
+    let image_feature = |depth: bool| {
+        serde_json::json!({"dtype": "image", "shape": [s, s, if depth { 1 } else { 3 }],
+            "names": ["height", "width", "channel"], "info": {"is_depth_map": depth}})
+    };
+    let mut features = serde_json::json!({
+        "action": {"dtype": "float32", "shape": [ACTION_DIM], "names": ["x", "y", "colour"]},
+        "observation.state": {"dtype": "float32", "shape": [2], "names": ["x", "y"]},
+        "timestamp": {"dtype": "float32", "shape": [1], "names": null},
+        "frame_index": {"dtype": "int64", "shape": [1], "names": null},
+        "episode_index": {"dtype": "int64", "shape": [1], "names": null},
+        "index": {"dtype": "int64", "shape": [1], "names": null},
+        "task_index": {"dtype": "int64", "shape": [1], "names": null},
+    });
+    for (c, d) in CAMERAS.iter().zip(DEPTHS) {
+        features[*c] = image_feature(false);
+        features[d] = image_feature(true);
+    }
+    let info = serde_json::json!({
+        "codebase_version": spec.version, "robot_type": "generated", "fps": spec.fps,
+        "total_frames": total, "total_episodes": spec.episodes, "total_tasks": 1, "chunks_size": 1000,
+        "data_path": data_path, "features": features,
+    });
+    let info_path = root.join("meta/info.json");
+    std::fs::write(&info_path, serde_json::to_string_pretty(&info).expect("json") + "\n").map_err(io(&info_path))?;
+
+    // Frames of each episode, rendered in parallel-free order (small sets).
+    let mut from = 0;
+    let mut per_episode = Vec::new();
+    for (e, (&len, sq)) in lengths.iter().zip(&squares).enumerate() {
+        let mut cols: Vec<Vec<Vec<u8>>> = vec![Vec::with_capacity(len); 4];
+        let mut actions = Vec::with_capacity(len);
+        let mut state = Vec::with_capacity(len);
+        for f in 0..len {
+            for (c, flip) in [false, true].into_iter().enumerate() {
+                let (rgb, depth) = sq.render(f, s, flip);
+                cols[c].push(rgb);
+                cols[2 + c].push(depth);
+            }
+            actions.push(sq.action(f));
+            state.push(sq.action(f)[..2].to_vec());
+        }
+        per_episode.push((e, from, len, cols, actions, state));
+        from += len;
+    }
+    let columns = |eps: &[(usize, usize, usize, Vec<Vec<Vec<u8>>>, Vec<Vec<f32>>, Vec<Vec<f32>>)]| {
+        let cat = |k: usize| -> Vec<Vec<u8>> { eps.iter().flat_map(|e| e.3[k].iter().cloned()).collect() };
+        let rows = |get: fn(&(usize, usize, usize, Vec<Vec<Vec<u8>>>, Vec<Vec<f32>>, Vec<Vec<f32>>)) -> &Vec<Vec<f32>>| {
+            eps.iter().flat_map(|e| get(e).iter().cloned()).collect::<Vec<_>>()
+        };
+        let frame_index: Vec<i64> = eps.iter().flat_map(|e| 0..e.2 as i64).collect();
+        vec![
+            ("action", float_list(&rows(|e| &e.4), ACTION_DIM)),
+            ("observation.state", float_list(&rows(|e| &e.5), 2)),
+            (CAMERAS[0], image_column(&cat(0))),
+            (CAMERAS[1], image_column(&cat(1))),
+            (DEPTHS[0], image_column(&cat(2))),
+            (DEPTHS[1], image_column(&cat(3))),
+            (
+                "timestamp",
+                Arc::new(Float32Array::from(frame_index.iter().map(|f| *f as f32 / spec.fps as f32).collect::<Vec<_>>()))
+                    as ArrayRef,
+            ),
+            ("frame_index", int_column(frame_index.clone())),
+            ("episode_index", int_column(eps.iter().flat_map(|e| std::iter::repeat_n(e.0 as i64, e.2)).collect())),
+            ("index", int_column(eps.iter().flat_map(|e| (e.1..e.1 + e.2).map(|i| i as i64)).collect())),
+            ("task_index", int_column(vec![0; eps.iter().map(|e| e.2).sum()])),
+        ]
+    };
+    if v30 {
+        write_parquet(&root.join("data/chunk-000/file-000.parquet"), columns(&per_episode))?;
+        let n = spec.episodes;
+        write_parquet(
+            &root.join("meta/episodes/chunk-000/file-000.parquet"),
+            vec![
+                ("episode_index", int_column((0..n as i64).collect())),
+                ("length", int_column(lengths.iter().map(|l| *l as i64).collect())),
+                ("dataset_from_index", int_column(per_episode.iter().map(|e| e.1 as i64).collect())),
+                ("dataset_to_index", int_column(per_episode.iter().map(|e| (e.1 + e.2) as i64).collect())),
+                ("data/chunk_index", int_column(vec![0; n])),
+                ("data/file_index", int_column(vec![0; n])),
+            ],
+        )?;
+        let task: ArrayRef = Arc::new(StringArray::from(vec![TASK]));
+        write_parquet(&root.join("meta/tasks.parquet"), vec![("task_index", int_column(vec![0])), ("task", task)])?;
+    } else {
+        let mut episodes_jsonl = String::new();
+        for e in per_episode.chunks(1) {
+            let (idx, len) = (e[0].0, e[0].2);
+            write_parquet(&root.join(format!("data/chunk-000/episode_{idx:06}.parquet")), columns(e))?;
+            episodes_jsonl += &format!("{{\"episode_index\": {idx}, \"tasks\": [\"{TASK}\"], \"length\": {len}}}\n");
+        }
+        let p = root.join("meta/episodes.jsonl");
+        std::fs::write(&p, episodes_jsonl).map_err(io(&p))?;
+        let p = root.join("meta/tasks.jsonl");
+        std::fs::write(&p, format!("{{\"task_index\": 0, \"task\": \"{TASK}\"}}\n")).map_err(io(&p))?;
+    }
+    Ok(())
+}

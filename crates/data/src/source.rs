@@ -1,0 +1,425 @@
+//! Training samples from a LeRobot dataset under a data config: for frame t, the T_o
+//! observation frames of every model camera (pixels for a trainable patch encoder, or
+//! precomputed semantic features), depth at the patch centres, K of the encoder's image, the
+//! instruction embedding, and the normalised action chunk with its pad mask.
+//!
+//! Everything that can be checked without decoding every image is checked when the source is
+//! built — features, widths, image sizes (from the image headers), intrinsics, normalisation —
+//! so that a bad dataset fails before training starts, naming file, episode, frame and field.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::{
+    decode_depth, decode_rgb, intrinsics_from_fovy, prepare_rgb, resize_intrinsics, sample_patch_depth,
+    CameraSpec, IntrinsicsSource, Mat3,
+};
+use crate::chunks::{ChunkPlan, Episode};
+use crate::error::{DataError, Result};
+use crate::language::hashed_text_embedding;
+use crate::lerobot::LeRobotDataset;
+use crate::normalize::{FeatureStats, NormMode, Normalization, StatsAccumulator};
+
+/// The `[data]` section of a training config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSpec {
+    /// Directory of the LeRobot dataset.
+    pub root: PathBuf,
+    /// The action feature.
+    #[serde(default = "default_action")]
+    pub action: String,
+    /// Normalisation of the actions.
+    #[serde(default = "default_norm")]
+    pub normalization: NormMode,
+    /// The model's cameras, in order.
+    pub cameras: Vec<CameraSpec>,
+    /// Fraction of the episodes held out for validation (at least one episode when > 0).
+    #[serde(default = "default_val_fraction")]
+    pub val_fraction: f64,
+}
+
+fn default_action() -> String {
+    "action".into()
+}
+fn default_norm() -> NormMode {
+    NormMode::MeanStd
+}
+fn default_val_fraction() -> f64 {
+    0.1
+}
+
+/// What the model needs to know about the shapes of a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SampleShape {
+    pub t_obs: usize,
+    pub num_cameras: usize,
+    pub image_size: usize,
+    pub patch_size: usize,
+    pub d_sem: usize,
+    pub d_lang: usize,
+    pub horizon: usize,
+    pub action_dim: usize,
+    /// Whether the model reads depth (every variant but `flat2d`).
+    pub needs_depth: bool,
+}
+
+impl SampleShape {
+    pub fn num_patches(&self) -> usize {
+        (self.image_size / self.patch_size).pow(2)
+    }
+}
+
+/// The semantic stream of a batch: raw pixels for a trainable patch encoder, or features.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SemanticKind {
+    /// (T_o, M, 3, S, S) RGB in [0, 1] per sample.
+    Pixels,
+    /// (T_o, M, P, d_s) precomputed patch features per sample.
+    Features,
+}
+
+enum Stream {
+    /// Encoded image bytes per frame.
+    Images(Vec<Vec<u8>>),
+    /// Semantic features per frame (P · d_s values each).
+    Features(Vec<f32>),
+}
+
+struct CameraData {
+    spec: CameraSpec,
+    stream: Stream,
+    depth: Option<Vec<Vec<u8>>>,
+    /// K in pixels of the encoder's image: one for all frames, or one per frame.
+    intrinsics: Vec<Mat3>,
+}
+
+/// One sample's arrays, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    /// Pixels (T_o · M · 3 · S · S) or features (T_o · M · P · d_s).
+    pub semantic: Vec<f32>,
+    /// T_o · M · P depths in metres (ones when the model reads no depth and none is given).
+    pub depth: Vec<f32>,
+    /// M · 9.
+    pub intrinsics: Vec<f32>,
+    /// d_l.
+    pub language: Vec<f32>,
+    /// H · d_a, normalised.
+    pub actions: Vec<f32>,
+    /// H: 1 real, 0 padding.
+    pub action_mask: Vec<f32>,
+}
+
+/// The samples of a dataset under a data config.
+pub struct SampleSource {
+    pub dataset: LeRobotDataset,
+    pub shape: SampleShape,
+    pub plan: ChunkPlan,
+    pub semantic: SemanticKind,
+    /// The action normalisation, to save beside checkpoints.
+    pub normalization: Normalization,
+    cameras: Vec<CameraData>,
+    actions: Vec<f32>,
+    task_of_frame: Vec<usize>,
+    task_embeddings: Vec<Vec<f32>>,
+}
+
+fn config_err(message: String) -> DataError {
+    DataError::Config(message)
+}
+
+impl SampleSource {
+    /// Opens the dataset and checks it against the data config and the model's shapes.
+    pub fn open(spec: &DataSpec, shape: SampleShape) -> Result<Self> {
+        let dataset = LeRobotDataset::open(&spec.root)?;
+        Self::new(dataset, spec, shape)
+    }
+
+    pub fn new(dataset: LeRobotDataset, spec: &DataSpec, shape: SampleShape) -> Result<Self> {
+        if spec.cameras.len() != shape.num_cameras {
+            return Err(config_err(format!(
+                "data.cameras lists {} cameras but the model has num_cameras = {}",
+                spec.cameras.len(),
+                shape.num_cameras
+            )));
+        }
+        let info_path = spec.root.join("meta/info.json");
+        let action_feature = dataset.feature(&spec.action)?;
+        if action_feature.width() != shape.action_dim {
+            return Err(DataError::Stats {
+                file: info_path.display().to_string(),
+                message: format!(
+                    "feature `{}` has {} dimensions but the model has action_dim = {}",
+                    spec.action,
+                    action_feature.width(),
+                    shape.action_dim
+                ),
+            });
+        }
+        let mut actions = dataset.read_feature(&spec.action)?;
+        let stats = action_stats(&dataset, &spec.action, &actions)?;
+        let mut normalization = Normalization::new();
+        normalization.insert(&spec.action, spec.normalization, stats)?;
+        normalization.normalizer(&spec.action)?.normalize(&mut actions);
+
+        let mut cameras = Vec::with_capacity(spec.cameras.len());
+        for (m, cam) in spec.cameras.iter().enumerate() {
+            cameras.push(load_camera(&dataset, m, cam, &shape)?);
+        }
+        let features = cameras.iter().filter(|c| matches!(c.stream, Stream::Features(_))).count();
+        let semantic = match features {
+            0 => SemanticKind::Pixels,
+            n if n == cameras.len() => SemanticKind::Features,
+            _ => {
+                return Err(config_err(
+                    "either every camera gives `semantic` features or none does".to_string(),
+                ))
+            }
+        };
+        let task_of_frame = dataset.read_task_index()?;
+        let texts: Vec<String> = if dataset.tasks.is_empty() {
+            let n = task_of_frame.iter().max().map_or(0, |t| t + 1);
+            (0..n).map(|t| format!("task {t}")).collect()
+        } else {
+            dataset.tasks.clone()
+        };
+        let task_embeddings = texts.iter().map(|t| hashed_text_embedding(t, shape.d_lang)).collect();
+        let plan = ChunkPlan { t_obs: shape.t_obs, horizon: shape.horizon };
+        Ok(Self {
+            dataset,
+            shape,
+            plan,
+            semantic,
+            normalization,
+            cameras,
+            actions,
+            task_of_frame,
+            task_embeddings,
+        })
+    }
+
+    pub fn episodes(&self) -> &[Episode] {
+        self.dataset.episodes.episodes()
+    }
+
+    /// The sample of global frame `t`.
+    pub fn sample(&self, t: usize) -> Result<Sample> {
+        let episode = self.dataset.episodes.episode_of(t).ok_or_else(|| {
+            config_err(format!(
+                "frame {t} is outside the dataset's {} frames",
+                self.dataset.info.total_frames
+            ))
+        })?;
+        let s = &self.shape;
+        let window = self.plan.window(episode, t);
+        let (size, p) = (s.image_size, s.num_patches());
+        let per_image = match self.semantic {
+            SemanticKind::Pixels => 3 * size * size,
+            SemanticKind::Features => p * s.d_sem,
+        };
+        let mut semantic = Vec::with_capacity(s.t_obs * s.num_cameras * per_image);
+        let mut depth = Vec::with_capacity(s.t_obs * s.num_cameras * p);
+        for &frame in &window.observation_frames {
+            for cam in &self.cameras {
+                let at = |field: &str| format!("episode {}, frame {frame}, field `{field}`", episode.index);
+                let data_file = || self.dataset.root.display().to_string();
+                match &cam.stream {
+                    Stream::Images(bytes) => {
+                        let img = decode_rgb(&bytes[frame]).map_err(|m| DataError::Stats {
+                            file: data_file(),
+                            message: format!("{}: {m}", at(&cam.spec.image)),
+                        })?;
+                        semantic.extend(prepare_rgb(img, cam.spec.flip, size).pixels);
+                    }
+                    Stream::Features(f) => {
+                        semantic.extend_from_slice(&f[frame * per_image..(frame + 1) * per_image])
+                    }
+                }
+                match (&cam.depth, &cam.spec.depth) {
+                    (Some(bytes), Some(feature)) => {
+                        let mut d = decode_depth(&bytes[frame], cam.spec.depth_scale).map_err(|m| {
+                            DataError::Stats { file: data_file(), message: format!("{}: {m}", at(feature)) }
+                        })?;
+                        depth.extend(sample_patch_depth(&mut d, cam.spec.flip, size, s.patch_size));
+                    }
+                    _ => depth.extend(std::iter::repeat_n(1.0, p)),
+                }
+            }
+        }
+        let intrinsics = self
+            .cameras
+            .iter()
+            .flat_map(|c| {
+                let k = if c.intrinsics.len() == 1 { &c.intrinsics[0] } else { &c.intrinsics[t] };
+                k.iter().flatten().map(|v| *v as f32).collect::<Vec<_>>()
+            })
+            .collect();
+        let language = self.task_embeddings[self.task_of_frame[t]].clone();
+        let (actions, action_mask) = self.plan.action_chunk(&self.actions, s.action_dim, episode, t);
+        Ok(Sample { semantic, depth, intrinsics, language, actions, action_mask })
+    }
+}
+
+/// Statistics of the actions: the dataset's `meta/stats.json` when it has them, else one pass.
+fn action_stats(dataset: &LeRobotDataset, feature: &str, actions: &[f32]) -> Result<FeatureStats> {
+    let path = dataset.root.join("meta/stats.json");
+    if path.is_file() {
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+        let value: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| DataError::Stats { file: path.display().to_string(), message: e.to_string() })?;
+        if value.get(feature).is_some() {
+            return FeatureStats::from_lerobot(&value, feature, &path.display().to_string());
+        }
+    }
+    let dim = dataset.feature(feature)?.width();
+    let mut acc = StatsAccumulator::new(dim);
+    for row in actions.chunks(dim) {
+        acc.push(row);
+    }
+    Ok(acc.finish())
+}
+
+/// (height, width) of an image feature from its `info.json` shape and axis names.
+fn image_hw(shape: &[usize], names: &[String]) -> Option<(usize, usize)> {
+    match (shape, names.first().map(String::as_str)) {
+        ([c, h, w], Some("channel" | "channels")) if *c == 3 || *c == 1 => Some((*h, *w)),
+        ([h, w, _], _) => Some((*h, *w)),
+        ([h, w], _) => Some((*h, *w)),
+        _ => None,
+    }
+}
+
+fn load_camera(
+    dataset: &LeRobotDataset,
+    m: usize,
+    cam: &CameraSpec,
+    shape: &SampleShape,
+) -> Result<CameraData> {
+    let what = format!("data.cameras[{m}] (`{}`)", cam.image);
+    let info_path = dataset.root.join("meta/info.json");
+    let stats_err = |message: String| DataError::Stats { file: info_path.display().to_string(), message };
+    let feature = dataset.feature(&cam.image)?;
+    let (height, width) = image_hw(&feature.shape, &feature.names).ok_or_else(|| {
+        stats_err(format!("feature `{}`: shape {:?} is not an image shape", cam.image, feature.shape))
+    })?;
+    let p = shape.num_patches();
+    let stream = if let Some(sem) = &cam.semantic {
+        let f = dataset.feature(sem)?;
+        if f.width() != p * shape.d_sem {
+            return Err(stats_err(format!(
+                "feature `{sem}` has shape {:?}, expected [{p}, {}] (P, d_sem)",
+                f.shape, shape.d_sem
+            )));
+        }
+        Stream::Features(dataset.read_feature(sem)?)
+    } else {
+        let bytes = read_images(dataset, &cam.image, (width, height))?;
+        Stream::Images(bytes)
+    };
+    let depth = match &cam.depth {
+        Some(d) => {
+            let f = dataset.feature(d)?;
+            if !f.is_depth_map {
+                return Err(stats_err(format!("{what}: depth feature `{d}` is not marked `is_depth_map`")));
+            }
+            Some(read_images(dataset, d, (width, height))?)
+        }
+        None if shape.needs_depth => {
+            return Err(config_err(format!(
+                "{what}: the model reads depth (visual_tokens gst or flat2d_depth) but the camera has no \
+                 `depth` feature; give one, or train the flat2d variant"
+            )))
+        }
+        None => None,
+    };
+    let to_model = |k: &Mat3| {
+        let flipped = cam.flip.apply_to_intrinsics(k, width, height);
+        resize_intrinsics(&flipped, width, height, shape.image_size)
+    };
+    let intrinsics = match cam.intrinsics_source(&what).map_err(config_err)? {
+        IntrinsicsSource::Fovy(f) => vec![to_model(&intrinsics_from_fovy(f, width, height))],
+        IntrinsicsSource::Fixed(k) => vec![to_model(&k)],
+        IntrinsicsSource::Feature(name) => {
+            let f = dataset.feature(&name)?;
+            if f.width() != 9 {
+                return Err(stats_err(format!(
+                    "intrinsics feature `{name}` has shape {:?}, expected [3, 3]",
+                    f.shape
+                )));
+            }
+            let values = dataset.read_feature(&name)?;
+            values
+                .chunks(9)
+                .map(|k| {
+                    to_model(
+                        &[[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]
+                            .map(|r| r.map(f64::from)),
+                    )
+                })
+                .collect()
+        }
+    };
+    for (i, k) in intrinsics.iter().enumerate() {
+        let det = k[0][0] * (k[1][1] * k[2][2] - k[1][2] * k[2][1])
+            - k[0][1] * (k[1][0] * k[2][2] - k[1][2] * k[2][0])
+            + k[0][2] * (k[1][0] * k[2][1] - k[1][1] * k[2][0]);
+        if !det.is_finite() || det.abs() < 1e-9 {
+            return Err(config_err(format!("{what}: intrinsics of frame {i} are singular: {k:?}")));
+        }
+    }
+    Ok(CameraData { spec: cam.clone(), stream, depth, intrinsics })
+}
+
+/// Every frame's encoded image of `feature`, each header checked for the size `info.json` gives.
+fn read_images(dataset: &LeRobotDataset, feature: &str, expected: (usize, usize)) -> Result<Vec<Vec<u8>>> {
+    let bytes = dataset.read_image_bytes(feature)?;
+    for (frame, b) in bytes.iter().enumerate() {
+        let size = image::ImageReader::new(std::io::Cursor::new(b))
+            .with_guessed_format()
+            .ok()
+            .and_then(|r| r.into_dimensions().ok());
+        let ep = dataset.episodes.episode_of(frame).map_or(0, |e| e.index);
+        let at = format!("episode {ep}, frame {frame}, field `{feature}`");
+        let file = dataset.root.display().to_string();
+        match size {
+            Some((w, h)) if (w as usize, h as usize) == expected => {}
+            Some((w, h)) => {
+                return Err(DataError::Stats {
+                    file,
+                    message: format!(
+                        "{at}: image is {w}×{h}, but info.json gives {}×{} (width × height)",
+                        expected.0, expected.1
+                    ),
+                })
+            }
+            None => return Err(DataError::Stats { file, message: format!("{at}: not a decodable image") }),
+        }
+    }
+    Ok(bytes)
+}
+
+/// Splits episodes into training and validation sets: every `1/val_fraction`-th episode of a
+/// seeded shuffle is held out (at least one when `val_fraction > 0` and there are two or more).
+pub fn split_episodes(episodes: &[Episode], val_fraction: f64, seed: u64) -> (Vec<Episode>, Vec<Episode>) {
+    use rand::seq::SliceRandom;
+    use rand::SeedableRng;
+    let mut order: Vec<Episode> = episodes.to_vec();
+    order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(seed ^ 0x5eed_da7a));
+    let n_val = if val_fraction <= 0.0 || episodes.len() < 2 {
+        0
+    } else {
+        ((episodes.len() as f64 * val_fraction).round() as usize).clamp(1, episodes.len() - 1)
+    };
+    let mut val = order.split_off(order.len() - n_val);
+    order.sort_by_key(|e| e.index);
+    val.sort_by_key(|e| e.index);
+    (order, val)
+}
+
+/// Every global frame of the episodes.
+pub fn frames_of(episodes: &[Episode]) -> Vec<usize> {
+    episodes.iter().flat_map(|e| e.from..e.to).collect()
+}

@@ -1,0 +1,186 @@
+//! Generated image datasets (PNG in parquet, both versions) through the data config: pixels,
+//! depth at the patch centres, intrinsics through flips and resizes, action chunks, the
+//! validation split, the prefetching loader, and errors for bad images and configs.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use gaussvla_data::camera::{CameraSpec, Flip};
+use gaussvla_data::generate::{self, GenerateSpec, CAMERAS, DEPTHS, FOVY_DEG, SQUARE_DEPTH, TABLE_DEPTH};
+use gaussvla_data::loader::{build_batch, BatchOrder, Loader};
+use gaussvla_data::source::{frames_of, split_episodes, DataSpec, SampleShape, SampleSource, SemanticKind};
+use gaussvla_data::NormMode;
+
+fn fresh(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("gaussvla-samples-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn shape() -> SampleShape {
+    SampleShape {
+        t_obs: 2,
+        num_cameras: 2,
+        image_size: 56,
+        patch_size: 14,
+        d_sem: 32,
+        d_lang: 16,
+        horizon: 4,
+        action_dim: 3,
+        needs_depth: true,
+    }
+}
+
+fn spec(root: PathBuf) -> DataSpec {
+    let camera = |m: usize, flip| CameraSpec {
+        flip,
+        depth: Some(DEPTHS[m].to_string()),
+        depth_scale: 0.001,
+        ..CameraSpec::new(CAMERAS[m], FOVY_DEG)
+    };
+    DataSpec {
+        root,
+        action: "action".into(),
+        normalization: NormMode::MeanStd,
+        cameras: vec![camera(0, Flip::None), camera(1, Flip::Rotate180)],
+        val_fraction: 0.25,
+    }
+}
+
+fn generated(tag: &str, version: &str, image_size: usize) -> PathBuf {
+    let root = fresh(tag);
+    let gen = GenerateSpec { episodes: 4, frames: 8, image_size, version: version.into(), ..Default::default() };
+    generate::write_dataset(&root, &gen).unwrap();
+    root
+}
+
+#[test]
+fn samples_of_both_versions_are_consistent_across_cameras() {
+    for version in ["v3.0", "v2.1"] {
+        // Stored at 64 px, resized to the encoder's 56.
+        let root = generated(&format!("consistent-{version}"), version, 64);
+        let source = SampleSource::open(&spec(root), shape()).unwrap();
+        assert_eq!(source.semantic, SemanticKind::Pixels);
+        let s = source.sample(3).unwrap();
+        let plane = 3 * 56 * 56;
+        assert_eq!(s.semantic.len(), 2 * 2 * plane);
+        // `side` is stored upside-down; flipped back it is the `top` view, pixel for pixel.
+        assert_eq!(s.semantic[..plane], s.semantic[plane..2 * plane]);
+        assert!(s.semantic.iter().all(|v| (0.0..=1.0).contains(v)));
+        // Depth at the 16 patch centres: the square (0.8 m) on the table (1.2 m).
+        assert_eq!(s.depth.len(), 2 * 2 * 16);
+        assert!(s.depth.iter().all(|d| (*d - SQUARE_DEPTH as f32).abs() < 1e-3 || (*d - TABLE_DEPTH as f32).abs() < 1e-3));
+        assert!(s.depth.iter().any(|d| (*d - SQUARE_DEPTH as f32).abs() < 1e-3));
+        assert_eq!(s.depth[..16], s.depth[16..32]);
+        // K of the 56-pixel image: f = 0.5·56/tan(30°), centre 28, equal after the flip.
+        let f = 0.5 * 56.0 / (FOVY_DEG.to_radians() / 2.0).tan();
+        assert!((s.intrinsics[0] as f64 - f).abs() < 1e-4 && (s.intrinsics[2] - 28.0).abs() < 1e-5);
+        let flipped = &s.intrinsics[9..];
+        // The flip negates the focal lengths: u' = W − u.
+        assert!((flipped[0] as f64 + f).abs() < 1e-4 && (flipped[2] - 28.0).abs() < 1e-5);
+        assert_eq!(s.language.len(), 16);
+        assert_eq!(s.actions.len(), 4 * 3);
+        // Normalised actions (mean/std over the dataset).
+        let norm = source.normalization.normalizer("action").unwrap();
+        let mut raw = s.actions[..3].to_vec();
+        norm.unnormalize(&mut raw);
+        assert!(raw[2] >= 0.0 && raw[2] <= 1.0, "colour {raw:?}");
+    }
+}
+
+#[test]
+fn windows_pad_at_the_end_of_an_episode() {
+    let root = generated("pad", "v3.0", 56);
+    let source = SampleSource::open(&spec(root), shape()).unwrap();
+    let first = source.episodes()[0].clone();
+    let last = source.sample(first.to - 1).unwrap();
+    assert_eq!(last.action_mask, vec![1.0, 0.0, 0.0, 0.0]);
+    assert_eq!(last.actions[..3], last.actions[9..12]);
+    // T_o = 2 at the first frame repeats it.
+    let start = source.sample(first.from).unwrap();
+    let half = start.semantic.len() / 2;
+    assert_eq!(start.semantic[..half], start.semantic[half..]);
+}
+
+#[test]
+fn the_loader_yields_the_batches_of_the_order_in_sequence() {
+    let root = generated("loader", "v3.0", 56);
+    let source = Arc::new(SampleSource::open(&spec(root), shape()).unwrap());
+    let (train, val) = split_episodes(source.episodes(), 0.25, 7);
+    assert_eq!((train.len(), val.len()), (3, 1));
+    let order = BatchOrder { frames: frames_of(&train), batch_size: 3, seed: 11 };
+    let mut loader = Loader::spawn(source.clone(), order.clone(), 2, 2, 3);
+    for step in 2..8 {
+        let batch = loader.next_batch().unwrap();
+        assert_eq!(batch.step, step);
+        let expected = build_batch(&source, step, &order.frames_of_step(step, &mut None)).unwrap();
+        assert_eq!(batch, expected);
+        assert_eq!(batch.size, 3);
+    }
+}
+
+#[test]
+fn bad_images_and_configs_are_named() {
+    let root = generated("bad", "v3.0", 56);
+    let mut s = spec(root.clone());
+    s.cameras.pop();
+    let e = SampleSource::open(&s, shape()).err().unwrap().to_string();
+    assert!(e.contains("lists 1 cameras but the model has num_cameras = 2"), "{e}");
+
+    let mut s = spec(root.clone());
+    s.cameras[1].depth = None;
+    let e = SampleSource::open(&s, shape()).err().unwrap().to_string();
+    assert!(e.contains("data.cameras[1]") && e.contains("no `depth` feature"), "{e}");
+    // … which the flat2d variant does not need.
+    assert!(SampleSource::open(&s, SampleShape { needs_depth: false, ..shape() }).is_ok());
+
+    let mut s = spec(root.clone());
+    s.cameras[0].image = "observation.images.wrist".into();
+    let e = SampleSource::open(&s, shape()).err().unwrap().to_string();
+    assert!(e.contains("no feature `observation.images.wrist`") && e.contains("observation.images.top"), "{e}");
+
+    let mut s = spec(root.clone());
+    s.cameras[0].depth = Some(CAMERAS[1].into());
+    let e = SampleSource::open(&s, shape()).err().unwrap().to_string();
+    assert!(e.contains("is not marked `is_depth_map`"), "{e}");
+
+    let e = SampleSource::open(&spec(root.clone()), SampleShape { action_dim: 7, ..shape() }).err().unwrap().to_string();
+    assert!(e.contains("`action` has 3 dimensions but the model has action_dim = 7"), "{e}");
+
+    // Images of another size than info.json says.
+    let info_path = root.join("meta/info.json");
+    let info = std::fs::read_to_string(&info_path).unwrap();
+    std::fs::write(&info_path, info.replacen("56,\n        56,", "48,\n        56,", 1)).unwrap();
+    let e = SampleSource::open(&spec(root), shape()).err().unwrap().to_string();
+    assert!(e.contains("episode 0, frame 0, field `observation.images.") && e.contains("image is 56×56, but info.json gives 56×48"), "{e}");
+}
+
+#[test]
+fn undecodable_image_bytes_are_named() {
+    let root = fresh("corrupt");
+    generate::write_dataset(&root, &GenerateSpec { episodes: 2, frames: 3, ..Default::default() }).unwrap();
+    // Rewrite the data file with garbage bytes in one image of episode 1.
+    let ds = gaussvla_data::LeRobotDataset::open(&root).unwrap();
+    let mut images = ds.read_image_bytes(CAMERAS[0]).unwrap();
+    let bad = ds.episodes.episodes()[1].from;
+    images[bad] = b"\x89PNG but not really".to_vec();
+    let file = root.join("data/chunk-000/file-000.parquet");
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&file).unwrap())
+        .unwrap()
+        .build()
+        .unwrap();
+    let batch = reader.collect::<Result<Vec<_>, _>>().unwrap().remove(0);
+    let schema = batch.schema();
+    let columns: Vec<(&str, arrow_array::ArrayRef)> = schema
+        .fields()
+        .iter()
+        .zip(batch.columns())
+        .map(|(f, c)| {
+            let c = if f.name() == CAMERAS[0] { generate::image_column(&images) } else { c.clone() };
+            (f.name().as_str(), c)
+        })
+        .collect();
+    generate::write_parquet(&file, columns).unwrap();
+    let e = SampleSource::open(&spec(root), SampleShape { t_obs: 1, ..shape() }).err().unwrap().to_string();
+    assert!(e.contains(&format!("episode 1, frame {bad}, field `observation.images.top`: not a decodable image")), "{e}");
+}
