@@ -179,11 +179,11 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         let weights = initial_weights(&cfg, 0, device)?;
         let schedule = LrSchedule { peak: 2.5e-5, warmup_steps: 10, total_steps: 1000, floor_fraction: 0.1 };
         let mut trainer = Trainer::new(&cfg, &weights, AdamWConfig::default(), schedule, 100, 0, device)?;
-        let batch = TrainBatch {
-            inputs: random_inputs(&cfg, b, 3, device)?,
-            actions: random_normal(&[b, cfg.horizon, cfg.action_dim], 4, device)?,
-            action_mask: None,
-        };
+        let batch = TrainBatch::from_inputs(
+            random_inputs(&cfg, b, 3, device)?,
+            random_normal(&[b, cfg.horizon, cfg.action_dim], 4, device)?,
+            None,
+        );
         let (mut fwd, mut bwd, mut opt, mut tot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for i in 0..=iters {
             let t0 = Instant::now();

@@ -9,7 +9,10 @@ use std::fs::File;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow_array::{ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray, StructArray};
+use arrow_array::{
+    ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray,
+    StructArray,
+};
 use arrow_schema::{DataType, Field, Fields, Schema};
 use image::{ImageBuffer, Luma, Rgb, RgbImage};
 use parquet::arrow::ArrowWriter;
@@ -57,10 +60,11 @@ fn other(path: &Path, e: impl std::fmt::Display) -> DataError {
 /// Writes one record batch of `columns` to `path` (creating its directory).
 pub fn write_parquet(path: &Path, columns: Vec<(&str, ArrayRef)>) -> Result<()> {
     std::fs::create_dir_all(path.parent().unwrap_or(Path::new("."))).map_err(io(path))?;
-    let fields: Vec<Field> = columns.iter().map(|(n, a)| Field::new(*n, a.data_type().clone(), true)).collect();
+    let fields: Vec<Field> =
+        columns.iter().map(|(n, a)| Field::new(*n, a.data_type().clone(), true)).collect();
     let schema = Arc::new(Schema::new(fields));
-    let batch =
-        RecordBatch::try_new(schema.clone(), columns.into_iter().map(|(_, a)| a).collect()).map_err(|e| other(path, e))?;
+    let batch = RecordBatch::try_new(schema.clone(), columns.into_iter().map(|(_, a)| a).collect())
+        .map_err(|e| other(path, e))?;
     let file = File::create(path).map_err(io(path))?;
     let mut w = ArrowWriter::try_new(file, schema, None).map_err(|e| other(path, e))?;
     w.write(&batch).map_err(|e| other(path, e))?;
@@ -83,13 +87,17 @@ pub fn int_column(v: Vec<i64>) -> ArrayRef {
 pub fn image_column(images: &[Vec<u8>]) -> ArrayRef {
     let bytes: ArrayRef = Arc::new(BinaryArray::from_iter_values(images.iter().map(|b| b.as_slice())));
     let paths: ArrayRef = Arc::new(StringArray::from(vec![None::<&str>; images.len()]));
-    let fields = Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)]);
+    let fields = Fields::from(vec![
+        Field::new("bytes", DataType::Binary, true),
+        Field::new("path", DataType::Utf8, true),
+    ]);
     Arc::new(StructArray::new(fields, vec![bytes, paths], None))
 }
 
 fn png(img: &image::DynamicImage) -> Vec<u8> {
     let mut out = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png).expect("PNG encoding into memory");
+    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+        .expect("PNG encoding into memory");
     out
 }
 
@@ -119,7 +127,8 @@ impl Square {
         let colour = Rgb([(255.0 * self.colour) as u8, 60, (255.0 * (1.0 - self.colour)) as u8]);
         let mut rgb = RgbImage::from_pixel(size as u32, size as u32, Rgb([128, 128, 128]));
         let table_mm = (TABLE_DEPTH * 1000.0) as u16;
-        let mut depth: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_pixel(size as u32, size as u32, Luma([table_mm]));
+        let mut depth: ImageBuffer<Luma<u16>, Vec<u16>> =
+            ImageBuffer::from_pixel(size as u32, size as u32, Luma([table_mm]));
         for v in 0..size {
             for u in 0..size {
                 let inside = ((u as f64 + 0.5) - cx).abs() < half && ((v as f64 + 0.5) - cy).abs() < half;
@@ -141,7 +150,9 @@ pub const DEPTHS: [&str; 2] = ["observation.images.top_depth", "observation.imag
 /// Writes the dataset under `root` (which must not exist or be empty).
 pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
     if spec.episodes == 0 || spec.frames == 0 || spec.image_size < 8 {
-        return Err(DataError::Config("generate: need ≥ 1 episode, ≥ 1 frame and images of ≥ 8 pixels".into()));
+        return Err(DataError::Config(
+            "generate: need ≥ 1 episode, ≥ 1 frame and images of ≥ 8 pixels".into(),
+        ));
     }
     if root.exists() && std::fs::read_dir(root).map_err(io(root))?.next().is_some() {
         return Err(DataError::Config(format!("{}: exists and is not empty", root.display())));
@@ -152,10 +163,15 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         v => return Err(DataError::Config(format!("generate: version `{v}` (expected v3.0 or v2.1)"))),
     };
     let mut rng = StdRng::seed_from_u64(spec.seed);
-    let lengths: Vec<usize> =
-        (0..spec.episodes).map(|_| rng.random_range((spec.frames * 3).div_ceil(4).max(1)..=spec.frames)).collect();
+    let lengths: Vec<usize> = (0..spec.episodes)
+        .map(|_| rng.random_range((spec.frames * 3).div_ceil(4).max(1)..=spec.frames))
+        .collect();
     let squares: Vec<Square> = (0..spec.episodes)
-        .map(|_| Square { x: rng.random_range(0.3..0.7), y: rng.random_range(0.2..0.8), colour: rng.random_range(0.0..1.0) })
+        .map(|_| Square {
+            x: rng.random_range(0.3..0.7),
+            y: rng.random_range(0.2..0.8),
+            colour: rng.random_range(0.0..1.0),
+        })
         .collect();
     let total: usize = lengths.iter().sum();
     std::fs::create_dir_all(root.join("meta")).map_err(io(root))?;
@@ -189,7 +205,8 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         "data_path": data_path, "features": features,
     });
     let info_path = root.join("meta/info.json");
-    std::fs::write(&info_path, serde_json::to_string_pretty(&info).expect("json") + "\n").map_err(io(&info_path))?;
+    std::fs::write(&info_path, serde_json::to_string_pretty(&info).expect("json") + "\n")
+        .map_err(io(&info_path))?;
 
     // Frames of each episode, rendered in parallel-free order (small sets).
     let mut from = 0;
@@ -212,7 +229,9 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
     }
     let columns = |eps: &[(usize, usize, usize, Vec<Vec<Vec<u8>>>, Vec<Vec<f32>>, Vec<Vec<f32>>)]| {
         let cat = |k: usize| -> Vec<Vec<u8>> { eps.iter().flat_map(|e| e.3[k].iter().cloned()).collect() };
-        let rows = |get: fn(&(usize, usize, usize, Vec<Vec<Vec<u8>>>, Vec<Vec<f32>>, Vec<Vec<f32>>)) -> &Vec<Vec<f32>>| {
+        let rows = |get: fn(
+            &(usize, usize, usize, Vec<Vec<Vec<u8>>>, Vec<Vec<f32>>, Vec<Vec<f32>>),
+        ) -> &Vec<Vec<f32>>| {
             eps.iter().flat_map(|e| get(e).iter().cloned()).collect::<Vec<_>>()
         };
         let frame_index: Vec<i64> = eps.iter().flat_map(|e| 0..e.2 as i64).collect();
@@ -225,11 +244,15 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
             (DEPTHS[1], image_column(&cat(3))),
             (
                 "timestamp",
-                Arc::new(Float32Array::from(frame_index.iter().map(|f| *f as f32 / spec.fps as f32).collect::<Vec<_>>()))
-                    as ArrayRef,
+                Arc::new(Float32Array::from(
+                    frame_index.iter().map(|f| *f as f32 / spec.fps as f32).collect::<Vec<_>>(),
+                )) as ArrayRef,
             ),
             ("frame_index", int_column(frame_index.clone())),
-            ("episode_index", int_column(eps.iter().flat_map(|e| std::iter::repeat_n(e.0 as i64, e.2)).collect())),
+            (
+                "episode_index",
+                int_column(eps.iter().flat_map(|e| std::iter::repeat_n(e.0 as i64, e.2)).collect()),
+            ),
             ("index", int_column(eps.iter().flat_map(|e| (e.1..e.1 + e.2).map(|i| i as i64)).collect())),
             ("task_index", int_column(vec![0; eps.iter().map(|e| e.2).sum()])),
         ]
@@ -249,13 +272,17 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
             ],
         )?;
         let task: ArrayRef = Arc::new(StringArray::from(vec![TASK]));
-        write_parquet(&root.join("meta/tasks.parquet"), vec![("task_index", int_column(vec![0])), ("task", task)])?;
+        write_parquet(
+            &root.join("meta/tasks.parquet"),
+            vec![("task_index", int_column(vec![0])), ("task", task)],
+        )?;
     } else {
         let mut episodes_jsonl = String::new();
         for e in per_episode.chunks(1) {
             let (idx, len) = (e[0].0, e[0].2);
             write_parquet(&root.join(format!("data/chunk-000/episode_{idx:06}.parquet")), columns(e))?;
-            episodes_jsonl += &format!("{{\"episode_index\": {idx}, \"tasks\": [\"{TASK}\"], \"length\": {len}}}\n");
+            episodes_jsonl +=
+                &format!("{{\"episode_index\": {idx}, \"tasks\": [\"{TASK}\"], \"length\": {len}}}\n");
         }
         let p = root.join("meta/episodes.jsonl");
         std::fs::write(&p, episodes_jsonl).map_err(io(&p))?;

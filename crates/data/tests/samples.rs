@@ -49,7 +49,8 @@ fn spec(root: PathBuf) -> DataSpec {
 
 fn generated(tag: &str, version: &str, image_size: usize) -> PathBuf {
     let root = fresh(tag);
-    let gen = GenerateSpec { episodes: 4, frames: 8, image_size, version: version.into(), ..Default::default() };
+    let gen =
+        GenerateSpec { episodes: 4, frames: 8, image_size, version: version.into(), ..Default::default() };
     generate::write_dataset(&root, &gen).unwrap();
     root
 }
@@ -69,7 +70,10 @@ fn samples_of_both_versions_are_consistent_across_cameras() {
         assert!(s.semantic.iter().all(|v| (0.0..=1.0).contains(v)));
         // Depth at the 16 patch centres: the square (0.8 m) on the table (1.2 m).
         assert_eq!(s.depth.len(), 2 * 2 * 16);
-        assert!(s.depth.iter().all(|d| (*d - SQUARE_DEPTH as f32).abs() < 1e-3 || (*d - TABLE_DEPTH as f32).abs() < 1e-3));
+        assert!(s
+            .depth
+            .iter()
+            .all(|d| (*d - SQUARE_DEPTH as f32).abs() < 1e-3 || (*d - TABLE_DEPTH as f32).abs() < 1e-3));
         assert!(s.depth.iter().any(|d| (*d - SQUARE_DEPTH as f32).abs() < 1e-3));
         assert_eq!(s.depth[..16], s.depth[16..32]);
         // K of the 56-pixel image: f = 0.5·56/tan(30°), centre 28, equal after the flip.
@@ -137,14 +141,20 @@ fn bad_images_and_configs_are_named() {
     let mut s = spec(root.clone());
     s.cameras[0].image = "observation.images.wrist".into();
     let e = SampleSource::open(&s, shape()).err().unwrap().to_string();
-    assert!(e.contains("no feature `observation.images.wrist`") && e.contains("observation.images.top"), "{e}");
+    assert!(
+        e.contains("no feature `observation.images.wrist`") && e.contains("observation.images.top"),
+        "{e}"
+    );
 
     let mut s = spec(root.clone());
     s.cameras[0].depth = Some(CAMERAS[1].into());
     let e = SampleSource::open(&s, shape()).err().unwrap().to_string();
     assert!(e.contains("is not marked `is_depth_map`"), "{e}");
 
-    let e = SampleSource::open(&spec(root.clone()), SampleShape { action_dim: 7, ..shape() }).err().unwrap().to_string();
+    let e = SampleSource::open(&spec(root.clone()), SampleShape { action_dim: 7, ..shape() })
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("`action` has 3 dimensions but the model has action_dim = 7"), "{e}");
 
     // Images of another size than info.json says.
@@ -152,7 +162,11 @@ fn bad_images_and_configs_are_named() {
     let info = std::fs::read_to_string(&info_path).unwrap();
     std::fs::write(&info_path, info.replacen("56,\n        56,", "48,\n        56,", 1)).unwrap();
     let e = SampleSource::open(&spec(root), shape()).err().unwrap().to_string();
-    assert!(e.contains("episode 0, frame 0, field `observation.images.") && e.contains("image is 56×56, but info.json gives 56×48"), "{e}");
+    assert!(
+        e.contains("episode 0, frame 0, field `observation.images.")
+            && e.contains("image is 56×56, but info.json gives 56×48"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -165,10 +179,12 @@ fn undecodable_image_bytes_are_named() {
     let bad = ds.episodes.episodes()[1].from;
     images[bad] = b"\x89PNG but not really".to_vec();
     let file = root.join("data/chunk-000/file-000.parquet");
-    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&file).unwrap())
-        .unwrap()
-        .build()
-        .unwrap();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+        std::fs::File::open(&file).unwrap(),
+    )
+    .unwrap()
+    .build()
+    .unwrap();
     let batch = reader.collect::<Result<Vec<_>, _>>().unwrap().remove(0);
     let schema = batch.schema();
     let columns: Vec<(&str, arrow_array::ArrayRef)> = schema
@@ -182,5 +198,8 @@ fn undecodable_image_bytes_are_named() {
         .collect();
     generate::write_parquet(&file, columns).unwrap();
     let e = SampleSource::open(&spec(root), SampleShape { t_obs: 1, ..shape() }).err().unwrap().to_string();
-    assert!(e.contains(&format!("episode 1, frame {bad}, field `observation.images.top`: not a decodable image")), "{e}");
+    assert!(
+        e.contains(&format!("episode 1, frame {bad}, field `observation.images.top`: not a decodable image")),
+        "{e}"
+    );
 }

@@ -93,13 +93,32 @@ fn sample_hint(h: Init, n: usize, rng: &mut StdRng) -> Result<Vec<f32>> {
 
 /// Random initial weights of a configuration, reproducible from `seed`.
 pub fn initial_weights(cfg: &GaussVlaConfig, seed: u64, device: &Device) -> Result<HashMap<String, Tensor>> {
+    seeded_weights(cfg, seed, device, |vb| GaussVla::new(cfg, vb).map(|_| ()))
+}
+
+/// Random initial weights of whatever `build` constructs from a `VarBuilder` (modules beside
+/// the policy, such as the patch encoder), reproducible from `seed`.
+pub fn initial_module_weights(
+    seed: u64,
+    device: &Device,
+    build: impl FnOnce(VarBuilder) -> Result<()>,
+) -> Result<HashMap<String, Tensor>> {
+    seeded_weights(&GaussVlaConfig::tiny(), seed, device, build)
+}
+
+fn seeded_weights(
+    cfg: &GaussVlaConfig,
+    seed: u64,
+    device: &Device,
+    build: impl FnOnce(VarBuilder) -> Result<()>,
+) -> Result<HashMap<String, Tensor>> {
     let init = std::sync::Arc::new(SeededInit {
         cfg: cfg.clone(),
         rng: Mutex::new(StdRng::seed_from_u64(seed)),
         tensors: Mutex::new(Vec::new()),
     });
     let vb = VarBuilder::from_backend(Box::new(ArcBackend(init.clone())), DType::F32, device.clone());
-    GaussVla::new(cfg, vb)?;
+    build(vb)?;
     let tensors = std::mem::take(&mut *init.tensors.lock().expect("init lock"));
     Ok(tensors.into_iter().collect())
 }

@@ -19,6 +19,7 @@ pub mod flow;
 pub mod gst;
 pub mod mamba;
 pub mod nn;
+pub mod patch_encoder;
 pub mod policy;
 
 pub use policy::{GaussVla, Losses, ObservationCache, PolicyInputs, VelocityOutput};

@@ -2,11 +2,16 @@
 //! warm-up + cosine learning-rate schedule, and the training step over the total loss.
 
 pub mod adamw;
+pub mod config;
 pub mod ema;
+pub mod plot;
 pub mod schedule;
 pub mod trainer;
 
 pub use adamw::{AdamW, AdamWConfig};
 pub use ema::Ema;
 pub use schedule::LrSchedule;
-pub use trainer::{step_rng, StepStats, TrainBatch, Trainer, TRAINING_STATE_FILE};
+pub use trainer::{
+    initial_encoder_weights, load_encoder, step_rng, Semantic, StepStats, TrainBatch, Trainer, ValStats,
+    SEMANTIC_ENCODER_FILE, TRAINING_STATE_FILE,
+};

@@ -7,6 +7,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarBuilder;
 use gaussvla_model::flow::{aux_loss_weights, interpolate, sample_tau, target_velocity};
+use gaussvla_model::patch_encoder::{self, PatchEncoder};
 use gaussvla_model::{GaussVla, GaussVlaConfig, PolicyInputs};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -19,14 +20,49 @@ use gaussvla_model::checkpoint::{self, Checkpoint};
 use gaussvla_model::interface::read_tensors;
 use std::path::Path;
 
+/// What feeds the semantic stream of a batch.
+#[derive(Debug, Clone)]
+pub enum Semantic {
+    /// (B, T_o, M, P, d_s) features of a frozen encoder or a cache.
+    Features(Tensor),
+    /// (B, T_o, M, 3, S, S) RGB in [0, 1] for the trainable patch encoder.
+    Pixels(Tensor),
+}
+
 /// One batch of demonstrations: observations and normalised action chunks.
 #[derive(Debug, Clone)]
 pub struct TrainBatch {
-    pub inputs: PolicyInputs,
+    pub semantic: Semantic,
+    /// (B, T_o, M, P) depth at the patch centres.
+    pub depth: Tensor,
+    /// (B, M, 3, 3).
+    pub intrinsics: Tensor,
+    /// (B, d_l).
+    pub language: Tensor,
     /// (B, H, d_a), normalised.
     pub actions: Tensor,
     /// (B, H): 1 for real steps, 0 for padding past an episode's end.
     pub action_mask: Option<Tensor>,
+}
+
+impl TrainBatch {
+    /// A batch of policy inputs (semantic features) and actions.
+    pub fn from_inputs(inputs: PolicyInputs, actions: Tensor, action_mask: Option<Tensor>) -> Self {
+        let PolicyInputs { semantic, depth, intrinsics, language } = inputs;
+        Self { semantic: Semantic::Features(semantic), depth, intrinsics, language, actions, action_mask }
+    }
+}
+
+/// Validation metrics of one batch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ValStats {
+    /// The training loss (τ and ε from a fixed generator).
+    pub loss: f64,
+    pub fm: f64,
+    /// Masked mean squared error of the sampled (10-step) action chunk, normalised units.
+    pub action_mse: f64,
+    /// The same error of predicting the training set's mean action.
+    pub mean_baseline_mse: f64,
 }
 
 /// What one step measured.
@@ -50,6 +86,8 @@ pub struct Trainer {
     /// draws exactly what the uninterrupted run would have.
     seed: u64,
     ema: Option<Ema>,
+    /// The trainable patch encoder, when the semantic stream is pixels.
+    encoder: Option<PatchEncoder>,
     device: Device,
 }
 
@@ -64,6 +102,36 @@ pub fn step_rng(seed: u64, step: u64) -> StdRng {
 
 /// File of a training checkpoint that holds the optimizer moments, the step and the EMA.
 pub const TRAINING_STATE_FILE: &str = "training_state.safetensors";
+/// File of a checkpoint that holds the trainable patch encoder (when there is one).
+pub const SEMANTIC_ENCODER_FILE: &str = "semantic_encoder.safetensors";
+
+fn is_encoder_weight(name: &str) -> bool {
+    name.starts_with(&format!("{}.", patch_encoder::PREFIX))
+}
+
+/// Seeded initial weights of the patch encoder of a configuration.
+pub fn initial_encoder_weights(
+    cfg: &GaussVlaConfig,
+    seed: u64,
+    device: &Device,
+) -> Result<HashMap<String, Tensor>> {
+    gaussvla_model::init::initial_module_weights(seed, device, |vb| {
+        PatchEncoder::new(cfg, vb.pp(patch_encoder::PREFIX)).map(|_| ())
+    })
+}
+
+/// The patch encoder saved in a checkpoint directory, if it has one.
+pub fn load_encoder(dir: &Path, cfg: &GaussVlaConfig, device: &Device) -> Result<Option<PatchEncoder>> {
+    let path = dir.join(SEMANTIC_ENCODER_FILE);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let tensors = read_tensors(&path, device).map_err(to_candle)?;
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+    PatchEncoder::new(cfg, vb.pp(patch_encoder::PREFIX))
+        .map(Some)
+        .map_err(|e| candle_core::Error::Msg(format!("{}: {e}", path.display())))
+}
 
 impl Trainer {
     /// A trainer over trainable copies of `weights`.
@@ -85,8 +153,13 @@ impl Trainer {
             tensors.insert(name.clone(), var.as_tensor().clone());
             params.push((name.clone(), var));
         }
-        let model = GaussVla::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, device))?;
+        let has_encoder = tensors.keys().any(|n| is_encoder_weight(n));
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+        let model = GaussVla::new(cfg, vb.clone())?;
+        let encoder =
+            if has_encoder { Some(PatchEncoder::new(cfg, vb.pp(patch_encoder::PREFIX))?) } else { None };
         Ok(Self {
+            encoder,
             model,
             optimizer: AdamW::new(params, optimizer),
             schedule,
@@ -111,8 +184,12 @@ impl Trainer {
     /// Writes a resumable training checkpoint: the weights and config (a loadable model
     /// checkpoint) plus the optimizer state, step and EMA, each file written atomically.
     pub fn save(&self, dir: &Path) -> Result<()> {
-        let weights = self.weights()?;
-        checkpoint::save(dir, self.model.config(), &weights, DType::F32).map_err(to_candle)?;
+        let (encoder, policy): (HashMap<_, _>, HashMap<_, _>) =
+            self.weights()?.into_iter().partition(|(n, _)| is_encoder_weight(n));
+        checkpoint::save(dir, self.model.config(), &policy, DType::F32).map_err(to_candle)?;
+        if !encoder.is_empty() {
+            checkpoint::save_tensors(&dir.join(SEMANTIC_ENCODER_FILE), &encoder).map_err(to_candle)?;
+        }
         let mut state = self.optimizer.export_state(&self.device)?;
         if let Some(ema) = &self.ema {
             for (name, t) in ema.weights(&self.device)? {
@@ -134,8 +211,13 @@ impl Trainer {
         device: &Device,
     ) -> Result<Self> {
         let ckpt = Checkpoint::load(dir, device).map_err(to_candle)?;
+        let mut weights = ckpt.weights;
+        let encoder_path = dir.join(SEMANTIC_ENCODER_FILE);
+        if encoder_path.is_file() {
+            weights.extend(read_tensors(&encoder_path, device).map_err(to_candle)?);
+        }
         let mut trainer =
-            Self::new(&ckpt.config, &ckpt.weights, optimizer, schedule, steps_per_epoch, seed, device)?;
+            Self::new(&ckpt.config, &weights, optimizer, schedule, steps_per_epoch, seed, device)?;
         let path = dir.join(TRAINING_STATE_FILE);
         let state = read_tensors(&path, device).map_err(to_candle)?;
         trainer.optimizer.import_state(&state, &path.display().to_string())?;
@@ -161,6 +243,29 @@ impl Trainer {
         self.optimizer.params().iter().map(|(n, v)| Ok((n.clone(), v.as_tensor().detach().copy()?))).collect()
     }
 
+    /// The policy inputs of a batch: pixels go through the patch encoder.
+    pub fn policy_inputs(&self, batch: &TrainBatch) -> Result<PolicyInputs> {
+        let semantic = match &batch.semantic {
+            Semantic::Features(f) => f.clone(),
+            Semantic::Pixels(px) => {
+                let encoder = self.encoder.as_ref().ok_or_else(|| {
+                    candle_core::Error::Msg("a batch of pixels needs a trainer with a patch encoder".into())
+                })?;
+                let cfg = self.model.config();
+                let (b, t, m) = (px.dim(0)?, px.dim(1)?, px.dim(2)?);
+                let s = cfg.image_size;
+                let features = encoder.forward(&px.reshape((b * t * m, 3, s, s))?)?;
+                features.reshape((b, t, m, cfg.num_patches(), cfg.d_sem))?
+            }
+        };
+        Ok(PolicyInputs {
+            semantic,
+            depth: batch.depth.clone(),
+            intrinsics: batch.intrinsics.clone(),
+            language: batch.language.clone(),
+        })
+    }
+
     /// The total loss of a batch, with τ and ε drawn from `rng`.
     pub fn loss(&self, batch: &TrainBatch, rng: &mut StdRng) -> Result<(Tensor, gaussvla_model::Losses)> {
         let b = batch.actions.dim(0)?;
@@ -168,13 +273,38 @@ impl Trainer {
         let noise = seeded_normal(batch.actions.dims(), rng, &self.device)?;
         let z_tau = interpolate(&batch.actions, &noise, &tau)?;
         let target = target_velocity(&batch.actions, &noise)?;
-        let obs = self.model.observe(&batch.inputs)?;
+        let obs = self.model.observe(&self.policy_inputs(batch)?)?;
         let out = self.model.velocity(&obs, &z_tau, &tau)?;
         let losses = self.model.losses(&obs, &out, &target, batch.action_mask.as_ref())?;
         let epoch = self.optimizer.step_count() as f64 / self.steps_per_epoch as f64;
         let (lambda_gst, lambda_cot) = aux_loss_weights(epoch);
         let total = self.model.training_loss(&losses, lambda_gst, lambda_cot)?;
         Ok((total, losses))
+    }
+
+    /// Validation metrics of a batch: the loss with τ, ε from `rng` (no gradient step), and the
+    /// error of the action chunk sampled with the configured Euler steps from noise of `rng`,
+    /// beside that of predicting `action_mean` (d_a, normalised: the training set's mean).
+    pub fn validate(&self, batch: &TrainBatch, rng: &mut StdRng, action_mean: &Tensor) -> Result<ValStats> {
+        let (total, losses) = self.loss(batch, rng)?;
+        let inputs = self.policy_inputs(batch)?;
+        let noise = seeded_normal(batch.actions.dims(), rng, &self.device)?;
+        let sampled = self.model.sample(&detached(&inputs)?, &noise)?;
+        let mask = match &batch.action_mask {
+            Some(m) => m.unsqueeze(2)?.broadcast_as(batch.actions.shape())?.contiguous()?,
+            None => batch.actions.ones_like()?,
+        };
+        let count = mask.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
+        let sq = |t: &Tensor| -> Result<f64> {
+            Ok(t.sqr()?.mul(&mask)?.sum_all()?.to_scalar::<f32>()? as f64 / count)
+        };
+        let scalar = |t: &Tensor| -> Result<f64> { t.to_dtype(DType::F64)?.to_scalar::<f64>() };
+        Ok(ValStats {
+            loss: scalar(&total)?,
+            fm: scalar(&losses.fm)?,
+            action_mse: sq(&(sampled - &batch.actions)?)?,
+            mean_baseline_mse: sq(&batch.actions.broadcast_sub(action_mean)?)?,
+        })
     }
 
     /// The generator of the next step.
@@ -210,6 +340,15 @@ impl Trainer {
             lr,
         })
     }
+}
+
+fn detached(inputs: &PolicyInputs) -> Result<PolicyInputs> {
+    Ok(PolicyInputs {
+        semantic: inputs.semantic.detach(),
+        depth: inputs.depth.detach(),
+        intrinsics: inputs.intrinsics.detach(),
+        language: inputs.language.detach(),
+    })
 }
 
 /// N(0, 1) samples from a seeded generator (candle's CPU `randn` cannot be seeded).

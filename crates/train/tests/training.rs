@@ -86,11 +86,11 @@ fn tiny_model_overfits_one_batch() -> Result<()> {
     let opt = AdamWConfig { weight_decay: 0.0, ..Default::default() };
     // steps_per_epoch = 1: the auxiliary weights reach their targets after 5 steps.
     let mut trainer = Trainer::new(&cfg, &weights, opt, schedule, 1, 12, &dev)?;
-    let batch = TrainBatch {
-        inputs: random_inputs(&cfg, 4, 13, &dev)?,
-        actions: (random_normal(&[4, cfg.horizon, cfg.action_dim], 14, &dev)? * 0.5)?,
-        action_mask: None,
-    };
+    let batch = TrainBatch::from_inputs(
+        random_inputs(&cfg, 4, 13, &dev)?,
+        (random_normal(&[4, cfg.horizon, cfg.action_dim], 14, &dev)? * 0.5)?,
+        None,
+    );
     // Loss with a fixed set of τ, ε: the average over several draws, before and after.
     let eval = |t: &mut Trainer| -> Result<f64> {
         let mut sum = 0.0;
@@ -119,11 +119,11 @@ fn a_resumed_run_repeats_the_uninterrupted_one_exactly() -> Result<()> {
     let weights = initial_weights(&cfg, 21, &dev)?;
     let schedule = LrSchedule { peak: 1e-3, warmup_steps: 2, total_steps: 6, floor_fraction: 0.1 };
     let opt = AdamWConfig::default();
-    let batch = TrainBatch {
-        inputs: random_inputs(&cfg, 2, 22, &dev)?,
-        actions: random_normal(&[2, cfg.horizon, cfg.action_dim], 23, &dev)?,
-        action_mask: Some(Tensor::new(&[[1f32, 1., 1., 0.], [1., 1., 1., 1.]], &dev)?),
-    };
+    let batch = TrainBatch::from_inputs(
+        random_inputs(&cfg, 2, 22, &dev)?,
+        random_normal(&[2, cfg.horizon, cfg.action_dim], 23, &dev)?,
+        Some(Tensor::new(&[[1f32, 1., 1., 0.], [1., 1., 1., 1.]], &dev)?),
+    );
     let new = || Trainer::new(&cfg, &weights, opt, schedule, 2, 24, &dev)?.with_ema(0.9);
     let mut straight = new()?;
     let full: Vec<f64> = (0..6).map(|_| straight.step(&batch).map(|s| s.loss)).collect::<Result<_>>()?;
