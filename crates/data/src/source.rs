@@ -204,6 +204,18 @@ impl SampleSource {
         self.dataset.episodes.episodes()
     }
 
+    /// The mean normalised action over `frames` (the predict-the-mean baseline).
+    pub fn action_mean(&self, frames: &[usize]) -> Vec<f32> {
+        let d = self.shape.action_dim;
+        let mut mean = vec![0f64; d];
+        for &f in frames {
+            for (m, v) in mean.iter_mut().zip(&self.actions[f * d..(f + 1) * d]) {
+                *m += *v as f64;
+            }
+        }
+        mean.iter().map(|m| (m / frames.len().max(1) as f64) as f32).collect()
+    }
+
     /// The sample of global frame `t`.
     pub fn sample(&self, t: usize) -> Result<Sample> {
         let episode = self.dataset.episodes.episode_of(t).ok_or_else(|| {

@@ -5,6 +5,7 @@ pub mod adamw;
 pub mod config;
 pub mod ema;
 pub mod plot;
+pub mod run;
 pub mod schedule;
 pub mod trainer;
 

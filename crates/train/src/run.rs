@@ -1,0 +1,452 @@
+//! `gaussvla train`: a whole run from a `train.toml` — the dataset checked before the first
+//! step, batches from worker threads, a progress bar, metrics as JSON lines, a loss-curve PNG,
+//! validation on held-out episodes, checkpoints written atomically every N steps, and resume.
+//!
+//! Output directory:
+//! - `train_config.toml` — the resolved config (a resumed run must match it);
+//! - `metrics.jsonl` — one JSON object per logged step (`"split": "train"` or `"val"`);
+//! - `loss.png` — training and validation curves;
+//! - `checkpoints/step-NNNNNNN/` — model checkpoint (config.json, model.safetensors, and
+//!   semantic_encoder.safetensors when the patch encoder is trained), normalization.json,
+//!   training_state.safetensors, train_config.toml;
+//! - `latest` — the name of the newest complete checkpoint.
+
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use gaussvla_data::loader::{build_batch, Batch, BatchOrder, Loader};
+use gaussvla_data::normalize::NORMALIZATION_FILE;
+use gaussvla_data::source::{frames_of, split_episodes, SampleShape, SampleSource, SemanticKind};
+use gaussvla_model::checkpoint::{write_atomic, Checkpoint};
+use gaussvla_model::init::initial_weights;
+use gaussvla_model::{GaussVlaConfig, VisualTokens};
+
+use crate::adamw::AdamWConfig;
+use crate::config::TrainConfig;
+use crate::plot::{write_loss_plot, Series};
+use crate::schedule::LrSchedule;
+use crate::trainer::{initial_encoder_weights, step_rng, Semantic, StepStats, TrainBatch, Trainer, ValStats};
+
+/// A failed run, with what went wrong.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct RunError(pub String);
+
+macro_rules! from_error {
+    ($($t:ty),*) => {$(
+        impl From<$t> for RunError {
+            fn from(e: $t) -> Self {
+                RunError(e.to_string())
+            }
+        }
+    )*};
+}
+from_error!(
+    candle_core::Error,
+    gaussvla_data::DataError,
+    gaussvla_model::ModelError,
+    crate::config::ConfigError,
+    crate::plot::PlotError
+);
+
+pub type RunResult<T> = Result<T, RunError>;
+
+/// How to run.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Continue from the newest checkpoint of the output directory.
+    pub resume: bool,
+    /// Stop (with a checkpoint) after this step even if the config asks for more.
+    pub stop_after: Option<u64>,
+    /// Draw a progress bar (on a terminal); otherwise print a line per log step.
+    pub progress: bool,
+    /// Print nothing (tests).
+    pub quiet: bool,
+}
+
+/// What a run did.
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    pub first_step: u64,
+    pub last_step: u64,
+    pub last_train: Option<StepStats>,
+    pub last_val: Option<ValStats>,
+    pub checkpoint: Option<PathBuf>,
+    /// Training samples per second over the run (loading included).
+    pub samples_per_s: f64,
+    /// Fraction of the run's wall time spent waiting for the loader.
+    pub loader_wait_fraction: f64,
+}
+
+pub const METRICS_FILE: &str = "metrics.jsonl";
+pub const PLOT_FILE: &str = "loss.png";
+pub const CONFIG_COPY: &str = "train_config.toml";
+pub const LATEST_FILE: &str = "latest";
+
+/// The sample shapes a model config needs.
+pub fn sample_shape(cfg: &GaussVlaConfig) -> SampleShape {
+    SampleShape {
+        t_obs: cfg.t_obs,
+        num_cameras: cfg.num_cameras,
+        image_size: cfg.image_size,
+        patch_size: cfg.patch_size,
+        d_sem: cfg.d_sem,
+        d_lang: cfg.d_lang,
+        horizon: cfg.horizon,
+        action_dim: cfg.action_dim,
+        needs_depth: cfg.visual_tokens != VisualTokens::Flat2d,
+    }
+}
+
+/// A loader batch as tensors.
+pub fn to_train_batch(
+    batch: &Batch,
+    shape: &SampleShape,
+    kind: SemanticKind,
+    device: &Device,
+) -> RunResult<TrainBatch> {
+    let (b, s) = (batch.size, &batch.samples);
+    let (t, m, p) = (shape.t_obs, shape.num_cameras, shape.num_patches());
+    let semantic = match kind {
+        SemanticKind::Pixels => Semantic::Pixels(Tensor::from_slice(
+            &s.semantic,
+            (b, t, m, 3, shape.image_size, shape.image_size),
+            device,
+        )?),
+        SemanticKind::Features => {
+            Semantic::Features(Tensor::from_slice(&s.semantic, (b, t, m, p, shape.d_sem), device)?)
+        }
+    };
+    Ok(TrainBatch {
+        semantic,
+        depth: Tensor::from_slice(&s.depth, (b, t, m, p), device)?,
+        intrinsics: Tensor::from_slice(&s.intrinsics, (b, m, 3, 3), device)?,
+        language: Tensor::from_slice(&s.language, (b, shape.d_lang), device)?,
+        actions: Tensor::from_slice(&s.actions, (b, shape.horizon, shape.action_dim), device)?,
+        action_mask: Some(Tensor::from_slice(&s.action_mask, (b, shape.horizon), device)?),
+    })
+}
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> RunError + '_ {
+    move |e| RunError(format!("{}: {e}", path.display()))
+}
+
+fn write_text_atomic(path: &Path, text: &str) -> RunResult<()> {
+    write_atomic(path, |tmp| {
+        std::fs::write(tmp, text)
+            .map_err(|e| gaussvla_model::ModelError::Io { path: tmp.display().to_string(), source: e })
+    })?;
+    Ok(())
+}
+
+/// The metrics lines of a run directory up to step `upto` (what a run resumed there keeps).
+fn metrics_upto(path: &Path, upto: u64) -> RunResult<String> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(String::new()),
+        Err(e) => return Err(io_err(path)(e)),
+    };
+    let mut kept = String::new();
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .map_err(|e| RunError(format!("{}: line {}: {e}", path.display(), i + 1)))?;
+        let step = v
+            .get("step")
+            .and_then(|s| s.as_u64())
+            .ok_or_else(|| RunError(format!("{}: line {}: no integer `step`", path.display(), i + 1)))?;
+        if step <= upto {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    Ok(kept)
+}
+
+/// Draws `loss.png` from the metrics lines.
+fn plot_metrics(dir: &Path, metrics: &str) -> RunResult<()> {
+    let mut series: Vec<Series> =
+        ["train loss", "val loss", "val action MSE (10-step sample)", "val predict-the-mean MSE"]
+            .iter()
+            .map(|n| Series::new(*n, Vec::new()))
+            .collect();
+    for v in metrics.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()) {
+        let (Some(step), Some(split)) = (v["step"].as_f64(), v["split"].as_str()) else { continue };
+        let mut push = |i: usize, key: &str| {
+            if let Some(y) = v[key].as_f64() {
+                series[i].points.push((step, y));
+            }
+        };
+        if split == "train" {
+            push(0, "loss");
+        } else {
+            push(1, "loss");
+            push(2, "action_mse");
+            push(3, "mean_baseline_mse");
+        }
+    }
+    write_loss_plot(&dir.join(PLOT_FILE), "GaussVLA training", "loss", &series)?;
+    Ok(())
+}
+
+struct Output {
+    dir: PathBuf,
+    metrics: std::fs::File,
+    text: String,
+}
+
+impl Output {
+    fn record(&mut self, value: serde_json::Value) -> RunResult<()> {
+        let line = value.to_string() + "\n";
+        let path = self.dir.join(METRICS_FILE);
+        self.metrics.write_all(line.as_bytes()).map_err(io_err(&path))?;
+        self.metrics.flush().map_err(io_err(&path))?;
+        self.text.push_str(&line);
+        Ok(())
+    }
+}
+
+/// Runs (or resumes) the training a config describes.
+pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
+    let device = Device::Cpu;
+    let model_cfg = cfg.model_config().map_err(RunError)?;
+    let shape = sample_shape(&model_cfg);
+    let t = &cfg.train;
+    let say = |msg: String| {
+        if !opts.quiet {
+            eprintln!("{msg}");
+        }
+    };
+
+    // Everything about the data is checked before the first step.
+    let started = Instant::now();
+    let source = Arc::new(SampleSource::open(&cfg.data, shape)?);
+    let (train_eps, val_eps) = split_episodes(source.episodes(), cfg.data.val_fraction, t.seed);
+    if train_eps.is_empty() {
+        return Err(RunError(format!("{}: no training episodes", cfg.data.root.display())));
+    }
+    let train_frames = frames_of(&train_eps);
+    let val_frames = frames_of(&val_eps);
+    say(format!(
+        "dataset {}: {} episodes ({} train, {} val), {} frames, semantic stream: {}, checked in {:.1} s",
+        cfg.data.root.display(),
+        source.episodes().len(),
+        train_eps.len(),
+        val_eps.len(),
+        source.dataset.info.total_frames,
+        match source.semantic {
+            SemanticKind::Pixels => "trainable patch encoder",
+            SemanticKind::Features => "precomputed features",
+        },
+        started.elapsed().as_secs_f64()
+    ));
+    let action_mean = Tensor::from_vec(source.action_mean(&train_frames), shape.action_dim, &device)?;
+
+    let order = BatchOrder { frames: train_frames, batch_size: t.batch_size, seed: t.seed };
+    let steps_per_epoch = order.batches_per_epoch();
+    let optimizer = AdamWConfig {
+        weight_decay: t.weight_decay,
+        max_grad_norm: (t.grad_clip > 0.0).then_some(t.grad_clip),
+        ..Default::default()
+    };
+    let schedule = LrSchedule {
+        peak: t.lr,
+        warmup_steps: t.warmup_steps,
+        total_steps: t.steps,
+        floor_fraction: t.lr_floor_fraction,
+    };
+
+    let out_dir = t.output_dir.clone();
+    let checkpoints = out_dir.join("checkpoints");
+    let config_text = cfg.to_toml();
+    let latest_path = out_dir.join(LATEST_FILE);
+    let (mut trainer, metrics_text) = if opts.resume {
+        let saved_path = out_dir.join(CONFIG_COPY);
+        let saved = std::fs::read_to_string(&saved_path).map_err(io_err(&saved_path))?;
+        if saved != config_text {
+            return Err(RunError(format!(
+                "{}: the run was started with another config; resume with that config (or start a new output_dir)",
+                saved_path.display()
+            )));
+        }
+        let name = std::fs::read_to_string(&latest_path).map_err(io_err(&latest_path))?;
+        let dir = checkpoints.join(name.trim());
+        let trainer = Trainer::resume(&dir, optimizer, schedule, steps_per_epoch, t.seed, &device)
+            .map_err(|e| RunError(format!("{}: {e}", dir.display())))?;
+        let start = trainer.optimizer().step_count();
+        say(format!("resuming from {} at step {start}", dir.display()));
+        (trainer, metrics_upto(&out_dir.join(METRICS_FILE), start)?)
+    } else {
+        if latest_path.exists() || out_dir.join(METRICS_FILE).exists() {
+            return Err(RunError(format!(
+                "{}: holds an earlier run; pass --resume to continue it, or choose another train.output_dir",
+                out_dir.display()
+            )));
+        }
+        std::fs::create_dir_all(&out_dir).map_err(io_err(&out_dir))?;
+        write_text_atomic(&out_dir.join(CONFIG_COPY), &config_text)?;
+        let mut weights = match &cfg.model.init_checkpoint {
+            Some(dir) => Checkpoint::load(dir, &device)?.weights,
+            None => initial_weights(&model_cfg, t.seed, &device)?,
+        };
+        if source.semantic == SemanticKind::Pixels {
+            weights.extend(initial_encoder_weights(&model_cfg, t.seed.wrapping_add(1), &device)?);
+        }
+        let mut trainer =
+            Trainer::new(&model_cfg, &weights, optimizer, schedule, steps_per_epoch, t.seed, &device)?;
+        if let Some(decay) = t.ema_decay {
+            trainer = trainer.with_ema(decay)?;
+        }
+        (trainer, String::new())
+    };
+    let start = trainer.optimizer().step_count();
+    let end = opts.stop_after.map_or(t.steps, |s| s.min(t.steps));
+    let metrics_path = out_dir.join(METRICS_FILE);
+    write_text_atomic(&metrics_path, &metrics_text)?;
+    let metrics =
+        std::fs::OpenOptions::new().append(true).open(&metrics_path).map_err(io_err(&metrics_path))?;
+    let mut output = Output { dir: out_dir.clone(), metrics, text: metrics_text };
+
+    // Validation batches: evenly spaced frames of the held-out episodes, fixed for the run.
+    let val_count = val_frames.len().min(t.val_batches * t.batch_size);
+    let val_pick: Vec<usize> =
+        (0..val_count).map(|i| val_frames[i * val_frames.len() / val_count.max(1)]).collect();
+    let validate = |trainer: &Trainer| -> RunResult<Option<ValStats>> {
+        if val_pick.is_empty() {
+            return Ok(None);
+        }
+        let mut sums = [0.0; 4];
+        let mut n = 0.0;
+        for (i, frames) in val_pick.chunks(t.batch_size).enumerate() {
+            let batch = to_train_batch(&build_batch(&source, 0, frames)?, &shape, source.semantic, &device)?;
+            let v = trainer.validate(&batch, &mut step_rng(t.seed ^ 0x7a1d, i as u64), &action_mean)?;
+            let w = frames.len() as f64;
+            for (s, x) in sums.iter_mut().zip([v.loss, v.fm, v.action_mse, v.mean_baseline_mse]) {
+                *s += w * x;
+            }
+            n += w;
+        }
+        Ok(Some(ValStats {
+            loss: sums[0] / n,
+            fm: sums[1] / n,
+            action_mse: sums[2] / n,
+            mean_baseline_mse: sums[3] / n,
+        }))
+    };
+
+    let bar = if opts.progress && !opts.quiet && std::io::stderr().is_terminal() {
+        let bar = indicatif::ProgressBar::new(end.saturating_sub(start));
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}",
+            )
+            .expect("progress template"),
+        );
+        Some(bar)
+    } else {
+        None
+    };
+
+    let mut loader = Loader::spawn(source.clone(), order, start, t.workers, t.prefetch);
+    let run_start = Instant::now();
+    let mut wait = 0.0;
+    let (mut interval_start, mut interval_samples) = (Instant::now(), 0usize);
+    let mut last_train = None;
+    let mut last_val = None;
+    let mut last_checkpoint = None;
+    for step in start..end {
+        let waited = Instant::now();
+        let batch = loader.next_batch()?;
+        wait += waited.elapsed().as_secs_f64();
+        let tb = to_train_batch(&batch, &shape, source.semantic, &device)?;
+        let stats = trainer.step(&tb)?;
+        if !stats.loss.is_finite() {
+            return Err(RunError(format!("step {step}: the loss is {} — lower train.lr?", stats.loss)));
+        }
+        last_train = Some(stats);
+        interval_samples += batch.size;
+        let done = step + 1;
+        // Logs and validation fall on multiples of their intervals and the final step only,
+        // so that a run stopped early and resumed logs what the uninterrupted run logs.
+        if done % t.log_every == 0 || done == t.steps {
+            let rate = interval_samples as f64 / interval_start.elapsed().as_secs_f64().max(1e-9);
+            output.record(serde_json::json!({
+                "step": done, "split": "train", "loss": stats.loss, "fm": stats.fm, "gst": stats.gst,
+                "cot": stats.cot, "grad_norm": stats.grad_norm, "lr": stats.lr,
+                "epoch": done as f64 / steps_per_epoch as f64, "samples_per_s": rate,
+            }))?;
+            let msg = format!(
+                "loss {:.4}{}",
+                stats.loss,
+                last_val.map_or(String::new(), |v: ValStats| format!(
+                    " · val loss {:.4} action MSE {:.3}",
+                    v.loss, v.action_mse
+                ))
+            );
+            match &bar {
+                Some(b) => b.set_message(msg),
+                None => say(format!("step {done}/{end}: {msg} · {rate:.1} samples/s")),
+            }
+            (interval_start, interval_samples) = (Instant::now(), 0);
+        }
+        if done % t.val_every == 0 || done == t.steps {
+            if let Some(v) = validate(&trainer)? {
+                output.record(serde_json::json!({
+                    "step": done, "split": "val", "loss": v.loss, "fm": v.fm,
+                    "action_mse": v.action_mse, "mean_baseline_mse": v.mean_baseline_mse,
+                }))?;
+                last_val = Some(v);
+            }
+            plot_metrics(&out_dir, &output.text)?;
+        }
+        if done % t.checkpoint_every == 0 || done == end {
+            last_checkpoint =
+                Some(save_checkpoint(&trainer, &source, &checkpoints, &latest_path, done, &config_text)?);
+        }
+        if let Some(b) = &bar {
+            b.inc(1);
+        }
+    }
+    if let Some(b) = bar {
+        b.finish();
+    }
+    plot_metrics(&out_dir, &output.text)?;
+    let elapsed = run_start.elapsed().as_secs_f64().max(1e-9);
+    let steps_run = end.saturating_sub(start);
+    Ok(RunSummary {
+        first_step: start,
+        last_step: end,
+        last_train,
+        last_val,
+        checkpoint: last_checkpoint,
+        samples_per_s: (steps_run as usize * t.batch_size) as f64 / elapsed,
+        loader_wait_fraction: wait / elapsed,
+    })
+}
+
+/// Writes `checkpoints/step-N` through a temporary directory renamed into place, then `latest`.
+fn save_checkpoint(
+    trainer: &Trainer,
+    source: &SampleSource,
+    checkpoints: &Path,
+    latest: &Path,
+    step: u64,
+    config_text: &str,
+) -> RunResult<PathBuf> {
+    let name = format!("step-{step:07}");
+    let dir = checkpoints.join(&name);
+    let tmp = checkpoints.join(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    trainer.save(&tmp)?;
+    source.normalization.save(&tmp.join(NORMALIZATION_FILE))?;
+    std::fs::write(tmp.join(CONFIG_COPY), config_text).map_err(io_err(&tmp))?;
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
+    }
+    std::fs::rename(&tmp, &dir).map_err(io_err(&dir))?;
+    write_text_atomic(latest, &format!("{name}\n"))?;
+    Ok(dir)
+}
