@@ -62,6 +62,20 @@ pub fn check(path: &Path) -> Result<String> {
             writeln!(out, "    {label:<5} {}", fmt_values(v))?;
         }
     }
+    let images: Vec<&String> =
+        info.features.iter().filter(|(_, f)| f.dtype == "image").map(|(n, _)| n).collect();
+    if !images.is_empty() {
+        for name in &images {
+            gaussvla_data::source::check_images(&ds, name)?;
+        }
+        writeln!(
+            out,
+            "\nimage headers: {} × {} frames decodable at the sizes info.json gives",
+            images.len(),
+            info.total_frames
+        )?;
+    }
+    ds.read_task_index()?;
     writeln!(out, "\ncheck: ok")?;
     Ok(out)
 }

@@ -63,8 +63,27 @@ struct IoArgs {
 
 #[derive(Subcommand)]
 enum DatasetCommand {
-    /// Validate a dataset (metadata, episode ranges, every numeric feature) and summarise it.
+    /// Validate a dataset (metadata, episode ranges, every numeric feature, image headers)
+    /// and summarise it.
     Check { path: PathBuf },
+    /// Write a generated LeRobot dataset whose actions depend on the images (a coloured
+    /// square seen by two cameras with depth): for trying `train` without downloads.
+    Generate {
+        /// Output directory (must not exist, or be empty).
+        out: PathBuf,
+        #[arg(long, default_value_t = 60)]
+        episodes: usize,
+        /// Frames per episode (each gets ¾ to all of them).
+        #[arg(long, default_value_t = 10)]
+        frames: usize,
+        #[arg(long, default_value_t = 56)]
+        image_size: usize,
+        /// `v3.0` or `v2.1`.
+        #[arg(long, default_value = "v3.0")]
+        version: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 #[derive(Subcommand)]
@@ -109,6 +128,17 @@ enum Command {
     },
     /// Benchmarks: sampling with a per-component breakdown, a training step, the scan, GEMM.
     Bench(bench::BenchArgs),
+    /// Train from a LeRobot dataset as `train.toml` describes (see examples/).
+    Train {
+        #[arg(long)]
+        config: PathBuf,
+        /// Continue the run in the config's output directory from its newest checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Stop with a checkpoint after this step (resume later with --resume).
+        #[arg(long)]
+        stop_after: Option<u64>,
+    },
     /// LeRobot datasets (v3.0, v2.1).
     Dataset {
         #[command(subcommand)]
@@ -179,6 +209,39 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench(args) => bench::run(args, &device)?,
         Command::Dataset { command: DatasetCommand::Check { path } } => print!("{}", dataset::check(&path)?),
+        Command::Dataset {
+            command: DatasetCommand::Generate { out, episodes, frames, image_size, version, seed },
+        } => {
+            let spec = gaussvla_data::generate::GenerateSpec {
+                episodes,
+                frames,
+                image_size,
+                fps: 10,
+                seed,
+                version,
+            };
+            gaussvla_data::generate::write_dataset(&out, &spec)?;
+            println!("wrote {} ({} episodes, {} format)", out.display(), spec.episodes, spec.version);
+        }
+        Command::Train { config, resume, stop_after } => {
+            let cfg = gaussvla_train::config::TrainConfig::load(&config)?;
+            let opts = gaussvla_train::run::RunOptions { resume, stop_after, progress: true, quiet: false };
+            let summary = gaussvla_train::run::run(&cfg, &opts)?;
+            if let Some(v) = summary.last_val {
+                println!(
+                    "validation: loss {:.4}, sampled-chunk MSE {:.4} (predict-the-mean {:.4})",
+                    v.loss, v.action_mse, v.mean_baseline_mse
+                );
+            }
+            println!(
+                "steps {}..{}: {:.1} samples/s, {:.1}% of the time waiting for data; checkpoint {}",
+                summary.first_step,
+                summary.last_step,
+                summary.samples_per_s,
+                100.0 * summary.loader_wait_fraction,
+                summary.checkpoint.map_or("none".into(), |c| c.display().to_string())
+            );
+        }
     }
     Ok(())
 }

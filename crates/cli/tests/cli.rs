@@ -247,3 +247,47 @@ fn dataset_check_summarises_good_data_and_names_bad_data() {
     let err = fails(&gaussvla(&["dataset", "check", bad.to_str().unwrap()]));
     assert!(err.contains("episode 0, frame 2, field `action`: value 0 is inf"), "{err}");
 }
+
+#[test]
+fn generate_then_train_the_example_config_and_resume() {
+    let dir = workdir("train");
+    let data = dir.join("demo-data");
+    let out =
+        ok(&gaussvla(&["dataset", "generate", data.to_str().unwrap(), "--episodes", "6", "--frames", "6"]));
+    assert!(out.contains("6 episodes"), "{out}");
+    let check = ok(&gaussvla(&["dataset", "check", data.to_str().unwrap()]));
+    assert!(check.contains("observation.images.top") && check.contains("image headers: 4 × "), "{check}");
+    // The example config, shortened and pointed at this directory.
+    let example =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/train-generated.toml"))
+            .unwrap()
+            .replace("../runs/demo-data", "demo-data")
+            .replace("../runs/demo", "run")
+            .replace("steps = 300", "steps = 6")
+            .replace("batch_size = 32", "batch_size = 4")
+            .replace("log_every = 25", "log_every = 2")
+            .replace("val_every = 100", "val_every = 3")
+            .replace("checkpoint_every = 100", "checkpoint_every = 3");
+    let config = dir.join("train.toml");
+    std::fs::write(&config, example).unwrap();
+    let cfg = config.to_str().unwrap();
+    let first = ok(&gaussvla(&["train", "--config", cfg, "--stop-after", "3"]));
+    assert!(first.contains("steps 0..3"), "{first}");
+    let again = fails(&gaussvla(&["train", "--config", cfg]));
+    assert!(again.contains("pass --resume"), "{again}");
+    let resumed = ok(&gaussvla(&["train", "--config", cfg, "--resume"]));
+    assert!(resumed.contains("steps 3..6") && resumed.contains("sampled-chunk MSE"), "{resumed}");
+    for f in ["metrics.jsonl", "loss.png", "latest", "checkpoints/step-0000006/model.safetensors"] {
+        assert!(dir.join("run").join(f).is_file(), "{f}");
+    }
+    // A config naming a camera the dataset lacks fails before training, naming both.
+    let bad = std::fs::read_to_string(&config)
+        .unwrap()
+        .replace("observation.images.side\"", "observation.images.wrist\"");
+    std::fs::write(dir.join("bad.toml"), bad.replace("output_dir = \"run\"", "output_dir = \"bad\""))
+        .unwrap();
+    let e = fails(&gaussvla(&["train", "--config", dir.join("bad.toml").to_str().unwrap()]));
+    assert!(e.contains("no feature `observation.images.wrist`"), "{e}");
+    let e = fails(&gaussvla(&["train", "--config", dir.join("missing.toml").to_str().unwrap()]));
+    assert!(e.contains("missing.toml"), "{e}");
+}

@@ -385,6 +385,16 @@ fn load_camera(
     Ok(CameraData { spec: cam.clone(), stream, depth, intrinsics })
 }
 
+/// Checks the header of every frame's image of `feature` against the size `info.json` gives.
+pub fn check_images(dataset: &LeRobotDataset, feature: &str) -> Result<()> {
+    let f = dataset.feature(feature)?;
+    let (h, w) = image_hw(&f.shape, &f.names).ok_or_else(|| DataError::Stats {
+        file: dataset.root.join("meta/info.json").display().to_string(),
+        message: format!("feature `{feature}`: shape {:?} is not an image shape", f.shape),
+    })?;
+    read_images(dataset, feature, (w, h)).map(|_| ())
+}
+
 /// Every frame's encoded image of `feature`, each header checked for the size `info.json` gives.
 fn read_images(dataset: &LeRobotDataset, feature: &str, expected: (usize, usize)) -> Result<Vec<Vec<u8>>> {
     let bytes = dataset.read_image_bytes(feature)?;
