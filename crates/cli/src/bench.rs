@@ -26,9 +26,14 @@ pub struct BenchArgs {
     /// Batch size of the training-step benchmark.
     #[arg(long, default_value_t = 8)]
     train_batch: usize,
-    /// Which benchmarks to run (comma-separated): gemm, sample, train, scan.
+    /// Which benchmarks to run (comma-separated): gemm, sample, train, scan; `loader` (needs
+    /// --train-config) times the data loader alone and training steps on its batches.
     #[arg(long, default_value = "gemm,sample,train,scan", value_delimiter = ',')]
     only: Vec<String>,
+    /// A train.toml whose dataset, cameras, batch size, workers and model the `loader`
+    /// benchmark uses.
+    #[arg(long)]
+    train_config: Option<PathBuf>,
     /// Also write the report as markdown to this file (atomically).
     #[arg(long)]
     markdown: Option<PathBuf>,
@@ -271,6 +276,16 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         print!("{}", &md[start..]);
     }
 
+    if wants("loader") {
+        let path = args
+            .train_config
+            .as_ref()
+            .ok_or_else(|| anyhow::anyhow!("--only loader needs --train-config"))?;
+        let start = md.len();
+        loader_bench(&mut md, path, iters, device)?;
+        print!("{}", &md[start..]);
+    }
+
     if let Some(path) = &args.markdown {
         write_atomic(path, |tmp| {
             std::fs::write(tmp, &md)
@@ -283,4 +298,69 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
 
 fn dur_ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
+}
+
+/// Samples per second of the loader alone (1 worker and the config's workers) and of training
+/// steps fed by it, on the config's dataset and model.
+fn loader_bench(md: &mut String, path: &std::path::Path, iters: usize, device: &Device) -> Result<()> {
+    use gaussvla_data::loader::{BatchOrder, Loader};
+    use gaussvla_data::source::{frames_of, SampleSource};
+    use gaussvla_train::run::{sample_shape, to_train_batch};
+    let cfg = gaussvla_train::config::TrainConfig::load(path)?;
+    let model_cfg = cfg.model_config().map_err(anyhow::Error::msg)?;
+    let shape = sample_shape(&model_cfg);
+    let source = std::sync::Arc::new(SampleSource::open(&cfg.data, shape)?);
+    let t = &cfg.train;
+    let order = BatchOrder { frames: frames_of(source.episodes()), batch_size: t.batch_size, seed: t.seed };
+    let batches = (4 * iters).max(8) as u64;
+    writeln!(
+        md,
+        "### Data loader: {} ({} frames, {} cameras at {}², batch {})\n",
+        cfg.data.root.display(),
+        source.dataset.info.total_frames,
+        shape.num_cameras,
+        shape.image_size,
+        t.batch_size
+    )?;
+    writeln!(md, "| what | samples/s |\n|---|---|")?;
+    for workers in [1, t.workers.max(1)] {
+        let mut loader = Loader::spawn(source.clone(), order.clone(), 0, workers, t.prefetch);
+        loader.next_batch()?; // warm-up
+        let t0 = Instant::now();
+        for _ in 0..batches {
+            loader.next_batch()?;
+        }
+        let rate = (batches as usize * t.batch_size) as f64 / t0.elapsed().as_secs_f64();
+        writeln!(md, "| loader alone, {workers} worker(s), prefetch {} | {rate:.0} |", t.prefetch)?;
+    }
+    let weights = initial_weights(&model_cfg, 0, device)?;
+    let mut all = weights;
+    if source.semantic == gaussvla_data::source::SemanticKind::Pixels {
+        all.extend(gaussvla_train::initial_encoder_weights(&model_cfg, 1, device)?);
+    }
+    let schedule = LrSchedule { peak: t.lr, warmup_steps: 1, total_steps: 1000, floor_fraction: 0.1 };
+    let mut trainer = Trainer::new(&model_cfg, &all, AdamWConfig::default(), schedule, 100, 0, device)?;
+    let mut loader = Loader::spawn(source.clone(), order, 0, t.workers, t.prefetch);
+    let steps = iters.max(2) as u64;
+    let mut step = |wait: &mut f64| -> Result<()> {
+        let w = Instant::now();
+        let batch = loader.next_batch()?;
+        *wait += w.elapsed().as_secs_f64();
+        trainer.step(&to_train_batch(&batch, &shape, source.semantic, device)?)?;
+        Ok(())
+    };
+    step(&mut 0.0)?; // warm-up: allocations and page faults are not timed
+    let (mut wait, t0) = (0.0, Instant::now());
+    for _ in 0..steps {
+        step(&mut wait)?;
+    }
+    let elapsed = t0.elapsed().as_secs_f64();
+    writeln!(
+        md,
+        "| training steps fed by the loader ({} workers; {:.1}% of the time waiting for data) | {:.1} |\n",
+        t.workers,
+        100.0 * wait / elapsed,
+        (steps as usize * t.batch_size) as f64 / elapsed
+    )?;
+    Ok(())
 }

@@ -75,6 +75,19 @@ pub fn check(path: &Path) -> Result<String> {
             info.total_frames
         )?;
     }
+    let videos: Vec<&String> =
+        info.features.iter().filter(|(_, f)| f.dtype == "video").map(|(n, _)| n).collect();
+    if !videos.is_empty() {
+        for name in &videos {
+            gaussvla_data::source::check_video(&ds, name)?;
+        }
+        writeln!(
+            out,
+            "videos: {} × {} episodes decode at their last frame, at the sizes info.json gives",
+            videos.len(),
+            ds.episodes.episodes().len()
+        )?;
+    }
     ds.read_task_index()?;
     writeln!(out, "\ncheck: ok")?;
     Ok(out)

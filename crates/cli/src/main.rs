@@ -83,6 +83,9 @@ enum DatasetCommand {
         version: String,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Store the RGB cameras as mp4 (AV1) instead of PNG.
+        #[arg(long)]
+        video: bool,
     },
 }
 
@@ -210,7 +213,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench(args) => bench::run(args, &device)?,
         Command::Dataset { command: DatasetCommand::Check { path } } => print!("{}", dataset::check(&path)?),
         Command::Dataset {
-            command: DatasetCommand::Generate { out, episodes, frames, image_size, version, seed },
+            command: DatasetCommand::Generate { out, episodes, frames, image_size, version, seed, video },
         } => {
             let spec = gaussvla_data::generate::GenerateSpec {
                 episodes,
@@ -219,6 +222,7 @@ fn run(cli: Cli) -> Result<()> {
                 fps: 10,
                 seed,
                 version,
+                video,
             };
             gaussvla_data::generate::write_dataset(&out, &spec)?;
             println!("wrote {} ({} episodes, {} format)", out.display(), spec.episodes, spec.version);

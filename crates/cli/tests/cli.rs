@@ -290,4 +290,28 @@ fn generate_then_train_the_example_config_and_resume() {
     assert!(e.contains("no feature `observation.images.wrist`"), "{e}");
     let e = fails(&gaussvla(&["train", "--config", dir.join("missing.toml").to_str().unwrap()]));
     assert!(e.contains("missing.toml"), "{e}");
+
+    // The same data with the cameras as AV1 video: checked, and trains from the same config.
+    let videos = dir.join("demo-data-video");
+    ok(&gaussvla(&[
+        "dataset",
+        "generate",
+        videos.to_str().unwrap(),
+        "--episodes",
+        "6",
+        "--frames",
+        "6",
+        "--video",
+    ]));
+    let check = ok(&gaussvla(&["dataset", "check", videos.to_str().unwrap()]));
+    assert!(check.contains("videos: 2 × 6 episodes decode"), "{check}");
+    let text = std::fs::read_to_string(&config).unwrap();
+    let video_config = dir.join("video.toml");
+    std::fs::write(
+        &video_config,
+        text.replace("\"demo-data\"", "\"demo-data-video\"").replace("\"run\"", "\"run-video\""),
+    )
+    .unwrap();
+    let out = ok(&gaussvla(&["train", "--config", video_config.to_str().unwrap()]));
+    assert!(out.contains("steps 0..6"), "{out}");
 }

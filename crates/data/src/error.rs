@@ -13,6 +13,9 @@ pub enum DataError {
     Config(String),
     #[error("{path}: {source}")]
     Io { path: String, source: std::io::Error },
+    #[cfg(feature = "video")]
+    #[error(transparent)]
+    Video(#[from] crate::video::VideoError),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
 }

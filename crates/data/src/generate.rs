@@ -33,11 +33,21 @@ pub struct GenerateSpec {
     pub seed: u64,
     /// `v3.0` (one data file) or `v2.1` (one file per episode).
     pub version: String,
+    /// Store the RGB cameras as mp4 video (AV1 when this FFmpeg can encode it) instead of PNG.
+    pub video: bool,
 }
 
 impl Default for GenerateSpec {
     fn default() -> Self {
-        Self { episodes: 8, frames: 20, image_size: 56, fps: 10, seed: 0, version: "v3.0".into() }
+        Self {
+            episodes: 8,
+            frames: 20,
+            image_size: 56,
+            fps: 10,
+            seed: 0,
+            version: "v3.0".into(),
+            video: false,
+        }
     }
 }
 
@@ -119,8 +129,8 @@ impl Square {
         vec![(2.0 * x - 1.0) as f32, (2.0 * y - 1.0) as f32, self.colour as f32]
     }
 
-    /// RGB and depth (mm) of the view; `flip` stores it rotated by 180°.
-    fn render(&self, frame: usize, size: usize, flip: bool) -> (Vec<u8>, Vec<u8>) {
+    /// RGB (raw HWC) and depth (PNG, mm) of the view; `flip` stores it rotated by 180°.
+    fn render(&self, frame: usize, size: usize, flip: bool) -> (RgbImage, Vec<u8>) {
         let (x, y) = self.at(frame);
         let half = size as f64 * 0.12;
         let (cx, cy) = (x * size as f64, y * size as f64);
@@ -139,7 +149,7 @@ impl Square {
                 }
             }
         }
-        (png(&image::DynamicImage::ImageRgb8(rgb)), png(&image::DynamicImage::ImageLuma16(depth)))
+        (rgb, png(&image::DynamicImage::ImageLuma16(depth)))
     }
 }
 
@@ -183,7 +193,8 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
     };
     let s = spec.image_size;
     let image_feature = |depth: bool| {
-        serde_json::json!({"dtype": "image", "shape": [s, s, if depth { 1 } else { 3 }],
+        let dtype = if spec.video && !depth { "video" } else { "image" };
+        serde_json::json!({"dtype": dtype, "shape": [s, s, if depth { 1 } else { 3 }],
             "names": ["height", "width", "channel"], "info": {"is_depth_map": depth}})
     };
     let mut features = serde_json::json!({
@@ -203,6 +214,11 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         "codebase_version": spec.version, "robot_type": "generated", "fps": spec.fps,
         "total_frames": total, "total_episodes": spec.episodes, "total_tasks": 1, "chunks_size": 1000,
         "data_path": data_path, "features": features,
+        "video_path": if v30 {
+            "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+        } else {
+            "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+        },
     });
     let info_path = root.join("meta/info.json");
     std::fs::write(&info_path, serde_json::to_string_pretty(&info).expect("json") + "\n")
@@ -211,21 +227,28 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
     // Frames of each episode, rendered in parallel-free order (small sets).
     let mut from = 0;
     let mut per_episode = Vec::new();
+    let mut raw_frames = Vec::new();
     for (e, (&len, sq)) in lengths.iter().zip(&squares).enumerate() {
         let mut cols: Vec<Vec<Vec<u8>>> = vec![Vec::with_capacity(len); 4];
+        let mut raw: Vec<Vec<Vec<u8>>> = vec![Vec::with_capacity(len); 2];
         let mut actions = Vec::with_capacity(len);
         let mut state = Vec::with_capacity(len);
         for f in 0..len {
             for (c, flip) in [false, true].into_iter().enumerate() {
                 let (rgb, depth) = sq.render(f, s, flip);
-                cols[c].push(rgb);
+                cols[c].push(png(&image::DynamicImage::ImageRgb8(rgb.clone())));
+                raw[c].push(rgb.into_raw());
                 cols[2 + c].push(depth);
             }
             actions.push(sq.action(f));
             state.push(sq.action(f)[..2].to_vec());
         }
         per_episode.push((e, from, len, cols, actions, state));
+        raw_frames.push(raw);
         from += len;
+    }
+    if spec.video {
+        write_videos(root, spec, v30, &raw_frames)?;
     }
     let columns = |eps: &[(usize, usize, usize, Vec<Vec<Vec<u8>>>, Vec<Vec<f32>>, Vec<Vec<f32>>)]| {
         let cat = |k: usize| -> Vec<Vec<u8>> { eps.iter().flat_map(|e| e.3[k].iter().cloned()).collect() };
@@ -238,8 +261,6 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         vec![
             ("action", float_list(&rows(|e| &e.4), ACTION_DIM)),
             ("observation.state", float_list(&rows(|e| &e.5), 2)),
-            (CAMERAS[0], image_column(&cat(0))),
-            (CAMERAS[1], image_column(&cat(1))),
             (DEPTHS[0], image_column(&cat(2))),
             (DEPTHS[1], image_column(&cat(3))),
             (
@@ -257,9 +278,27 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
             ("task_index", int_column(vec![0; eps.iter().map(|e| e.2).sum()])),
         ]
     };
+    let columns = |eps: &[_]| {
+        let mut c = columns(eps);
+        if !spec.video {
+            let cat = |k: usize| -> Vec<Vec<u8>> {
+                eps.iter()
+                    .flat_map(|e: &(usize, usize, usize, Vec<Vec<Vec<u8>>>, Vec<Vec<f32>>, Vec<Vec<f32>>)| {
+                        e.3[k].iter().cloned()
+                    })
+                    .collect()
+            };
+            c.insert(2, (CAMERAS[0], image_column(&cat(0))));
+            c.insert(3, (CAMERAS[1], image_column(&cat(1))));
+        }
+        c
+    };
     if v30 {
         write_parquet(&root.join("data/chunk-000/file-000.parquet"), columns(&per_episode))?;
         let n = spec.episodes;
+        let starts: ArrayRef = Arc::new(arrow_array::Float64Array::from(
+            per_episode.iter().map(|e| e.1 as f64 / spec.fps as f64).collect::<Vec<_>>(),
+        ));
         write_parquet(
             &root.join("meta/episodes/chunk-000/file-000.parquet"),
             vec![
@@ -269,6 +308,12 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
                 ("dataset_to_index", int_column(per_episode.iter().map(|e| (e.1 + e.2) as i64).collect())),
                 ("data/chunk_index", int_column(vec![0; n])),
                 ("data/file_index", int_column(vec![0; n])),
+                (VIDEO_CHUNK[0], int_column(vec![0; n])),
+                (VIDEO_FILE[0], int_column(vec![0; n])),
+                (VIDEO_FROM[0], starts.clone()),
+                (VIDEO_CHUNK[1], int_column(vec![0; n])),
+                (VIDEO_FILE[1], int_column(vec![0; n])),
+                (VIDEO_FROM[1], starts),
             ],
         )?;
         let task: ArrayRef = Arc::new(StringArray::from(vec![TASK]));
@@ -290,4 +335,41 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         std::fs::write(&p, format!("{{\"task_index\": 0, \"task\": \"{TASK}\"}}\n")).map_err(io(&p))?;
     }
     Ok(())
+}
+
+/// Episode-table columns of the video segments of the two cameras (v3.0).
+const VIDEO_CHUNK: [&str; 2] =
+    ["videos/observation.images.top/chunk_index", "videos/observation.images.side/chunk_index"];
+const VIDEO_FILE: [&str; 2] =
+    ["videos/observation.images.top/file_index", "videos/observation.images.side/file_index"];
+const VIDEO_FROM: [&str; 2] =
+    ["videos/observation.images.top/from_timestamp", "videos/observation.images.side/from_timestamp"];
+
+/// The RGB cameras as mp4: one file per camera holding every episode (v3.0), or one per
+/// episode and camera (v2.1).
+#[cfg(feature = "video")]
+fn write_videos(root: &Path, spec: &GenerateSpec, v30: bool, frames: &[Vec<Vec<Vec<u8>>>]) -> Result<()> {
+    let codec = crate::video::test_encoder()
+        .ok_or_else(|| DataError::Config("generate: this FFmpeg has no usable video encoder".into()))?;
+    let s = spec.image_size;
+    for (c, key) in CAMERAS.iter().enumerate() {
+        if v30 {
+            let all: Vec<Vec<u8>> = frames.iter().flat_map(|e| e[c].iter().cloned()).collect();
+            let path = root.join(format!("videos/{key}/chunk-000/file-000.mp4"));
+            std::fs::create_dir_all(path.parent().expect("has a parent")).map_err(io(&path))?;
+            crate::video::encode_video(&path, s, s, spec.fps, &all, codec)?;
+        } else {
+            for (e, ep) in frames.iter().enumerate() {
+                let path = root.join(format!("videos/chunk-000/{key}/episode_{e:06}.mp4"));
+                std::fs::create_dir_all(path.parent().expect("has a parent")).map_err(io(&path))?;
+                crate::video::encode_video(&path, s, s, spec.fps, &ep[c], codec)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(not(feature = "video"))]
+fn write_videos(_root: &Path, _spec: &GenerateSpec, _v30: bool, _frames: &[Vec<Vec<Vec<u8>>>]) -> Result<()> {
+    Err(DataError::Config("generate: video needs gaussvla-data built with the `video` feature".into()))
 }

@@ -45,6 +45,14 @@ impl FeatureInfo {
     }
 }
 
+/// One episode's part of a video file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoSegment {
+    pub file: PathBuf,
+    /// Time in the file of the episode's first frame, seconds.
+    pub from_timestamp: f64,
+}
+
 /// `meta/info.json`.
 #[derive(Debug, Clone)]
 pub struct DatasetInfo {
@@ -54,6 +62,8 @@ pub struct DatasetInfo {
     pub total_episodes: usize,
     pub chunks_size: usize,
     pub data_path: String,
+    /// Template of the video files (`videos/{video_key}/chunk-…/file-….mp4`), when any.
+    pub video_path: Option<String>,
     pub features: BTreeMap<String, FeatureInfo>,
 }
 
@@ -152,6 +162,7 @@ impl DatasetInfo {
                 .as_str()
                 .ok_or_else(|| err(&path, "`data_path` must be a string"))?
                 .to_string(),
+            video_path: v.get("video_path").and_then(|p| p.as_str()).map(str::to_string),
             features,
         })
     }
@@ -265,7 +276,8 @@ impl LeRobotDataset {
         Ok(Self { root: root.to_path_buf(), info, episodes: index, tasks, data_files })
     }
 
-    fn episodes_v30(root: &Path, info: &DatasetInfo) -> Result<(Vec<Episode>, Vec<PathBuf>, Vec<String>)> {
+    /// The parquet files of a v3.0 episode table.
+    fn episode_files_v30(root: &Path) -> Result<Vec<PathBuf>> {
         let dir = root.join("meta/episodes");
         let mut files = Vec::new();
         for chunk in std::fs::read_dir(&dir)
@@ -283,6 +295,11 @@ impl LeRobotDataset {
             }
         }
         files.sort();
+        Ok(files)
+    }
+
+    fn episodes_v30(root: &Path, info: &DatasetInfo) -> Result<(Vec<Episode>, Vec<PathBuf>, Vec<String>)> {
+        let files = Self::episode_files_v30(root)?;
         let cols = [
             "episode_index",
             "length",
@@ -457,6 +474,68 @@ impl LeRobotDataset {
                 })
                 .collect())
         })
+    }
+
+    /// Where each episode's frames of the `video` feature `key` lie: the file and the time of
+    /// the episode's first frame in it (v3.0 packs episodes into shared files; v2.1 has one
+    /// file per episode, starting at 0).
+    pub fn video_segments(&self, key: &str) -> Result<BTreeMap<u64, VideoSegment>> {
+        let template = self.info.video_path.as_deref().ok_or_else(|| {
+            err(&self.info_path(), format!("feature `{key}` is a video but info.json has no `video_path`"))
+        })?;
+        let template = template.replace("{video_key}", key);
+        let mut out = BTreeMap::new();
+        match self.info.version {
+            Version::V30 => {
+                let chunk = format!("videos/{key}/chunk_index");
+                let file = format!("videos/{key}/file_index");
+                let from = format!("videos/{key}/from_timestamp");
+                for f in Self::episode_files_v30(&self.root)? {
+                    for batch in read_batches(&f, &["episode_index", &chunk, &file, &from])? {
+                        let (e, c, i) = (
+                            int_column(&batch, "episode_index", &f)?,
+                            int_column(&batch, &chunk, &f)?,
+                            int_column(&batch, &file, &f)?,
+                        );
+                        let col = batch
+                            .column_by_name(&from)
+                            .ok_or_else(|| err(&f, format!("missing column `{from}`")))?;
+                        let (starts, _) = float_rows(col.as_ref()).ok_or_else(|| {
+                            err(&f, format!("column `{from}` must hold floats, is {:?}", col.data_type()))
+                        })?;
+                        for r in 0..batch.num_rows() {
+                            let path = self.root.join(fill_template(
+                                &template,
+                                &[("chunk_index", c[r] as usize), ("file_index", i[r] as usize)],
+                            ));
+                            out.insert(
+                                e[r] as u64,
+                                VideoSegment { file: path, from_timestamp: starts[r] as f64 },
+                            );
+                        }
+                    }
+                }
+            }
+            Version::V21 => {
+                for e in self.episodes.episodes() {
+                    let path = self.root.join(fill_template(
+                        &template,
+                        &[
+                            ("episode_chunk", e.index as usize / self.info.chunks_size),
+                            ("episode_index", e.index as usize),
+                        ],
+                    ));
+                    out.insert(e.index, VideoSegment { file: path, from_timestamp: 0.0 });
+                }
+            }
+        }
+        if let Some(e) = self.episodes.episodes().iter().find(|e| !out.contains_key(&e.index)) {
+            return Err(err(
+                &self.info_path(),
+                format!("episode {}: no video segment for feature `{key}`", e.index),
+            ));
+        }
+        Ok(out)
     }
 
     fn info_path(&self) -> PathBuf {

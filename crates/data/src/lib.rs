@@ -13,6 +13,8 @@ pub mod loader;
 pub mod normalize;
 pub mod source;
 pub mod synthetic;
+#[cfg(feature = "video")]
+pub mod video;
 
 pub use chunks::{ChunkPlan, Episode, EpisodeIndex};
 pub use error::{DataError, Result};

@@ -83,6 +83,13 @@ pub enum SemanticKind {
 enum Stream {
     /// Encoded image bytes per frame.
     Images(Vec<Vec<u8>>),
+    /// mp4 segments per episode and the frames' timestamps within their episode.
+    #[cfg(feature = "video")]
+    Video {
+        segments: std::collections::BTreeMap<u64, crate::lerobot::VideoSegment>,
+        timestamps: Vec<f32>,
+        fps: f64,
+    },
     /// Semantic features per frame (P · d_s values each).
     Features(Vec<f32>),
 }
@@ -245,6 +252,11 @@ impl SampleSource {
                         })?;
                         semantic.extend(prepare_rgb(img, cam.spec.flip, size).pixels);
                     }
+                    #[cfg(feature = "video")]
+                    Stream::Video { segments, timestamps, fps } => {
+                        let img = decode_video_frame(&segments[&episode.index], timestamps[frame], *fps)?;
+                        semantic.extend(prepare_rgb(img, cam.spec.flip, size).pixels);
+                    }
                     Stream::Features(f) => {
                         semantic.extend_from_slice(&f[frame * per_image..(frame + 1) * per_image])
                     }
@@ -327,6 +339,8 @@ fn load_camera(
             )));
         }
         Stream::Features(dataset.read_feature(sem)?)
+    } else if feature.dtype == "video" {
+        video_stream(dataset, &cam.image, (width, height))?
     } else {
         let bytes = read_images(dataset, &cam.image, (width, height))?;
         Stream::Images(bytes)
@@ -383,6 +397,77 @@ fn load_camera(
         }
     }
     Ok(CameraData { spec: cam.clone(), stream, depth, intrinsics })
+}
+
+/// Decodes the frame at `timestamp` (within its episode) of an episode's video segment.
+#[cfg(feature = "video")]
+fn decode_video_frame(
+    segment: &crate::lerobot::VideoSegment,
+    timestamp: f32,
+    fps: f64,
+) -> Result<image::RgbImage> {
+    let at = segment.from_timestamp + timestamp as f64;
+    let frames = crate::video::decode_frames(&segment.file, &[at], 0.25 / fps)?;
+    let raw = frames.frames.into_iter().next().unwrap_or_default();
+    image::RgbImage::from_raw(frames.width as u32, frames.height as u32, raw).ok_or_else(|| {
+        DataError::Stats {
+            file: segment.file.display().to_string(),
+            message: format!("decoded frame at {at} s has an inconsistent size"),
+        }
+    })
+}
+
+/// A video camera stream, checked: every episode's segment decodes at its last frame, at the
+/// size `info.json` gives (a missing, truncated or mis-sized file fails here, before training).
+#[cfg(feature = "video")]
+fn video_stream(dataset: &LeRobotDataset, feature: &str, expected: (usize, usize)) -> Result<Stream> {
+    let segments = dataset.video_segments(feature)?;
+    let timestamps = dataset.read_feature("timestamp")?;
+    let fps = dataset.info.fps;
+    for e in dataset.episodes.episodes() {
+        let seg = &segments[&e.index];
+        let last = timestamps[e.to - 1];
+        let img = decode_video_frame(seg, last, fps).map_err(|err| DataError::Stats {
+            file: seg.file.display().to_string(),
+            message: format!("episode {}, frame {}, field `{feature}`: {err}", e.index, e.to - 1),
+        })?;
+        if (img.width() as usize, img.height() as usize) != expected {
+            return Err(DataError::Stats {
+                file: seg.file.display().to_string(),
+                message: format!(
+                    "episode {}, field `{feature}`: video is {}×{}, but info.json gives {}×{} (width × height)",
+                    e.index,
+                    img.width(),
+                    img.height(),
+                    expected.0,
+                    expected.1
+                ),
+            });
+        }
+    }
+    Ok(Stream::Video { segments, timestamps, fps })
+}
+
+#[cfg(not(feature = "video"))]
+fn video_stream(dataset: &LeRobotDataset, feature: &str, _expected: (usize, usize)) -> Result<Stream> {
+    Err(DataError::Stats {
+        file: dataset.root.join("meta/info.json").display().to_string(),
+        message: format!(
+            "feature `{feature}` is a video, and this build has no video support (build gaussvla-data with \
+             the `video` feature and FFmpeg's libraries)"
+        ),
+    })
+}
+
+/// Checks a `video` feature as training does: every episode's segment decodes at its last
+/// frame, at the size `info.json` gives.
+pub fn check_video(dataset: &LeRobotDataset, feature: &str) -> Result<()> {
+    let f = dataset.feature(feature)?;
+    let (h, w) = image_hw(&f.shape, &f.names).ok_or_else(|| DataError::Stats {
+        file: dataset.root.join("meta/info.json").display().to_string(),
+        message: format!("feature `{feature}`: shape {:?} is not an image shape", f.shape),
+    })?;
+    video_stream(dataset, feature, (w, h)).map(|_| ())
 }
 
 /// Checks the header of every frame's image of `feature` against the size `info.json` gives.

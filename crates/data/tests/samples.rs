@@ -203,3 +203,46 @@ fn undecodable_image_bytes_are_named() {
         "{e}"
     );
 }
+
+#[test]
+fn video_cameras_decode_to_the_frames_png_stores() {
+    for version in ["v3.0", "v2.1"] {
+        let png_root = fresh(&format!("png-{version}"));
+        let video_root = fresh(&format!("video-{version}"));
+        let gen = GenerateSpec {
+            episodes: 3,
+            frames: 6,
+            image_size: 64,
+            version: version.into(),
+            ..Default::default()
+        };
+        generate::write_dataset(&png_root, &gen).unwrap();
+        generate::write_dataset(&video_root, &GenerateSpec { video: true, ..gen }).unwrap();
+        let from_png = SampleSource::open(&spec(png_root), shape()).unwrap();
+        let from_video = SampleSource::open(&spec(video_root.clone()), shape()).unwrap();
+        // Every frame of the last episode (a late segment of the shared v3.0 file).
+        let last = from_png.episodes().last().unwrap().clone();
+        for t in last.from..last.to {
+            let (a, b) = (from_png.sample(t).unwrap(), from_video.sample(t).unwrap());
+            let mean_abs: f32 = a.semantic.iter().zip(&b.semantic).map(|(x, y)| (x - y).abs()).sum::<f32>()
+                / a.semantic.len() as f32;
+            assert!(mean_abs < 0.03, "{version} frame {t}: mean |png − video| = {mean_abs}");
+            assert_eq!((a.depth, a.actions, a.intrinsics), (b.depth, b.actions, b.intrinsics));
+        }
+        // A truncated video fails when the source is opened, naming file, episode and field.
+        let file = match version {
+            "v3.0" => video_root.join("videos/observation.images.top/chunk-000/file-000.mp4"),
+            _ => video_root.join("videos/chunk-000/observation.images.top/episode_000002.mp4"),
+        };
+        let bytes = std::fs::read(&file).unwrap();
+        std::fs::write(&file, &bytes[..bytes.len() / 2]).unwrap();
+        let e = SampleSource::open(&spec(video_root.clone()), shape()).err().unwrap().to_string();
+        assert!(
+            e.contains(&file.display().to_string()) && e.contains("field `observation.images.top`"),
+            "{e}"
+        );
+        std::fs::remove_file(&file).unwrap();
+        let e = SampleSource::open(&spec(video_root), shape()).err().unwrap().to_string();
+        assert!(e.contains("not found") || e.contains("No such file"), "{e}");
+    }
+}
