@@ -235,7 +235,6 @@ fn dataset_check_summarises_good_data_and_names_bad_data() {
         "LeRobot dataset v3.0",
         "2 episodes, 8 frames, 10 fps",
         "task 0: pick up the cube",
-        "observation.images.top",
         "action",
         "mean ",
         "check: ok",

@@ -153,6 +153,22 @@ impl Square {
     }
 }
 
+/// One generated episode: its place in the dataset and its frames per camera.
+#[derive(Default)]
+struct EpisodeFrames {
+    index: usize,
+    from: usize,
+    len: usize,
+    /// PNG of each camera's RGB frames.
+    png: [Vec<Vec<u8>>; 2],
+    /// Raw HWC RGB of each camera's frames (for video).
+    rgb: [Vec<Vec<u8>>; 2],
+    /// PNG (16-bit millimetres) of each camera's depth.
+    depth: [Vec<Vec<u8>>; 2],
+    actions: Vec<Vec<f32>>,
+    state: Vec<Vec<f32>>,
+}
+
 /// The image features of a generated dataset.
 pub const CAMERAS: [&str; 2] = ["observation.images.top", "observation.images.side"];
 pub const DEPTHS: [&str; 2] = ["observation.images.top_depth", "observation.images.side_depth"];
@@ -224,45 +240,40 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
     std::fs::write(&info_path, serde_json::to_string_pretty(&info).expect("json") + "\n")
         .map_err(io(&info_path))?;
 
-    // Frames of each episode, rendered in parallel-free order (small sets).
+    // Every episode's frames, rendered.
     let mut from = 0;
     let mut per_episode = Vec::new();
-    let mut raw_frames = Vec::new();
-    for (e, (&len, sq)) in lengths.iter().zip(&squares).enumerate() {
-        let mut cols: Vec<Vec<Vec<u8>>> = vec![Vec::with_capacity(len); 4];
-        let mut raw: Vec<Vec<Vec<u8>>> = vec![Vec::with_capacity(len); 2];
-        let mut actions = Vec::with_capacity(len);
-        let mut state = Vec::with_capacity(len);
+    for (index, (&len, sq)) in lengths.iter().zip(&squares).enumerate() {
+        let mut ep = EpisodeFrames { index, from, len, ..Default::default() };
         for f in 0..len {
             for (c, flip) in [false, true].into_iter().enumerate() {
                 let (rgb, depth) = sq.render(f, s, flip);
-                cols[c].push(png(&image::DynamicImage::ImageRgb8(rgb.clone())));
-                raw[c].push(rgb.into_raw());
-                cols[2 + c].push(depth);
+                ep.png[c].push(png(&image::DynamicImage::ImageRgb8(rgb.clone())));
+                ep.rgb[c].push(rgb.into_raw());
+                ep.depth[c].push(depth);
             }
-            actions.push(sq.action(f));
-            state.push(sq.action(f)[..2].to_vec());
+            ep.actions.push(sq.action(f));
+            ep.state.push(sq.action(f)[..2].to_vec());
         }
-        per_episode.push((e, from, len, cols, actions, state));
-        raw_frames.push(raw);
+        per_episode.push(ep);
         from += len;
     }
     if spec.video {
-        write_videos(root, spec, v30, &raw_frames)?;
+        write_videos(root, spec, v30, &per_episode)?;
     }
-    let columns = |eps: &[(usize, usize, usize, Vec<Vec<Vec<u8>>>, Vec<Vec<f32>>, Vec<Vec<f32>>)]| {
-        let cat = |k: usize| -> Vec<Vec<u8>> { eps.iter().flat_map(|e| e.3[k].iter().cloned()).collect() };
-        let rows = |get: fn(
-            &(usize, usize, usize, Vec<Vec<Vec<u8>>>, Vec<Vec<f32>>, Vec<Vec<f32>>),
-        ) -> &Vec<Vec<f32>>| {
-            eps.iter().flat_map(|e| get(e).iter().cloned()).collect::<Vec<_>>()
+    let columns = |eps: &[EpisodeFrames]| {
+        let images = |get: fn(&EpisodeFrames) -> &Vec<Vec<u8>>| -> ArrayRef {
+            image_column(&eps.iter().flat_map(|e| get(e).iter().cloned()).collect::<Vec<_>>())
         };
-        let frame_index: Vec<i64> = eps.iter().flat_map(|e| 0..e.2 as i64).collect();
-        vec![
-            ("action", float_list(&rows(|e| &e.4), ACTION_DIM)),
-            ("observation.state", float_list(&rows(|e| &e.5), 2)),
-            (DEPTHS[0], image_column(&cat(2))),
-            (DEPTHS[1], image_column(&cat(3))),
+        let rows = |get: fn(&EpisodeFrames) -> &Vec<Vec<f32>>| -> Vec<Vec<f32>> {
+            eps.iter().flat_map(|e| get(e).iter().cloned()).collect()
+        };
+        let frame_index: Vec<i64> = eps.iter().flat_map(|e| 0..e.len as i64).collect();
+        let mut columns = vec![
+            ("action", float_list(&rows(|e| &e.actions), ACTION_DIM)),
+            ("observation.state", float_list(&rows(|e| &e.state), 2)),
+            (DEPTHS[0], images(|e| &e.depth[0])),
+            (DEPTHS[1], images(|e| &e.depth[1])),
             (
                 "timestamp",
                 Arc::new(Float32Array::from(
@@ -272,40 +283,36 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
             ("frame_index", int_column(frame_index.clone())),
             (
                 "episode_index",
-                int_column(eps.iter().flat_map(|e| std::iter::repeat_n(e.0 as i64, e.2)).collect()),
+                int_column(eps.iter().flat_map(|e| std::iter::repeat_n(e.index as i64, e.len)).collect()),
             ),
-            ("index", int_column(eps.iter().flat_map(|e| (e.1..e.1 + e.2).map(|i| i as i64)).collect())),
-            ("task_index", int_column(vec![0; eps.iter().map(|e| e.2).sum()])),
-        ]
-    };
-    let columns = |eps: &[_]| {
-        let mut c = columns(eps);
+            (
+                "index",
+                int_column(eps.iter().flat_map(|e| (e.from..e.from + e.len).map(|i| i as i64)).collect()),
+            ),
+            ("task_index", int_column(vec![0; eps.iter().map(|e| e.len).sum()])),
+        ];
         if !spec.video {
-            let cat = |k: usize| -> Vec<Vec<u8>> {
-                eps.iter()
-                    .flat_map(|e: &(usize, usize, usize, Vec<Vec<Vec<u8>>>, Vec<Vec<f32>>, Vec<Vec<f32>>)| {
-                        e.3[k].iter().cloned()
-                    })
-                    .collect()
-            };
-            c.insert(2, (CAMERAS[0], image_column(&cat(0))));
-            c.insert(3, (CAMERAS[1], image_column(&cat(1))));
+            columns.insert(2, (CAMERAS[0], images(|e| &e.png[0])));
+            columns.insert(3, (CAMERAS[1], images(|e| &e.png[1])));
         }
-        c
+        columns
     };
     if v30 {
         write_parquet(&root.join("data/chunk-000/file-000.parquet"), columns(&per_episode))?;
         let n = spec.episodes;
         let starts: ArrayRef = Arc::new(arrow_array::Float64Array::from(
-            per_episode.iter().map(|e| e.1 as f64 / spec.fps as f64).collect::<Vec<_>>(),
+            per_episode.iter().map(|e| e.from as f64 / spec.fps as f64).collect::<Vec<_>>(),
         ));
         write_parquet(
             &root.join("meta/episodes/chunk-000/file-000.parquet"),
             vec![
                 ("episode_index", int_column((0..n as i64).collect())),
                 ("length", int_column(lengths.iter().map(|l| *l as i64).collect())),
-                ("dataset_from_index", int_column(per_episode.iter().map(|e| e.1 as i64).collect())),
-                ("dataset_to_index", int_column(per_episode.iter().map(|e| (e.1 + e.2) as i64).collect())),
+                ("dataset_from_index", int_column(per_episode.iter().map(|e| e.from as i64).collect())),
+                (
+                    "dataset_to_index",
+                    int_column(per_episode.iter().map(|e| (e.from + e.len) as i64).collect()),
+                ),
                 ("data/chunk_index", int_column(vec![0; n])),
                 ("data/file_index", int_column(vec![0; n])),
                 (VIDEO_CHUNK[0], int_column(vec![0; n])),
@@ -324,7 +331,7 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
     } else {
         let mut episodes_jsonl = String::new();
         for e in per_episode.chunks(1) {
-            let (idx, len) = (e[0].0, e[0].2);
+            let (idx, len) = (e[0].index, e[0].len);
             write_parquet(&root.join(format!("data/chunk-000/episode_{idx:06}.parquet")), columns(e))?;
             episodes_jsonl +=
                 &format!("{{\"episode_index\": {idx}, \"tasks\": [\"{TASK}\"], \"length\": {len}}}\n");
@@ -348,21 +355,21 @@ const VIDEO_FROM: [&str; 2] =
 /// The RGB cameras as mp4: one file per camera holding every episode (v3.0), or one per
 /// episode and camera (v2.1).
 #[cfg(feature = "video")]
-fn write_videos(root: &Path, spec: &GenerateSpec, v30: bool, frames: &[Vec<Vec<Vec<u8>>>]) -> Result<()> {
+fn write_videos(root: &Path, spec: &GenerateSpec, v30: bool, episodes: &[EpisodeFrames]) -> Result<()> {
     let codec = crate::video::test_encoder()
         .ok_or_else(|| DataError::Config("generate: this FFmpeg has no usable video encoder".into()))?;
     let s = spec.image_size;
     for (c, key) in CAMERAS.iter().enumerate() {
         if v30 {
-            let all: Vec<Vec<u8>> = frames.iter().flat_map(|e| e[c].iter().cloned()).collect();
+            let all: Vec<Vec<u8>> = episodes.iter().flat_map(|e| e.rgb[c].iter().cloned()).collect();
             let path = root.join(format!("videos/{key}/chunk-000/file-000.mp4"));
             std::fs::create_dir_all(path.parent().expect("has a parent")).map_err(io(&path))?;
             crate::video::encode_video(&path, s, s, spec.fps, &all, codec)?;
         } else {
-            for (e, ep) in frames.iter().enumerate() {
+            for (e, ep) in episodes.iter().enumerate() {
                 let path = root.join(format!("videos/chunk-000/{key}/episode_{e:06}.mp4"));
                 std::fs::create_dir_all(path.parent().expect("has a parent")).map_err(io(&path))?;
-                crate::video::encode_video(&path, s, s, spec.fps, &ep[c], codec)?;
+                crate::video::encode_video(&path, s, s, spec.fps, &ep.rgb[c], codec)?;
             }
         }
     }
@@ -370,6 +377,6 @@ fn write_videos(root: &Path, spec: &GenerateSpec, v30: bool, frames: &[Vec<Vec<V
 }
 
 #[cfg(not(feature = "video"))]
-fn write_videos(_root: &Path, _spec: &GenerateSpec, _v30: bool, _frames: &[Vec<Vec<Vec<u8>>>]) -> Result<()> {
+fn write_videos(_root: &Path, _spec: &GenerateSpec, _v30: bool, _episodes: &[EpisodeFrames]) -> Result<()> {
     Err(DataError::Config("generate: video needs gaussvla-data built with the `video` feature".into()))
 }

@@ -59,7 +59,7 @@ impl BatchOrder {
         let epoch = step / self.batches_per_epoch();
         if cache.as_ref().is_none_or(|(e, _)| *e != epoch) {
             let mut order = self.frames.clone();
-            let seed = self.seed ^ epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x10ad_e5;
+            let seed = self.seed ^ epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0x0010_ade5;
             order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(seed));
             *cache = Some((epoch, order));
         }

@@ -1,6 +1,6 @@
 //! Small LeRobot datasets of both formats, written with the parquet writer, for tests and
 //! examples: two episodes (5 and 3 frames) of `action` (3) and `observation.state` (2) with
-//! known values, a video feature in the metadata, and the index columns.
+//! known values and the index columns (image and video datasets: `generate`).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -72,7 +72,6 @@ fn info_json(version: &str, data_path: &str) -> String {
             "features": {{
               "action": {{"dtype": "float32", "shape": [{ACTION_DIM}], "names": null}},
               "observation.state": {{"dtype": "float32", "shape": [{STATE_DIM}], "names": null}},
-              "observation.images.top": {{"dtype": "video", "shape": [64, 64, 3], "names": ["height", "width", "channel"]}},
               "timestamp": {{"dtype": "float32", "shape": [1], "names": null}},
               "frame_index": {{"dtype": "int64", "shape": [1], "names": null}},
               "episode_index": {{"dtype": "int64", "shape": [1], "names": null}},

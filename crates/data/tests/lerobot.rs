@@ -22,7 +22,6 @@ fn a_v30_dataset_reads_back_exactly() {
     );
     assert_eq!(ds.read_feature("action").unwrap(), expected_actions());
     assert_eq!(ds.read_feature("observation.state").unwrap(), (0..8).flat_map(state).collect::<Vec<_>>());
-    assert!(ds.info.features["observation.images.top"].is_visual());
     assert_eq!(ds.tasks, vec!["pick up the cube".to_string()]);
 }
 
@@ -61,9 +60,15 @@ fn wrong_widths_missing_features_and_bad_ranges_are_named() {
     let e =
         LeRobotDataset::open(&root).unwrap().read_feature("observation.velocity").unwrap_err().to_string();
     assert!(e.contains("info.json") && e.contains("no feature `observation.velocity`"), "{e}");
-    let e =
-        LeRobotDataset::open(&root).unwrap().read_feature("observation.images.top").unwrap_err().to_string();
-    assert!(e.contains("is video, not numeric"), "{e}");
+    let images = std::env::temp_dir().join(format!("gaussvla-lerobot-images-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&images);
+    let spec = gaussvla_data::generate::GenerateSpec { episodes: 1, frames: 2, ..Default::default() };
+    gaussvla_data::generate::write_dataset(&images, &spec).unwrap();
+    let ds = LeRobotDataset::open(&images).unwrap();
+    let e = ds.read_feature("observation.images.top").unwrap_err().to_string();
+    assert!(e.contains("is image, not numeric"), "{e}");
+    let e = ds.read_image_bytes("action").unwrap_err().to_string();
+    assert!(e.contains("feature `action` is float32, expected an `image` feature"), "{e}");
 
     // The episode table says 8 frames but one episode's file lacks its last frame.
     let root = write_v21("short");

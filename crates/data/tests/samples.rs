@@ -96,7 +96,7 @@ fn samples_of_both_versions_are_consistent_across_cameras() {
 fn windows_pad_at_the_end_of_an_episode() {
     let root = generated("pad", "v3.0", 56);
     let source = SampleSource::open(&spec(root), shape()).unwrap();
-    let first = source.episodes()[0].clone();
+    let first = source.episodes()[0];
     let last = source.sample(first.to - 1).unwrap();
     assert_eq!(last.action_mask, vec![1.0, 0.0, 0.0, 0.0]);
     assert_eq!(last.actions[..3], last.actions[9..12]);
@@ -221,7 +221,7 @@ fn video_cameras_decode_to_the_frames_png_stores() {
         let from_png = SampleSource::open(&spec(png_root), shape()).unwrap();
         let from_video = SampleSource::open(&spec(video_root.clone()), shape()).unwrap();
         // Every frame of the last episode (a late segment of the shared v3.0 file).
-        let last = from_png.episodes().last().unwrap().clone();
+        let last = *from_png.episodes().last().unwrap();
         for t in last.from..last.to {
             let (a, b) = (from_png.sample(t).unwrap(), from_video.sample(t).unwrap());
             let mean_abs: f32 = a.semantic.iter().zip(&b.semantic).map(|(x, y)| (x - y).abs()).sum::<f32>()

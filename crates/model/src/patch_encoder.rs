@@ -23,16 +23,13 @@ pub struct PatchEncoder {
 }
 
 impl PatchEncoder {
-    /// Hidden width `ffn_mult · d_sem`; `vb` is rooted at [`PREFIX`].
+    /// Hidden width min(ffn_mult · d_sem, 3·p²): no wider than a patch's pixels, which at the
+    /// paper's sizes keeps the encoder cheaper than the policy. `vb` is rooted at [`PREFIX`].
     pub fn new(cfg: &GaussVlaConfig, vb: VarBuilder) -> Result<Self> {
         let patch_dim = 3 * cfg.patch_size * cfg.patch_size;
+        let hidden = (cfg.ffn_mult * cfg.d_sem).min(patch_dim);
         Ok(Self {
-            patch_embed: Ffn::with_dims(
-                patch_dim,
-                cfg.ffn_mult * cfg.d_sem,
-                cfg.d_sem,
-                vb.pp("patch_embed"),
-            )?,
+            patch_embed: Ffn::with_dims(patch_dim, hidden, cfg.d_sem, vb.pp("patch_embed"))?,
             pos_embed: embedding_param((cfg.num_patches(), cfg.d_sem), "pos_embed", &vb)?,
             norm: LayerNorm::new(cfg.d_sem, vb.pp("norm"))?,
             image_size: cfg.image_size,

@@ -59,8 +59,8 @@ fn the_tiny_model_learns_to_read_the_images() {
     generate::write_dataset(&dir.join("dataset"), &spec).unwrap();
     let cfg = config(
         &dir,
-        "steps = 300\nbatch_size = 32\nlr = 2e-3\nwarmup_steps = 20\nweight_decay = 0.0\n\
-         log_every = 25\nval_every = 100\nval_batches = 4\ncheckpoint_every = 150\nseed = 3",
+        "steps = 400\nbatch_size = 32\nlr = 2e-3\nwarmup_steps = 20\nweight_decay = 0.0\n\
+         log_every = 25\nval_every = 100\nval_batches = 4\ncheckpoint_every = 200\nseed = 3",
     );
     let summary = run(&cfg, &RunOptions { quiet: true, ..Default::default() }).unwrap();
     let val = summary.last_val.unwrap();
@@ -74,7 +74,7 @@ fn the_tiny_model_learns_to_read_the_images() {
     );
     assert!(val.action_mse < 0.25 * val.mean_baseline_mse, "{val:?}");
     let out = dir.join("run");
-    assert_eq!(std::fs::read_to_string(out.join(LATEST_FILE)).unwrap().trim(), "step-0000300");
+    assert_eq!(std::fs::read_to_string(out.join(LATEST_FILE)).unwrap().trim(), "step-0000400");
     for f in [
         "config.json",
         "model.safetensors",
@@ -83,14 +83,14 @@ fn the_tiny_model_learns_to_read_the_images() {
         "normalization.json",
         "train_config.toml",
     ] {
-        assert!(out.join("checkpoints/step-0000300").join(f).is_file(), "{f}");
+        assert!(out.join("checkpoints/step-0000400").join(f).is_file(), "{f}");
     }
-    assert!(out.join("checkpoints/step-0000150").is_dir());
+    assert!(out.join("checkpoints/step-0000200").is_dir());
     let png = std::fs::read(out.join(PLOT_FILE)).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
     let m = metrics(&out);
-    assert_eq!(m.iter().filter(|v| v["split"] == "train").count(), 12);
-    assert_eq!(m.iter().filter(|v| v["split"] == "val").count(), 3);
+    assert_eq!(m.iter().filter(|v| v["split"] == "train").count(), 16);
+    assert_eq!(m.iter().filter(|v| v["split"] == "val").count(), 4);
     // A finished run is not silently overwritten.
     let e = run(&cfg, &RunOptions { quiet: true, ..Default::default() }).unwrap_err().to_string();
     assert!(e.contains("holds an earlier run; pass --resume"), "{e}");
