@@ -62,31 +62,17 @@ pub fn check(path: &Path) -> Result<String> {
             writeln!(out, "    {label:<5} {}", fmt_values(v))?;
         }
     }
-    let images: Vec<&String> =
-        info.features.iter().filter(|(_, f)| f.dtype == "image").map(|(n, _)| n).collect();
-    if !images.is_empty() {
-        for name in &images {
-            gaussvla_data::source::check_images(&ds, name)?;
-        }
-        writeln!(
-            out,
-            "\nimage headers: {} × {} frames decodable at the sizes info.json gives",
-            images.len(),
-            info.total_frames
-        )?;
+    // (dtype, features checked, what each check covered)
+    let mut checked = [
+        ("image", 0, info.total_frames, "frames: headers decodable"),
+        ("video", 0, ds.episodes.episodes().len(), "episodes decode at their last frame"),
+    ];
+    for (name, f) in info.features.iter().filter(|(_, f)| f.is_visual()) {
+        gaussvla_data::source::check_visual(&ds, name)?;
+        checked.iter_mut().filter(|c| c.0 == f.dtype).for_each(|c| c.1 += 1);
     }
-    let videos: Vec<&String> =
-        info.features.iter().filter(|(_, f)| f.dtype == "video").map(|(n, _)| n).collect();
-    if !videos.is_empty() {
-        for name in &videos {
-            gaussvla_data::source::check_video(&ds, name)?;
-        }
-        writeln!(
-            out,
-            "videos: {} × {} episodes decode at their last frame, at the sizes info.json gives",
-            videos.len(),
-            ds.episodes.episodes().len()
-        )?;
+    for (kind, count, per, what) in checked.iter().filter(|c| c.1 > 0) {
+        writeln!(out, "{kind}s: {count} × {per} {what}, at the sizes info.json gives")?;
     }
     ds.read_task_index()?;
     writeln!(out, "\ncheck: ok")?;

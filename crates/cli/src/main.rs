@@ -223,6 +223,7 @@ fn run(cli: Cli) -> Result<()> {
                 seed,
                 version,
                 video,
+                semantic: None,
             };
             gaussvla_data::generate::write_dataset(&out, &spec)?;
             println!("wrote {} ({} episodes, {} format)", out.display(), spec.episodes, spec.version);

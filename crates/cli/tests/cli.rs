@@ -255,7 +255,12 @@ fn generate_then_train_the_example_config_and_resume() {
         ok(&gaussvla(&["dataset", "generate", data.to_str().unwrap(), "--episodes", "6", "--frames", "6"]));
     assert!(out.contains("6 episodes"), "{out}");
     let check = ok(&gaussvla(&["dataset", "check", data.to_str().unwrap()]));
-    assert!(check.contains("observation.images.top") && check.contains("image headers: 4 × "), "{check}");
+    assert!(
+        check.contains("observation.images.top")
+            && check.contains("images: 4 × ")
+            && check.contains("frames: headers decodable"),
+        "{check}"
+    );
     // The example config, shortened and pointed at this directory.
     let example =
         std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/train-generated.toml"))
@@ -303,7 +308,7 @@ fn generate_then_train_the_example_config_and_resume() {
         "--video",
     ]));
     let check = ok(&gaussvla(&["dataset", "check", videos.to_str().unwrap()]));
-    assert!(check.contains("videos: 2 × 6 episodes decode"), "{check}");
+    assert!(check.contains("videos: 2 × 6 episodes decode") && check.contains("images: 2 × "), "{check}");
     let text = std::fs::read_to_string(&config).unwrap();
     let video_config = dir.join("video.toml");
     std::fs::write(

@@ -35,6 +35,10 @@ pub struct GenerateSpec {
     pub version: String,
     /// Store the RGB cameras as mp4 video (AV1 when this FFmpeg can encode it) instead of PNG.
     pub video: bool,
+    /// Also store precomputed semantic features `observation.semantic.{top,side}` of shape
+    /// (P, d) for (patch_size, d): each patch's mean colour of the upright view, zero-padded
+    /// (a stand-in for cached encoder features).
+    pub semantic: Option<(usize, usize)>,
 }
 
 impl Default for GenerateSpec {
@@ -47,6 +51,7 @@ impl Default for GenerateSpec {
             seed: 0,
             version: "v3.0".into(),
             video: false,
+            semantic: None,
         }
     }
 }
@@ -167,7 +172,30 @@ struct EpisodeFrames {
     depth: [Vec<Vec<u8>>; 2],
     actions: Vec<Vec<f32>>,
     state: Vec<Vec<f32>>,
+    /// Precomputed features of the upright view (both cameras see it).
+    semantic: Vec<Vec<f32>>,
 }
+
+/// Mean colour (in [0, 1]) of each `patch` × `patch` tile, row-major, zero-padded to `dim`.
+fn patch_features(img: &RgbImage, patch: usize, dim: usize) -> Vec<f32> {
+    let grid = img.width() as usize / patch;
+    let mut out = vec![0f32; grid * grid * dim];
+    for (i, row) in out.chunks_mut(dim).enumerate() {
+        let (py, px) = (i / grid, i % grid);
+        for y in py * patch..(py + 1) * patch {
+            for x in px * patch..(px + 1) * patch {
+                let p = img.get_pixel(x as u32, y as u32).0;
+                for c in 0..3.min(dim) {
+                    row[c] += p[c] as f32 / (255.0 * (patch * patch) as f32);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The precomputed semantic features of a generated dataset (with `semantic`).
+pub const SEMANTICS: [&str; 2] = ["observation.semantic.top", "observation.semantic.side"];
 
 /// The image features of a generated dataset.
 pub const CAMERAS: [&str; 2] = ["observation.images.top", "observation.images.side"];
@@ -226,6 +254,17 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         features[*c] = image_feature(false);
         features[d] = image_feature(true);
     }
+    if let Some((patch, dim)) = spec.semantic {
+        if patch == 0 || !s.is_multiple_of(patch) || dim == 0 {
+            return Err(DataError::Config(format!(
+                "generate: semantic ({patch}, {dim}) must tile the {s}² image"
+            )));
+        }
+        for name in SEMANTICS {
+            features[name] =
+                serde_json::json!({"dtype": "float32", "shape": [(s / patch).pow(2), dim], "names": null});
+        }
+    }
     let info = serde_json::json!({
         "codebase_version": spec.version, "robot_type": "generated", "fps": spec.fps,
         "total_frames": total, "total_episodes": spec.episodes, "total_tasks": 1, "chunks_size": 1000,
@@ -251,6 +290,10 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
                 ep.png[c].push(png(&image::DynamicImage::ImageRgb8(rgb.clone())));
                 ep.rgb[c].push(rgb.into_raw());
                 ep.depth[c].push(depth);
+            }
+            if let Some((patch, dim)) = spec.semantic {
+                let upright = patch_features(&sq.render(f, s, false).0, patch, dim);
+                ep.semantic.push(upright);
             }
             ep.actions.push(sq.action(f));
             ep.state.push(sq.action(f)[..2].to_vec());
@@ -291,6 +334,12 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
             ),
             ("task_index", int_column(vec![0; eps.iter().map(|e| e.len).sum()])),
         ];
+        if let Some((patch, dim)) = spec.semantic {
+            let width = (s / patch).pow(2) * dim;
+            for name in SEMANTICS {
+                columns.push((name, float_list(&rows(|e| &e.semantic), width)));
+            }
+        }
         if !spec.video {
             columns.insert(2, (CAMERAS[0], images(|e| &e.png[0])));
             columns.insert(3, (CAMERAS[1], images(|e| &e.png[1])));

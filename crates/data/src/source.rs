@@ -326,9 +326,7 @@ fn load_camera(
     let info_path = dataset.root.join("meta/info.json");
     let stats_err = |message: String| DataError::Stats { file: info_path.display().to_string(), message };
     let feature = dataset.feature(&cam.image)?;
-    let (height, width) = image_hw(&feature.shape, &feature.names).ok_or_else(|| {
-        stats_err(format!("feature `{}`: shape {:?} is not an image shape", cam.image, feature.shape))
-    })?;
+    let (width, height) = feature_size(dataset, &cam.image)?;
     let p = shape.num_patches();
     let stream = if let Some(sem) = &cam.semantic {
         let f = dataset.feature(sem)?;
@@ -459,25 +457,24 @@ fn video_stream(dataset: &LeRobotDataset, feature: &str, _expected: (usize, usiz
     })
 }
 
-/// Checks a `video` feature as training does: every episode's segment decodes at its last
-/// frame, at the size `info.json` gives.
-pub fn check_video(dataset: &LeRobotDataset, feature: &str) -> Result<()> {
+/// The (width, height) of an image or video feature, from its `info.json` shape.
+fn feature_size(dataset: &LeRobotDataset, feature: &str) -> Result<(usize, usize)> {
     let f = dataset.feature(feature)?;
     let (h, w) = image_hw(&f.shape, &f.names).ok_or_else(|| DataError::Stats {
         file: dataset.root.join("meta/info.json").display().to_string(),
         message: format!("feature `{feature}`: shape {:?} is not an image shape", f.shape),
     })?;
-    video_stream(dataset, feature, (w, h)).map(|_| ())
+    Ok((w, h))
 }
 
-/// Checks the header of every frame's image of `feature` against the size `info.json` gives.
-pub fn check_images(dataset: &LeRobotDataset, feature: &str) -> Result<()> {
-    let f = dataset.feature(feature)?;
-    let (h, w) = image_hw(&f.shape, &f.names).ok_or_else(|| DataError::Stats {
-        file: dataset.root.join("meta/info.json").display().to_string(),
-        message: format!("feature `{feature}`: shape {:?} is not an image shape", f.shape),
-    })?;
-    read_images(dataset, feature, (w, h)).map(|_| ())
+/// Checks an image or video feature as training does: every image's header, or every
+/// episode's video segment decoded at its last frame, at the size `info.json` gives.
+pub fn check_visual(dataset: &LeRobotDataset, feature: &str) -> Result<()> {
+    let size = feature_size(dataset, feature)?;
+    match dataset.feature(feature)?.dtype.as_str() {
+        "video" => video_stream(dataset, feature, size).map(|_| ()),
+        _ => read_images(dataset, feature, size).map(|_| ()),
+    }
 }
 
 /// Every frame's encoded image of `feature`, each header checked for the size `info.json` gives.

@@ -130,3 +130,36 @@ fn a_stopped_and_resumed_run_repeats_the_uninterrupted_one() {
         run(&other, &RunOptions { quiet: true, resume: true, ..Default::default() }).unwrap_err().to_string();
     assert!(e.contains("started with another config"), "{e}");
 }
+
+#[test]
+fn precomputed_semantic_features_feed_the_same_policy() {
+    let dir = fresh("features");
+    let spec =
+        GenerateSpec { episodes: 60, frames: 10, seed: 5, semantic: Some((14, 32)), ..Default::default() };
+    generate::write_dataset(&dir.join("dataset"), &spec).unwrap();
+    let mut cfg = config(
+        &dir,
+        "steps = 300\nbatch_size = 32\nlr = 2e-3\nwarmup_steps = 20\nweight_decay = 0.0\nlog_every = 50\n\
+         val_every = 300\ncheckpoint_every = 300\nseed = 3",
+    );
+    for (cam, feature) in cfg.data.cameras.iter_mut().zip(generate::SEMANTICS) {
+        cam.semantic = Some(feature.to_string());
+    }
+    let summary = run(&cfg, &RunOptions { quiet: true, ..Default::default() }).unwrap();
+    let val = summary.last_val.unwrap();
+    eprintln!(
+        "features: sampled-chunk MSE {:.4} vs predict-the-mean {:.4}",
+        val.action_mse, val.mean_baseline_mse
+    );
+    assert!(val.action_mse < 0.5 * val.mean_baseline_mse, "{val:?}");
+    // No patch encoder was trained, so none is saved.
+    let ckpt = summary.checkpoint.unwrap();
+    assert!(ckpt.join("model.safetensors").is_file() && !ckpt.join("semantic_encoder.safetensors").exists());
+
+    // Features of the wrong width are named.
+    let mut bad = cfg.clone();
+    bad.data.cameras[0].semantic = Some("action".into());
+    bad.train.output_dir = dir.join("bad");
+    let e = run(&bad, &RunOptions { quiet: true, ..Default::default() }).unwrap_err().to_string();
+    assert!(e.contains("feature `action` has shape [3], expected [16, 32] (P, d_sem)"), "{e}");
+}
