@@ -224,6 +224,7 @@ fn run(cli: Cli) -> Result<()> {
                 version,
                 video,
                 semantic: None,
+                tiff_depth: false,
             };
             gaussvla_data::generate::write_dataset(&out, &spec)?;
             println!("wrote {} ({} episodes, {} format)", out.display(), spec.episodes, spec.version);

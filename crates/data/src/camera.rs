@@ -182,8 +182,12 @@ pub fn prepare_rgb(mut img: RgbImage, flip: Flip, size: usize) -> PreparedImage 
     PreparedImage { pixels, stored_size }
 }
 
-/// Decodes a depth map (8- or 16-bit grey, or float) into metres with `scale` per stored unit.
+/// Decodes a depth map (8- or 16-bit grey PNG or TIFF, or float TIFF) into metres with `scale`
+/// per stored unit.
 pub fn decode_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, Vec<f32>>, String> {
+    if bytes.starts_with(b"II*\0") || bytes.starts_with(b"MM\0*") {
+        return decode_tiff_depth(bytes, scale);
+    }
     let img = image::load_from_memory(bytes).map_err(|e| format!("undecodable depth image: {e}"))?;
     let (w, h) = (img.width(), img.height());
     let values: Vec<f32> = match img {
@@ -199,6 +203,39 @@ pub fn decode_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, V
             ))
         }
     };
+    if let Some(v) = values.iter().find(|v| !v.is_finite()) {
+        return Err(format!("depth image holds a non-finite value ({v})"));
+    }
+    ImageBuffer::from_raw(w, h, values).ok_or_else(|| "depth image has an inconsistent size".to_string())
+}
+
+/// Width and height from an encoded image's header (PNG, TIFF of any sample type, …).
+pub fn encoded_dimensions(bytes: &[u8]) -> Option<(u32, u32)> {
+    if bytes.starts_with(b"II*\0") || bytes.starts_with(b"MM\0*") {
+        return tiff::decoder::Decoder::new(std::io::Cursor::new(bytes)).ok()?.dimensions().ok();
+    }
+    image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().ok()?.into_dimensions().ok()
+}
+
+/// A single-channel TIFF (u8, u16, f32 or f64 samples) in metres.
+fn decode_tiff_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, Vec<f32>>, String> {
+    use tiff::decoder::{Decoder, DecodingResult};
+    let bad = |e: tiff::TiffError| format!("undecodable depth TIFF: {e}");
+    let mut decoder = Decoder::new(std::io::Cursor::new(bytes)).map_err(bad)?;
+    let (w, h) = decoder.dimensions().map_err(bad)?;
+    let values: Vec<f32> = match decoder.read_image().map_err(bad)? {
+        DecodingResult::U8(v) => v.into_iter().map(|x| (x as f64 * scale) as f32).collect(),
+        DecodingResult::U16(v) => v.into_iter().map(|x| (x as f64 * scale) as f32).collect(),
+        DecodingResult::F32(v) => v.into_iter().map(|x| (x as f64 * scale) as f32).collect(),
+        DecodingResult::F64(v) => v.into_iter().map(|x| (x * scale) as f32).collect(),
+        _ => return Err("depth TIFF must hold u8, u16, f32 or f64 samples".into()),
+    };
+    if values.len() != (w * h) as usize {
+        return Err(format!(
+            "depth TIFF must be single-channel: {} samples for {w}×{h} pixels",
+            values.len()
+        ));
+    }
     if let Some(v) = values.iter().find(|v| !v.is_finite()) {
         return Err(format!("depth image holds a non-finite value ({v})"));
     }
@@ -289,6 +326,24 @@ mod tests {
         img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
         let depth = decode_depth(&png, 0.001).unwrap();
         assert_eq!(depth.into_raw(), vec![1.5, 0.25]);
+        // LeRobot stores depth images as TIFF: 16-bit millimetres, or float metres.
+        let mut tif = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut tif), image::ImageFormat::Tiff).unwrap();
+        assert_eq!(decode_depth(&tif, 0.001).unwrap().into_raw(), vec![1.5, 0.25]);
+        let mut tif = std::io::Cursor::new(Vec::new());
+        tiff::encoder::TiffEncoder::new(&mut tif)
+            .unwrap()
+            .write_image::<tiff::encoder::colortype::Gray32Float>(2, 1, &[1.25, 0.5])
+            .unwrap();
+        assert_eq!(decode_depth(tif.get_ref(), 1.0).unwrap().into_raw(), vec![1.25, 0.5]);
+        let mut nan = std::io::Cursor::new(Vec::new());
+        tiff::encoder::TiffEncoder::new(&mut nan)
+            .unwrap()
+            .write_image::<tiff::encoder::colortype::Gray32Float>(2, 1, &[f32::NAN, 0.5])
+            .unwrap();
+        assert!(decode_depth(nan.get_ref(), 1.0).unwrap_err().contains("non-finite"));
+        let truncated = &tif.get_ref()[..12];
+        assert!(decode_depth(truncated, 1.0).unwrap_err().contains("undecodable depth TIFF"));
         assert!(decode_depth(b"not an image", 1.0).unwrap_err().contains("undecodable"));
         let rgb = RgbImage::new(2, 2);
         let mut png = Vec::new();

@@ -39,6 +39,9 @@ pub struct GenerateSpec {
     /// (P, d) for (patch_size, d): each patch's mean colour of the upright view, zero-padded
     /// (a stand-in for cached encoder features).
     pub semantic: Option<(usize, usize)>,
+    /// Store depth as float32 TIFF in metres (LeRobot's depth images) instead of 16-bit PNG
+    /// in millimetres.
+    pub tiff_depth: bool,
 }
 
 impl Default for GenerateSpec {
@@ -52,6 +55,7 @@ impl Default for GenerateSpec {
             version: "v3.0".into(),
             video: false,
             semantic: None,
+            tiff_depth: false,
         }
     }
 }
@@ -134,8 +138,9 @@ impl Square {
         vec![(2.0 * x - 1.0) as f32, (2.0 * y - 1.0) as f32, self.colour as f32]
     }
 
-    /// RGB (raw HWC) and depth (PNG, mm) of the view; `flip` stores it rotated by 180°.
-    fn render(&self, frame: usize, size: usize, flip: bool) -> (RgbImage, Vec<u8>) {
+    /// RGB (raw HWC) and depth (PNG in mm, or float TIFF in metres) of the view; `flip`
+    /// stores it rotated by 180°.
+    fn render(&self, frame: usize, size: usize, flip: bool, tiff_depth: bool) -> (RgbImage, Vec<u8>) {
         let (x, y) = self.at(frame);
         let half = size as f64 * 0.12;
         let (cx, cy) = (x * size as f64, y * size as f64);
@@ -153,6 +158,16 @@ impl Square {
                     depth.put_pixel(pu as u32, pv as u32, Luma([(SQUARE_DEPTH * 1000.0) as u16]));
                 }
             }
+        }
+        if tiff_depth {
+            let metres: Vec<f32> = depth.into_raw().into_iter().map(|mm| mm as f32 / 1000.0).collect();
+            let mut out = std::io::Cursor::new(Vec::new());
+            tiff::encoder::TiffEncoder::new(&mut out)
+                .and_then(|mut e| {
+                    e.write_image::<tiff::encoder::colortype::Gray32Float>(size as u32, size as u32, &metres)
+                })
+                .expect("TIFF encoding into memory");
+            return (rgb, out.into_inner());
         }
         (rgb, png(&image::DynamicImage::ImageLuma16(depth)))
     }
@@ -286,13 +301,13 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         let mut ep = EpisodeFrames { index, from, len, ..Default::default() };
         for f in 0..len {
             for (c, flip) in [false, true].into_iter().enumerate() {
-                let (rgb, depth) = sq.render(f, s, flip);
+                let (rgb, depth) = sq.render(f, s, flip, spec.tiff_depth);
                 ep.png[c].push(png(&image::DynamicImage::ImageRgb8(rgb.clone())));
                 ep.rgb[c].push(rgb.into_raw());
                 ep.depth[c].push(depth);
             }
             if let Some((patch, dim)) = spec.semantic {
-                let upright = patch_features(&sq.render(f, s, false).0, patch, dim);
+                let upright = patch_features(&sq.render(f, s, false, false).0, patch, dim);
                 ep.semantic.push(upright);
             }
             ep.actions.push(sq.action(f));

@@ -481,10 +481,7 @@ pub fn check_visual(dataset: &LeRobotDataset, feature: &str) -> Result<()> {
 fn read_images(dataset: &LeRobotDataset, feature: &str, expected: (usize, usize)) -> Result<Vec<Vec<u8>>> {
     let bytes = dataset.read_image_bytes(feature)?;
     for (frame, b) in bytes.iter().enumerate() {
-        let size = image::ImageReader::new(std::io::Cursor::new(b))
-            .with_guessed_format()
-            .ok()
-            .and_then(|r| r.into_dimensions().ok());
+        let size = crate::camera::encoded_dimensions(b);
         let ep = dataset.episodes.episode_of(frame).map_or(0, |e| e.index);
         let at = format!("episode {ep}, frame {frame}, field `{feature}`");
         let file = dataset.root.display().to_string();

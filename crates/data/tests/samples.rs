@@ -93,6 +93,28 @@ fn samples_of_both_versions_are_consistent_across_cameras() {
 }
 
 #[test]
+fn float_tiff_depth_reads_like_millimetre_png() {
+    let png_root = fresh("depth-png");
+    let tiff_root = fresh("depth-tiff");
+    let gen = GenerateSpec { episodes: 2, frames: 4, ..Default::default() };
+    generate::write_dataset(&png_root, &gen).unwrap();
+    generate::write_dataset(&tiff_root, &GenerateSpec { tiff_depth: true, ..gen }).unwrap();
+    let mut tiff_spec = spec(tiff_root);
+    for cam in &mut tiff_spec.cameras {
+        cam.depth_scale = 1.0; // metres
+    }
+    let (a, b) = (
+        SampleSource::open(&spec(png_root), shape()).unwrap(),
+        SampleSource::open(&tiff_spec, shape()).unwrap(),
+    );
+    for t in 0..a.dataset.info.total_frames {
+        let (x, y) = (a.sample(t).unwrap(), b.sample(t).unwrap());
+        assert!(x.depth.iter().zip(&y.depth).all(|(p, q)| (p - q).abs() < 1e-6));
+        assert_eq!(x.semantic, y.semantic);
+    }
+}
+
+#[test]
 fn windows_pad_at_the_end_of_an_episode() {
     let root = generated("pad", "v3.0", 56);
     let source = SampleSource::open(&spec(root), shape()).unwrap();
