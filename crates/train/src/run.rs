@@ -338,12 +338,7 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
 
     let bar = if opts.progress && !opts.quiet && std::io::stderr().is_terminal() {
         let bar = indicatif::ProgressBar::new(end.saturating_sub(start));
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}",
-            )
-            .expect("progress template"),
-        );
+        bar.set_style(progress_style());
         Some(bar)
     } else {
         None
@@ -426,6 +421,14 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
     })
 }
 
+/// The progress bar: elapsed, bar, steps, rate, ETA, then the latest losses.
+fn progress_style() -> indicatif::ProgressStyle {
+    indicatif::ProgressStyle::with_template(
+        "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}",
+    )
+    .expect("a valid progress template (tested)")
+}
+
 /// Writes `checkpoints/step-N` through a temporary directory renamed into place, then `latest`.
 fn save_checkpoint(
     trainer: &Trainer,
@@ -449,4 +452,30 @@ fn save_checkpoint(
     std::fs::rename(&tmp, &dir).map_err(io_err(&dir))?;
     write_text_atomic(latest, &format!("{name}\n"))?;
     Ok(dir)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_progress_template_is_valid() {
+        let bar = indicatif::ProgressBar::hidden();
+        bar.set_style(progress_style());
+        bar.set_message("loss 0.1");
+        bar.inc(1);
+    }
+
+    #[test]
+    fn resumed_metrics_keep_the_steps_up_to_the_checkpoint() {
+        let dir = std::env::temp_dir().join(format!("gaussvla-metrics-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(METRICS_FILE);
+        std::fs::write(&path, "{\"step\": 2}\n{\"step\": 4}\n{\"step\": 6}\n").unwrap();
+        assert_eq!(metrics_upto(&path, 4).unwrap(), "{\"step\": 2}\n{\"step\": 4}\n");
+        std::fs::write(&path, "{\"step\": 2}\nnot json\n").unwrap();
+        let e = metrics_upto(&path, 4).unwrap_err().to_string();
+        assert!(e.contains("metrics.jsonl: line 2"), "{e}");
+        assert_eq!(metrics_upto(&dir.join("none.jsonl"), 4).unwrap(), "");
+    }
 }
