@@ -185,7 +185,7 @@ pub fn prepare_rgb(mut img: RgbImage, flip: Flip, size: usize) -> PreparedImage 
 /// Decodes a depth map (8- or 16-bit grey PNG or TIFF, or float TIFF) into metres with `scale`
 /// per stored unit.
 pub fn decode_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, Vec<f32>>, String> {
-    if bytes.starts_with(b"II*\0") || bytes.starts_with(b"MM\0*") {
+    if is_tiff(bytes) {
         return decode_tiff_depth(bytes, scale);
     }
     let img = image::load_from_memory(bytes).map_err(|e| format!("undecodable depth image: {e}"))?;
@@ -203,6 +203,15 @@ pub fn decode_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, V
             ))
         }
     };
+    depth_buffer(w, h, values)
+}
+
+fn is_tiff(bytes: &[u8]) -> bool {
+    bytes.starts_with(b"II*\0") || bytes.starts_with(b"MM\0*")
+}
+
+/// A depth map of finite metres.
+fn depth_buffer(w: u32, h: u32, values: Vec<f32>) -> Result<ImageBuffer<Luma<f32>, Vec<f32>>, String> {
     if let Some(v) = values.iter().find(|v| !v.is_finite()) {
         return Err(format!("depth image holds a non-finite value ({v})"));
     }
@@ -211,7 +220,7 @@ pub fn decode_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, V
 
 /// Width and height from an encoded image's header (PNG, TIFF of any sample type, …).
 pub fn encoded_dimensions(bytes: &[u8]) -> Option<(u32, u32)> {
-    if bytes.starts_with(b"II*\0") || bytes.starts_with(b"MM\0*") {
+    if is_tiff(bytes) {
         return tiff::decoder::Decoder::new(std::io::Cursor::new(bytes)).ok()?.dimensions().ok();
     }
     image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().ok()?.into_dimensions().ok()
@@ -236,10 +245,7 @@ fn decode_tiff_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, 
             values.len()
         ));
     }
-    if let Some(v) = values.iter().find(|v| !v.is_finite()) {
-        return Err(format!("depth image holds a non-finite value ({v})"));
-    }
-    ImageBuffer::from_raw(w, h, values).ok_or_else(|| "depth image has an inconsistent size".to_string())
+    depth_buffer(w, h, values)
 }
 
 /// Depth at the P patch centres of the flipped, resized image (paper Eq. 2), nearest stored
