@@ -76,7 +76,8 @@ fn other(path: &Path, e: impl std::fmt::Display) -> DataError {
     DataError::Stats { file: path.display().to_string(), message: e.to_string() }
 }
 
-/// Writes one record batch of `columns` to `path` (creating its directory).
+/// Writes one record batch of `columns` to `path` (creating its directory), in row groups of
+/// 16 rows (so that readers meet several, as in real datasets).
 pub fn write_parquet(path: &Path, columns: Vec<(&str, ArrayRef)>) -> Result<()> {
     std::fs::create_dir_all(path.parent().unwrap_or(Path::new("."))).map_err(io(path))?;
     let fields: Vec<Field> =
@@ -85,7 +86,9 @@ pub fn write_parquet(path: &Path, columns: Vec<(&str, ArrayRef)>) -> Result<()> 
     let batch = RecordBatch::try_new(schema.clone(), columns.into_iter().map(|(_, a)| a).collect())
         .map_err(|e| other(path, e))?;
     let file = File::create(path).map_err(io(path))?;
-    let mut w = ArrowWriter::try_new(file, schema, None).map_err(|e| other(path, e))?;
+    let props =
+        parquet::file::properties::WriterProperties::builder().set_max_row_group_row_count(Some(16)).build();
+    let mut w = ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| other(path, e))?;
     w.write(&batch).map_err(|e| other(path, e))?;
     w.close().map_err(|e| other(path, e))?;
     Ok(())

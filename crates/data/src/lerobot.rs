@@ -45,6 +45,30 @@ impl FeatureInfo {
     }
 }
 
+/// Where a frame's row lies: the data file (in the dataset's order) and the row within it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RowLocation {
+    pub file: usize,
+    pub row: usize,
+}
+
+/// The rows of an image column (a struct with `bytes`, or plain binary) as byte slices.
+fn binary_rows<'a>(col: &'a dyn Array, name: &str) -> std::result::Result<Vec<Option<&'a [u8]>>, String> {
+    let binary = match col.as_any().downcast_ref::<StructArray>() {
+        Some(s) => s.column_by_name("bytes").ok_or_else(|| {
+            format!("column `{name}` is a struct without a `bytes` field: {:?}", col.data_type())
+        })?,
+        None => col,
+    };
+    if let Some(b) = binary.as_any().downcast_ref::<BinaryArray>() {
+        Ok((0..b.len()).map(|i| b.is_valid(i).then(|| b.value(i))).collect())
+    } else if let Some(b) = binary.as_any().downcast_ref::<LargeBinaryArray>() {
+        Ok((0..b.len()).map(|i| b.is_valid(i).then(|| b.value(i))).collect())
+    } else {
+        Err(format!("column `{name}` must hold image bytes, is {:?}", col.data_type()))
+    }
+}
+
 /// One episode's part of a video file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VideoSegment {
@@ -401,7 +425,7 @@ impl LeRobotDataset {
             ));
         }
         let width = feature.width();
-        let rows = self.read_rows(name, |col| {
+        let rows = self.read_rows(name, |_, col| {
             let (values, widths) = float_rows(col)
                 .ok_or_else(|| format!("column `{name}` must hold floats, is {:?}", col.data_type()))?;
             let mut offset = 0;
@@ -426,7 +450,7 @@ impl LeRobotDataset {
     /// The `task_index` of every frame, checked against the task table when there is one.
     pub fn read_task_index(&self) -> Result<Vec<usize>> {
         let tasks = self.tasks.len();
-        self.read_rows("task_index", |col| {
+        self.read_rows("task_index", |_, col| {
             let ints = col
                 .as_any()
                 .downcast_ref::<Int64Array>()
@@ -445,6 +469,16 @@ impl LeRobotDataset {
     /// The encoded bytes (PNG, JPEG or TIFF) of every frame of an `image` feature, stored in
     /// the parquet as a struct of `bytes` and `path` (or as plain binary).
     pub fn read_image_bytes(&self, name: &str) -> Result<Vec<Vec<u8>>> {
+        self.image_rows(name, |bytes, _| Ok(bytes.to_vec()))
+    }
+
+    /// `f` of every frame's encoded image of an `image` feature and of where its row lies
+    /// (keep the bytes, or only check them and keep the location).
+    pub fn image_rows<T>(
+        &self,
+        name: &str,
+        mut f: impl FnMut(&[u8], RowLocation) -> std::result::Result<T, String>,
+    ) -> Result<Vec<T>> {
         let feature = self.feature(name)?;
         if feature.dtype != "image" {
             return Err(err(
@@ -452,28 +486,66 @@ impl LeRobotDataset {
                 format!("feature `{name}` is {}, expected an `image` feature", feature.dtype),
             ));
         }
-        self.read_rows(name, |col| {
-            let binary = match col.as_any().downcast_ref::<StructArray>() {
-                Some(s) => s.column_by_name("bytes").ok_or_else(|| {
-                    format!("column `{name}` is a struct without a `bytes` field: {:?}", col.data_type())
-                })?,
-                None => col,
-            };
-            let rows: Vec<Option<&[u8]>> = if let Some(b) = binary.as_any().downcast_ref::<BinaryArray>() {
-                (0..b.len()).map(|i| b.is_valid(i).then(|| b.value(i))).collect()
-            } else if let Some(b) = binary.as_any().downcast_ref::<LargeBinaryArray>() {
-                (0..b.len()).map(|i| b.is_valid(i).then(|| b.value(i))).collect()
-            } else {
-                return Err(format!("column `{name}` must hold image bytes, is {:?}", col.data_type()));
-            };
-            Ok(rows
+        self.read_rows(name, |at, col| {
+            Ok(binary_rows(col, name)?
                 .into_iter()
-                .map(|r| match r {
-                    Some(bytes) if !bytes.is_empty() => Ok(bytes.to_vec()),
+                .enumerate()
+                .map(|(r, bytes)| match bytes {
+                    Some(bytes) if !bytes.is_empty() => {
+                        f(bytes, RowLocation { file: at.file, row: at.row + r })
+                    }
                     _ => Err("no image bytes (null or empty)".to_string()),
                 })
                 .collect())
         })
+    }
+
+    /// The encoded image of feature `name` in the row at `at`, read from its data file alone
+    /// (only the row group holding it, only the pages holding the row).
+    pub fn read_image_at(&self, name: &str, at: RowLocation) -> Result<Vec<u8>> {
+        use parquet::arrow::arrow_reader::{RowSelection, RowSelector};
+        let path = self.data_files.get(at.file).ok_or_else(|| err(&self.info_path(), "no such data file"))?;
+        let file =
+            File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
+        let (mut group, mut first) = (0, 0usize);
+        for (g, meta) in builder.metadata().row_groups().iter().enumerate() {
+            let rows = meta.num_rows() as usize;
+            if at.row < first + rows {
+                group = g;
+                break;
+            }
+            first += rows;
+        }
+        let column =
+            builder.schema().index_of(name).map_err(|_| err(path, format!("missing column `{name}`")))?;
+        let mask = ProjectionMask::roots(builder.parquet_schema(), [column]);
+        let selection = RowSelection::from(vec![RowSelector::skip(at.row - first), RowSelector::select(1)]);
+        let reader = builder
+            .with_row_groups(vec![group])
+            .with_projection(mask)
+            .with_row_selection(selection)
+            .build()
+            .map_err(|e| err(path, e.to_string()))?;
+        let unreadable =
+            |e: &dyn std::fmt::Display| err(path, format!("row {}, field `{name}`: unreadable: {e}", at.row));
+        for batch in reader {
+            let batch = batch.map_err(|e| unreadable(&e))?;
+            if let Some(col) = batch.column_by_name(name) {
+                if let Some(Some(bytes)) =
+                    binary_rows(col.as_ref(), name).map_err(|e| unreadable(&e))?.first()
+                {
+                    return Ok(bytes.to_vec());
+                }
+            }
+        }
+        Err(unreadable(&"no image bytes"))
+    }
+
+    /// Bytes of the data parquet files on disk.
+    pub fn data_bytes(&self) -> u64 {
+        self.data_files.iter().filter_map(|f| std::fs::metadata(f).ok()).map(|m| m.len()).sum()
     }
 
     /// Where each episode's frames of the `video` feature `key` lie: the file and the time of
@@ -556,18 +628,24 @@ impl LeRobotDataset {
     fn read_rows<T>(
         &self,
         name: &str,
-        mut extract: impl FnMut(&dyn Array) -> std::result::Result<Vec<std::result::Result<T, String>>, String>,
+        mut extract: impl FnMut(
+            RowLocation,
+            &dyn Array,
+        ) -> std::result::Result<Vec<std::result::Result<T, String>>, String>,
     ) -> Result<Vec<T>> {
         let total = self.info.total_frames;
         let mut out: Vec<Option<T>> = (0..total).map(|_| None).collect();
-        for file in &self.data_files {
+        for (file_index, file) in self.data_files.iter().enumerate() {
+            let mut first_row = 0;
             for batch in read_batches(file, &[name, "index", "episode_index"])? {
+                let at = RowLocation { file: file_index, row: first_row };
+                first_row += batch.num_rows();
                 let index = int_column(&batch, "index", file)?;
                 let episode_index = int_column(&batch, "episode_index", file)?;
                 let col = batch
                     .column_by_name(name)
                     .ok_or_else(|| err(file, format!("missing column `{name}`")))?;
-                let values = extract(col.as_ref()).map_err(|m| err(file, m))?;
+                let values = extract(at, col.as_ref()).map_err(|m| err(file, m))?;
                 for (r, value) in values.into_iter().enumerate() {
                     let (frame, ep) = (index[r], episode_index[r]);
                     let at = format!("episode {ep}, frame {frame}, field `{name}`");

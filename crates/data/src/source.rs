@@ -38,6 +38,14 @@ pub struct DataSpec {
     /// Fraction of the episodes held out for validation (at least one episode when > 0).
     #[serde(default = "default_val_fraction")]
     pub val_fraction: f64,
+    /// Keep the encoded images in memory when the data files total at most this many MiB;
+    /// larger datasets read each image from its file when it is sampled.
+    #[serde(default = "default_image_memory_mb")]
+    pub image_memory_mb: u64,
+}
+
+fn default_image_memory_mb() -> u64 {
+    4096
 }
 
 fn default_action() -> String {
@@ -82,7 +90,7 @@ pub enum SemanticKind {
 
 enum Stream {
     /// Encoded image bytes per frame.
-    Images(Vec<Vec<u8>>),
+    Images(ImageStore),
     /// mp4 segments per episode and the frames' timestamps within their episode.
     #[cfg(feature = "video")]
     Video {
@@ -97,7 +105,7 @@ enum Stream {
 struct CameraData {
     spec: CameraSpec,
     stream: Stream,
-    depth: Option<Vec<Vec<u8>>>,
+    depth: Option<ImageStore>,
     /// K in pixels of the encoder's image: one for all frames, or one per frame.
     intrinsics: Vec<Mat3>,
 }
@@ -171,9 +179,10 @@ impl SampleSource {
         normalization.insert(&spec.action, spec.normalization, stats)?;
         normalization.normalizer(&spec.action)?.normalize(&mut actions);
 
+        let lazy = dataset.data_bytes() > spec.image_memory_mb.saturating_mul(1 << 20);
         let mut cameras = Vec::with_capacity(spec.cameras.len());
         for (m, cam) in spec.cameras.iter().enumerate() {
-            cameras.push(load_camera(&dataset, m, cam, &shape)?);
+            cameras.push(load_camera(&dataset, m, cam, &shape, lazy)?);
         }
         let features = cameras.iter().filter(|c| matches!(c.stream, Stream::Features(_))).count();
         let semantic = match features {
@@ -246,10 +255,11 @@ impl SampleSource {
                 let data_file = || self.dataset.root.display().to_string();
                 match &cam.stream {
                     Stream::Images(bytes) => {
-                        let img = decode_rgb(&bytes[frame]).map_err(|m| DataError::Stats {
-                            file: data_file(),
-                            message: format!("{}: {m}", at(&cam.spec.image)),
-                        })?;
+                        let img =
+                            decode_rgb(&bytes.get(&self.dataset, frame)?).map_err(|m| DataError::Stats {
+                                file: data_file(),
+                                message: format!("{}: {m}", at(&cam.spec.image)),
+                            })?;
                         semantic.extend(prepare_rgb(img, cam.spec.flip, size).pixels);
                     }
                     #[cfg(feature = "video")]
@@ -263,9 +273,11 @@ impl SampleSource {
                 }
                 match (&cam.depth, &cam.spec.depth) {
                     (Some(bytes), Some(feature)) => {
-                        let mut d = decode_depth(&bytes[frame], cam.spec.depth_scale).map_err(|m| {
-                            DataError::Stats { file: data_file(), message: format!("{}: {m}", at(feature)) }
-                        })?;
+                        let mut d = decode_depth(&bytes.get(&self.dataset, frame)?, cam.spec.depth_scale)
+                            .map_err(|m| DataError::Stats {
+                                file: data_file(),
+                                message: format!("{}: {m}", at(feature)),
+                            })?;
                         depth.extend(sample_patch_depth(&mut d, cam.spec.flip, size, s.patch_size));
                     }
                     _ => depth.extend(std::iter::repeat_n(1.0, p)),
@@ -321,6 +333,7 @@ fn load_camera(
     m: usize,
     cam: &CameraSpec,
     shape: &SampleShape,
+    lazy: bool,
 ) -> Result<CameraData> {
     let what = format!("data.cameras[{m}] (`{}`)", cam.image);
     let info_path = dataset.root.join("meta/info.json");
@@ -340,8 +353,7 @@ fn load_camera(
     } else if feature.dtype == "video" {
         video_stream(dataset, &cam.image, (width, height))?
     } else {
-        let bytes = read_images(dataset, &cam.image, (width, height))?;
-        Stream::Images(bytes)
+        Stream::Images(read_images(dataset, &cam.image, (width, height), lazy)?)
     };
     let depth = match &cam.depth {
         Some(d) => {
@@ -349,7 +361,7 @@ fn load_camera(
             if !f.is_depth_map {
                 return Err(stats_err(format!("{what}: depth feature `{d}` is not marked `is_depth_map`")));
             }
-            Some(read_images(dataset, d, (width, height))?)
+            Some(read_images(dataset, d, (width, height), lazy)?)
         }
         None if shape.needs_depth => {
             return Err(config_err(format!(
@@ -473,33 +485,55 @@ pub fn check_visual(dataset: &LeRobotDataset, feature: &str) -> Result<()> {
     let size = feature_size(dataset, feature)?;
     match dataset.feature(feature)?.dtype.as_str() {
         "video" => video_stream(dataset, feature, size).map(|_| ()),
-        _ => read_images(dataset, feature, size).map(|_| ()),
+        _ => read_images(dataset, feature, size, true).map(|_| ()),
     }
 }
 
-/// Every frame's encoded image of `feature`, each header checked for the size `info.json` gives.
-fn read_images(dataset: &LeRobotDataset, feature: &str, expected: (usize, usize)) -> Result<Vec<Vec<u8>>> {
-    let bytes = dataset.read_image_bytes(feature)?;
-    for (frame, b) in bytes.iter().enumerate() {
-        let size = crate::camera::encoded_dimensions(b);
-        let ep = dataset.episodes.episode_of(frame).map_or(0, |e| e.index);
-        let at = format!("episode {ep}, frame {frame}, field `{feature}`");
-        let file = dataset.root.display().to_string();
-        match size {
-            Some((w, h)) if (w as usize, h as usize) == expected => {}
-            Some((w, h)) => {
-                return Err(DataError::Stats {
-                    file,
-                    message: format!(
-                        "{at}: image is {w}×{h}, but info.json gives {}×{} (width × height)",
-                        expected.0, expected.1
-                    ),
-                })
+/// Every frame's image of `feature`, each header checked for the size `info.json` gives: the
+/// bytes kept in memory, or (`lazy`) only where each row lies, to be read when sampled.
+fn read_images(
+    dataset: &LeRobotDataset,
+    feature: &str,
+    expected: (usize, usize),
+    lazy: bool,
+) -> Result<ImageStore> {
+    let check = |bytes: &[u8]| match crate::camera::encoded_dimensions(bytes) {
+        Some((w, h)) if (w as usize, h as usize) == expected => Ok(()),
+        Some((w, h)) => Err(format!(
+            "image is {w}×{h}, but info.json gives {}×{} (width × height)",
+            expected.0, expected.1
+        )),
+        None => Err("not a decodable image".to_string()),
+    };
+    Ok(if lazy {
+        ImageStore::Lazy {
+            feature: feature.to_string(),
+            rows: dataset.image_rows(feature, |b, at| check(b).map(|()| at))?,
+        }
+    } else {
+        ImageStore::Memory(dataset.image_rows(feature, |b, _| check(b).map(|()| b.to_vec()))?)
+    })
+}
+
+/// The encoded images of one feature.
+enum ImageStore {
+    Memory(Vec<Vec<u8>>),
+    /// Read from the data file per sample (datasets larger than `image_memory_mb`).
+    Lazy {
+        feature: String,
+        rows: Vec<crate::lerobot::RowLocation>,
+    },
+}
+
+impl ImageStore {
+    fn get(&self, dataset: &LeRobotDataset, frame: usize) -> Result<std::borrow::Cow<'_, [u8]>> {
+        match self {
+            ImageStore::Memory(bytes) => Ok(std::borrow::Cow::Borrowed(&bytes[frame])),
+            ImageStore::Lazy { feature, rows } => {
+                Ok(std::borrow::Cow::Owned(dataset.read_image_at(feature, rows[frame])?))
             }
-            None => return Err(DataError::Stats { file, message: format!("{at}: not a decodable image") }),
         }
     }
-    Ok(bytes)
 }
 
 /// Splits episodes into training and validation sets: every `1/val_fraction`-th episode of a

@@ -44,6 +44,7 @@ fn spec(root: PathBuf) -> DataSpec {
         normalization: NormMode::MeanStd,
         cameras: vec![camera(0, Flip::None), camera(1, Flip::Rotate180)],
         val_fraction: 0.25,
+        image_memory_mb: 4096,
     }
 }
 
@@ -111,6 +112,19 @@ fn float_tiff_depth_reads_like_millimetre_png() {
         let (x, y) = (a.sample(t).unwrap(), b.sample(t).unwrap());
         assert!(x.depth.iter().zip(&y.depth).all(|(p, q)| (p - q).abs() < 1e-6));
         assert_eq!(x.semantic, y.semantic);
+    }
+}
+
+#[test]
+fn images_read_from_their_files_equal_images_kept_in_memory() {
+    for version in ["v3.0", "v2.1"] {
+        let root = generated(&format!("lazy-{version}"), version, 56);
+        let memory = SampleSource::open(&spec(root.clone()), shape()).unwrap();
+        // A budget of 0 MiB: every image (and depth map) is read from its parquet row.
+        let lazy = SampleSource::open(&DataSpec { image_memory_mb: 0, ..spec(root) }, shape()).unwrap();
+        for t in 0..memory.dataset.info.total_frames {
+            assert_eq!(memory.sample(t).unwrap(), lazy.sample(t).unwrap(), "{version} frame {t}");
+        }
     }
 }
 
