@@ -214,6 +214,26 @@ mod tests {
     }
 
     #[test]
+    fn the_example_configs_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let cfg = TrainConfig::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                assert_eq!(
+                    cfg.data.cameras.len(),
+                    cfg.model_config().unwrap().num_cameras,
+                    "{}",
+                    path.display()
+                );
+                n += 1;
+            }
+        }
+        assert!(n >= 3);
+    }
+
+    #[test]
     fn model_fields_are_set_by_name_and_errors_name_the_field() {
         let text =
             MINIMAL.replacen("[data]", "[model.set]\nhorizon = 6\nvisual_tokens = \"flat2d\"\n[data]", 1);
