@@ -268,12 +268,21 @@ impl Trainer {
 
     /// The total loss of a batch, with τ and ε drawn from `rng`.
     pub fn loss(&self, batch: &TrainBatch, rng: &mut StdRng) -> Result<(Tensor, gaussvla_model::Losses)> {
+        self.loss_of_inputs(&self.policy_inputs(batch)?, batch, rng)
+    }
+
+    fn loss_of_inputs(
+        &self,
+        inputs: &PolicyInputs,
+        batch: &TrainBatch,
+        rng: &mut StdRng,
+    ) -> Result<(Tensor, gaussvla_model::Losses)> {
         let b = batch.actions.dim(0)?;
         let tau = sample_tau(b, rng, &self.device)?;
         let noise = seeded_normal(batch.actions.dims(), rng, &self.device)?;
         let z_tau = interpolate(&batch.actions, &noise, &tau)?;
         let target = target_velocity(&batch.actions, &noise)?;
-        let obs = self.model.observe(&self.policy_inputs(batch)?)?;
+        let obs = self.model.observe(inputs)?;
         let out = self.model.velocity(&obs, &z_tau, &tau)?;
         let losses = self.model.losses(&obs, &out, &target, batch.action_mask.as_ref())?;
         let epoch = self.optimizer.step_count() as f64 / self.steps_per_epoch as f64;
@@ -286,8 +295,8 @@ impl Trainer {
     /// error of the action chunk sampled with the configured Euler steps from noise of `rng`,
     /// beside that of predicting `action_mean` (d_a, normalised: the training set's mean).
     pub fn validate(&self, batch: &TrainBatch, rng: &mut StdRng, action_mean: &Tensor) -> Result<ValStats> {
-        let (total, losses) = self.loss(batch, rng)?;
         let inputs = self.policy_inputs(batch)?;
+        let (total, losses) = self.loss_of_inputs(&inputs, batch, rng)?;
         let noise = seeded_normal(batch.actions.dims(), rng, &self.device)?;
         let sampled = self.model.sample(&detached(&inputs)?, &noise)?;
         let mask = match &batch.action_mask {
@@ -298,7 +307,6 @@ impl Trainer {
         let sq = |t: &Tensor| -> Result<f64> {
             Ok(t.sqr()?.mul(&mask)?.sum_all()?.to_scalar::<f32>()? as f64 / count)
         };
-        let scalar = |t: &Tensor| -> Result<f64> { t.to_dtype(DType::F64)?.to_scalar::<f64>() };
         Ok(ValStats {
             loss: scalar(&total)?,
             fm: scalar(&losses.fm)?,
@@ -329,7 +337,6 @@ impl Trainer {
         let grads = total.backward()?;
         let step = self.optimizer.step_count();
         let (report, lr) = self.apply_gradients(&grads)?;
-        let scalar = |t: &Tensor| -> Result<f64> { t.to_dtype(DType::F64)?.to_scalar::<f64>() };
         Ok(StepStats {
             step,
             loss: scalar(&total)?,
@@ -340,6 +347,11 @@ impl Trainer {
             lr,
         })
     }
+}
+
+/// A scalar tensor's value.
+fn scalar(t: &Tensor) -> Result<f64> {
+    t.to_dtype(DType::F64)?.to_scalar::<f64>()
 }
 
 fn detached(inputs: &PolicyInputs) -> Result<PolicyInputs> {
