@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use candle_core::{Device, Var};
-use gaussvla_model::checkpoint::{policy_from_weights, write_atomic};
+use gaussvla_model::checkpoint::{policy_from_weights, write_text_atomic};
 use gaussvla_model::flops::{observation_flops, sampling_flops, velocity_flops};
 use gaussvla_model::init::initial_weights;
 use gaussvla_model::ops::scan::{selective_scan, selective_scan_reference};
@@ -287,10 +287,7 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
     }
 
     if let Some(path) = &args.markdown {
-        write_atomic(path, |tmp| {
-            std::fs::write(tmp, &md)
-                .map_err(|e| gaussvla_model::ModelError::Io { path: path.display().to_string(), source: e })
-        })?;
+        write_text_atomic(path, &md)?;
         println!("wrote {}", path.display());
     }
     Ok(())

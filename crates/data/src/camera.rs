@@ -193,12 +193,9 @@ pub fn decode_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, V
     let values: Vec<f32> = match img {
         DynamicImage::ImageLuma16(g) => g.into_raw().into_iter().map(|v| (v as f64 * scale) as f32).collect(),
         DynamicImage::ImageLuma8(g) => g.into_raw().into_iter().map(|v| (v as f64 * scale) as f32).collect(),
-        DynamicImage::ImageRgb32F(g) => {
-            g.into_raw().chunks(3).map(|p| (p[0] as f64 * scale) as f32).collect()
-        }
         other => {
             return Err(format!(
-                "depth image must be single-channel (8/16-bit or float), is {:?}",
+                "depth image must be single-channel (8/16-bit, or float TIFF), is {:?}",
                 other.color()
             ))
         }

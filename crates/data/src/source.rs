@@ -93,11 +93,7 @@ enum Stream {
     Images(ImageStore),
     /// mp4 segments per episode and the frames' timestamps within their episode.
     #[cfg(feature = "video")]
-    Video {
-        segments: std::collections::BTreeMap<u64, crate::lerobot::VideoSegment>,
-        timestamps: Vec<f32>,
-        fps: f64,
-    },
+    Video { segments: std::collections::BTreeMap<u64, crate::lerobot::VideoSegment>, timestamps: Vec<f32> },
     /// Semantic features per frame (P · d_s values each).
     Features(Vec<f32>),
 }
@@ -263,8 +259,9 @@ impl SampleSource {
                         semantic.extend(prepare_rgb(img, cam.spec.flip, size).pixels);
                     }
                     #[cfg(feature = "video")]
-                    Stream::Video { segments, timestamps, fps } => {
-                        let img = decode_video_frame(&segments[&episode.index], timestamps[frame], *fps)?;
+                    Stream::Video { segments, timestamps } => {
+                        let fps = self.dataset.info.fps;
+                        let img = decode_video_frame(&segments[&episode.index], timestamps[frame], fps)?;
                         semantic.extend(prepare_rgb(img, cam.spec.flip, size).pixels);
                     }
                     Stream::Features(f) => {
@@ -455,7 +452,7 @@ fn video_stream(dataset: &LeRobotDataset, feature: &str, expected: (usize, usize
             });
         }
     }
-    Ok(Stream::Video { segments, timestamps, fps })
+    Ok(Stream::Video { segments, timestamps })
 }
 
 #[cfg(not(feature = "video"))]

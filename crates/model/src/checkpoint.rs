@@ -32,6 +32,13 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Res
     result
 }
 
+/// Writes text to `path` atomically.
+pub fn write_text_atomic(path: &Path, text: &str) -> Result<()> {
+    write_atomic(path, |tmp| {
+        std::fs::write(tmp, text).map_err(|e| ModelError::Io { path: path.display().to_string(), source: e })
+    })
+}
+
 /// Saves tensors to a safetensors file atomically.
 pub fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<()> {
     write_atomic(path, |tmp| {
@@ -52,11 +59,7 @@ pub fn save(dir: &Path, cfg: &GaussVlaConfig, weights: &HashMap<String, Tensor>,
         .map(|(k, v)| Ok((k.clone(), v.to_dtype(dtype)?)))
         .collect::<Result<HashMap<_, _>>>()?;
     save_tensors(&dir.join(WEIGHTS_FILE), &converted)?;
-    let config_path = dir.join(CONFIG_FILE);
-    write_atomic(&config_path, |tmp| {
-        std::fs::write(tmp, cfg.to_json_string() + "\n")
-            .map_err(|e| ModelError::Io { path: config_path.display().to_string(), source: e })
-    })
+    write_text_atomic(&dir.join(CONFIG_FILE), &(cfg.to_json_string() + "\n"))
 }
 
 /// Checks `weights` against the parameters `cfg` needs; every problem is listed.

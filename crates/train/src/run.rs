@@ -20,7 +20,7 @@ use candle_core::{Device, Tensor};
 use gaussvla_data::loader::{build_batch, Batch, BatchOrder, Loader};
 use gaussvla_data::normalize::NORMALIZATION_FILE;
 use gaussvla_data::source::{frames_of, split_episodes, SampleShape, SampleSource, SemanticKind};
-use gaussvla_model::checkpoint::{write_atomic, Checkpoint};
+use gaussvla_model::checkpoint::{write_text_atomic, Checkpoint};
 use gaussvla_model::init::initial_weights;
 use gaussvla_model::{GaussVlaConfig, VisualTokens};
 
@@ -132,14 +132,6 @@ pub fn to_train_batch(
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> RunError + '_ {
     move |e| RunError(format!("{}: {e}", path.display()))
-}
-
-fn write_text_atomic(path: &Path, text: &str) -> RunResult<()> {
-    write_atomic(path, |tmp| {
-        std::fs::write(tmp, text)
-            .map_err(|e| gaussvla_model::ModelError::Io { path: tmp.display().to_string(), source: e })
-    })?;
-    Ok(())
 }
 
 /// The metrics lines of a run directory up to step `upto` (what a run resumed there keeps).
