@@ -3,6 +3,7 @@
 mod bench;
 mod dataset;
 mod info;
+mod serve;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -142,6 +143,10 @@ enum Command {
         #[arg(long)]
         stop_after: Option<u64>,
     },
+    /// Serve a trained checkpoint over openpi's websocket policy protocol.
+    Serve(serve::ServeArgs),
+    /// Concurrent clients against a server (or one started here): latency percentiles, errors.
+    Loadtest(serve::LoadtestArgs),
     /// LeRobot datasets (v3.0, v2.1).
     Dataset {
         #[command(subcommand)]
@@ -211,6 +216,8 @@ fn run(cli: Cli) -> Result<()> {
             println!("wrote {} (synthetic inputs, batch {batch})", out.display());
         }
         Command::Bench(args) => bench::run(args, &device)?,
+        Command::Serve(args) => serve::serve(args)?,
+        Command::Loadtest(args) => serve::loadtest(args)?,
         Command::Dataset { command: DatasetCommand::Check { path } } => print!("{}", dataset::check(&path)?),
         Command::Dataset {
             command: DatasetCommand::Generate { out, episodes, frames, image_size, version, seed, video },

@@ -136,6 +136,12 @@ impl CameraSpec {
         }
     }
 
+    /// K in pixels of the encoder's `size` × `size` image, from K of the stored
+    /// `width` × `height` image: through this camera's flip, then the resize.
+    pub fn model_intrinsics(&self, k: &Mat3, width: usize, height: usize, size: usize) -> Mat3 {
+        resize_intrinsics(&self.flip.apply_to_intrinsics(k, width, height), width, height, size)
+    }
+
     /// The one intrinsics source given; `what` names the camera in errors.
     pub fn intrinsics_source(&self, what: &str) -> Result<IntrinsicsSource, String> {
         match (&self.fovy_deg, &self.intrinsics, &self.intrinsics_feature) {
@@ -200,15 +206,15 @@ pub fn decode_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, V
             ))
         }
     };
-    depth_buffer(w, h, values)
+    depth_map(w, h, values)
 }
 
 fn is_tiff(bytes: &[u8]) -> bool {
     bytes.starts_with(b"II*\0") || bytes.starts_with(b"MM\0*")
 }
 
-/// A depth map of finite metres.
-fn depth_buffer(w: u32, h: u32, values: Vec<f32>) -> Result<ImageBuffer<Luma<f32>, Vec<f32>>, String> {
+/// A depth map of finite metres, `w` × `h` row-major.
+pub fn depth_map(w: u32, h: u32, values: Vec<f32>) -> Result<ImageBuffer<Luma<f32>, Vec<f32>>, String> {
     if let Some(v) = values.iter().find(|v| !v.is_finite()) {
         return Err(format!("depth image holds a non-finite value ({v})"));
     }
@@ -242,7 +248,7 @@ fn decode_tiff_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, 
             values.len()
         ));
     }
-    depth_buffer(w, h, values)
+    depth_map(w, h, values)
 }
 
 /// Depth at the P patch centres of the flipped, resized image (paper Eq. 2), nearest stored

@@ -12,8 +12,8 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{
-    decode_depth, decode_rgb, intrinsics_from_fovy, prepare_rgb, resize_intrinsics, sample_patch_depth,
-    CameraSpec, IntrinsicsSource, Mat3,
+    decode_depth, decode_rgb, intrinsics_from_fovy, prepare_rgb, sample_patch_depth, CameraSpec,
+    IntrinsicsSource, Mat3,
 };
 use crate::chunks::{ChunkPlan, Episode};
 use crate::error::{DataError, Result};
@@ -368,10 +368,7 @@ fn load_camera(
         }
         None => None,
     };
-    let to_model = |k: &Mat3| {
-        let flipped = cam.flip.apply_to_intrinsics(k, width, height);
-        resize_intrinsics(&flipped, width, height, shape.image_size)
-    };
+    let to_model = |k: &Mat3| cam.model_intrinsics(k, width, height, shape.image_size);
     let intrinsics = match cam.intrinsics_source(&what).map_err(config_err)? {
         IntrinsicsSource::Fovy(f) => vec![to_model(&intrinsics_from_fovy(f, width, height))],
         IntrinsicsSource::Fixed(k) => vec![to_model(&k)],

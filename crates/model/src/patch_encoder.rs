@@ -51,6 +51,15 @@ impl PatchEncoder {
         let features = self.patch_embed.forward(&centred)?.broadcast_add(&self.pos_embed)?;
         self.norm.forward(&features)
     }
+
+    /// Pixels (B, T_o, M, 3, S, S) of a batch of observations → features (B, T_o, M, P, d_s).
+    pub fn encode_observations(&self, pixels: &Tensor) -> Result<Tensor> {
+        let (b, t, m) = (pixels.dim(0)?, pixels.dim(1)?, pixels.dim(2)?);
+        let s = self.image_size;
+        let features = self.forward(&pixels.reshape((b * t * m, 3, s, s))?)?;
+        let (p, d) = (features.dim(1)?, features.dim(2)?);
+        features.reshape((b, t, m, p, d))
+    }
 }
 
 #[cfg(test)]

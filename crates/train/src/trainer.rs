@@ -251,11 +251,7 @@ impl Trainer {
                 let encoder = self.encoder.as_ref().ok_or_else(|| {
                     candle_core::Error::Msg("a batch of pixels needs a trainer with a patch encoder".into())
                 })?;
-                let cfg = self.model.config();
-                let (b, t, m) = (px.dim(0)?, px.dim(1)?, px.dim(2)?);
-                let s = cfg.image_size;
-                let features = encoder.forward(&px.reshape((b * t * m, 3, s, s))?)?;
-                features.reshape((b, t, m, cfg.num_patches(), cfg.d_sem))?
+                encoder.encode_observations(px)?
             }
         };
         Ok(PolicyInputs {

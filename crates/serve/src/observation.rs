@@ -1,0 +1,379 @@
+//! Requests → model inputs. A request is a msgpack map of observations whose keys are the
+//! feature names of the checkpoint's data config: each camera's RGB image (HWC uint8, any
+//! size), its depth (HW or HW1; float metres, or integers times the camera's `depth_scale`),
+//! precomputed semantic features or per-frame intrinsics where the config reads them, and the
+//! instruction under `prompt`. Every frame goes through the same preparation as in training
+//! (`gaussvla_data::camera`): flip, resize to S × S, depth at the patch centres, K through the
+//! flip and resize. Other keys (e.g. `observation.state`, which the model does not read) are
+//! ignored.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use gaussvla_data::camera::{
+    depth_map, intrinsics_from_fovy, prepare_rgb, sample_patch_depth, CameraSpec, IntrinsicsSource, Mat3,
+};
+use gaussvla_data::language::hashed_text_embedding;
+use gaussvla_data::source::{SampleShape, SemanticKind};
+use image::RgbImage;
+use rmpv::Value;
+
+use crate::ndarray::{Dtype, NdArray};
+
+/// Key of the instruction text.
+pub const PROMPT_KEY: &str = "prompt";
+/// Largest image side the server accepts.
+pub const MAX_IMAGE_SIDE: usize = 4096;
+/// Instruction embeddings kept before the cache is cleared.
+const PROMPT_CACHE_ENTRIES: usize = 4096;
+
+/// One time step of all M cameras, prepared for the model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreparedFrame {
+    /// M × (3·S·S) pixels in [0, 1], or M × (P·d_s) features.
+    pub semantic: Vec<f32>,
+    /// M × P depths in metres.
+    pub depth: Vec<f32>,
+}
+
+/// One request, prepared.
+#[derive(Debug, Clone)]
+pub struct PreparedObservation {
+    pub frame: PreparedFrame,
+    /// M × 9, row-major K in pixels of the encoder's image.
+    pub intrinsics: Vec<f32>,
+    /// d_l.
+    pub language: Arc<Vec<f32>>,
+}
+
+/// One key of a request: numpy dtype (or `str`), shape (−1 where any size goes) and meaning.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObservationKey {
+    pub key: String,
+    pub dtype: &'static str,
+    pub shape: Vec<i64>,
+    pub description: String,
+    pub required: bool,
+}
+
+impl ObservationKey {
+    pub fn to_value(&self) -> Value {
+        Value::Map(vec![
+            (Value::from("dtype"), Value::from(self.dtype)),
+            (Value::from("shape"), Value::Array(self.shape.iter().map(|&d| Value::from(d)).collect())),
+            (Value::from("description"), Value::from(self.description.as_str())),
+            (Value::from("required"), Value::Boolean(self.required)),
+        ])
+    }
+}
+
+impl std::fmt::Display for ObservationKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let optional = if self.required { "" } else { ", optional" };
+        write!(f, "`{}` ({} {:?}{optional}: {})", self.key, self.dtype, self.shape, self.description)
+    }
+}
+
+/// How requests map onto the model's inputs.
+pub struct ObservationSpec {
+    pub cameras: Vec<CameraSpec>,
+    pub shape: SampleShape,
+    pub semantic: SemanticKind,
+    /// Used when a request has no `prompt`.
+    pub default_prompt: Option<String>,
+    prompts: Mutex<HashMap<String, Arc<Vec<f32>>>>,
+}
+
+fn describe(dtype: Dtype, shape: &[usize]) -> String {
+    format!("{} {shape:?}", dtype.name())
+}
+
+impl ObservationSpec {
+    pub fn new(
+        cameras: Vec<CameraSpec>,
+        shape: SampleShape,
+        semantic: SemanticKind,
+        default_prompt: Option<String>,
+    ) -> Result<Self, String> {
+        if cameras.len() != shape.num_cameras {
+            return Err(format!(
+                "the data config has {} cameras, the model {}",
+                cameras.len(),
+                shape.num_cameras
+            ));
+        }
+        for (m, cam) in cameras.iter().enumerate() {
+            cam.intrinsics_source(&format!("data.cameras[{m}]"))?;
+            if shape.needs_depth && cam.depth.is_none() {
+                return Err(format!(
+                    "data.cameras[{m}] (`{}`) has no depth feature, and the model reads depth",
+                    cam.image
+                ));
+            }
+        }
+        Ok(Self { cameras, shape, semantic, default_prompt, prompts: Mutex::new(HashMap::new()) })
+    }
+
+    /// The keys a request carries, each with its dtype and shape (for the metadata frame).
+    pub fn expected_keys(&self) -> Vec<ObservationKey> {
+        let key = |key: &str, dtype: &'static str, shape: &[i64], description: String| ObservationKey {
+            key: key.to_string(),
+            dtype,
+            shape: shape.to_vec(),
+            description,
+            required: true,
+        };
+        let mut keys = Vec::new();
+        for cam in &self.cameras {
+            match (&cam.semantic, self.semantic) {
+                (Some(f), SemanticKind::Features) => {
+                    let (p, d) = (self.shape.num_patches() as i64, self.shape.d_sem as i64);
+                    keys.push(key(f, "<f4", &[p, d], "semantic patch features (P, d_s)".into()))
+                }
+                _ => keys.push(key(&cam.image, "|u1", &[-1, -1, 3], "RGB image (H, W, 3), any size".into())),
+            }
+            if let (Some(d), true) = (&cam.depth, self.shape.needs_depth) {
+                let what = format!(
+                    "depth (H, W) of the image's size: <f4 metres, or |u1/<u2 units of {} m",
+                    cam.depth_scale
+                );
+                keys.push(key(d, "<f4", &[-1, -1], what));
+            }
+            if let Some(k) = &cam.intrinsics_feature {
+                keys.push(key(k, "<f4", &[3, 3], "intrinsics K in pixels of the sent image".into()));
+            }
+        }
+        keys.push(ObservationKey {
+            required: self.default_prompt.is_none(),
+            ..key(PROMPT_KEY, "str", &[], "the instruction".into())
+        });
+        keys
+    }
+
+    /// The instruction embedding of `text`, computed once per distinct text.
+    pub fn language(&self, text: &str) -> Arc<Vec<f32>> {
+        let mut cache = self.prompts.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(e) = cache.get(text) {
+            return e.clone();
+        }
+        if cache.len() >= PROMPT_CACHE_ENTRIES {
+            cache.clear();
+        }
+        let e = Arc::new(hashed_text_embedding(text, self.shape.d_lang));
+        cache.insert(text.to_string(), e.clone());
+        e
+    }
+
+    /// Validates and prepares one request (a msgpack map). Errors name the key and what it
+    /// should hold.
+    pub fn prepare(&self, request: &Value) -> Result<PreparedObservation, String> {
+        let Value::Map(entries) = request else {
+            return Err(format!("a request must be a msgpack map of observations, got {}", kind_of(request)));
+        };
+        let mut map: HashMap<&str, &Value> = HashMap::with_capacity(entries.len());
+        for (k, v) in entries {
+            let key = match k {
+                Value::String(s) => s.as_str(),
+                Value::Binary(b) => std::str::from_utf8(b).ok(),
+                _ => None,
+            }
+            .ok_or_else(|| format!("request keys must be strings, got {}", kind_of(k)))?;
+            map.insert(key, v);
+        }
+        let array = |key: &str| -> Result<NdArray, String> {
+            let v = map.get(key).ok_or_else(|| self.missing(key))?;
+            NdArray::from_value(v)
+                .map_err(|e| format!("`{key}`: {e}"))?
+                .ok_or_else(|| format!("`{key}`: expected a numpy array, got {}", kind_of(v)))
+        };
+        let s = &self.shape;
+        let (size, p) = (s.image_size, s.num_patches());
+        let mut frame = PreparedFrame {
+            semantic: Vec::with_capacity(s.num_cameras * 3 * size * size),
+            depth: Vec::with_capacity(s.num_cameras * p),
+        };
+        let mut intrinsics = Vec::with_capacity(s.num_cameras * 9);
+        for cam in &self.cameras {
+            // The sent image's size (the size K from a field of view refers to); with
+            // precomputed features, that of the depth map, else the encoder's.
+            let image_size = match (&cam.semantic, self.semantic) {
+                (Some(key), SemanticKind::Features) => {
+                    let a = array(key)?;
+                    let want = [p, s.d_sem];
+                    if a.dtype != Dtype::F32 || a.shape != want {
+                        return Err(format!(
+                            "`{key}`: expected <f4 {want:?} semantic patch features, got {}",
+                            describe(a.dtype, &a.shape)
+                        ));
+                    }
+                    frame.semantic.extend(finite(key, a.to_f32())?);
+                    None
+                }
+                _ => {
+                    let img = rgb_image(&cam.image, &array(&cam.image)?)?;
+                    let prepared = prepare_rgb(img, cam.flip, size);
+                    frame.semantic.extend(prepared.pixels);
+                    Some(prepared.stored_size)
+                }
+            };
+            let depth_size = match (&cam.depth, s.needs_depth) {
+                (Some(key), true) => {
+                    let a = array(key)?;
+                    let mut depth = depth_image(key, &a, cam.depth_scale, image_size)?;
+                    let dims = (depth.width() as usize, depth.height() as usize);
+                    frame.depth.extend(sample_patch_depth(&mut depth, cam.flip, size, s.patch_size));
+                    Some(dims)
+                }
+                _ => {
+                    frame.depth.extend(std::iter::repeat_n(1.0, p));
+                    None
+                }
+            };
+            let (width, height) = image_size.or(depth_size).unwrap_or((size, size));
+            let stored_k = match cam.intrinsics_source("camera")? {
+                IntrinsicsSource::Fovy(f) => intrinsics_from_fovy(f, width, height),
+                IntrinsicsSource::Fixed(k) => k,
+                IntrinsicsSource::Feature(key) => intrinsics_matrix(&key, &array(&key)?)?,
+            };
+            let k = cam.model_intrinsics(&stored_k, width, height, size);
+            intrinsics.extend(k.iter().flatten().map(|v| *v as f32));
+        }
+        let prompt = match map.get(PROMPT_KEY) {
+            Some(Value::String(text)) => text
+                .as_str()
+                .ok_or_else(|| format!("`{PROMPT_KEY}`: the instruction is not valid UTF-8"))?
+                .to_string(),
+            Some(other) => return Err(format!("`{PROMPT_KEY}`: expected a string, got {}", kind_of(other))),
+            None => self.default_prompt.clone().ok_or_else(|| self.missing(PROMPT_KEY))?,
+        };
+        Ok(PreparedObservation { frame, intrinsics, language: self.language(&prompt) })
+    }
+
+    fn missing(&self, key: &str) -> String {
+        let keys: Vec<String> = self.expected_keys().iter().map(ToString::to_string).collect();
+        format!("the request has no `{key}`; the server expects {}", keys.join(", "))
+    }
+}
+
+fn kind_of(v: &Value) -> &'static str {
+    match v {
+        Value::Nil => "nil",
+        Value::Boolean(_) => "a boolean",
+        Value::Integer(_) => "an integer",
+        Value::F32(_) | Value::F64(_) => "a float",
+        Value::String(_) => "a string",
+        Value::Binary(_) => "binary data",
+        Value::Array(_) => "a list",
+        Value::Map(_) => "a map",
+        Value::Ext(..) => "an extension value",
+    }
+}
+
+fn finite(key: &str, values: Vec<f32>) -> Result<Vec<f32>, String> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(i) => Err(format!("`{key}`: element {i} is {}", values[i])),
+        None => Ok(values),
+    }
+}
+
+fn check_side(key: &str, h: usize, w: usize) -> Result<(), String> {
+    if h == 0 || w == 0 || h > MAX_IMAGE_SIDE || w > MAX_IMAGE_SIDE {
+        return Err(format!("`{key}`: image of {h}×{w} pixels (each side must be 1 … {MAX_IMAGE_SIDE})"));
+    }
+    Ok(())
+}
+
+/// An HWC uint8 RGB image.
+fn rgb_image(key: &str, a: &NdArray) -> Result<RgbImage, String> {
+    let (h, w) = match (a.dtype, a.shape.as_slice()) {
+        (Dtype::U8, &[h, w, 3]) => (h, w),
+        _ => {
+            return Err(format!(
+                "`{key}`: expected an RGB image |u1 [H, W, 3] (height, width, channel), got {}",
+                describe(a.dtype, &a.shape)
+            ))
+        }
+    };
+    check_side(key, h, w)?;
+    RgbImage::from_raw(w as u32, h as u32, a.data.clone())
+        .ok_or_else(|| format!("`{key}`: inconsistent image size"))
+}
+
+/// A depth map in metres, of the camera image's size.
+fn depth_image(
+    key: &str,
+    a: &NdArray,
+    scale: f64,
+    image_size: Option<(usize, usize)>,
+) -> Result<image::ImageBuffer<image::Luma<f32>, Vec<f32>>, String> {
+    let (h, w) = match a.shape.as_slice() {
+        &[h, w] | &[h, w, 1] => (h, w),
+        _ => {
+            return Err(format!("`{key}`: expected a depth map [H, W] or [H, W, 1], got shape {:?}", a.shape))
+        }
+    };
+    check_side(key, h, w)?;
+    if let Some((width, height)) = image_size.filter(|&dims| dims != (w, h)) {
+        return Err(format!(
+            "`{key}`: depth is {h}×{w} but its camera image is {height}×{width} (height × width)"
+        ));
+    }
+    let values = match a.dtype {
+        Dtype::F32 | Dtype::F64 => a.to_f32(),
+        Dtype::U8 | Dtype::U16 => a.to_f32().into_iter().map(|v| (v as f64 * scale) as f32).collect(),
+        other => {
+            return Err(format!(
+                "`{key}`: depth must be <f4/<f8 metres or |u1/<u2 units of {scale} m, got {}",
+                other.name()
+            ))
+        }
+    };
+    depth_map(w as u32, h as u32, values).map_err(|e| format!("`{key}`: {e}"))
+}
+
+/// A 3×3 K from a [3, 3] or [9] float array.
+fn intrinsics_matrix(key: &str, a: &NdArray) -> Result<Mat3, String> {
+    if !a.dtype.is_float() || !(a.shape == [3, 3] || a.shape == [9]) {
+        return Err(format!("`{key}`: expected intrinsics <f4 [3, 3], got {}", describe(a.dtype, &a.shape)));
+    }
+    let v = finite(key, a.to_f32())?;
+    Ok([[v[0], v[1], v[2]], [v[3], v[4], v[5]], [v[6], v[7], v[8]]].map(|r| r.map(f64::from)))
+}
+
+impl ObservationSpec {
+    /// A valid request of this spec: random `size` × `size` images, depth 1 m (f32), features
+    /// or intrinsics where the config reads them, and `prompt`. For load tests and examples.
+    pub fn example_request(&self, size: usize, prompt: &str, seed: u64) -> Value {
+        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut byte = move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 56) as u8
+        };
+        let mut entries = Vec::new();
+        for cam in &self.cameras {
+            match (&cam.semantic, self.semantic) {
+                (Some(key), SemanticKind::Features) => {
+                    let (p, d) = (self.shape.num_patches(), self.shape.d_sem);
+                    let values: Vec<f32> = (0..p * d).map(|_| byte() as f32 / 255.0 - 0.5).collect();
+                    entries.push((Value::from(key.as_str()), NdArray::from_f32(&[p, d], &values).to_value()));
+                }
+                _ => {
+                    let data = (0..size * size * 3).map(|_| byte()).collect();
+                    let img = NdArray { dtype: Dtype::U8, shape: vec![size, size, 3], data };
+                    entries.push((Value::from(cam.image.as_str()), img.to_value()));
+                }
+            }
+            if let Some(key) = &cam.depth {
+                let depth = NdArray::from_f32(&[size, size], &vec![1.0; size * size]);
+                entries.push((Value::from(key.as_str()), depth.to_value()));
+            }
+            if let Some(key) = &cam.intrinsics_feature {
+                let k = intrinsics_from_fovy(60.0, size, size);
+                let values: Vec<f32> = k.iter().flatten().map(|v| *v as f32).collect();
+                entries.push((Value::from(key.as_str()), NdArray::from_f32(&[3, 3], &values).to_value()));
+            }
+        }
+        entries.push((Value::from(PROMPT_KEY), Value::from(prompt)));
+        Value::Map(entries)
+    }
+}

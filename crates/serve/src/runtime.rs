@@ -1,0 +1,224 @@
+//! A trained checkpoint as a policy: the model, its patch encoder, the data config that maps
+//! observation keys onto cameras, and the action normalisation that turns sampled chunks back
+//! into robot units. [`ServedPolicy::infer`] runs one batch of prepared observations.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use gaussvla_data::normalize::{Normalization, NORMALIZATION_FILE};
+use gaussvla_data::source::SemanticKind;
+use gaussvla_data::Normalizer;
+use gaussvla_model::checkpoint::{Checkpoint, CONFIG_FILE};
+use gaussvla_model::patch_encoder::PatchEncoder;
+use gaussvla_model::{GaussVla, GaussVlaConfig, PolicyInputs};
+use gaussvla_train::config::TrainConfig;
+use gaussvla_train::run::{sample_shape, CONFIG_COPY, LATEST_FILE};
+use gaussvla_train::trainer::{load_encoder, SEMANTIC_ENCODER_FILE};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rmpv::Value;
+
+use crate::observation::{ObservationSpec, PreparedFrame};
+
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct ServeError(pub String);
+
+impl From<candle_core::Error> for ServeError {
+    fn from(e: candle_core::Error) -> Self {
+        Self(e.to_string())
+    }
+}
+
+/// One request's window of T_o frames (oldest first), intrinsics and instruction.
+#[derive(Debug, Clone)]
+pub struct InferInput {
+    pub frames: Vec<Arc<PreparedFrame>>,
+    pub intrinsics: Vec<f32>,
+    pub language: Arc<Vec<f32>>,
+}
+
+pub struct ServedPolicy {
+    /// The checkpoint directory served.
+    pub dir: PathBuf,
+    pub config: GaussVlaConfig,
+    pub observation: Arc<ObservationSpec>,
+    /// The dataset's action feature (for the metadata).
+    pub action_feature: String,
+    model: GaussVla,
+    encoder: Option<PatchEncoder>,
+    normalizer: Normalizer,
+    device: Device,
+    rng: StdRng,
+}
+
+/// A checkpoint directory, or a run directory whose `latest` names one.
+pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, ServeError> {
+    if path.join(CONFIG_FILE).is_file() {
+        return Ok(path.to_path_buf());
+    }
+    let latest = path.join(LATEST_FILE);
+    if latest.is_file() {
+        let name =
+            std::fs::read_to_string(&latest).map_err(|e| ServeError(format!("{}: {e}", latest.display())))?;
+        let dir = path.join("checkpoints").join(name.trim());
+        if dir.join(CONFIG_FILE).is_file() {
+            return Ok(dir);
+        }
+        return Err(ServeError(format!(
+            "{} names {}, which has no {CONFIG_FILE}",
+            latest.display(),
+            dir.display()
+        )));
+    }
+    Err(ServeError(format!(
+        "{}: neither a checkpoint ({CONFIG_FILE}) nor a training run (`{LATEST_FILE}`)",
+        path.display()
+    )))
+}
+
+impl ServedPolicy {
+    /// Loads a training checkpoint: model, patch encoder (when it has one), the data config
+    /// (`train_config.toml`) and `normalization.json`. `seed` seeds the sampling noise.
+    pub fn load(path: &Path, seed: u64, default_prompt: Option<String>) -> Result<Self, ServeError> {
+        let dir = resolve_checkpoint(path)?;
+        let device = Device::Cpu;
+        let ckpt = Checkpoint::load(&dir, &device).map_err(|e| ServeError(e.to_string()))?;
+        let config = ckpt.config.clone();
+        let model = ckpt.policy(&device).map_err(|e| ServeError(e.to_string()))?;
+        let train_path = dir.join(CONFIG_COPY);
+        if !train_path.is_file() {
+            return Err(ServeError(format!(
+                "{} not found: the server maps observation keys onto cameras through the training config a \
+                 checkpoint of `gaussvla train` carries",
+                train_path.display()
+            )));
+        }
+        let train =
+            TrainConfig::load(&train_path).map_err(|e| ServeError(format!("{}: {}", e.file, e.message)))?;
+        let shape = sample_shape(&config);
+        let with_features = train.data.cameras.iter().filter(|c| c.semantic.is_some()).count();
+        let semantic = match with_features {
+            0 => SemanticKind::Pixels,
+            n if n == train.data.cameras.len() => SemanticKind::Features,
+            _ => {
+                return Err(ServeError(format!(
+                    "{}: either every camera gives `semantic` features or none does",
+                    train_path.display()
+                )))
+            }
+        };
+        let encoder = load_encoder(&dir, &config, &device)?;
+        if semantic == SemanticKind::Pixels && encoder.is_none() {
+            return Err(ServeError(format!(
+                "{}: the data config feeds images, but the checkpoint has no {SEMANTIC_ENCODER_FILE}",
+                dir.display()
+            )));
+        }
+        let observation = ObservationSpec::new(train.data.cameras.clone(), shape, semantic, default_prompt)
+            .map(Arc::new)
+            .map_err(|e| ServeError(format!("{}: {e}", train_path.display())))?;
+        let norm_path = dir.join(NORMALIZATION_FILE);
+        let normalizer = Normalization::load(&norm_path)
+            .and_then(|n| n.normalizer(&train.data.action))
+            .map_err(|e| ServeError(format!("{}: {e}", norm_path.display())))?;
+        if normalizer.dim() != config.action_dim {
+            return Err(ServeError(format!(
+                "{}: `{}` has {} dimensions, the model's action_dim is {}",
+                norm_path.display(),
+                train.data.action,
+                normalizer.dim(),
+                config.action_dim
+            )));
+        }
+        Ok(Self {
+            dir,
+            config,
+            observation,
+            action_feature: train.data.action,
+            model,
+            encoder,
+            normalizer,
+            device,
+            rng: StdRng::seed_from_u64(seed),
+        })
+    }
+
+    /// Action chunks (each H × d_a, row-major, in the dataset's units) for a batch of inputs,
+    /// sampled with the configured Euler steps from fresh noise.
+    pub fn infer(&mut self, batch: &[&InferInput]) -> Result<Vec<Vec<f32>>, ServeError> {
+        let cfg = &self.config;
+        let (b, t, m, p) = (batch.len(), cfg.t_obs, cfg.num_cameras, cfg.num_patches());
+        let mut semantic = Vec::new();
+        let mut depth = Vec::with_capacity(b * t * m * p);
+        let mut intrinsics = Vec::with_capacity(b * m * 9);
+        let mut language = Vec::with_capacity(b * cfg.d_lang);
+        for input in batch {
+            if input.frames.len() != t {
+                return Err(ServeError(format!(
+                    "{} frames in a window, the model reads {t}",
+                    input.frames.len()
+                )));
+            }
+            for frame in &input.frames {
+                semantic.extend_from_slice(&frame.semantic);
+                depth.extend_from_slice(&frame.depth);
+            }
+            intrinsics.extend_from_slice(&input.intrinsics);
+            language.extend_from_slice(&input.language);
+        }
+        let dev = &self.device;
+        let semantic = match &self.encoder {
+            Some(encoder) if self.observation.semantic == SemanticKind::Pixels => {
+                let s = cfg.image_size;
+                encoder.encode_observations(&Tensor::from_vec(semantic, (b, t, m, 3, s, s), dev)?)?
+            }
+            _ => Tensor::from_vec(semantic, (b, t, m, p, cfg.d_sem), dev)?,
+        };
+        let inputs = PolicyInputs {
+            semantic,
+            depth: Tensor::from_vec(depth, (b, t, m, p), dev)?,
+            intrinsics: Tensor::from_vec(intrinsics, (b, m, 3, 3), dev)?,
+            language: Tensor::from_vec(language, (b, cfg.d_lang), dev)?,
+        };
+        let noise = gaussvla_model::synthetic::random_normal(
+            &[b, cfg.horizon, cfg.action_dim],
+            self.rng.random(),
+            dev,
+        )?;
+        let actions = self.model.sample(&inputs, &noise)?;
+        let mut chunks = Vec::with_capacity(b);
+        for i in 0..b {
+            let mut chunk = actions.get(i)?.flatten_all()?.to_vec1::<f32>()?;
+            self.normalizer.unnormalize(&mut chunk);
+            chunks.push(chunk);
+        }
+        Ok(chunks)
+    }
+
+    /// What the server sends when a client connects.
+    pub fn metadata(&self, max_message_bytes: usize) -> Value {
+        let cfg = &self.config;
+        let keys = self
+            .observation
+            .expected_keys()
+            .into_iter()
+            .map(|k| (Value::from(k.key.as_str()), k.to_value()))
+            .collect();
+        Value::Map(vec![
+            (Value::from("server"), Value::from("gaussvla")),
+            (Value::from("version"), Value::from(env!("CARGO_PKG_VERSION"))),
+            (Value::from("checkpoint"), Value::from(self.dir.display().to_string())),
+            (Value::from("observation_keys"), Value::Map(keys)),
+            (Value::from("action_feature"), Value::from(self.action_feature.as_str())),
+            (Value::from("action_horizon"), Value::from(cfg.horizon as u64)),
+            (Value::from("action_dim"), Value::from(cfg.action_dim as u64)),
+            (Value::from("t_obs"), Value::from(cfg.t_obs as u64)),
+            (Value::from("image_size"), Value::from(cfg.image_size as u64)),
+            (Value::from("visual_tokens"), Value::from(cfg.visual_tokens.name())),
+            (Value::from("euler_steps"), Value::from(cfg.euler_steps as u64)),
+            (Value::from("max_message_bytes"), Value::from(max_message_bytes as u64)),
+        ])
+    }
+}

@@ -1,0 +1,538 @@
+//! The websocket server of openpi's policy protocol.
+//!
+//! - `GET /healthz` answers 200; any other path upgrades to a websocket (as openpi's server).
+//! - On connect the server sends one binary frame: a msgpack map of metadata.
+//! - Each binary frame the client sends is one request (a msgpack map of observations); the
+//!   reply is one binary frame `{actions: (H, d_a) float32, server_timing: {infer_ms,
+//!   prev_total_ms}}`. A bad request gets a text frame saying what is wrong, and the
+//!   connection stays open.
+//! - Frames above `max_message_bytes` close the connection (code 1009); a client that does
+//!   not read its replies for `write_timeout` is dropped; `max_connections` bounds clients.
+//! - Requests of all connections queue for one inference thread, which batches whatever is
+//!   waiting (up to `max_batch`) into one forward pass.
+//! - Shutdown (Ctrl-C in `gaussvla serve`) stops accepting, answers requests in flight, closes
+//!   every connection with code 1001 and joins the inference thread.
+
+use std::collections::VecDeque;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use futures_util::{SinkExt, StreamExt};
+use rmpv::Value;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{mpsc, oneshot, watch, Semaphore};
+use tokio_tungstenite::tungstenite::handshake::derive_accept_key;
+use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
+use tokio_tungstenite::tungstenite::protocol::{CloseFrame, Role, WebSocketConfig};
+use tokio_tungstenite::tungstenite::{Error as WsError, Message};
+use tokio_tungstenite::WebSocketStream;
+
+use crate::ndarray::NdArray;
+use crate::observation::{ObservationSpec, PreparedFrame};
+use crate::runtime::{InferInput, ServeError, ServedPolicy};
+
+/// Limits and sizes of the server.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    /// Largest request frame accepted, in bytes.
+    pub max_message_bytes: usize,
+    /// Most requests run in one forward pass.
+    pub max_batch: usize,
+    /// Requests waiting for the inference thread before connections wait to enqueue.
+    pub queue: usize,
+    pub max_connections: usize,
+    /// Time a client has to send its HTTP request.
+    pub handshake_timeout: Duration,
+    /// Time a reply may take to reach the client's socket before the client is dropped.
+    pub write_timeout: Duration,
+    /// Print one line per connection.
+    pub log_connections: bool,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            max_message_bytes: 16 << 20,
+            max_batch: 8,
+            queue: 64,
+            max_connections: 64,
+            handshake_timeout: Duration::from_secs(10),
+            write_timeout: Duration::from_secs(30),
+            log_connections: true,
+        }
+    }
+}
+
+/// Counters of a server's life.
+#[derive(Debug, Default)]
+pub struct ServerStats {
+    pub connections: AtomicU64,
+    pub requests: AtomicU64,
+    /// Requests answered with an error text frame.
+    pub bad_requests: AtomicU64,
+    /// Connections closed for a protocol violation, an oversized frame or a slow reader.
+    pub dropped: AtomicU64,
+    /// Forward passes, and requests they carried (their ratio is the mean batch).
+    pub batches: AtomicU64,
+    pub batched_requests: AtomicU64,
+}
+
+impl ServerStats {
+    pub fn summary(&self) -> String {
+        let get = |c: &AtomicU64| c.load(Ordering::Relaxed);
+        let batches = get(&self.batches).max(1);
+        format!(
+            "{} connections, {} requests ({} bad), {} connections dropped, mean batch {:.2}",
+            get(&self.connections),
+            get(&self.requests),
+            get(&self.bad_requests),
+            get(&self.dropped),
+            get(&self.batched_requests) as f64 / batches as f64
+        )
+    }
+}
+
+struct Job {
+    input: InferInput,
+    reply: oneshot::Sender<Result<(Vec<f32>, f64), String>>,
+}
+
+struct Shared {
+    config: ServerConfig,
+    spec: Arc<ObservationSpec>,
+    metadata: Vec<u8>,
+    horizon: usize,
+    action_dim: usize,
+    t_obs: usize,
+    jobs: mpsc::Sender<Job>,
+    stats: Arc<ServerStats>,
+    connections: Semaphore,
+}
+
+/// A running server.
+pub struct ServerHandle {
+    pub addr: SocketAddr,
+    pub stats: Arc<ServerStats>,
+    shutdown: watch::Sender<bool>,
+    thread: Option<std::thread::JoinHandle<Result<(), ServeError>>>,
+}
+
+impl ServerHandle {
+    /// Stops the server and waits for it: requests in flight are answered first.
+    pub fn shutdown(mut self) -> Result<(), ServeError> {
+        self.stop()
+    }
+
+    fn stop(&mut self) -> Result<(), ServeError> {
+        let _ = self.shutdown.send(true);
+        match self.thread.take() {
+            Some(t) => t.join().map_err(|_| ServeError("the server thread panicked".into()))?,
+            None => Ok(()),
+        }
+    }
+
+    /// Blocks until the server has stopped (after `shutdown` from another handle or a signal).
+    pub fn wait(mut self) -> Result<(), ServeError> {
+        match self.thread.take() {
+            Some(t) => t.join().map_err(|_| ServeError("the server thread panicked".into()))?,
+            None => Ok(()),
+        }
+    }
+
+    /// A sender that stops the server when `true` is sent (e.g. from a signal handler).
+    pub fn stopper(&self) -> watch::Sender<bool> {
+        self.shutdown.clone()
+    }
+}
+
+impl Drop for ServerHandle {
+    fn drop(&mut self) {
+        let _ = self.stop();
+    }
+}
+
+fn packed(value: &Value) -> Vec<u8> {
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, value).expect("msgpack encoding into memory");
+    out
+}
+
+/// Starts the server on `addr` (port 0 picks a free port) in its own threads.
+pub fn start(
+    policy: ServedPolicy,
+    addr: SocketAddr,
+    config: ServerConfig,
+) -> Result<ServerHandle, ServeError> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .thread_name("gaussvla-serve")
+        .build()
+        .map_err(|e| ServeError(format!("tokio runtime: {e}")))?;
+    let listener = runtime
+        .block_on(TcpListener::bind(addr))
+        .map_err(|e| ServeError(format!("cannot listen on {addr}: {e}")))?;
+    let addr = listener.local_addr().map_err(|e| ServeError(e.to_string()))?;
+    let stats = Arc::new(ServerStats::default());
+    let (jobs, queue) = mpsc::channel(config.queue.max(1));
+    let shared = Arc::new(Shared {
+        spec: policy.observation.clone(),
+        metadata: packed(&policy.metadata(config.max_message_bytes)),
+        horizon: policy.config.horizon,
+        action_dim: policy.config.action_dim,
+        t_obs: policy.config.t_obs,
+        jobs,
+        stats: stats.clone(),
+        connections: Semaphore::new(config.max_connections.max(1)),
+        config,
+    });
+    let max_batch = shared.config.max_batch.max(1);
+    let worker_stats = stats.clone();
+    let worker = std::thread::Builder::new()
+        .name("gaussvla-infer".into())
+        .spawn(move || inference_loop(policy, queue, max_batch, &worker_stats))
+        .map_err(|e| ServeError(format!("inference thread: {e}")))?;
+    let (shutdown, stop) = watch::channel(false);
+    let thread = std::thread::Builder::new()
+        .name("gaussvla-accept".into())
+        .spawn(move || {
+            runtime.block_on(accept_loop(listener, shared, stop));
+            // Connection tasks have ended and dropped their queue senders: the worker drains.
+            runtime.shutdown_timeout(Duration::from_secs(5));
+            worker.join().map_err(|_| ServeError("the inference thread panicked".into()))
+        })
+        .map_err(|e| ServeError(format!("server thread: {e}")))?;
+    Ok(ServerHandle { addr, stats, shutdown, thread: Some(thread) })
+}
+
+/// The inference thread: takes the first waiting request, adds whatever else is queued (up to
+/// `max_batch`), and answers them from one forward pass.
+fn inference_loop(
+    mut policy: ServedPolicy,
+    mut queue: mpsc::Receiver<Job>,
+    max_batch: usize,
+    stats: &ServerStats,
+) {
+    while let Some(first) = queue.blocking_recv() {
+        let mut jobs = vec![first];
+        while jobs.len() < max_batch {
+            match queue.try_recv() {
+                Ok(job) => jobs.push(job),
+                Err(_) => break,
+            }
+        }
+        let start = Instant::now();
+        let inputs: Vec<&InferInput> = jobs.iter().map(|j| &j.input).collect();
+        let result = policy.infer(&inputs);
+        let infer_ms = start.elapsed().as_secs_f64() * 1e3;
+        stats.batches.fetch_add(1, Ordering::Relaxed);
+        stats.batched_requests.fetch_add(jobs.len() as u64, Ordering::Relaxed);
+        match result {
+            Ok(chunks) => {
+                for (job, chunk) in jobs.into_iter().zip(chunks) {
+                    let _ = job.reply.send(Ok((chunk, infer_ms)));
+                }
+            }
+            Err(e) => {
+                for job in jobs {
+                    let _ = job.reply.send(Err(format!("inference failed: {e}")));
+                }
+            }
+        }
+    }
+}
+
+async fn accept_loop(listener: TcpListener, shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
+    let mut tasks = tokio::task::JoinSet::new();
+    loop {
+        tokio::select! {
+            accepted = listener.accept() => match accepted {
+                Ok((stream, peer)) => {
+                    let _ = stream.set_nodelay(true);
+                    tasks.spawn(connection(stream, peer, shared.clone(), stop.clone()));
+                }
+                Err(e) => {
+                    eprintln!("serve: accept failed: {e}");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+            },
+            _ = stopped(&mut stop) => break,
+            Some(_) = tasks.join_next(), if !tasks.is_empty() => {}
+        }
+    }
+    drop(listener);
+    while tasks.join_next().await.is_some() {}
+}
+
+/// Resolves once shutdown is asked for.
+async fn stopped(stop: &mut watch::Receiver<bool>) {
+    let _ = stop.wait_for(|s| *s).await.map(|_| ());
+}
+
+/// The HTTP request head and any bytes read past it.
+async fn read_request_head(stream: &mut TcpStream) -> std::io::Result<(Vec<u8>, Vec<u8>)> {
+    let mut buf = Vec::with_capacity(1024);
+    let mut chunk = [0u8; 1024];
+    loop {
+        let n = stream.read(&mut chunk).await?;
+        if n == 0 {
+            return Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, "closed before the request"));
+        }
+        buf.extend_from_slice(&chunk[..n]);
+        if let Some(end) = buf.windows(4).position(|w| w == b"\r\n\r\n") {
+            let rest = buf.split_off(end + 4);
+            return Ok((buf, rest));
+        }
+        if buf.len() > 16 << 10 {
+            return Err(std::io::Error::new(std::io::ErrorKind::InvalidData, "request head over 16 KiB"));
+        }
+    }
+}
+
+async fn http_reply(stream: &mut TcpStream, status: &str, body: &str) {
+    let reply = format!(
+        "HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    );
+    let _ = stream.write_all(reply.as_bytes()).await;
+    let _ = stream.shutdown().await;
+}
+
+/// What the request head asks for.
+enum Upgrade {
+    Health,
+    Websocket { accept_key: String },
+    Refuse { status: &'static str, body: String },
+}
+
+fn parse_head(head: &[u8]) -> Upgrade {
+    let mut headers = [httparse::EMPTY_HEADER; 64];
+    let mut req = httparse::Request::new(&mut headers);
+    if !matches!(req.parse(head), Ok(httparse::Status::Complete(_))) {
+        return Upgrade::Refuse { status: "400 Bad Request", body: "malformed HTTP request\n".into() };
+    }
+    let path = req.path.unwrap_or("/");
+    if req.method != Some("GET") {
+        return Upgrade::Refuse { status: "405 Method Not Allowed", body: "only GET\n".into() };
+    }
+    if path == "/healthz" {
+        return Upgrade::Health;
+    }
+    let header = |name: &str| {
+        req.headers
+            .iter()
+            .find(|h| h.name.eq_ignore_ascii_case(name))
+            .and_then(|h| std::str::from_utf8(h.value).ok())
+            .map(str::trim)
+    };
+    let upgrade = header("upgrade").is_some_and(|u| u.eq_ignore_ascii_case("websocket"));
+    match (upgrade, header("sec-websocket-key"), header("sec-websocket-version")) {
+        (true, Some(key), Some("13")) => Upgrade::Websocket { accept_key: derive_accept_key(key.as_bytes()) },
+        (true, _, _) => Upgrade::Refuse {
+            status: "400 Bad Request",
+            body: "websocket upgrade needs Sec-WebSocket-Key and Sec-WebSocket-Version: 13\n".into(),
+        },
+        (false, _, _) => Upgrade::Refuse {
+            status: "426 Upgrade Required",
+            body:
+                "GaussVLA policy server: connect with a websocket client (openpi-client); GET /healthz for \
+                   health\n"
+                    .into(),
+        },
+    }
+}
+
+async fn connection(
+    mut stream: TcpStream,
+    peer: SocketAddr,
+    shared: Arc<Shared>,
+    stop: watch::Receiver<bool>,
+) {
+    let cfg = &shared.config;
+    let head = match tokio::time::timeout(cfg.handshake_timeout, read_request_head(&mut stream)).await {
+        Ok(Ok((head, rest))) => Some((head, rest)),
+        Ok(Err(_)) | Err(_) => None,
+    };
+    let Some((head, rest)) = head else {
+        http_reply(&mut stream, "408 Request Timeout", "no complete HTTP request\n").await;
+        return;
+    };
+    let accept_key = match parse_head(&head) {
+        Upgrade::Health => return http_reply(&mut stream, "200 OK", "OK\n").await,
+        Upgrade::Refuse { status, body } => return http_reply(&mut stream, status, &body).await,
+        Upgrade::Websocket { accept_key } => accept_key,
+    };
+    let Ok(_permit) = shared.connections.try_acquire() else {
+        return http_reply(&mut stream, "503 Service Unavailable", "too many connections\n").await;
+    };
+    let response = format!(
+        "HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
+         Sec-WebSocket-Accept: {accept_key}\r\n\r\n"
+    );
+    if stream.write_all(response.as_bytes()).await.is_err() {
+        return;
+    }
+    let ws_config = WebSocketConfig::default()
+        .max_message_size(Some(cfg.max_message_bytes))
+        .max_frame_size(Some(cfg.max_message_bytes))
+        .max_write_buffer_size(4 * cfg.max_message_bytes.max(1 << 20));
+    let ws = WebSocketStream::from_partially_read(stream, rest, Role::Server, Some(ws_config)).await;
+    shared.stats.connections.fetch_add(1, Ordering::Relaxed);
+    if cfg.log_connections {
+        eprintln!("serve: {peer} connected");
+    }
+    let outcome = session(ws, &shared, stop).await;
+    if let Err(reason) = &outcome {
+        shared.stats.dropped.fetch_add(1, Ordering::Relaxed);
+        if cfg.log_connections {
+            eprintln!("serve: {peer} dropped: {reason}");
+        }
+    } else if cfg.log_connections {
+        eprintln!("serve: {peer} disconnected");
+    }
+}
+
+type Ws = WebSocketStream<TcpStream>;
+
+async fn send(ws: &mut Ws, msg: Message, timeout: Duration) -> Result<(), String> {
+    match tokio::time::timeout(timeout, ws.send(msg)).await {
+        Ok(Ok(())) => Ok(()),
+        Ok(Err(e)) => Err(format!("send failed: {e}")),
+        Err(_) => Err(format!("the client did not read its reply within {} s", timeout.as_secs_f64())),
+    }
+}
+
+async fn close(ws: &mut Ws, code: CloseCode, reason: &str) {
+    let frame = CloseFrame { code, reason: reason.chars().take(120).collect::<String>().into() };
+    let _ = tokio::time::timeout(Duration::from_secs(1), ws.close(Some(frame))).await;
+}
+
+/// One client's session; `Err` when the server dropped it.
+async fn session(mut ws: Ws, shared: &Shared, mut stop: watch::Receiver<bool>) -> Result<(), String> {
+    let timeout = shared.config.write_timeout;
+    send(&mut ws, Message::binary(shared.metadata.clone()), timeout).await?;
+    // The last T_o frames this client sent (the first one repeated until there are T_o).
+    let mut history: VecDeque<Arc<PreparedFrame>> = VecDeque::with_capacity(shared.t_obs);
+    let mut prev_total_ms: Option<f64> = None;
+    loop {
+        let message = tokio::select! {
+            m = ws.next() => m,
+            _ = stopped(&mut stop) => {
+                close(&mut ws, CloseCode::Away, "server shutting down").await;
+                return Ok(());
+            }
+        };
+        let bytes = match message {
+            None | Some(Ok(Message::Close(_))) => return Ok(()),
+            Some(Ok(Message::Binary(b))) => b,
+            Some(Ok(Message::Text(_))) => {
+                shared.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
+                let msg = "requests are binary frames of msgpack (openpi's protocol), not text";
+                send(&mut ws, Message::text(msg), timeout).await?;
+                continue;
+            }
+            Some(Ok(_)) => continue, // ping/pong: answered by tungstenite
+            Some(Err(WsError::Capacity(e))) => {
+                let reason = format!("frame too large: {e}");
+                close(&mut ws, CloseCode::Size, &reason).await;
+                return Err(reason);
+            }
+            Some(Err(WsError::ConnectionClosed | WsError::AlreadyClosed)) => return Ok(()),
+            Some(Err(WsError::Io(e))) if e.kind() != std::io::ErrorKind::InvalidData => return Ok(()),
+            Some(Err(e)) => {
+                let reason = format!("protocol error: {e}");
+                close(&mut ws, CloseCode::Protocol, &reason).await;
+                return Err(reason);
+            }
+        };
+        let start = Instant::now();
+        shared.stats.requests.fetch_add(1, Ordering::Relaxed);
+        let spec = shared.spec.clone();
+        let prepared = tokio::task::spawn_blocking(move || {
+            let value = decode_request(&bytes)?;
+            spec.prepare(&value)
+        })
+        .await
+        .unwrap_or_else(|e| Err(format!("request preparation failed: {e}")));
+        let observation = match prepared {
+            Ok(o) => o,
+            Err(e) => {
+                shared.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
+                send(&mut ws, Message::text(format!("bad request: {e}")), timeout).await?;
+                continue;
+            }
+        };
+        let frame = Arc::new(observation.frame);
+        if history.is_empty() {
+            history.extend(std::iter::repeat_n(frame, shared.t_obs));
+        } else {
+            history.pop_front();
+            history.push_back(frame);
+        }
+        let input = InferInput {
+            frames: history.iter().cloned().collect(),
+            intrinsics: observation.intrinsics,
+            language: observation.language,
+        };
+        let (reply, answer) = oneshot::channel();
+        if shared.jobs.send(Job { input, reply }).await.is_err() {
+            close(&mut ws, CloseCode::Away, "server shutting down").await;
+            return Ok(());
+        }
+        let reply = match answer.await {
+            Ok(Ok((actions, infer_ms))) => {
+                let mut timing = vec![(Value::from("infer_ms"), Value::F64(infer_ms))];
+                if let Some(ms) = prev_total_ms {
+                    timing.push((Value::from("prev_total_ms"), Value::F64(ms)));
+                }
+                let chunk = NdArray::from_f32(&[shared.horizon, shared.action_dim], &actions);
+                Message::binary(packed(&Value::Map(vec![
+                    (Value::from("actions"), chunk.to_value()),
+                    (Value::from("server_timing"), Value::Map(timing)),
+                ])))
+            }
+            Ok(Err(e)) => {
+                shared.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
+                Message::text(e)
+            }
+            Err(_) => Message::text("the inference thread stopped"),
+        };
+        send(&mut ws, reply, timeout).await?;
+        prev_total_ms = Some(start.elapsed().as_secs_f64() * 1e3);
+    }
+}
+
+/// One msgpack value filling the whole frame.
+pub fn decode_request(bytes: &[u8]) -> Result<Value, String> {
+    let mut rest = bytes;
+    let value = rmpv::decode::read_value_with_max_depth(&mut rest, 16)
+        .map_err(|e| format!("not a msgpack value: {e}"))?;
+    if !rest.is_empty() {
+        return Err(format!("{} bytes after the msgpack value", rest.len()));
+    }
+    Ok(value)
+}
+
+/// Blocks until the process receives Ctrl-C (SIGINT) or SIGTERM.
+pub fn wait_for_interrupt() -> Result<(), ServeError> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| ServeError(format!("tokio runtime: {e}")))?;
+    runtime.block_on(async {
+        #[cfg(unix)]
+        {
+            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                .map_err(|e| ServeError(format!("SIGTERM handler: {e}")))?;
+            tokio::select! {
+                r = tokio::signal::ctrl_c() => r.map_err(|e| ServeError(format!("Ctrl-C handler: {e}"))),
+                _ = term.recv() => Ok(()),
+            }
+        }
+        #[cfg(not(unix))]
+        tokio::signal::ctrl_c().await.map_err(|e| ServeError(format!("Ctrl-C handler: {e}")))
+    })
+}

@@ -1,0 +1,311 @@
+#!/usr/bin/env python3
+"""Closed-loop evaluation of a policy server on Meta-World v3 tasks, over openpi's websocket
+protocol (the unmodified `openpi_client.websocket_client_policy.WebsocketClientPolicy`).
+
+At every replanning step the client sends the observation the generator stores (one shared
+function, `MetaWorldTask.observation`):
+    observation.images.{cam}        uint8 (H, W, 3), upright
+    observation.images.{cam}_depth  float32 (H, W), metres, clipped to MAX_DEPTH_M, whole mm
+    observation.state               float32 (4,): hand xyz, gripper opening
+    prompt                          the task's instruction
+and expects `{"actions": float32 (H, 4), ...}` (un-normalised). It executes the first
+--replan-every actions (clipped to [-1, 1]) and asks again; an episode succeeds if
+info["success"] is set at any step (it stops there) and fails after --max-steps.
+
+Episode k of every task starts from seed `--seed + k` (default 1000: apart from the generator's
+seeds 0, 1, ...). `--policy expert` runs the scripted expert through the same loop instead of
+a server (one action per request), to check the pipeline without a model.
+
+Writes DIR/results.json (per task, per difficulty group and overall: episodes, successes, rate,
+95% Wilson interval; settings; server metadata; timing), DIR/results.md (a table) and GIFs of
+the first --videos episodes of each task (cameras side by side, the frames the policy saw)
+under DIR/videos/. Results are rewritten after every task, so a stopped run keeps its finished
+tasks.
+
+Example:
+    python eval_metaworld.py --port 8000 --tasks reach-v3,button-press-v3 --episodes-per-task 10 \\
+        --out ../runs/mw-eval
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from PIL import Image
+
+from gaussvla_sim.metaworld_env import (
+    ACTION_DIM,
+    DEFAULT_CAMERAS,
+    DEFAULT_IMAGE_SIZE,
+    FPS,
+    MAX_PATH_LENGTH,
+    MetaWorldTask,
+)
+from gaussvla_sim.observation import image_key
+from gaussvla_sim.tasks import GROUPS, TASKS, resolve_tasks
+
+# GIF frames shorter than this are merged (viewers slow down frames under 20 ms).
+MIN_GIF_FRAME_MS = 40
+GIF_SCALE = 2
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", choices=["server", "expert"], default="server", help="the policy server (default) or the scripted expert")
+    p.add_argument("--host", default="127.0.0.1", help="policy server host (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="policy server port (default 8000)")
+    p.add_argument("--wait-s", type=float, default=60.0, help="keep trying to connect this long (default 60 s)")
+    p.add_argument("--tasks", required=True, help="comma-separated task names, groups (easy, medium, hard, very_hard) or all")
+    p.add_argument("--episodes-per-task", type=int, default=10, help="episodes per task (default 10)")
+    p.add_argument("--max-steps", type=int, default=200, help=f"step limit per episode (default 200, at most {MAX_PATH_LENGTH})")
+    p.add_argument("--replan-every", type=int, default=4, help="actions executed per request (default 4)")
+    p.add_argument("--seed", type=int, default=1000, help="seed of the first episode of each task (default 1000)")
+    p.add_argument("--out", type=Path, required=True, help="output directory (created; results are overwritten)")
+    p.add_argument("--videos", type=int, default=2, help="GIFs of the first N episodes of each task (default 2)")
+    p.add_argument("--image-size", type=int, default=DEFAULT_IMAGE_SIZE, help=f"side of the square images (default {DEFAULT_IMAGE_SIZE})")
+    p.add_argument("--cameras", default=",".join(DEFAULT_CAMERAS), help=f"comma-separated cameras (default {','.join(DEFAULT_CAMERAS)})")
+    args = p.parse_args(argv)
+    if not 1 <= args.max_steps <= MAX_PATH_LENGTH:
+        p.error(f"--max-steps must be in 1..{MAX_PATH_LENGTH}")
+    if args.episodes_per_task < 1 or args.replan_every < 1 or args.videos < 0:
+        p.error("need --episodes-per-task >= 1, --replan-every >= 1, --videos >= 0")
+    try:
+        args.tasks = resolve_tasks(args.tasks)
+    except ValueError as e:
+        p.error(str(e))
+    args.cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    return args
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def rate_entry(successes: int, episodes: int) -> dict:
+    lo, hi = wilson_interval(successes, episodes)
+    return {"episodes": episodes, "successes": successes, "rate": successes / episodes if episodes else 0.0,
+            "ci95": [lo, hi]}
+
+
+def jsonable(value):
+    """Server metadata (msgpack: bytes keys, numpy values) as JSON-safe values."""
+    if isinstance(value, dict):
+        return {(k.decode() if isinstance(k, bytes) else str(k)): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, bytes):
+        return value.decode(errors="replace")
+    return value
+
+
+def connect(host: str, port: int, wait_s: float):
+    """The websocket client, retrying while the server is not up yet."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return WebsocketClientPolicy(host, port)
+        except OSError as e:
+            if time.monotonic() > deadline:
+                raise SystemExit(f"no policy server at {host}:{port} after {wait_s:.0f} s: {e}")
+            print(f"waiting for the policy server at {host}:{port} ({e})", flush=True)
+            time.sleep(2.0)
+
+
+def action_chunk(response: dict) -> np.ndarray:
+    """The (H, 4) action chunk of a server reply, checked."""
+    if "actions" not in response:
+        raise RuntimeError(f"server reply has no `actions` (keys: {sorted(map(str, response))})")
+    actions = np.asarray(response["actions"], dtype=np.float32)
+    if actions.ndim == 1:
+        actions = actions[None]
+    if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] != ACTION_DIM:
+        raise RuntimeError(f"server actions have shape {actions.shape}, expected (H, {ACTION_DIM})")
+    if not np.isfinite(actions).all():
+        raise RuntimeError("server actions are not all finite")
+    return actions
+
+
+def make_planner(client, sim: MetaWorldTask) -> Callable[[dict, np.ndarray], dict]:
+    """`plan(observation, obs_vector)`: the server's reply, or (without a client) the scripted
+    expert's action as a chunk of one."""
+    if client is not None:
+        return lambda observation, obs: client.infer(observation)
+    return lambda observation, obs: {"actions": sim.expert_action(obs)[None]}
+
+
+def side_by_side(observation: dict, cameras: list[str]) -> np.ndarray:
+    return np.concatenate([observation[image_key(c)] for c in cameras], axis=1)
+
+
+def run_episode(sim: MetaWorldTask, plan: Callable[[dict, np.ndarray], dict], seed: int,
+                args: argparse.Namespace, record: bool) -> dict:
+    """One closed-loop episode; `plan(observation, obs_vector)` returns the reply with the
+    action chunk. Returns success, steps, request latencies and (with `record`) GIF frames."""
+    obs = sim.reset(seed)
+    steps, success = 0, False
+    latencies, server_ms, frames = [], [], []
+    while steps < args.max_steps and not success:
+        observation = sim.observation(obs)
+        start = time.perf_counter()
+        response = plan(observation, obs)
+        latencies.append(time.perf_counter() - start)
+        timing = response.get("server_timing")
+        if isinstance(timing, dict) and "infer_ms" in timing:
+            server_ms.append(float(timing["infer_ms"]))
+        executed = 0
+        for action in action_chunk(response)[: args.replan_every]:
+            obs, success = sim.step(action)
+            steps += 1
+            executed += 1
+            if success or steps >= args.max_steps:
+                break
+        if record:
+            frames.append((side_by_side(observation, sim.cameras), executed))
+    if record:
+        frames.append((side_by_side(sim.observation(obs), sim.cameras), 1))
+    return {"success": success, "steps": steps, "latencies": latencies, "server_ms": server_ms, "frames": frames}
+
+
+def write_gif(path: Path, frames: list[tuple[np.ndarray, int]]) -> None:
+    """A GIF at real-time speed: each frame lasts its executed steps (the last one a second); a
+    frame shorter than MIN_GIF_FRAME_MS gives way to the next, which inherits its time."""
+    images, durations = [], []
+    for i, (image, steps) in enumerate(frames):
+        ms = 1000.0 if i == len(frames) - 1 else steps * 1000.0 / FPS
+        if durations and durations[-1] < MIN_GIF_FRAME_MS:
+            images[-1] = image
+            durations[-1] += ms
+        else:
+            images.append(image)
+            durations.append(ms)
+    pil = [Image.fromarray(i).resize((i.shape[1] * GIF_SCALE, i.shape[0] * GIF_SCALE), Image.NEAREST) for i in images]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pil[0].save(path, save_all=True, append_images=pil[1:], duration=[round(d) for d in durations], loop=0)
+
+
+def summarise(episodes: list[dict], tasks: list[str]) -> tuple[dict, dict, dict]:
+    """Per-task, per-group and overall success rates of the episodes so far."""
+    per_task = {}
+    for task in tasks:
+        eps = [e for e in episodes if e["task"] == task]
+        if not eps:
+            continue
+        wins = [e for e in eps if e["success"]]
+        per_task[task] = {"group": TASKS[task].group, **rate_entry(len(wins), len(eps)),
+                          "mean_steps": float(np.mean([e["steps"] for e in eps])),
+                          "mean_steps_success": float(np.mean([e["steps"] for e in wins])) if wins else None}
+    per_group = {}
+    for group in GROUPS:
+        entries = [t for t in per_task.values() if t["group"] == group]
+        if entries:
+            per_group[group] = {"tasks": len(entries),
+                                **rate_entry(sum(t["successes"] for t in entries), sum(t["episodes"] for t in entries)),
+                                "mean_task_rate": float(np.mean([t["rate"] for t in entries]))}
+    overall = {"tasks": len(per_task), **rate_entry(sum(t["successes"] for t in per_task.values()),
+                                                    sum(t["episodes"] for t in per_task.values())),
+               "mean_task_rate": float(np.mean([t["rate"] for t in per_task.values()])) if per_task else 0.0}
+    return per_task, per_group, overall
+
+
+def write_results(out: Path, args: argparse.Namespace, metadata: dict, episodes: list[dict],
+                  latencies: list[float], server_ms: list[float], started: float, complete: bool) -> dict:
+    per_task, per_group, overall = summarise(episodes, args.tasks)
+    lat_ms = np.asarray(latencies) * 1e3
+    results = {
+        "complete": complete,
+        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        "server_metadata": metadata,
+        "per_task": per_task,
+        "per_group": per_group,
+        "overall": overall,
+        "timing": {
+            "wall_s": time.perf_counter() - started,
+            "requests": int(lat_ms.size),
+            "mean_latency_ms": float(lat_ms.mean()) if lat_ms.size else None,
+            "p50_latency_ms": float(np.percentile(lat_ms, 50)) if lat_ms.size else None,
+            "p95_latency_ms": float(np.percentile(lat_ms, 95)) if lat_ms.size else None,
+            "mean_server_infer_ms": float(np.mean(server_ms)) if server_ms else None,
+        },
+        "episodes": episodes,
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+
+    def row(name: str, group: str, r: dict) -> str:
+        lo, hi = r["ci95"]
+        return (f"| {name} | {group} | {r['successes']}/{r['episodes']} | {100 * r['rate']:.1f}% "
+                f"| [{100 * lo:.1f}, {100 * hi:.1f}] |")
+
+    lines = [f"# Meta-World evaluation ({'complete' if complete else 'partial'})", "",
+             f"policy {args.policy}, {args.episodes_per_task} episodes per task, seeds from {args.seed}, "
+             f"max {args.max_steps} steps, replan every {args.replan_every}, cameras {','.join(args.cameras)} "
+             f"at {args.image_size}², mean request latency "
+             f"{results['timing']['mean_latency_ms'] or 0:.1f} ms", "",
+             "| task | group | successes/episodes | rate | 95% CI |", "|---|---|---|---|---|"]
+    lines += [row(t, r["group"], r) for t, r in per_task.items()]
+    lines += [row(f"**{g}**", g, r) for g, r in per_group.items()]
+    lines.append(row("**overall**", "all", overall))
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    client = None
+    if args.policy == "server":
+        client = connect(args.host, args.port, args.wait_s)
+        metadata = jsonable(client.get_server_metadata())
+        print(f"connected to {args.host}:{args.port}; server metadata: {json.dumps(metadata)[:300]}", flush=True)
+    else:
+        metadata = {"policy": "scripted expert (metaworld.policies)"}
+    started = time.perf_counter()
+    episodes, latencies, server_ms = [], [], []
+    for task in args.tasks:
+        with MetaWorldTask(task, args.cameras, args.image_size) as sim:
+            plan = make_planner(client, sim)
+            for k in range(args.episodes_per_task):
+                seed = args.seed + k
+                t0 = time.perf_counter()
+                ep = run_episode(sim, plan, seed, args, record=k < args.videos)
+                latencies += ep["latencies"]
+                server_ms += ep["server_ms"]
+                if ep["frames"]:
+                    write_gif(args.out / "videos" / f"{task}_ep{k:03d}_{'success' if ep['success'] else 'fail'}.gif",
+                              ep["frames"])
+                episodes.append({"task": task, "episode": k, "seed": seed, "success": ep["success"],
+                                 "steps": ep["steps"], "wall_s": time.perf_counter() - t0})
+                lat = 1e3 * np.mean(ep["latencies"])
+                print(f"{task:<30} ep {k:>3} seed {seed:>5}  {'success' if ep['success'] else 'FAIL   '}  "
+                      f"{ep['steps']:>3} steps  {len(ep['latencies']):>3} requests ({lat:.1f} ms)  "
+                      f"{time.perf_counter() - t0:5.1f} s", flush=True)
+        done = args.tasks.index(task) + 1 == len(args.tasks)
+        results = write_results(args.out, args, metadata, episodes, latencies, server_ms, started, complete=done)
+    print()
+    print((args.out / "results.md").read_text())
+    t = results["timing"]
+    print(f"wall {t['wall_s']:.1f} s, {t['requests']} requests, mean latency {t['mean_latency_ms']:.1f} ms "
+          f"(p95 {t['p95_latency_ms']:.1f} ms); results in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

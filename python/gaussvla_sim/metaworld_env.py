@@ -1,0 +1,245 @@
+"""Meta-World v3 tasks with RGB-D cameras, for generating gaussvla datasets and evaluating
+policies in closed loop.
+
+- `MetaWorldTask(task)`: one task's environment (goal-observable, as in MT1), re-seeded per
+  episode so that every seed gives its own object and goal positions, its scripted expert from
+  `metaworld.policies`, and one offscreen renderer for all its cameras.
+- Rendering uses MuJoCo's fast settings (no shadows, no reflections, no multisampling) and one
+  render pass per camera for both RGB and depth. Images are turned upright (the corner cameras
+  render upside-down); depth is planar, in metres, clipped as `observation.clip_depth` says.
+- Camera `corner2` is moved to (0.75, 0.075, 0.7), as LeRobot's Meta-World environment does
+  (the scene's `corner4` camera is the same pose).
+
+MUJOCO_GL defaults to `egl` (CPU rendering through Mesa's EGL works without a display).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import metaworld  # noqa: E402  (after MUJOCO_GL is set)
+import metaworld.policies  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .observation import build_observation, clip_depth  # noqa: E402
+from .tasks import TASKS  # noqa: E402
+
+DEFAULT_CAMERAS = ("corner2", "corner")
+DEFAULT_IMAGE_SIZE = 96
+# Meta-World's control rate: env.dt = frame_skip 5 × timestep 2.5 ms = 12.5 ms.
+FPS = 80
+# Meta-World's own episode limit (`max_path_length`); stepping past it raises.
+MAX_PATH_LENGTH = 500
+STATE_DIM = 4
+ACTION_DIM = 4
+STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
+ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper"]
+
+# Cameras that can be used, and whether MuJoCo renders them upside-down (checked by eye on
+# saved frames; `gripperPOV` is left out as its orientation was not checked).
+CAMERA_UPSIDE_DOWN = {
+    "topview": False,
+    "corner": True,
+    "corner2": True,
+    "corner3": True,
+    "corner4": True,
+    "behindGripper": False,
+}
+CORNER2_POS = (0.75, 0.075, 0.7)
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    """A camera as the stored (upright) images see it. K is that of MuJoCo's pinhole with
+    vertical field of view `fovy_deg` and the principal point at the image centre; turning the
+    image by 180° about the centre leaves K unchanged."""
+
+    name: str
+    fovy_deg: float
+    height: int
+    width: int
+
+    @property
+    def focal_px(self) -> float:
+        return 0.5 * self.height / math.tan(math.radians(self.fovy_deg) / 2)
+
+    def intrinsics(self) -> list[list[float]]:
+        f = self.focal_px
+        return [[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]]
+
+
+class RgbdRenderer:
+    """One offscreen OpenGL context for a model, rendering RGB and depth of a camera in one pass.
+
+    Fast settings: shadows and reflections off, no multisampling (`offsamples` 0, which must be
+    set before the context is made, so this sets it on the model). Depth is read from the same
+    pass and converted from MuJoCo's reversed-Z buffer to metres exactly as `mujoco.Renderer`
+    does; what it reads where no geometry is (the skybox, about 60–80 m) differs from
+    `mujoco.Renderer`'s far plane (about 113 m), and both lie beyond MAX_DEPTH_M. Call `close()`
+    (or use it as a context manager) before making another renderer.
+    """
+
+    def __init__(self, model: mujoco.MjModel, height: int, width: int) -> None:
+        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+            raise ValueError(
+                f"image {width}x{height} exceeds the model's offscreen buffer "
+                f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}"
+            )
+        self._model = model
+        self._height, self._width = height, width
+        model.vis.quality.offsamples = 0
+        self._gl = mujoco.GLContext(width, height)
+        self._gl.make_current()
+        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+        self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scene = mujoco.MjvScene(model, maxgeom=10000)
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self._option = mujoco.MjvOption()
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._rgb = np.empty((height, width, 3), dtype=np.uint8)
+        self._z = np.empty((height, width), dtype=np.float32)
+        # Reversed-Z buffer value → planar depth: d / (z + c), with c and d of the perspective
+        # matrix (as mujoco.Renderer computes them, in float32).
+        extent = model.stat.extent
+        near = np.float32(model.vis.map.znear * extent)
+        far = np.float32(model.vis.map.zfar * extent)
+        c = -(far + near) / (far - near)
+        d = -(np.float32(2) * far * near) / (far - near)
+        self._c = float(np.float32(-0.5) * c - np.float32(0.5))
+        self._d = float(np.float32(-0.5) * d)
+
+    def render(self, data: mujoco.MjData, camera_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """RGB (uint8 HxWx3) and planar depth (float32 HxW, metres) of a fixed camera, as
+        MuJoCo renders them (rows top to bottom)."""
+        if self._context is None:
+            raise RuntimeError("render after close")
+        self._gl.make_current()
+        self._camera.fixedcamid = camera_id
+        mujoco.mjv_updateScene(
+            self._model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene
+        )
+        mujoco.mjr_render(self._rect, self._scene, self._context)
+        mujoco.mjr_readPixels(self._rgb, self._z, self._rect, self._context)
+        depth = (self._d / (self._z.astype(np.float64) + self._c)).astype(np.float32)
+        # OpenGL's rows run bottom to top.
+        return np.flipud(self._rgb).copy(), np.flipud(depth).copy()
+
+    def close(self) -> None:
+        if self._context is not None:
+            self._gl.make_current()
+            self._context.free()
+            self._context = None
+            self._gl.free()
+
+    def __enter__(self) -> "RgbdRenderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _make_env(task: str):
+    """The task's environment, goal-observable as in MT1, with unfrozen, seeded resets: after
+    `env.seed(s)`, `env.reset()` draws the object and goal positions from seed `s`."""
+    benchmark = metaworld.MT1(task, seed=0)
+    env = benchmark.train_classes[task]()
+    # Sets the observability of MT1; its fixed positions are dropped by unfreezing below.
+    env.set_task(benchmark.train_tasks[0])
+    env._freeze_rand_vec = False
+    env.seeded_rand_vec = True
+    return env
+
+
+class MetaWorldTask:
+    """One Meta-World task: environment, scripted expert, cameras and the shared observation.
+
+    Use as a context manager (or call `close()`), so that its renderer is freed before the next
+    task's is made.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        cameras: Sequence[str] = DEFAULT_CAMERAS,
+        image_size: int = DEFAULT_IMAGE_SIZE,
+    ) -> None:
+        if task not in TASKS:
+            raise ValueError(f"unknown Meta-World task `{task}`")
+        for cam in cameras:
+            if cam not in CAMERA_UPSIDE_DOWN:
+                raise ValueError(f"camera `{cam}` not supported (use {', '.join(CAMERA_UPSIDE_DOWN)})")
+        self.task = task
+        self.instruction = TASKS[task].instruction
+        self.group = TASKS[task].group
+        self.cameras = list(cameras)
+        self.env = _make_env(task)
+        model = self.env.model
+        corner2 = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "corner2")
+        model.cam_pos[corner2] = CORNER2_POS
+        self._camera_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cameras]
+        self.camera_info = [
+            CameraInfo(c, float(model.cam_fovy[i]), image_size, image_size)
+            for c, i in zip(self.cameras, self._camera_ids)
+        ]
+        self.expert = metaworld.policies.ENV_POLICY_MAP[task]()
+        self.renderer = RgbdRenderer(model, image_size, image_size)
+        self.render_seconds = 0.0
+        self.render_calls = 0
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Starts an episode whose object and goal positions are drawn from `seed`; returns the
+        39-D observation vector."""
+        self.env.seed(seed)
+        obs, _ = self.env.reset()
+        return obs
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Executes one action (clipped to [-1, 1]); returns the observation vector and success."""
+        action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        obs, _, _, _, info = self.env.step(action)
+        return obs, bool(info["success"])
+
+    def expert_action(self, obs: np.ndarray) -> np.ndarray:
+        """The scripted expert's action for an observation vector, float32, clipped to [-1, 1]."""
+        return np.clip(self.expert.get_action(obs), -1.0, 1.0).astype(np.float32)
+
+    def render(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """RGB (uint8 HxWx3) and depth (metres, clipped) of every camera, upright."""
+        start = time.perf_counter()
+        rgb, depth = {}, {}
+        for cam, cam_id in zip(self.cameras, self._camera_ids):
+            image, d = self.renderer.render(self.env.data, cam_id)
+            if CAMERA_UPSIDE_DOWN[cam]:
+                image, d = image[::-1, ::-1], d[::-1, ::-1]
+            rgb[cam], depth[cam] = np.ascontiguousarray(image), clip_depth(d)
+        self.render_seconds += time.perf_counter() - start
+        self.render_calls += len(self.cameras)
+        return rgb, depth
+
+    def observation(self, obs: np.ndarray) -> dict:
+        """The policy's observation of the current state (`obs`: its 39-D observation vector):
+        every camera's RGB and depth, the state obs[:4] (hand xyz, gripper opening) and the
+        task's instruction as the prompt."""
+        rgb, depth = self.render()
+        return build_observation(rgb, depth, np.asarray(obs[:STATE_DIM]), self.instruction)
+
+    def close(self) -> None:
+        self.renderer.close()
+        self.env.close()
+
+    def __enter__(self) -> "MetaWorldTask":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,75 @@
+"""The observation a gaussvla policy gets: feature names, depth convention and the one function
+that builds the observation dict, shared by the dataset generator (which stores it), the
+evaluation client (which sends it to the policy server) and the server probe.
+
+Only numpy is needed here, so that the client-only install can use it.
+
+Conventions (the Rust side reads the same):
+- RGB: uint8 (H, W, 3), upright.
+- Depth: planar depth (along the optical axis) in metres, float32 (H, W), upright, clipped to
+  [0, MAX_DEPTH_M] and rounded to whole millimetres. Pixels that see nothing (MuJoCo's far plane,
+  about 113 m in Meta-World) and anything farther than MAX_DEPTH_M read MAX_DEPTH_M. The dataset
+  stores depth as 16-bit PNG in millimetres (depth_scale 0.001), so a policy gets exactly the
+  same values in training and in closed-loop evaluation.
+- State: float32 (d_s,); the prompt is the task's instruction text.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+# Depth beyond this (metres) is clipped to it; the Meta-World table is within ~2 m of every
+# default camera, so this only affects the far floor, walls and background.
+MAX_DEPTH_M = 3.0
+# Depth is stored in the dataset as uint16 millimetres.
+DEPTH_SCALE = 0.001
+
+STATE_KEY = "observation.state"
+PROMPT_KEY = "prompt"
+
+
+def image_key(camera: str) -> str:
+    """Feature name of a camera's RGB image."""
+    return f"observation.images.{camera}"
+
+
+def depth_key(camera: str) -> str:
+    """Feature name of a camera's depth map."""
+    return f"observation.images.{camera}_depth"
+
+
+def clip_depth(depth: np.ndarray) -> np.ndarray:
+    """Planar depth in metres → float32 in [0, MAX_DEPTH_M], rounded to whole millimetres."""
+    clipped = np.clip(np.asarray(depth, dtype=np.float64), 0.0, MAX_DEPTH_M)
+    return (np.rint(clipped / DEPTH_SCALE) * DEPTH_SCALE).astype(np.float32)
+
+
+def depth_to_millimetres(depth: np.ndarray) -> np.ndarray:
+    """Depth from `clip_depth` → uint16 millimetres (exact, as it is already whole mm)."""
+    return np.rint(np.asarray(depth, dtype=np.float64) / DEPTH_SCALE).astype(np.uint16)
+
+
+def build_observation(
+    rgb: Mapping[str, np.ndarray],
+    depth: Mapping[str, np.ndarray],
+    state: np.ndarray,
+    prompt: str,
+) -> dict:
+    """The observation dict for cameras `rgb` (uint8 HxWx3, upright) and `depth` (metres, from
+    `clip_depth`), keyed by camera name, plus the state vector and the prompt."""
+    obs: dict = {}
+    for camera, image in rgb.items():
+        image = np.ascontiguousarray(image, dtype=np.uint8)
+        if image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(f"camera {camera}: RGB must be HxWx3, got {image.shape}")
+        obs[image_key(camera)] = image
+    for camera, d in depth.items():
+        d = np.ascontiguousarray(d, dtype=np.float32)
+        if d.ndim != 2:
+            raise ValueError(f"camera {camera}: depth must be HxW, got {d.shape}")
+        obs[depth_key(camera)] = d
+    obs[STATE_KEY] = np.ascontiguousarray(state, dtype=np.float32)
+    obs[PROMPT_KEY] = str(prompt)
+    return obs

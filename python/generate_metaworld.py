@@ -1,0 +1,195 @@
+#!/usr/bin/env python3
+"""Generates a LeRobot v3.0 dataset of Meta-World v3 demonstrations by the scripted experts,
+with RGB and depth from static cameras, for training gaussvla.
+
+Each frame stores, per camera, `observation.images.{cam}` (PNG, upright) and
+`observation.images.{cam}_depth` (16-bit PNG, millimetres, clipped to MAX_DEPTH_M), plus
+`observation.state` (hand xyz, gripper opening) and `action` (the expert's action, clipped to
+[-1, 1]). With --action-noise the executed action gets Gaussian noise but the stored action is
+the expert's (DART-style labels). An episode ends `--after-success` steps after the first
+success, or after --max-steps. Episode k of every task uses seed `--seed + k` (failed attempts
+with --only-successful move on to the next seed); keep these apart from the evaluation seeds.
+
+Beside LeRobot's metadata it writes meta/gaussvla_cameras.json (camera names, feature keys,
+fovy, intrinsics, image size, MAX_DEPTH_M) and meta/gaussvla_generation.json (settings, every
+episode's task, seed, success and length, timings).
+
+Example:
+    python generate_metaworld.py --tasks reach-v3,button-press-v3 --episodes-per-task 10 \\
+        --out ../runs/mw-data
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, image_feature, vector_feature
+from gaussvla_sim.metaworld_env import (
+    ACTION_NAMES,
+    DEFAULT_CAMERAS,
+    DEFAULT_IMAGE_SIZE,
+    FPS,
+    MAX_PATH_LENGTH,
+    STATE_NAMES,
+    MetaWorldTask,
+)
+from gaussvla_sim.observation import (
+    DEPTH_SCALE,
+    MAX_DEPTH_M,
+    STATE_KEY,
+    depth_key,
+    depth_to_millimetres,
+    image_key,
+)
+from gaussvla_sim.tasks import resolve_tasks
+
+# Attempts per requested episode before --only-successful gives up on a task.
+MAX_ATTEMPTS_PER_EPISODE = 3
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", required=True, help="comma-separated task names (e.g. reach-v3), groups (easy, medium, hard, very_hard) or all")
+    p.add_argument("--episodes-per-task", type=int, default=10, help="episodes kept per task (default 10)")
+    p.add_argument("--out", type=Path, required=True, help="dataset directory to create (must not exist or be empty)")
+    p.add_argument("--image-size", type=int, default=DEFAULT_IMAGE_SIZE, help=f"side of the square images (default {DEFAULT_IMAGE_SIZE})")
+    p.add_argument("--cameras", default=",".join(DEFAULT_CAMERAS), help=f"comma-separated cameras (default {','.join(DEFAULT_CAMERAS)})")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode of each task (default 0)")
+    p.add_argument("--max-steps", type=int, default=200, help=f"step limit per episode (default 200, at most {MAX_PATH_LENGTH})")
+    p.add_argument("--after-success", type=int, default=10, help="steps recorded after the first success (default 10)")
+    p.add_argument("--action-noise", type=float, default=0.0, help="std of Gaussian noise added to the executed action (default 0)")
+    p.add_argument("--only-successful", action="store_true", help="keep only episodes in which the expert succeeds")
+    p.add_argument("--file-size-mb", type=float, default=100.0, help="start a new data file beyond this size (default 100, as LeRobot)")
+    args = p.parse_args(argv)
+    if not 1 <= args.max_steps <= MAX_PATH_LENGTH:
+        p.error(f"--max-steps must be in 1..{MAX_PATH_LENGTH}")
+    if args.episodes_per_task < 1 or args.image_size < 8 or args.action_noise < 0 or args.after_success < 0:
+        p.error("need --episodes-per-task >= 1, --image-size >= 8, --action-noise >= 0, --after-success >= 0")
+    try:
+        args.tasks = resolve_tasks(args.tasks)
+    except ValueError as e:
+        p.error(str(e))
+    args.cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    return args
+
+
+def record_episode(sim: MetaWorldTask, seed: int, args: argparse.Namespace) -> dict:
+    """Runs the expert for one episode from `seed`; returns its frames (encoded images, states,
+    actions), success and the time spent encoding PNGs."""
+    rng = np.random.default_rng(seed)
+    obs = sim.reset(seed)
+    images: dict[str, list[bytes]] = defaultdict(list)
+    states, actions = [], []
+    first_success = None
+    encode_s = 0.0
+    for step in range(args.max_steps):
+        observation = sim.observation(obs)
+        action = sim.expert_action(obs)
+        start = time.perf_counter()
+        for cam in sim.cameras:
+            images[image_key(cam)].append(encode_png(observation[image_key(cam)]))
+            images[depth_key(cam)].append(encode_png(depth_to_millimetres(observation[depth_key(cam)])))
+        encode_s += time.perf_counter() - start
+        states.append(observation[STATE_KEY])
+        actions.append(action)
+        executed = action + rng.normal(0.0, args.action_noise, action.shape) if args.action_noise else action
+        obs, success = sim.step(executed)
+        if success and first_success is None:
+            first_success = step + 1
+        if first_success is not None and step + 1 >= first_success + args.after_success:
+            break
+    return {
+        "images": dict(images),
+        "state": np.stack(states),
+        "action": np.stack(actions),
+        "success": first_success is not None,
+        "first_success_step": first_success,
+        "encode_s": encode_s,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    size = args.image_size
+    features = {"action": vector_feature(ACTION_NAMES), STATE_KEY: vector_feature(STATE_NAMES)}
+    for cam in args.cameras:
+        features[image_key(cam)] = image_feature(size, size, 3)
+        features[depth_key(cam)] = image_feature(size, size, 1, depth_scale=DEPTH_SCALE)
+    writer = LeRobotWriter(args.out, FPS, features, robot_type="sawyer", file_size_mb=args.file_size_mb)
+    print(f"writing {len(args.tasks)} tasks x {args.episodes_per_task} episodes to {args.out} "
+          f"(cameras {','.join(args.cameras)}, {size}x{size}, {FPS} fps)", flush=True)
+    started = time.perf_counter()
+    episodes, per_task, cameras = [], {}, None
+    render_s = encode_s = 0.0
+    render_calls = 0
+    try:
+        for task in args.tasks:
+            with MetaWorldTask(task, args.cameras, size) as sim:
+                cameras = cameras or sim.camera_info
+                kept = attempts = successes = 0
+                while kept < args.episodes_per_task and attempts < MAX_ATTEMPTS_PER_EPISODE * args.episodes_per_task:
+                    seed = args.seed + attempts
+                    t0 = time.perf_counter()
+                    ep = record_episode(sim, seed, args)
+                    attempts += 1
+                    successes += ep["success"]
+                    keep = ep["success"] or not args.only_successful
+                    steps = len(ep["action"])
+                    index = None
+                    if keep:
+                        index = writer.add_episode(
+                            sim.instruction, {"action": ep["action"], STATE_KEY: ep["state"]}, ep["images"]
+                        )
+                        kept += 1
+                    encode_s += ep["encode_s"]
+                    episodes.append({"task": task, "seed": seed, "success": ep["success"], "steps": steps,
+                                     "first_success_step": ep["first_success_step"], "episode_index": index})
+                    print(f"{task:<30} seed {seed:>5}  {'success' if ep['success'] else 'FAIL   '}  "
+                          f"{steps:>3} steps  {time.perf_counter() - t0:5.1f} s"
+                          f"{'' if keep else '  (dropped)'}", flush=True)
+                render_s += sim.render_seconds
+                render_calls += sim.render_calls
+                per_task[task] = {"attempts": attempts, "successes": successes, "kept": kept,
+                                  "expert_success_rate": successes / attempts}
+                if kept < args.episodes_per_task:
+                    print(f"warning: {task}: only {kept} successful episodes in {attempts} attempts", file=sys.stderr)
+        wall = time.perf_counter() - started
+        frames = writer.total_frames
+        timing = {"wall_s": wall, "frames": frames, "s_per_frame": wall / max(frames, 1),
+                  "render_ms_per_camera_frame": 1e3 * render_s / max(render_calls, 1),
+                  "png_encode_ms_per_frame": 1e3 * encode_s / max(frames, 1)}
+        camera_meta = {
+            "cameras": [
+                {"name": c.name, "image": image_key(c.name), "depth": depth_key(c.name), "fovy_deg": c.fovy_deg,
+                 "intrinsics": c.intrinsics(), "height": c.height, "width": c.width, "upright": True}
+                for c in cameras
+            ],
+            "depth": {"unit": "millimetres (uint16 PNG)", "depth_scale": DEPTH_SCALE, "max_depth_m": MAX_DEPTH_M,
+                      "note": "planar depth; background and anything beyond max_depth_m read max_depth_m"},
+        }
+        generation = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+                      "per_task": per_task, "episodes": episodes, "timing": timing}
+        root = writer.finish({"gaussvla_cameras.json": camera_meta, "gaussvla_generation.json": generation})
+    except BaseException:
+        writer.abort()
+        raise
+    size_mb = sum(f.stat().st_size for f in root.rglob("*") if f.is_file()) / 1e6
+    print(f"\nwrote {root}: {len(writer.episodes)} episodes, {frames} frames, {len(writer.tasks)} task texts, "
+          f"{size_mb:.1f} MB")
+    print("expert success (attempts):")
+    for task, s in per_task.items():
+        print(f"  {task:<30} {s['successes']}/{s['attempts']} ({100 * s['expert_success_rate']:.0f}%), kept {s['kept']}")
+    print(f"time {wall:.1f} s: {1e3 * timing['s_per_frame']:.1f} ms per frame in all, "
+          f"render {timing['render_ms_per_camera_frame']:.1f} ms per camera-frame (RGB+depth), "
+          f"PNG {timing['png_encode_ms_per_frame']:.1f} ms per frame")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

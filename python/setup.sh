@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Creates python/.venv and installs the pinned requirements into it.
+#
+#   ./setup.sh                 everything (Meta-World, MuJoCo, pyarrow, openpi-client): requirements.txt
+#   ./setup.sh --client-only   only the policy-server probe's needs: requirements-client.txt
+#
+# Idempotent: a stamp file in .venv records the hash of each requirements file installed, and
+# an unchanged one is skipped. PYTHON selects the interpreter (default python3; 3.10-3.12, as
+# numpy 1.26 needs). Rendering needs no display: MUJOCO_GL=egl with Mesa
+# (Debian: libegl1 libegl-mesa0 libgl1-mesa-dri).
+set -euo pipefail
+cd "$(dirname "$0")"
+
+requirements=requirements.txt
+case "${1:-}" in
+  "") ;;
+  --client-only) requirements=requirements-client.txt ;;
+  -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+  *) echo "setup.sh: unknown option '$1' (use --client-only or nothing)" >&2; exit 2 ;;
+esac
+
+python=${PYTHON:-python3}
+venv=.venv
+stamp="$venv/.installed-$requirements.sha256"
+hash=$(sha256sum "$requirements" | cut -d' ' -f1)
+
+if [[ -f "$stamp" && "$(cat "$stamp")" == "$hash" && -x "$venv/bin/python" ]]; then
+  echo "setup.sh: $requirements already installed in python/$venv (unchanged); nothing to do"
+  exit 0
+fi
+
+if [[ ! -x "$venv/bin/python" ]]; then
+  version=$("$python" -c 'import sys; print("%d.%d" % sys.version_info[:2])')
+  case "$version" in
+    3.10|3.11|3.12) ;;
+    *) echo "setup.sh: $python is Python $version; need 3.10-3.12 (set PYTHON=...)" >&2; exit 1 ;;
+  esac
+  echo "setup.sh: creating python/$venv with $python (Python $version)"
+  "$python" -m venv "$venv"
+fi
+
+echo "setup.sh: installing $requirements into python/$venv"
+"$venv/bin/python" -m pip install --disable-pip-version-check --quiet -r "$requirements"
+echo "$hash" > "$stamp"
+echo "setup.sh: done; use python/$venv/bin/python"
