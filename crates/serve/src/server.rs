@@ -48,6 +48,9 @@ pub struct ServerConfig {
     pub handshake_timeout: Duration,
     /// Time a reply may take to reach the client's socket before the client is dropped.
     pub write_timeout: Duration,
+    /// The kernel's send buffer per connection (`None`: its default, autotuned). Small values
+    /// make a client that does not read hit `write_timeout` sooner.
+    pub send_buffer_bytes: Option<usize>,
     /// Print one line per connection.
     pub log_connections: bool,
 }
@@ -61,6 +64,7 @@ impl Default for ServerConfig {
             max_connections: 64,
             handshake_timeout: Duration::from_secs(10),
             write_timeout: Duration::from_secs(30),
+            send_buffer_bytes: None,
             log_connections: true,
         }
     }
@@ -252,6 +256,9 @@ async fn accept_loop(listener: TcpListener, shared: Arc<Shared>, mut stop: watch
             accepted = listener.accept() => match accepted {
                 Ok((stream, peer)) => {
                     let _ = stream.set_nodelay(true);
+                    if let Some(bytes) = shared.config.send_buffer_bytes {
+                        let _ = socket2::SockRef::from(&stream).set_send_buffer_size(bytes);
+                    }
                     tasks.spawn(connection(stream, peer, shared.clone(), stop.clone()));
                 }
                 Err(e) => {

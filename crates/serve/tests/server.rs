@@ -1,0 +1,451 @@
+//! The policy server end to end, on a tiny model trained for a few steps on a generated
+//! dataset: replies equal training-time preprocessing plus sampling, openpi-client drives it,
+//! bad clients get errors or a closed connection and never stop it, concurrent clients are
+//! batched, and shutdown closes every connection.
+
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use candle_core::{Device, Tensor};
+use futures_util::{SinkExt, StreamExt};
+use gaussvla_data::generate::{self, GenerateSpec};
+use gaussvla_data::source::{DataSpec, SampleSource};
+use gaussvla_model::checkpoint::Checkpoint;
+use gaussvla_model::PolicyInputs;
+use gaussvla_serve::loadtest::{self, LoadSpec};
+use gaussvla_serve::ndarray::{field, Dtype, NdArray};
+use gaussvla_serve::observation::PROMPT_KEY;
+use gaussvla_serve::server::decode_request;
+use gaussvla_serve::{resolve_checkpoint, start, ServedPolicy, ServerConfig, ServerHandle};
+use gaussvla_train::config::TrainConfig;
+use gaussvla_train::run::{run, sample_shape, RunOptions};
+use gaussvla_train::trainer::load_encoder;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rmpv::Value;
+use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
+use tokio_tungstenite::tungstenite::Message;
+
+const SEED: u64 = 11;
+
+/// A run directory of the tiny model trained 40 steps on generated data (built once).
+fn trained_run() -> &'static (PathBuf, TrainConfig) {
+    static RUN: OnceLock<(PathBuf, TrainConfig)> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("gaussvla-serve-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let spec = GenerateSpec { episodes: 12, frames: 10, image_size: 64, seed: 2, ..Default::default() };
+        generate::write_dataset(&dir.join("dataset"), &spec).unwrap();
+        let text = format!(
+            r#"
+            [model]
+            preset = "tiny"
+            [data]
+            root = "dataset"
+            [[data.cameras]]
+            image = "observation.images.top"
+            depth = "observation.images.top_depth"
+            depth_scale = 0.001
+            fovy_deg = {fovy}
+            [[data.cameras]]
+            image = "observation.images.side"
+            flip = "rotate180"
+            depth = "observation.images.side_depth"
+            depth_scale = 0.001
+            fovy_deg = {fovy}
+            [train]
+            output_dir = "run"
+            steps = 40
+            batch_size = 8
+            lr = 2e-3
+            log_every = 20
+            val_every = 40
+            checkpoint_every = 40
+            "#,
+            fovy = generate::FOVY_DEG
+        );
+        let cfg = TrainConfig::from_toml(&text, "train.toml", &dir).unwrap();
+        run(&cfg, &RunOptions { quiet: true, ..Default::default() }).unwrap();
+        (dir.join("run"), cfg)
+    })
+}
+
+fn server(config: ServerConfig) -> ServerHandle {
+    let policy = ServedPolicy::load(&trained_run().0, SEED, None).unwrap();
+    start(policy, "127.0.0.1:0".parse().unwrap(), ServerConfig { log_connections: false, ..config }).unwrap()
+}
+
+fn packed(v: &Value) -> Vec<u8> {
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, v).unwrap();
+    out
+}
+
+fn map(entries: Vec<(&str, Value)>) -> Value {
+    Value::Map(entries.into_iter().map(|(k, v)| (Value::from(k), v)).collect())
+}
+
+fn image(rgb: &image::RgbImage) -> Value {
+    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+    NdArray { dtype: Dtype::U8, shape: vec![h, w, 3], data: rgb.as_raw().clone() }.to_value()
+}
+
+/// Frame `t` of the generated dataset as a client sends it: the stored images (the `side`
+/// camera upside-down, as rendered) and 16-bit depth in millimetres.
+fn dataset_request(root: &Path, t: usize, prompt: &str) -> Value {
+    let ds = gaussvla_data::LeRobotDataset::open(root).unwrap();
+    let mut entries = vec![(PROMPT_KEY, Value::from(prompt))];
+    for (rgb, depth) in generate::CAMERAS.iter().zip(generate::DEPTHS) {
+        let bytes = &ds.read_image_bytes(rgb).unwrap()[t];
+        entries.push((rgb, image(&image::load_from_memory(bytes).unwrap().into_rgb8())));
+        let d = image::load_from_memory(&ds.read_image_bytes(depth).unwrap()[t]).unwrap().into_luma16();
+        let data = d.as_raw().iter().flat_map(|v| v.to_le_bytes()).collect();
+        let shape = vec![d.height() as usize, d.width() as usize];
+        entries.push((depth, NdArray { dtype: Dtype::U16, shape, data }.to_value()));
+    }
+    map(entries)
+}
+
+fn actions_of(reply: &[u8]) -> Vec<f32> {
+    let Value::Map(m) = decode_request(reply).unwrap() else { panic!("reply is not a map") };
+    let a = NdArray::from_value(field(&m, "actions").unwrap()).unwrap().unwrap();
+    assert_eq!(a.dtype, Dtype::F32);
+    a.to_f32()
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
+}
+
+type Client = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+async fn connect(handle: &ServerHandle) -> Client {
+    let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{}", handle.addr)).await.unwrap();
+    match ws.next().await {
+        Some(Ok(Message::Binary(meta))) => {
+            let Value::Map(m) = decode_request(&meta).unwrap() else { panic!("metadata is not a map") };
+            assert_eq!(field(&m, "server").and_then(Value::as_str), Some("gaussvla"));
+        }
+        other => panic!("expected the metadata frame, got {other:?}"),
+    }
+    ws
+}
+
+async fn ask(ws: &mut Client, request: Vec<u8>) -> Message {
+    ws.send(Message::binary(request)).await.unwrap();
+    tokio::time::timeout(Duration::from_secs(30), ws.next()).await.expect("a reply in 30 s").unwrap().unwrap()
+}
+
+async fn ask_error(ws: &mut Client, request: Vec<u8>, expected: &str) {
+    match ask(ws, request).await {
+        Message::Text(t) => assert!(t.contains(expected), "expected `{expected}` in: {t}"),
+        other => panic!("expected an error text frame with `{expected}`, got {other:?}"),
+    }
+}
+
+#[test]
+fn replies_are_training_preprocessing_then_sampling() {
+    let (run_dir, cfg) = trained_run();
+    let root = &cfg.data.root;
+    let t = 7;
+    let handle = server(ServerConfig::default());
+    let reply = runtime().block_on(async {
+        let mut ws = connect(&handle).await;
+        ask(&mut ws, packed(&dataset_request(root, t, generate::TASK))).await
+    });
+    let Message::Binary(reply) = reply else { panic!("expected actions, got {reply:?}") };
+    let served = actions_of(&reply);
+    handle.shutdown().unwrap();
+
+    // The same frame through the training pipeline, the same noise, un-normalised.
+    let device = Device::Cpu;
+    let dir = resolve_checkpoint(run_dir).unwrap();
+    let ckpt = Checkpoint::load(&dir, &device).unwrap();
+    let model_cfg = ckpt.config.clone();
+    let shape = sample_shape(&model_cfg);
+    let source = SampleSource::open(&DataSpec { val_fraction: 0.0, ..cfg.data.clone() }, shape).unwrap();
+    let sample = source.sample(t).unwrap();
+    let (m, s, p) = (model_cfg.num_cameras, model_cfg.image_size, model_cfg.num_patches());
+    let encoder = load_encoder(&dir, &model_cfg, &device).unwrap().unwrap();
+    let pixels = Tensor::from_vec(sample.semantic, (1, 1, m, 3, s, s), &device).unwrap();
+    let inputs = PolicyInputs {
+        semantic: encoder.encode_observations(&pixels).unwrap(),
+        depth: Tensor::from_vec(sample.depth, (1, 1, m, p), &device).unwrap(),
+        intrinsics: Tensor::from_vec(sample.intrinsics, (1, m, 3, 3), &device).unwrap(),
+        language: Tensor::from_vec(sample.language, (1, model_cfg.d_lang), &device).unwrap(),
+    };
+    let shape_a = [1, model_cfg.horizon, model_cfg.action_dim];
+    let noise_seed: u64 = StdRng::seed_from_u64(SEED).random();
+    let noise = gaussvla_model::synthetic::random_normal(&shape_a, noise_seed, &device).unwrap();
+    let model = ckpt.policy(&device).unwrap();
+    let mut expected =
+        model.sample(&inputs, &noise).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    source.normalization.normalizer(&cfg.data.action).unwrap().unnormalize(&mut expected);
+    assert_eq!(served.len(), model_cfg.horizon * model_cfg.action_dim);
+    for (a, b) in served.iter().zip(&expected) {
+        assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "served {served:?}\nexpected {expected:?}");
+    }
+}
+
+#[test]
+fn bad_requests_get_errors_and_the_connection_survives() {
+    let (_, cfg) = trained_run();
+    let handle = server(ServerConfig { max_message_bytes: 256 << 10, ..Default::default() });
+    let good = dataset_request(&cfg.data.root, 3, generate::TASK);
+    let Value::Map(entries) = good.clone() else { unreachable!() };
+    let with = |key: &str, value: Option<Value>| -> Vec<u8> {
+        let mut e: Vec<(Value, Value)> =
+            entries.iter().filter(|(k, _)| k.as_str() != Some(key)).cloned().collect();
+        if let Some(v) = value {
+            e.push((Value::from(key), v));
+        }
+        packed(&Value::Map(e))
+    };
+    let top = generate::CAMERAS[0];
+    let top_depth = generate::DEPTHS[0];
+    runtime().block_on(async {
+        let mut ws = connect(&handle).await;
+        ask_error(&mut ws, vec![0x85, 0xa1], "not a msgpack value").await;
+        ask_error(&mut ws, packed(&Value::from(3)), "must be a msgpack map").await;
+        let mut trailing = packed(&good);
+        trailing.push(0);
+        ask_error(&mut ws, trailing, "1 bytes after the msgpack value").await;
+        ask_error(&mut ws, with(top, None), &format!("has no `{top}`")).await;
+        let float_image = NdArray::from_f32(&[64, 64, 3], &vec![0.5; 64 * 64 * 3]).to_value();
+        ask_error(&mut ws, with(top, Some(float_image)), "expected an RGB image |u1 [H, W, 3]").await;
+        let short = NdArray { dtype: Dtype::U8, shape: vec![64, 64, 3], data: vec![0; 100] }.to_value();
+        ask_error(&mut ws, with(top, Some(short)), "needs 12288 bytes of data, has 100").await;
+        let small_depth = NdArray::from_f32(&[32, 64], &vec![1.0; 32 * 64]).to_value();
+        ask_error(
+            &mut ws,
+            with(top_depth, Some(small_depth)),
+            "depth is 32×64 but its camera image is 64×64",
+        )
+        .await;
+        let mut nan = vec![1.0; 64 * 64];
+        nan[5] = f32::NAN;
+        ask_error(
+            &mut ws,
+            with(top_depth, Some(NdArray::from_f32(&[64, 64], &nan).to_value())),
+            "non-finite",
+        )
+        .await;
+        ask_error(&mut ws, with(PROMPT_KEY, Some(Value::from(1))), "`prompt`: expected a string").await;
+        ask_error(&mut ws, with(PROMPT_KEY, None), "has no `prompt`").await;
+        ws.send(Message::text("hello")).await.unwrap();
+        match ws.next().await.unwrap().unwrap() {
+            Message::Text(t) => assert!(t.contains("binary frames of msgpack"), "{t}"),
+            other => panic!("{other:?}"),
+        }
+        // After all that, the connection still answers.
+        assert!(matches!(ask(&mut ws, packed(&good)).await, Message::Binary(_)));
+
+        // An oversized frame closes the connection with 1009.
+        let mut big = connect(&handle).await;
+        big.send(Message::binary(vec![0u8; 300 << 10])).await.unwrap();
+        match big.next().await {
+            Some(Ok(Message::Close(Some(frame)))) => assert_eq!(frame.code, CloseCode::Size),
+            other => panic!("expected a close frame (1009), got {other:?}"),
+        }
+        // The first connection is unaffected.
+        assert!(matches!(ask(&mut ws, packed(&good)).await, Message::Binary(_)));
+    });
+    // Abrupt disconnects: mid-handshake, mid-frame, and with a request in flight.
+    let addr = handle.addr;
+    let mut half = std::net::TcpStream::connect(addr).unwrap();
+    half.write_all(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n").unwrap();
+    drop(half);
+    runtime().block_on(async {
+        let mut ws = connect(&handle).await;
+        ws.send(Message::binary(packed(&good))).await.unwrap();
+        drop(ws);
+        let ws = connect(&handle).await;
+        let mut raw = ws.into_inner();
+        // A binary frame header claiming 1000 bytes, then only 10.
+        tokio::io::AsyncWriteExt::write_all(
+            &mut raw,
+            &[0x82, 0xfe, 0x03, 0xe8, 1, 2, 3, 4, 0, 0, 0, 0, 0, 0],
+        )
+        .await
+        .unwrap();
+        drop(raw);
+        let mut ws = connect(&handle).await;
+        assert!(matches!(ask(&mut ws, packed(&good)).await, Message::Binary(_)));
+    });
+    let stats = handle.stats.clone();
+    handle.shutdown().unwrap();
+    let bad = stats.bad_requests.load(std::sync::atomic::Ordering::Relaxed);
+    assert_eq!(bad, 11, "{}", stats.summary());
+}
+
+#[test]
+fn health_and_plain_http_answers() {
+    let handle = server(ServerConfig::default());
+    let get = |request: &str| {
+        let mut s = std::net::TcpStream::connect(handle.addr).unwrap();
+        s.write_all(request.as_bytes()).unwrap();
+        let mut reply = String::new();
+        s.read_to_string(&mut reply).unwrap();
+        reply
+    };
+    assert!(get("GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n").starts_with("HTTP/1.1 200 OK"));
+    let plain = get("GET / HTTP/1.1\r\nHost: x\r\n\r\n");
+    assert!(plain.starts_with("HTTP/1.1 426") && plain.contains("openpi-client"), "{plain}");
+    assert!(get("POST / HTTP/1.1\r\nHost: x\r\n\r\n").starts_with("HTTP/1.1 405"));
+    assert!(get("\x16\x03\x01garbage\r\n\r\n").starts_with("HTTP/1.1 400"));
+    handle.shutdown().unwrap();
+}
+
+#[test]
+fn a_client_that_does_not_read_is_dropped_and_others_are_served() {
+    let (_, cfg) = trained_run();
+    let handle = server(ServerConfig {
+        write_timeout: Duration::from_millis(500),
+        send_buffer_bytes: Some(4096),
+        ..Default::default()
+    });
+    let good = packed(&dataset_request(&cfg.data.root, 2, generate::TASK));
+    runtime().block_on(async {
+        // A client with a tiny receive buffer that sends requests and never reads.
+        let socket = tokio::net::TcpSocket::new_v4().unwrap();
+        socket.set_recv_buffer_size(1024).unwrap();
+        let stream = socket.connect(handle.addr).await.unwrap();
+        let (mut slow, _) =
+            tokio_tungstenite::client_async(format!("ws://{}", handle.addr), stream).await.unwrap();
+        let start = Instant::now();
+        let mut sent = 0;
+        while start.elapsed() < Duration::from_secs(20) {
+            match tokio::time::timeout(Duration::from_secs(2), slow.send(Message::binary(good.clone()))).await
+            {
+                Ok(Ok(())) => sent += 1,
+                _ => break,
+            }
+            if handle.stats.dropped.load(std::sync::atomic::Ordering::Relaxed) > 0 {
+                break;
+            }
+        }
+        assert_eq!(
+            handle.stats.dropped.load(std::sync::atomic::Ordering::Relaxed),
+            1,
+            "after {sent} requests"
+        );
+        let mut ws = connect(&handle).await;
+        assert!(matches!(ask(&mut ws, good.clone()).await, Message::Binary(_)));
+    });
+    handle.shutdown().unwrap();
+}
+
+#[test]
+fn concurrent_clients_are_batched_and_shutdown_closes_them() {
+    let (run_dir, _) = trained_run();
+    let handle = server(ServerConfig::default());
+    let policy = ServedPolicy::load(run_dir, 0, None).unwrap();
+    let request = packed(&policy.observation.example_request(64, "follow the square", 1));
+    let report = loadtest::run_blocking(LoadSpec {
+        url: format!("ws://{}", handle.addr),
+        clients: 4,
+        requests: 120,
+        duration: Duration::from_secs(60),
+        request: request.clone(),
+        reply_timeout: Duration::from_secs(30),
+    })
+    .unwrap();
+    eprintln!("{}; server: {}", report.summary(), handle.stats.summary());
+    assert_eq!((report.ok, report.errors, report.failures), (120, 0, 0), "{}", report.summary());
+    assert_eq!(report.action_shape, vec![policy.config.horizon, policy.config.action_dim]);
+    assert!(report.percentile_ms(0.5) <= report.percentile_ms(0.99));
+    let stats = &handle.stats;
+    let batches = stats.batches.load(std::sync::atomic::Ordering::Relaxed);
+    assert!(batches < 120, "4 clients in {batches} forward passes for 120 requests: never batched");
+
+    // Shutdown with clients connected: each gets close 1001, and the server stops promptly.
+    runtime().block_on(async {
+        let mut a = connect(&handle).await;
+        let mut b = connect(&handle).await;
+        assert!(matches!(ask(&mut a, request.clone()).await, Message::Binary(_)));
+        let stopper = handle.stopper();
+        let start = Instant::now();
+        stopper.send(true).unwrap();
+        for ws in [&mut a, &mut b] {
+            match tokio::time::timeout(Duration::from_secs(5), ws.next()).await.unwrap() {
+                Some(Ok(Message::Close(Some(frame)))) => assert_eq!(frame.code, CloseCode::Away),
+                other => panic!("expected close 1001, got {other:?}"),
+            }
+        }
+        assert!(start.elapsed() < Duration::from_secs(5));
+    });
+    handle.wait().unwrap();
+}
+
+/// The Python interpreter with openpi-client: `GAUSSVLA_PYTHON`, or the venv
+/// `python/setup.sh --client-only` makes.
+fn client_python() -> PathBuf {
+    if let Some(p) = std::env::var_os("GAUSSVLA_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python/.venv/bin/python");
+    assert!(
+        venv.exists(),
+        "openpi-client is needed for this test: run `python/setup.sh --client-only` (or set GAUSSVLA_PYTHON)"
+    );
+    venv
+}
+
+#[test]
+fn openpi_client_from_pypi_drives_the_server() {
+    let (run_dir, _) = trained_run();
+    let handle = server(ServerConfig::default());
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python/tests/openpi_client_check.py");
+    let out = Command::new(client_python())
+        .arg(&script)
+        .args(["--port", &handle.addr.port().to_string(), "--image-size", "64"])
+        .output()
+        .expect("running the openpi-client check");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "openpi-client check failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    handle.shutdown().unwrap();
+
+    // The first reply equals in-process inference on the same observation and seed.
+    let line: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    let served: Vec<f32> = line["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().clone())
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect();
+    let size = 64usize;
+    let mut entries = vec![(PROMPT_KEY.to_string(), Value::from("follow the square"))];
+    let data = (0..size * size * 3)
+        .map(|i| ((i / 3 % size) * 7 + (i / 3 / size) * 13 + (i % 3) * 51) % 256)
+        .map(|v| v as u8)
+        .collect();
+    let img = NdArray { dtype: Dtype::U8, shape: vec![size, size, 3], data }.to_value();
+    let depth: Vec<f32> =
+        (0..size * size).map(|i| (0.5 + 0.01 * ((i % size + i / size) % 50) as f64) as f32).collect();
+    for (rgb, d) in generate::CAMERAS.iter().zip(generate::DEPTHS) {
+        entries.push((rgb.to_string(), img.clone()));
+        entries.push((d.to_string(), NdArray::from_f32(&[size, size], &depth).to_value()));
+    }
+    let request = Value::Map(entries.into_iter().map(|(k, v)| (Value::from(k), v)).collect());
+    let mut policy = ServedPolicy::load(run_dir, SEED, None).unwrap();
+    let prepared = policy.observation.prepare(&request).unwrap();
+    let input = gaussvla_serve::runtime::InferInput {
+        frames: vec![std::sync::Arc::new(prepared.frame)],
+        intrinsics: prepared.intrinsics,
+        language: prepared.language,
+    };
+    let expected = policy.infer(&[&input]).unwrap().remove(0);
+    assert_eq!(served.len(), expected.len());
+    for (a, b) in served.iter().zip(&expected) {
+        assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "served {served:?}\nexpected {expected:?}");
+    }
+}
