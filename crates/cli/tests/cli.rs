@@ -318,4 +318,43 @@ fn generate_then_train_the_example_config_and_resume() {
     .unwrap();
     let out = ok(&gaussvla(&["train", "--config", video_config.to_str().unwrap()]));
     assert!(out.contains("steps 0..6"), "{out}");
+
+    // Serve the trained run, load it from another process, and stop it with Ctrl-C (SIGINT).
+    let run = dir.join("run");
+    let run = run.to_str().unwrap();
+    let mut server = Command::new(env!("CARGO_BIN_EXE_gaussvla"))
+        .args(["serve", "--checkpoint", run, "--host", "127.0.0.1", "--port", "0", "--quiet"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdout = std::io::BufReader::new(server.stdout.take().unwrap());
+    let mut first = String::new();
+    std::io::BufRead::read_line(&mut stdout, &mut first).unwrap();
+    let url =
+        first.split_whitespace().find(|w| w.starts_with("ws://")).expect("the server's address").to_string();
+    assert!(first.contains("step-0000006"), "{first}");
+    let load = ok(&gaussvla(&[
+        "loadtest",
+        "--checkpoint",
+        run,
+        "--url",
+        &url,
+        "--clients",
+        "2",
+        "--requests",
+        "10",
+    ]));
+    assert!(load.contains("10 replies") && load.contains("0 error replies, 0 failed connections"), "{load}");
+    let killed = Command::new("kill").args(["-INT", &server.id().to_string()]).status().unwrap();
+    assert!(killed.success());
+    let status = server.wait().unwrap();
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut stdout, &mut rest).unwrap();
+    assert!(
+        status.success() && rest.contains("served 2 connections, 10 requests (0 bad)"),
+        "{status:?}: {rest}"
+    );
+    let e = fails(&gaussvla(&["serve", "--checkpoint", dir.join("nothing").to_str().unwrap()]));
+    assert!(e.contains("neither a checkpoint (config.json) nor a training run"), "{e}");
 }
