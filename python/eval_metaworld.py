@@ -38,9 +38,9 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from PIL import Image
 
+from gaussvla_sim.client import action_chunk, close, connect, jsonable, server_infer_ms
 from gaussvla_sim.metaworld_env import (
     ACTION_DIM,
     DEFAULT_CAMERAS,
@@ -102,48 +102,6 @@ def rate_entry(successes: int, episodes: int) -> dict:
             "ci95": [lo, hi]}
 
 
-def jsonable(value):
-    """Server metadata (msgpack: bytes keys, numpy values) as JSON-safe values."""
-    if isinstance(value, dict):
-        return {(k.decode() if isinstance(k, bytes) else str(k)): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, bytes):
-        return value.decode(errors="replace")
-    return value
-
-
-def connect(host: str, port: int, wait_s: float):
-    """The websocket client, retrying while the server is not up yet."""
-    deadline = time.monotonic() + wait_s
-    while True:
-        try:
-            return WebsocketClientPolicy(host, port)
-        except OSError as e:
-            if time.monotonic() > deadline:
-                raise SystemExit(f"no policy server at {host}:{port} after {wait_s:.0f} s: {e}")
-            print(f"waiting for the policy server at {host}:{port} ({e})", flush=True)
-            time.sleep(2.0)
-
-
-def action_chunk(response: dict) -> np.ndarray:
-    """The (H, 4) action chunk of a server reply, checked."""
-    if "actions" not in response:
-        raise RuntimeError(f"server reply has no `actions` (keys: {sorted(map(str, response))})")
-    actions = np.asarray(response["actions"], dtype=np.float32)
-    if actions.ndim == 1:
-        actions = actions[None]
-    if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] != ACTION_DIM:
-        raise RuntimeError(f"server actions have shape {actions.shape}, expected (H, {ACTION_DIM})")
-    if not np.isfinite(actions).all():
-        raise RuntimeError("server actions are not all finite")
-    return actions
-
-
 def make_planner(client, sim: MetaWorldTask) -> Callable[[dict, np.ndarray], dict]:
     """`plan(observation, obs_vector)`: the server's reply, or (without a client) the scripted
     expert's action as a chunk of one."""
@@ -168,11 +126,11 @@ def run_episode(sim: MetaWorldTask, plan: Callable[[dict, np.ndarray], dict], se
         start = time.perf_counter()
         response = plan(observation, obs)
         latencies.append(time.perf_counter() - start)
-        timing = response.get("server_timing")
-        if isinstance(timing, dict) and "infer_ms" in timing:
-            server_ms.append(float(timing["infer_ms"]))
+        infer_ms = server_infer_ms(response)
+        if infer_ms is not None:
+            server_ms.append(infer_ms)
         executed = 0
-        for action in action_chunk(response)[: args.replan_every]:
+        for action in action_chunk(response, ACTION_DIM)[: args.replan_every]:
             obs, success = sim.step(action)
             steps += 1
             executed += 1
@@ -299,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{time.perf_counter() - t0:5.1f} s", flush=True)
         done = args.tasks.index(task) + 1 == len(args.tasks)
         results = write_results(args.out, args, metadata, episodes, latencies, server_ms, started, complete=done)
+    if client is not None:
+        close(client)
     print()
     print((args.out / "results.md").read_text())
     t = results["timing"]

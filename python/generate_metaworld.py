@@ -121,7 +121,11 @@ def main(argv: list[str] | None = None) -> int:
     for cam in args.cameras:
         features[image_key(cam)] = image_feature(size, size, 3)
         features[depth_key(cam)] = image_feature(size, size, 1, depth_scale=DEPTH_SCALE)
-    writer = LeRobotWriter(args.out, FPS, features, robot_type="sawyer", file_size_mb=args.file_size_mb)
+    try:
+        writer = LeRobotWriter(args.out, FPS, features, robot_type="sawyer", file_size_mb=args.file_size_mb)
+    except FileExistsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(f"writing {len(args.tasks)} tasks x {args.episodes_per_task} episodes to {args.out} "
           f"(cameras {','.join(args.cameras)}, {size}x{size}, {FPS} fps)", flush=True)
     started = time.perf_counter()
@@ -161,9 +165,11 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"warning: {task}: only {kept} successful episodes in {attempts} attempts", file=sys.stderr)
         wall = time.perf_counter() - started
         frames = writer.total_frames
-        timing = {"wall_s": wall, "frames": frames, "s_per_frame": wall / max(frames, 1),
+        recorded = sum(e["steps"] for e in episodes)  # including dropped episodes
+        timing = {"wall_s": wall, "frames_kept": frames, "frames_recorded": recorded,
+                  "s_per_recorded_frame": wall / recorded,
                   "render_ms_per_camera_frame": 1e3 * render_s / max(render_calls, 1),
-                  "png_encode_ms_per_frame": 1e3 * encode_s / max(frames, 1)}
+                  "png_encode_ms_per_frame": 1e3 * encode_s / recorded}
         camera_meta = {
             "cameras": [
                 {"name": c.name, "image": image_key(c.name), "depth": depth_key(c.name), "fovy_deg": c.fovy_deg,
@@ -185,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     print("expert success (attempts):")
     for task, s in per_task.items():
         print(f"  {task:<30} {s['successes']}/{s['attempts']} ({100 * s['expert_success_rate']:.0f}%), kept {s['kept']}")
-    print(f"time {wall:.1f} s: {1e3 * timing['s_per_frame']:.1f} ms per frame in all, "
+    print(f"time {wall:.1f} s: {1e3 * timing['s_per_recorded_frame']:.1f} ms per recorded frame in all, "
           f"render {timing['render_ms_per_camera_frame']:.1f} ms per camera-frame (RGB+depth), "
           f"PNG {timing['png_encode_ms_per_frame']:.1f} ms per frame")
     return 0

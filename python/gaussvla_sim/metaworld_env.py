@@ -10,18 +10,28 @@ policies in closed loop.
 - Camera `corner2` is moved to (0.75, 0.075, 0.7), as LeRobot's Meta-World environment does
   (the scene's `corner4` camera is the same pose).
 
-MUJOCO_GL defaults to `egl` (CPU rendering through Mesa's EGL works without a display).
+MUJOCO_GL defaults to `egl` (CPU rendering through Mesa's EGL works without a display) and
+LP_NUM_THREADS to 0; import this module before mujoco, so that they apply.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import sys
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Sequence
 
+if "mujoco" in sys.modules and "MUJOCO_GL" not in os.environ:
+    warnings.warn("mujoco was imported before gaussvla_sim.metaworld_env with MUJOCO_GL unset: it renders "
+                  "through GLFW, which needs a display; set MUJOCO_GL=egl or import this module first")
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Mesa's CPU rasteriser (llvmpipe) without worker threads: at 96² a camera renders in ~7.5 ms
+# instead of ~11 ms with its default thread pool (2 cores); at 224² the pool is ~20% faster, so
+# set LP_NUM_THREADS to the core count there. GPU drivers ignore it.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import metaworld  # noqa: E402  (after MUJOCO_GL is set)
 import metaworld.policies  # noqa: E402
@@ -30,6 +40,9 @@ import numpy as np  # noqa: E402
 
 from .observation import build_observation, clip_depth  # noqa: E402
 from .tasks import TASKS  # noqa: E402
+
+# The experts warn that their gains may exceed the action range; actions are clipped anyway.
+warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
 
 DEFAULT_CAMERAS = ("corner2", "corner")
 DEFAULT_IMAGE_SIZE = 96
@@ -184,6 +197,8 @@ class MetaWorldTask:
         self.group = TASKS[task].group
         self.cameras = list(cameras)
         self.env = _make_env(task)
+        if abs(self.env.dt - 1.0 / FPS) > 1e-9:
+            raise RuntimeError(f"{task}: control period {self.env.dt} s, expected 1/{FPS} s")
         model = self.env.model
         corner2 = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "corner2")
         model.cam_pos[corner2] = CORNER2_POS
@@ -202,6 +217,9 @@ class MetaWorldTask:
         39-D observation vector."""
         self.env.seed(seed)
         obs, _ = self.env.reset()
+        # Meta-World moves the goal marker (a site) after its last forward pass: recompute the
+        # positions so that the first frame shows this episode's goal, not the previous one's.
+        mujoco.mj_forward(self.env.model, self.env.data)
         return obs
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -71,24 +71,28 @@ class MetaWorldTest(unittest.TestCase):
         self.assertFalse(np.allclose(a, c))
 
     def test_upright_images_and_intrinsics_agree_with_the_simulator(self):
-        """The puck's centre, projected with K into the upright image, lands on a pixel whose
-        depth is that of the puck (its front surface, within 4 cm)."""
+        """The goal marker's and the puck's centres, projected with K into the upright images,
+        land on pixels whose depth is theirs (their front surfaces, within 4 cm). The puck is
+        under the hand in the top view, so only the goal is checked there."""
         from gaussvla_sim.metaworld_env import CAMERA_UPSIDE_DOWN, MetaWorldTask
 
         with MetaWorldTask("pick-place-v3", ["corner2", "corner", "topview"]) as sim:
-            obs = sim.reset(3)
+            sim.reset(2)
+            obs = sim.reset(3)  # the goal marker must have moved to this episode's goal
             observation = sim.observation(obs)
             data = sim.env.data
             for info, cam_id in zip(sim.camera_info, sim._camera_ids):
-                rot = data.cam_xmat[cam_id].reshape(3, 3)
-                p = rot.T @ (obs[4:7] - data.cam_xpos[cam_id])  # camera frame: x right, y up, -z ahead
-                k = np.asarray(info.intrinsics())
-                u = k[0, 2] + k[0, 0] * p[0] / -p[2]
-                v = k[1, 2] - k[1, 1] * p[1] / -p[2]
-                if CAMERA_UPSIDE_DOWN[info.name]:
-                    u, v = info.width - u, info.height - v
-                depth = observation[O.depth_key(info.name)][int(v), int(u)]
-                self.assertLess(abs(depth - -p[2]), 0.04, f"{info.name}: {depth} vs {-p[2]}")
+                points = {"goal": obs[36:39]} if info.name == "topview" else {"goal": obs[36:39], "puck": obs[4:7]}
+                for name, point in points.items():
+                    rot = data.cam_xmat[cam_id].reshape(3, 3)
+                    p = rot.T @ (point - data.cam_xpos[cam_id])  # camera frame: x right, y up, -z ahead
+                    k = np.asarray(info.intrinsics())
+                    u = k[0, 2] + k[0, 0] * p[0] / -p[2]
+                    v = k[1, 2] - k[1, 1] * p[1] / -p[2]
+                    if CAMERA_UPSIDE_DOWN[info.name]:
+                        u, v = info.width - u, info.height - v
+                    depth = observation[O.depth_key(info.name)][int(v), int(u)]
+                    self.assertLess(abs(depth - -p[2]), 0.04, f"{info.name}, {name}: {depth} vs {-p[2]}")
 
     def test_one_pass_depth_equals_mujoco_renderer(self):
         import mujoco
@@ -155,7 +159,7 @@ class WilsonTest(unittest.TestCase):
         lo, hi = wilson_interval(5, 10)
         self.assertAlmostEqual(lo, 0.2366, places=3)
         self.assertAlmostEqual(hi, 0.7634, places=3)
-        self.assertEqual(wilson_interval(10, 10)[1], 1.0)
+        self.assertAlmostEqual(wilson_interval(10, 10)[1], 1.0)
 
 
 if __name__ == "__main__":

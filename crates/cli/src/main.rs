@@ -42,9 +42,7 @@ struct ConfigArgs {
 impl ConfigArgs {
     fn config(&self, default_preset: &str) -> Result<GaussVlaConfig> {
         let mut cfg = GaussVlaConfig::preset(self.preset.as_deref().unwrap_or(default_preset))?;
-        for s in &self.set {
-            cfg.set(s)?;
-        }
+        cfg.set_all(&self.set)?;
         Ok(cfg)
     }
 }

@@ -218,6 +218,23 @@ impl GaussVlaConfig {
 
     /// Sets one field from `key=value` text (the value is JSON, or a bare string).
     pub fn set(&mut self, assignment: &str) -> Result<()> {
+        self.set_all(&[assignment])
+    }
+
+    /// Sets several fields, then checks the result once (so that related fields, such as
+    /// `image_size` and `patch_size`, can change together in any order).
+    pub fn set_all<S: AsRef<str>>(&mut self, assignments: &[S]) -> Result<()> {
+        let mut cfg = self.clone();
+        for a in assignments {
+            cfg.set_unchecked(a.as_ref())?;
+        }
+        cfg.validate()?;
+        *self = cfg;
+        Ok(())
+    }
+
+    /// Sets one field without checking its relations to the others (call [`Self::validate`]).
+    pub fn set_unchecked(&mut self, assignment: &str) -> Result<()> {
         let (key, value) = assignment
             .split_once('=')
             .ok_or_else(|| ModelError::Config(format!("`{assignment}`: expected key=value")))?;
@@ -234,10 +251,8 @@ impl GaussVlaConfig {
         let parsed = serde_json::from_str::<serde_json::Value>(value)
             .unwrap_or_else(|_| serde_json::Value::String(value.to_string()));
         map.insert(key.to_string(), parsed);
-        let cfg: Self = serde_json::from_value(json)
+        *self = serde_json::from_value(json)
             .map_err(|e| ModelError::Config(format!("field `{key}` = `{value}`: {e}")))?;
-        cfg.validate()?;
-        *self = cfg;
         Ok(())
     }
 

@@ -143,10 +143,12 @@ impl TrainConfig {
             }
             None => GaussVlaConfig::preset(&self.model.preset).map_err(|e| format!("model.preset: {e}"))?,
         };
+        // All fields first, then one check: related fields may change together.
         for (key, value) in &self.model.set {
             let json = serde_json::to_string(value).map_err(|e| format!("model.set.{key}: {e}"))?;
-            cfg.set(&format!("{key}={json}")).map_err(|e| format!("model.set.{key}: {e}"))?;
+            cfg.set_unchecked(&format!("{key}={json}")).map_err(|e| format!("model.set.{key}: {e}"))?;
         }
+        cfg.validate().map_err(|e| format!("model.set: {e}"))?;
         Ok(cfg)
     }
 
@@ -242,6 +244,16 @@ mod tests {
         assert_eq!(model.horizon, 6);
         assert_eq!(model.visual_tokens.name(), "flat2d");
 
+        // Related fields change together, whatever their order (TOML tables are sorted).
+        let text = MINIMAL.replacen("[data]", "[model.set]\nimage_size = 96\npatch_size = 12\n[data]", 1);
+        let model = TrainConfig::from_toml(&text, "t.toml", Path::new(".")).unwrap().model_config().unwrap();
+        assert_eq!((model.image_size, model.patch_size, model.num_patches()), (96, 12, 64));
+        let bad = MINIMAL.replacen("[data]", "[model.set]\nimage_size = 96\n[data]", 1);
+        let e = TrainConfig::from_toml(&bad, "t.toml", Path::new(".")).unwrap_err().to_string();
+        assert!(
+            e.contains("model.set: config: `image_size` (96) must be a multiple of `patch_size` (14)"),
+            "{e}"
+        );
         let bad = MINIMAL.replacen("[data]", "[model.set]\nhorizn = 6\n[data]", 1);
         let e = TrainConfig::from_toml(&bad, "t.toml", Path::new(".")).unwrap_err().to_string();
         assert!(e.starts_with("t.toml: model.set.horizn:") && e.contains("unknown field `horizn`"), "{e}");
