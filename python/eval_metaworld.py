@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -50,6 +49,7 @@ from gaussvla_sim.metaworld_env import (
     MetaWorldTask,
 )
 from gaussvla_sim.observation import image_key
+from gaussvla_sim.stats import wilson_interval
 from gaussvla_sim.tasks import GROUPS, TASKS, resolve_tasks
 
 # GIF frames shorter than this are merged (viewers slow down frames under 20 ms).
@@ -83,17 +83,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(str(e))
     args.cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
     return args
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def rate_entry(successes: int, episodes: int) -> dict:

@@ -2,7 +2,7 @@
 # Creates python/.venv and installs the pinned requirements into it.
 #
 #   ./setup.sh                 everything (Meta-World, MuJoCo, pyarrow, openpi-client): requirements.txt
-#   ./setup.sh --client-only   only the policy-server probe's needs: requirements-client.txt
+#   ./setup.sh --client-only   only what a policy-server client needs: requirements-client.txt
 #
 # Idempotent: a stamp file in .venv records the hash of each requirements file installed, and
 # an unchanged one is skipped. PYTHON selects the interpreter (default python3; 3.10-3.12, as

@@ -6,22 +6,25 @@
 #   4. training of a small GaussVLA (examples/train-metaworld.toml, the trainable patch encoder);
 #   5. `gaussvla serve` on the trained run, and python/eval_metaworld.py against it;
 #   6. the success table (OUT/VARIANT/eval/results.md).
-# Each stage is skipped when its output is complete, so a rerun picks up where one stopped.
+# Each stage is skipped when its output is complete, so a rerun picks up where one stopped
+# (delete a stage's output to redo it).
 #
 #   scripts/metaworld.sh                          # defaults below, about an hour on 2 cores
 #   VARIANT=flat2d scripts/metaworld.sh           # the same data, another ablation
 #
 # Settings (environment): TASKS, EPISODES (demos per task), EVAL_EPISODES (per task), STEPS
 # (training steps), VARIANT (gst | flat2d | nodacot), OUT (runs/metaworld), PORT (8765),
-# MAX_STEPS (per evaluation episode), REPLAN (actions executed per request).
+# MAX_STEPS (per evaluation episode), REPLAN (actions executed per request), GAUSSVLA_BIN (a
+# built `gaussvla` to use instead of the release build).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 TASKS=${TASKS:-reach-v3,button-press-topdown-v3,drawer-close-v3,plate-slide-v3,door-open-v3}
 EPISODES=${EPISODES:-20}
-EVAL_EPISODES=${EVAL_EPISODES:-10}
+EVAL_EPISODES=${EVAL_EPISODES:-20}
 STEPS=${STEPS:-3000}
 VARIANT=${VARIANT:-gst}
+SEED=${SEED:-0}
 OUT=${OUT:-runs/metaworld}
 PORT=${PORT:-8765}
 MAX_STEPS=${MAX_STEPS:-200}
@@ -42,9 +45,13 @@ stage "Python side (python/setup.sh)"
 python/setup.sh
 PY=python/.venv/bin/python
 
-stage "release build of gaussvla"
-cargo build --release -p gaussvla-cli
-BIN=target/release/gaussvla
+if [[ -n ${GAUSSVLA_BIN:-} ]]; then
+  BIN=$GAUSSVLA_BIN
+else
+  stage "release build of gaussvla"
+  cargo build --release -p gaussvla-cli
+  BIN=target/release/gaussvla
+fi
 
 DATA=$OUT/data
 stage "demonstrations: $TASKS, $EPISODES each → $DATA"
@@ -54,15 +61,19 @@ else
   $PY python/generate_metaworld.py --tasks "$TASKS" --episodes-per-task "$EPISODES" --out "$DATA" \
     --max-steps "$MAX_STEPS" --only-successful
 fi
-$BIN dataset check "$DATA" | head -n 12
+$BIN dataset check "$DATA" > "$OUT/dataset-check.txt"
+sed -n 1p "$OUT/dataset-check.txt"
 
-RUN=$OUT/$VARIANT
-CONFIG=$OUT/train-$VARIANT.toml
-stage "training ($VARIANT, $STEPS steps) → $RUN"
+NAME=$VARIANT
+[[ $SEED == 0 ]] || NAME=$VARIANT-seed$SEED
+RUN=$OUT/$NAME
+CONFIG=$OUT/train-$NAME.toml
+stage "training ($VARIANT, seed $SEED, $STEPS steps) → $RUN"
 mkdir -p "$OUT"
 sed -e "s|^root = .*|root = \"$(realpath "$DATA")\"|" \
     -e "s|^output_dir = .*|output_dir = \"$(realpath -m "$RUN")\"|" \
     -e "s|^steps = .*|steps = $STEPS|" \
+    -e "s|^seed = .*|seed = $SEED|" \
     -e "s|^# variant.*|$variant_set|" examples/train-metaworld.toml > "$CONFIG"
 if [[ -f $RUN/latest && -f $RUN/checkpoints/$(cat "$RUN/latest" 2>/dev/null)/config.json ]] \
    && grep -q "step-$(printf %07d "$STEPS")" "$RUN/latest"; then
@@ -75,15 +86,27 @@ fi
 
 EVAL=$RUN/eval
 stage "serving $RUN on 127.0.0.1:$PORT and evaluating $EVAL_EPISODES episodes per task → $EVAL"
-$BIN serve --checkpoint "$RUN" --host 127.0.0.1 --port "$PORT" --quiet > "$OUT/serve-$VARIANT.log" 2>&1 &
-server=$!
-trap 'kill -INT $server 2>/dev/null || true' EXIT
-$PY python/eval_metaworld.py --port "$PORT" --tasks "$TASKS" --episodes-per-task "$EVAL_EPISODES" \
-  --max-steps "$MAX_STEPS" --replan-every "$REPLAN" --out "$EVAL"
-kill -INT $server
-wait $server || true
-trap - EXIT
-tail -n 1 "$OUT/serve-$VARIANT.log"
+evaluated() {  # results of this checkpoint with these settings
+  [[ -f $EVAL/results.json && $RUN/latest -ot $EVAL/results.json ]] && $PY -c '
+import json, sys
+s = json.load(open(sys.argv[1]))["settings"]
+sys.exit(not (s["tasks"] == sys.argv[2].split(",") and s["episodes_per_task"] == int(sys.argv[3])
+              and s["max_steps"] == int(sys.argv[4]) and s["replan_every"] == int(sys.argv[5])))' \
+    "$EVAL/results.json" "$TASKS" "$EVAL_EPISODES" "$MAX_STEPS" "$REPLAN"
+}
+if evaluated; then
+  echo "$EVAL holds the evaluation of this checkpoint; keeping it (delete it to evaluate again)"
+else
+  $BIN serve --checkpoint "$RUN" --host 127.0.0.1 --port "$PORT" --quiet > "$OUT/serve-$NAME.log" 2>&1 &
+  server=$!
+  trap 'kill -INT $server 2>/dev/null || true' EXIT
+  $PY python/eval_metaworld.py --port "$PORT" --tasks "$TASKS" --episodes-per-task "$EVAL_EPISODES" \
+    --max-steps "$MAX_STEPS" --replan-every "$REPLAN" --out "$EVAL"
+  kill -INT $server
+  wait $server || true
+  trap - EXIT
+  tail -n 1 "$OUT/serve-$NAME.log"
+fi
 
 stage "done: $EVAL/results.md"
 cat "$EVAL/results.md"

@@ -1,6 +1,6 @@
 """The observation a gaussvla policy gets: feature names, depth convention and the one function
-that builds the observation dict, shared by the dataset generator (which stores it), the
-evaluation client (which sends it to the policy server) and the server probe.
+that builds the observation dict, shared by the dataset generator (which stores it) and the
+evaluation client (which sends it to the policy server).
 
 Only numpy is needed here, so that the client-only install can use it.
 

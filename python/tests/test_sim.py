@@ -151,15 +151,23 @@ class MetaWorldTest(unittest.TestCase):
         self.assertTrue(ep["success"])
 
 
-class WilsonTest(unittest.TestCase):
-    @unittest.skipUnless(HAVE_SIM, "needs metaworld (eval_metaworld imports it)")
-    def test_known_values(self):
-        from eval_metaworld import wilson_interval
+class IntervalTest(unittest.TestCase):
+    def test_wilson_known_values(self):
+        from gaussvla_sim.stats import wilson_interval
 
         lo, hi = wilson_interval(5, 10)
         self.assertAlmostEqual(lo, 0.2366, places=3)
         self.assertAlmostEqual(hi, 0.7634, places=3)
         self.assertAlmostEqual(wilson_interval(10, 10)[1], 1.0)
+
+    def test_newcombe_difference(self):
+        from compare_variants import newcombe_difference
+
+        # Newcombe (1998), Table II, example (a): 56/70 vs 48/80 → 0.2000 (0.0524, 0.3339).
+        d, lo, hi = newcombe_difference(48, 80, 56, 70)
+        self.assertAlmostEqual(d, 0.2, places=4)
+        self.assertAlmostEqual(lo, 0.0524, places=3)
+        self.assertAlmostEqual(hi, 0.3339, places=3)
 
 
 if __name__ == "__main__":
