@@ -40,34 +40,18 @@ fn trained_run() -> &'static (PathBuf, TrainConfig) {
         std::fs::create_dir_all(&dir).unwrap();
         let spec = GenerateSpec { episodes: 12, frames: 10, image_size: 64, seed: 2, ..Default::default() };
         generate::write_dataset(&dir.join("dataset"), &spec).unwrap();
-        let text = format!(
-            r#"
-            [model]
-            preset = "tiny"
-            [data]
-            root = "dataset"
-            [[data.cameras]]
-            image = "observation.images.top"
-            depth = "observation.images.top_depth"
-            depth_scale = 0.001
-            fovy_deg = {fovy}
-            [[data.cameras]]
-            image = "observation.images.side"
-            flip = "rotate180"
-            depth = "observation.images.side_depth"
-            depth_scale = 0.001
-            fovy_deg = {fovy}
-            [train]
-            output_dir = "run"
-            steps = 40
-            batch_size = 8
-            lr = 2e-3
-            log_every = 20
-            val_every = 40
-            checkpoint_every = 40
-            "#,
-            fovy = generate::FOVY_DEG
-        );
+        // The example config, pointed at this directory and shortened.
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../examples/train-generated.toml"
+        ))
+        .unwrap()
+        .replace("../runs/demo-data", "dataset")
+        .replace("../runs/demo", "run")
+        .replace("steps = 300", "steps = 40")
+        .replace("batch_size = 32", "batch_size = 8")
+        .replace("val_every = 100", "val_every = 40")
+        .replace("checkpoint_every = 100", "checkpoint_every = 40");
         let cfg = TrainConfig::from_toml(&text, "train.toml", &dir).unwrap();
         run(&cfg, &RunOptions { quiet: true, ..Default::default() }).unwrap();
         (dir.join("run"), cfg)
