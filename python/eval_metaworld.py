@@ -39,18 +39,16 @@ from typing import Callable
 import numpy as np
 from PIL import Image
 
+from gaussvla_sim.cli import add_episode_arguments, parse_episode_arguments
 from gaussvla_sim.client import action_chunk, close, connect, jsonable, server_infer_ms
 from gaussvla_sim.metaworld_env import (
     ACTION_DIM,
-    DEFAULT_CAMERAS,
-    DEFAULT_IMAGE_SIZE,
     FPS,
-    MAX_PATH_LENGTH,
     MetaWorldTask,
 )
 from gaussvla_sim.observation import image_key
 from gaussvla_sim.stats import wilson_interval
-from gaussvla_sim.tasks import GROUPS, TASKS, resolve_tasks
+from gaussvla_sim.tasks import GROUPS, TASKS
 
 # GIF frames shorter than this are merged (viewers slow down frames under 20 ms).
 MIN_GIF_FRAME_MS = 40
@@ -63,25 +61,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--host", default="127.0.0.1", help="policy server host (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="policy server port (default 8000)")
     p.add_argument("--wait-s", type=float, default=60.0, help="keep trying to connect this long (default 60 s)")
-    p.add_argument("--tasks", required=True, help="comma-separated task names, groups (easy, medium, hard, very_hard) or all")
-    p.add_argument("--episodes-per-task", type=int, default=10, help="episodes per task (default 10)")
-    p.add_argument("--max-steps", type=int, default=200, help=f"step limit per episode (default 200, at most {MAX_PATH_LENGTH})")
+    add_episode_arguments(p, default_seed=1000)
     p.add_argument("--replan-every", type=int, default=4, help="actions executed per request (default 4)")
-    p.add_argument("--seed", type=int, default=1000, help="seed of the first episode of each task (default 1000)")
     p.add_argument("--out", type=Path, required=True, help="output directory (created; results are overwritten)")
     p.add_argument("--videos", type=int, default=2, help="GIFs of the first N episodes of each task (default 2)")
-    p.add_argument("--image-size", type=int, default=DEFAULT_IMAGE_SIZE, help=f"side of the square images (default {DEFAULT_IMAGE_SIZE})")
-    p.add_argument("--cameras", default=",".join(DEFAULT_CAMERAS), help=f"comma-separated cameras (default {','.join(DEFAULT_CAMERAS)})")
-    args = p.parse_args(argv)
-    if not 1 <= args.max_steps <= MAX_PATH_LENGTH:
-        p.error(f"--max-steps must be in 1..{MAX_PATH_LENGTH}")
-    if args.episodes_per_task < 1 or args.replan_every < 1 or args.videos < 0:
-        p.error("need --episodes-per-task >= 1, --replan-every >= 1, --videos >= 0")
-    try:
-        args.tasks = resolve_tasks(args.tasks)
-    except ValueError as e:
-        p.error(str(e))
-    args.cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    args = parse_episode_arguments(p, argv)
+    if args.replan_every < 1 or args.videos < 0:
+        p.error("need --replan-every >= 1 and --videos >= 0")
     return args
 
 

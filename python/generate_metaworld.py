@@ -29,13 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
+from gaussvla_sim.cli import add_episode_arguments, parse_episode_arguments
 from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, image_feature, vector_feature
 from gaussvla_sim.metaworld_env import (
     ACTION_NAMES,
-    DEFAULT_CAMERAS,
-    DEFAULT_IMAGE_SIZE,
     FPS,
-    MAX_PATH_LENGTH,
     STATE_NAMES,
     MetaWorldTask,
 )
@@ -47,7 +45,6 @@ from gaussvla_sim.observation import (
     depth_to_millimetres,
     image_key,
 )
-from gaussvla_sim.tasks import resolve_tasks
 
 # Attempts per requested episode before --only-successful gives up on a task.
 MAX_ATTEMPTS_PER_EPISODE = 3
@@ -55,27 +52,15 @@ MAX_ATTEMPTS_PER_EPISODE = 3
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tasks", required=True, help="comma-separated task names (e.g. reach-v3), groups (easy, medium, hard, very_hard) or all")
-    p.add_argument("--episodes-per-task", type=int, default=10, help="episodes kept per task (default 10)")
+    add_episode_arguments(p, default_seed=0)
     p.add_argument("--out", type=Path, required=True, help="dataset directory to create (must not exist or be empty)")
-    p.add_argument("--image-size", type=int, default=DEFAULT_IMAGE_SIZE, help=f"side of the square images (default {DEFAULT_IMAGE_SIZE})")
-    p.add_argument("--cameras", default=",".join(DEFAULT_CAMERAS), help=f"comma-separated cameras (default {','.join(DEFAULT_CAMERAS)})")
-    p.add_argument("--seed", type=int, default=0, help="seed of the first episode of each task (default 0)")
-    p.add_argument("--max-steps", type=int, default=200, help=f"step limit per episode (default 200, at most {MAX_PATH_LENGTH})")
     p.add_argument("--after-success", type=int, default=10, help="steps recorded after the first success (default 10)")
     p.add_argument("--action-noise", type=float, default=0.0, help="std of Gaussian noise added to the executed action (default 0)")
     p.add_argument("--only-successful", action="store_true", help="keep only episodes in which the expert succeeds")
     p.add_argument("--file-size-mb", type=float, default=100.0, help="start a new data file beyond this size (default 100, as LeRobot)")
-    args = p.parse_args(argv)
-    if not 1 <= args.max_steps <= MAX_PATH_LENGTH:
-        p.error(f"--max-steps must be in 1..{MAX_PATH_LENGTH}")
-    if args.episodes_per_task < 1 or args.image_size < 8 or args.action_noise < 0 or args.after_success < 0:
-        p.error("need --episodes-per-task >= 1, --image-size >= 8, --action-noise >= 0, --after-success >= 0")
-    try:
-        args.tasks = resolve_tasks(args.tasks)
-    except ValueError as e:
-        p.error(str(e))
-    args.cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    args = parse_episode_arguments(p, argv)
+    if args.action_noise < 0 or args.after_success < 0:
+        p.error("need --action-noise >= 0 and --after-success >= 0")
     return args
 
 

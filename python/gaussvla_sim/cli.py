@@ -1,0 +1,34 @@
+"""Command-line options that the generator and the evaluation client share: which tasks, how
+many episodes from which seed, the step limit, and the cameras and image size (which must
+match between the demonstrations and the evaluation)."""
+
+from __future__ import annotations
+
+import argparse
+
+from gaussvla_sim.metaworld_env import DEFAULT_CAMERAS, DEFAULT_IMAGE_SIZE, MAX_PATH_LENGTH
+from gaussvla_sim.tasks import resolve_tasks
+
+
+def add_episode_arguments(p: argparse.ArgumentParser, default_seed: int) -> None:
+    p.add_argument("--tasks", required=True, help="comma-separated task names (e.g. reach-v3), groups (easy, medium, hard, very_hard) or all")
+    p.add_argument("--episodes-per-task", type=int, default=10, help="episodes per task (default 10)")
+    p.add_argument("--seed", type=int, default=default_seed, help=f"seed of the first episode of each task (default {default_seed})")
+    p.add_argument("--max-steps", type=int, default=200, help=f"step limit per episode (default 200, at most {MAX_PATH_LENGTH})")
+    p.add_argument("--image-size", type=int, default=DEFAULT_IMAGE_SIZE, help=f"side of the square images (default {DEFAULT_IMAGE_SIZE})")
+    p.add_argument("--cameras", default=",".join(DEFAULT_CAMERAS), help=f"comma-separated cameras (default {','.join(DEFAULT_CAMERAS)})")
+
+
+def parse_episode_arguments(p: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parses, checks the shared options, resolves task groups and splits the camera list."""
+    args = p.parse_args(argv)
+    if not 1 <= args.max_steps <= MAX_PATH_LENGTH:
+        p.error(f"--max-steps must be in 1..{MAX_PATH_LENGTH}")
+    if args.episodes_per_task < 1 or args.image_size < 8:
+        p.error("need --episodes-per-task >= 1 and --image-size >= 8")
+    try:
+        args.tasks = resolve_tasks(args.tasks)
+    except ValueError as e:
+        p.error(str(e))
+    args.cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    return args
