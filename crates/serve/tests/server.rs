@@ -34,28 +34,31 @@ const SEED: u64 = 11;
 /// A run directory of the tiny model trained 40 steps on generated data (built once).
 fn trained_run() -> &'static (PathBuf, TrainConfig) {
     static RUN: OnceLock<(PathBuf, TrainConfig)> = OnceLock::new();
-    RUN.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("gaussvla-serve-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        let spec = GenerateSpec { episodes: 12, frames: 10, image_size: 64, seed: 2, ..Default::default() };
-        generate::write_dataset(&dir.join("dataset"), &spec).unwrap();
-        // The example config, pointed at this directory and shortened.
-        let text = std::fs::read_to_string(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../examples/train-generated.toml"
-        ))
-        .unwrap()
-        .replace("../runs/demo-data", "dataset")
-        .replace("../runs/demo", "run")
-        .replace("steps = 300", "steps = 40")
-        .replace("batch_size = 32", "batch_size = 8")
-        .replace("val_every = 100", "val_every = 40")
-        .replace("checkpoint_every = 100", "checkpoint_every = 40");
-        let cfg = TrainConfig::from_toml(&text, "train.toml", &dir).unwrap();
-        run(&cfg, &RunOptions { quiet: true, ..Default::default() }).unwrap();
-        (dir.join("run"), cfg)
-    })
+    RUN.get_or_init(|| train_run("default", ""))
+}
+
+/// Trains the example config, shortened, with `model_set` lines in `[model.set]`, under a
+/// fresh directory named by `tag`.
+fn train_run(tag: &str, model_set: &str) -> (PathBuf, TrainConfig) {
+    let dir = std::env::temp_dir().join(format!("gaussvla-serve-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let spec = GenerateSpec { episodes: 12, frames: 10, image_size: 64, seed: 2, ..Default::default() };
+    generate::write_dataset(&dir.join("dataset"), &spec).unwrap();
+    // The example config, pointed at this directory and shortened.
+    let text =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/train-generated.toml"))
+            .unwrap()
+            .replace("[data]", &format!("[model.set]\n{model_set}\n\n[data]"))
+            .replace("../runs/demo-data", "dataset")
+            .replace("../runs/demo", "run")
+            .replace("steps = 300", "steps = 40")
+            .replace("batch_size = 32", "batch_size = 8")
+            .replace("val_every = 100", "val_every = 40")
+            .replace("checkpoint_every = 100", "checkpoint_every = 40");
+    let cfg = TrainConfig::from_toml(&text, "train.toml", &dir).unwrap();
+    run(&cfg, &RunOptions { quiet: true, ..Default::default() }).unwrap();
+    (dir.join("run"), cfg)
 }
 
 fn server(config: ServerConfig) -> ServerHandle {
@@ -432,4 +435,45 @@ fn openpi_client_from_pypi_drives_the_server() {
     for (a, b) in served.iter().zip(&expected) {
         assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "served {served:?}\nexpected {expected:?}");
     }
+}
+
+#[test]
+fn each_connection_keeps_its_last_t_obs_frames() {
+    let (run_dir, cfg) = train_run("tobs2", "t_obs = 2");
+    let policy = ServedPolicy::load(&run_dir, SEED, None).unwrap();
+    assert_eq!(policy.config.t_obs, 2);
+    let handle = start(
+        policy,
+        "127.0.0.1:0".parse().unwrap(),
+        ServerConfig { log_connections: false, ..Default::default() },
+    )
+    .unwrap();
+    let requests: Vec<Value> = [2, 3].map(|t| dataset_request(&cfg.data.root, t, generate::TASK)).into();
+    let served: Vec<Vec<f32>> = runtime().block_on(async {
+        let mut ws = connect(&handle).await;
+        let mut out = Vec::new();
+        for r in &requests {
+            let Message::Binary(reply) = ask(&mut ws, packed(r)).await else { panic!("expected actions") };
+            out.push(actions_of(&reply));
+        }
+        out
+    });
+    handle.shutdown().unwrap();
+    // The first request is seen as [f2, f2] (the first frame repeated, as training windows
+    // start), the second as [f2, f3]; the same noise sequence from the same seed.
+    let mut policy = ServedPolicy::load(&run_dir, SEED, None).unwrap();
+    let prepared: Vec<_> = requests.iter().map(|r| policy.observation.prepare(r).unwrap()).collect();
+    let frame = |i: usize| std::sync::Arc::new(prepared[i].frame.clone());
+    for (k, window) in [[0, 0], [0, 1]].iter().enumerate() {
+        let input = gaussvla_serve::runtime::InferInput {
+            frames: window.iter().map(|&i| frame(i)).collect(),
+            intrinsics: prepared[window[1]].intrinsics.clone(),
+            language: prepared[window[1]].language.clone(),
+        };
+        let expected = policy.infer(&[&input]).unwrap().remove(0);
+        for (a, b) in served[k].iter().zip(&expected) {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "request {k}: {:?} vs {expected:?}", served[k]);
+        }
+    }
+    assert_ne!(served[0], served[1]);
 }
