@@ -315,6 +315,14 @@ fn a_client_that_does_not_read_is_dropped_and_others_are_served() {
                 break;
             }
         }
+        // The client's sends fail once the server has closed the socket, which can be just
+        // before the server counts the drop: wait for the count.
+        let counted = Instant::now();
+        while handle.stats.dropped.load(std::sync::atomic::Ordering::Relaxed) == 0
+            && counted.elapsed() < Duration::from_secs(5)
+        {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
         assert_eq!(
             handle.stats.dropped.load(std::sync::atomic::Ordering::Relaxed),
             1,
