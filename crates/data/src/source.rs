@@ -88,6 +88,17 @@ pub enum SemanticKind {
     Features,
 }
 
+impl SemanticKind {
+    /// Features when every camera names a `semantic` feature, pixels when none does.
+    pub fn of_cameras(cameras: &[CameraSpec]) -> std::result::Result<Self, String> {
+        match cameras.iter().filter(|c| c.semantic.is_some()).count() {
+            0 => Ok(Self::Pixels),
+            n if n == cameras.len() => Ok(Self::Features),
+            _ => Err("either every camera gives `semantic` features or none does".to_string()),
+        }
+    }
+}
+
 enum Stream {
     /// Encoded image bytes per frame.
     Images(ImageStore),
@@ -180,16 +191,7 @@ impl SampleSource {
         for (m, cam) in spec.cameras.iter().enumerate() {
             cameras.push(load_camera(&dataset, m, cam, &shape, lazy)?);
         }
-        let features = cameras.iter().filter(|c| matches!(c.stream, Stream::Features(_))).count();
-        let semantic = match features {
-            0 => SemanticKind::Pixels,
-            n if n == cameras.len() => SemanticKind::Features,
-            _ => {
-                return Err(config_err(
-                    "either every camera gives `semantic` features or none does".to_string(),
-                ))
-            }
-        };
+        let semantic = SemanticKind::of_cameras(&spec.cameras).map_err(config_err)?;
         let task_of_frame = dataset.read_task_index()?;
         let texts: Vec<String> = if dataset.tasks.is_empty() {
             let n = task_of_frame.iter().max().map_or(0, |t| t + 1);

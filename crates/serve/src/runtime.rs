@@ -98,17 +98,8 @@ impl ServedPolicy {
         let train =
             TrainConfig::load(&train_path).map_err(|e| ServeError(format!("{}: {}", e.file, e.message)))?;
         let shape = sample_shape(&config);
-        let with_features = train.data.cameras.iter().filter(|c| c.semantic.is_some()).count();
-        let semantic = match with_features {
-            0 => SemanticKind::Pixels,
-            n if n == train.data.cameras.len() => SemanticKind::Features,
-            _ => {
-                return Err(ServeError(format!(
-                    "{}: either every camera gives `semantic` features or none does",
-                    train_path.display()
-                )))
-            }
-        };
+        let semantic = SemanticKind::of_cameras(&train.data.cameras)
+            .map_err(|e| ServeError(format!("{}: {e}", train_path.display())))?;
         let encoder = load_encoder(&dir, &config, &device)?;
         if semantic == SemanticKind::Pixels && encoder.is_none() {
             return Err(ServeError(format!(
@@ -187,14 +178,9 @@ impl ServedPolicy {
             self.rng.random(),
             dev,
         )?;
-        let actions = self.model.sample(&inputs, &noise)?;
-        let mut chunks = Vec::with_capacity(b);
-        for i in 0..b {
-            let mut chunk = actions.get(i)?.flatten_all()?.to_vec1::<f32>()?;
-            self.normalizer.unnormalize(&mut chunk);
-            chunks.push(chunk);
-        }
-        Ok(chunks)
+        let mut actions = self.model.sample(&inputs, &noise)?.flatten_all()?.to_vec1::<f32>()?;
+        self.normalizer.unnormalize(&mut actions);
+        Ok(actions.chunks(cfg.horizon * cfg.action_dim).map(<[f32]>::to_vec).collect())
     }
 
     /// What the server sends when a client connects.
