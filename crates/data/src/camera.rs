@@ -213,11 +213,9 @@ fn is_tiff(bytes: &[u8]) -> bool {
     bytes.starts_with(b"II*\0") || bytes.starts_with(b"MM\0*")
 }
 
-/// A depth map of finite metres, `w` × `h` row-major.
+/// A depth map in metres, `w` × `h` row-major; non-finite and non-positive values mark pixels
+/// without a measurement (see [`valid_sensor_depth`]).
 pub fn depth_map(w: u32, h: u32, values: Vec<f32>) -> Result<ImageBuffer<Luma<f32>, Vec<f32>>, String> {
-    if let Some(v) = values.iter().find(|v| !v.is_finite()) {
-        return Err(format!("depth image holds a non-finite value ({v})"));
-    }
     ImageBuffer::from_raw(w, h, values).ok_or_else(|| "depth image has an inconsistent size".to_string())
 }
 
@@ -251,27 +249,110 @@ fn decode_tiff_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, 
     depth_map(w, h, values)
 }
 
-/// Depth at the P patch centres of the flipped, resized image (paper Eq. 2), nearest stored
-/// pixel: patch (i, j) has centre ((j + ½)·p, (i + ½)·p) in pixels of the `size` image.
+/// Whether a sensor depth value is a measurement: finite and positive (RGB-D cameras and
+/// simulators write 0, or NaN, where they measured nothing).
+pub fn valid_sensor_depth(v: f32) -> bool {
+    v.is_finite() && v > 0.0
+}
+
+/// Depth at the P patch centres of a sensor's depth map (paper Eq. 2), after the camera's flip:
+/// [`patch_centre_depth`] with invalid pixels skipped.
 pub fn sample_patch_depth(
     depth: &mut ImageBuffer<Luma<f32>, Vec<f32>>,
     flip: Flip,
     size: usize,
     patch_size: usize,
-) -> Vec<f32> {
+) -> Result<Vec<f32>, String> {
     flip.apply(depth);
-    let (w, h) = (depth.width() as usize, depth.height() as usize);
+    let dims = (depth.width() as usize, depth.height() as usize);
+    patch_centre_depth(depth.as_raw(), dims, size, patch_size, valid_sensor_depth)
+}
+
+/// The median (mean of the middle two for an even count) of a non-empty slice, sorted in place.
+pub fn median(values: &mut [f32]) -> f32 {
+    values.sort_by(f32::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    }
+}
+
+/// Depth at the P patch centres (paper Eq. 2) of the `size` × `size` encoder image, read from
+/// a `width` × `height` map of the same view (any resolution): patch (i, j) has centre
+/// ((j + ½)·p, (i + ½)·p) in encoder pixels, which is bilinearly interpolated between the four
+/// nearest map pixels (pixel centres at half-integers, PyTorch's `align_corners=False`, clamped
+/// at the border). Pixels failing `valid` are skipped and the weights of the others
+/// renormalised; a centre with no valid neighbour takes the median of the valid pixels of its
+/// patch, and a patch with none the median of the image's other patches. A map with no valid
+/// pixel at all is an error.
+pub fn patch_centre_depth(
+    map: &[f32],
+    (width, height): (usize, usize),
+    size: usize,
+    patch_size: usize,
+    valid: impl Fn(f32) -> bool,
+) -> Result<Vec<f32>, String> {
+    if width == 0 || height == 0 || map.len() != width * height {
+        return Err(format!(
+            "a {width}×{height} depth map needs {} values, has {}",
+            width * height,
+            map.len()
+        ));
+    }
     let grid = size / patch_size;
-    let mut out = Vec::with_capacity(grid * grid);
+    let (sx, sy) = (width as f64 / size as f64, height as f64 / size as f64);
+    let at = |x: usize, y: usize| map[y * width + x];
+    let mut out: Vec<Option<f32>> = Vec::with_capacity(grid * grid);
     for i in 0..grid {
         for j in 0..grid {
-            let (u, v) = ((j as f64 + 0.5) * patch_size as f64, (i as f64 + 0.5) * patch_size as f64);
-            let x = ((u * w as f64 / size as f64) as usize).min(w - 1);
-            let y = ((v * h as f64 / size as f64) as usize).min(h - 1);
-            out.push(depth.get_pixel(x as u32, y as u32).0[0]);
+            let u = (j as f64 + 0.5) * patch_size as f64;
+            let v = (i as f64 + 0.5) * patch_size as f64;
+            let x = (u * sx - 0.5).clamp(0.0, (width - 1) as f64);
+            let y = (v * sy - 0.5).clamp(0.0, (height - 1) as f64);
+            let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+            let (x1, y1) = ((x0 + 1).min(width - 1), (y0 + 1).min(height - 1));
+            let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+            let taps = [
+                (x0, y0, (1.0 - fx) * (1.0 - fy)),
+                (x1, y0, fx * (1.0 - fy)),
+                (x0, y1, (1.0 - fx) * fy),
+                (x1, y1, fx * fy),
+            ];
+            let (mut sum, mut weight) = (0f64, 0f64);
+            for (tx, ty, w) in taps {
+                let d = at(tx, ty);
+                if w > 0.0 && valid(d) {
+                    sum += w * d as f64;
+                    weight += w;
+                }
+            }
+            if weight > 0.0 {
+                out.push(Some((sum / weight) as f32));
+                continue;
+            }
+            // Fall back to the valid pixels of the patch's window in the map.
+            let span = |k: usize, scale: f64, n: usize| {
+                let lo = ((k * patch_size) as f64 * scale).floor() as usize;
+                let hi = (((k + 1) * patch_size) as f64 * scale).ceil() as usize;
+                (lo.min(n - 1), hi.clamp(lo + 1, n))
+            };
+            let ((xa, xb), (ya, yb)) = (span(j, sx, width), span(i, sy, height));
+            let mut inside: Vec<f32> = (ya..yb)
+                .flat_map(|yy| (xa..xb).map(move |xx| (xx, yy)))
+                .map(|(xx, yy)| at(xx, yy))
+                .filter(|d| valid(*d))
+                .collect();
+            out.push((!inside.is_empty()).then(|| median(&mut inside)));
         }
     }
-    out
+    let mut known: Vec<f32> = out.iter().flatten().copied().collect();
+    if known.is_empty() {
+        return Err(format!("the {width}×{height} depth map has no valid pixel"));
+    }
+    let fallback = median(&mut known);
+    Ok(out.into_iter().map(|d| d.unwrap_or(fallback)).collect())
 }
 
 #[cfg(test)]
@@ -321,11 +402,50 @@ mod tests {
         let same = prepare_rgb(img, Flip::None, 4);
         assert!(same.pixels[0] > 0.2);
 
-        let values: Vec<f32> = (0..16).map(|v| v as f32).collect();
-        let mut depth = ImageBuffer::from_raw(4, 4, values).unwrap();
-        // 2×2 patches of side 2 on a 4×4 image: centres at pixels (1, 1), (3, 1), (1, 3), (3, 3).
-        assert_eq!(sample_patch_depth(&mut depth.clone(), Flip::None, 4, 2), vec![5.0, 7.0, 13.0, 15.0]);
-        assert_eq!(sample_patch_depth(&mut depth, Flip::Horizontal, 4, 2), vec![6.0, 4.0, 14.0, 12.0]);
+        let values: Vec<f32> = (1..17).map(|v| v as f32).collect();
+        let depth = ImageBuffer::from_raw(4, 4, values).unwrap();
+        // 2×2 patches of side 2 on a 4×4 image: centres at (1, 1), (3, 1), (1, 3), (3, 3) in
+        // pixel-edge coordinates, i.e. between pixels 0 and 1 (and 2 and 3) of the map.
+        let sample = |d: &ImageBuffer<Luma<f32>, Vec<f32>>, flip| {
+            sample_patch_depth(&mut d.clone(), flip, 4, 2).unwrap()
+        };
+        assert_eq!(sample(&depth, Flip::None), vec![3.5, 5.5, 11.5, 13.5]);
+        assert_eq!(sample(&depth, Flip::Horizontal), vec![5.5, 3.5, 13.5, 11.5]);
+    }
+
+    #[test]
+    fn patch_depth_is_bilinear_and_skips_invalid_pixels() {
+        // A horizontal ramp sampled at other resolutions: bilinear reproduces it exactly.
+        let map: Vec<f32> = (0..8 * 6).map(|k| 1.0 + (k % 8) as f32).collect();
+        let d = patch_centre_depth(&map, (8, 6), 16, 4, valid_sensor_depth).unwrap();
+        // Patch centres u = 2, 6, 10, 14 of 16 → map x = u·8/16 − ½ = 0.5, 2.5, 4.5, 6.5.
+        assert_eq!(&d[..4], &[1.5, 3.5, 5.5, 7.5]);
+        // Zeros are holes: the valid neighbours' weights are renormalised…
+        let mut holes = map.clone();
+        holes[0] = 0.0;
+        holes[8] = f32::NAN;
+        let d = patch_centre_depth(&holes, (8, 6), 16, 4, valid_sensor_depth).unwrap();
+        assert_eq!(d[0], 2.0);
+        // …a centre without valid neighbours takes its patch's median…
+        let mut block = map.clone();
+        for k in [0, 1, 8, 9] {
+            block[k] = 0.0;
+        }
+        let d = patch_centre_depth(&block, (8, 6), 16, 4, valid_sensor_depth).unwrap();
+        assert!(d[0] > 0.0 && d[0].is_finite());
+        // …and a patch without any, the median of the others.
+        let mut column = map.clone();
+        for y in 0..6 {
+            for x in 0..2 {
+                column[y * 8 + x] = 0.0;
+            }
+        }
+        let d = patch_centre_depth(&column, (8, 6), 16, 4, valid_sensor_depth).unwrap();
+        assert_eq!(d[0], 5.5);
+        assert!(patch_centre_depth(&[0.0; 4], (2, 2), 4, 2, valid_sensor_depth)
+            .unwrap_err()
+            .contains("no valid pixel"));
+        assert!(patch_centre_depth(&[1.0; 3], (2, 2), 4, 2, valid_sensor_depth).is_err());
     }
 
     #[test]
@@ -350,7 +470,9 @@ mod tests {
             .unwrap()
             .write_image::<tiff::encoder::colortype::Gray32Float>(2, 1, &[f32::NAN, 0.5])
             .unwrap();
-        assert!(decode_depth(nan.get_ref(), 1.0).unwrap_err().contains("non-finite"));
+        // NaN marks a pixel without a measurement: it decodes, and sampling skips it.
+        let mut with_hole = decode_depth(nan.get_ref(), 1.0).unwrap();
+        assert_eq!(sample_patch_depth(&mut with_hole, Flip::None, 2, 2).unwrap(), vec![0.5]);
         let truncated = &tif.get_ref()[..12];
         assert!(decode_depth(truncated, 1.0).unwrap_err().contains("undecodable depth TIFF"));
         assert!(decode_depth(b"not an image", 1.0).unwrap_err().contains("undecodable"));

@@ -272,12 +272,15 @@ impl SampleSource {
                 }
                 match (&cam.depth, &cam.spec.depth) {
                     (Some(bytes), Some(feature)) => {
+                        let bad = |m: String| DataError::Stats {
+                            file: data_file(),
+                            message: format!("{}: {m}", at(feature)),
+                        };
                         let mut d = decode_depth(&bytes.get(&self.dataset, frame)?, cam.spec.depth_scale)
-                            .map_err(|m| DataError::Stats {
-                                file: data_file(),
-                                message: format!("{}: {m}", at(feature)),
-                            })?;
-                        depth.extend(sample_patch_depth(&mut d, cam.spec.flip, size, s.patch_size));
+                            .map_err(bad)?;
+                        depth.extend(
+                            sample_patch_depth(&mut d, cam.spec.flip, size, s.patch_size).map_err(bad)?,
+                        );
                     }
                     _ => depth.extend(std::iter::repeat_n(1.0, p)),
                 }

@@ -221,7 +221,9 @@ impl ObservationSpec {
                     let a = array(key)?;
                     let mut depth = depth_image(key, &a, cam.depth_scale, image_size)?;
                     let dims = (depth.width() as usize, depth.height() as usize);
-                    frame.depth.extend(sample_patch_depth(&mut depth, cam.flip, size, s.patch_size));
+                    let patch_depth = sample_patch_depth(&mut depth, cam.flip, size, s.patch_size)
+                        .map_err(|e| format!("`{key}`: {e}"))?;
+                    frame.depth.extend(patch_depth);
                     Some(dims)
                 }
                 _ => {

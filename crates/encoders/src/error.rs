@@ -1,0 +1,20 @@
+//! Errors of the encoders: each names the file, tensor or field at fault.
+
+#[derive(Debug, thiserror::Error)]
+pub enum EncoderError {
+    /// Weights or configs absent, unreadable or of the wrong shape.
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
+    /// Images, prompts or depth maps the encoders cannot take.
+    #[error("input: {0}")]
+    Input(String),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+pub type Result<T> = std::result::Result<T, EncoderError>;
+
+/// Prefixes a candle error (e.g. a missing tensor) with the checkpoint it came from.
+pub(crate) fn in_checkpoint(what: &str) -> impl Fn(candle_core::Error) -> EncoderError + '_ {
+    move |e| EncoderError::Checkpoint(format!("{what}: {e}"))
+}
