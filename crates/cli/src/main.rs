@@ -2,6 +2,7 @@
 
 mod bench;
 mod dataset;
+mod encode;
 mod info;
 mod serve;
 
@@ -104,6 +105,9 @@ enum Command {
         #[arg(long, value_enum, default_value_t = SaveDtype::F32)]
         dtype: SaveDtype,
     },
+    /// Camera images and an instruction through the frozen encoders (SigLIP, Depth-Anything-V2
+    /// or a depth sensor, CLIP) to the policy inputs of MODEL.md §2.
+    Encode(encode::EncodeArgs),
     /// One velocity evaluation with its losses on explicit inputs (MODEL.md §9).
     Forward(IoArgs),
     /// Sample actions with the Euler sampler from explicit noise (MODEL.md §9).
@@ -194,6 +198,7 @@ fn run(cli: Cli) -> Result<()> {
             let params: usize = weights.values().map(|t| t.elem_count()).sum();
             println!("wrote {} ({} parameters, {} tensors, {dtype:?})", out.display(), params, weights.len());
         }
+        Command::Encode(args) => encode::run(args, &device)?,
         Command::Forward(io) => run_io(&io, &device, false)?,
         Command::Sample(io) => run_io(&io, &device, true)?,
         Command::Info { checkpoint, config } => {

@@ -55,6 +55,11 @@ fn looks_like_repo_id(name: &str) -> bool {
         })
 }
 
+/// Files the fetch command in errors also names: used when present (processor settings,
+/// special tokens), never required.
+pub const SUGGESTED_FILES: [&str; 3] =
+    ["preprocessor_config.json", "tokenizer_config.json", "special_tokens_map.json"];
+
 /// Finds a model named by a path or a repository id; `required` are the files it needs
 /// (`what` names the encoder in errors, e.g. "semantic encoder").
 pub fn locate(name: &str, required: &[&str], what: &str) -> Result<ModelFiles> {
@@ -95,13 +100,17 @@ pub fn locate_in(name: &str, required: &[&str], what: &str, cache: &Path) -> Res
     let missing: Vec<&str> =
         required.iter().zip(&found).filter(|(_, p)| p.is_none()).map(|(f, _)| *f).collect();
     let repo_dir = cache.join(format!("models--{}", name.replace('/', "--")));
+    // The optional files that go with these: image processors with weights, special tokens
+    // with a tokenizer.
+    let extra: &[&str] =
+        if required.contains(&"tokenizer.json") { &SUGGESTED_FILES[1..] } else { &SUGGESTED_FILES[..1] };
     Err(EncoderError::Checkpoint(format!(
         "{what} `{name}`: {} not found. Looked in the Hugging Face cache at {} (set HF_HUB_CACHE or \
          HF_HOME for another cache; gaussvla never downloads). Fetch the files with\n    \
          hf download {name} {}\nor name a local directory that holds them.",
         missing.join(", "),
         repo_dir.display(),
-        required.join(" ")
+        required.iter().chain(extra).copied().collect::<Vec<_>>().join(" ")
     )))
 }
 
