@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
+use gaussvla_encoders::EncoderSpec;
 use gaussvla_serve::loadtest::{self, LoadSpec};
 use gaussvla_serve::server::{wait_for_interrupt, ServerConfig};
 use gaussvla_serve::ServedPolicy;
@@ -29,6 +30,48 @@ pub struct ServeArgs {
     /// No line per connection.
     #[arg(long)]
     quiet: bool,
+    #[command(flatten)]
+    encoders: EncoderOverrides,
+}
+
+/// Where to find the frozen encoders of a run trained on them, when not where training found
+/// them (each defaults to the run's `[encoders]`).
+#[derive(clap::Args)]
+struct EncoderOverrides {
+    /// SigLIP: a directory in Hugging Face layout or a repository id in the HF cache.
+    #[arg(long)]
+    semantic_encoder: Option<String>,
+    /// Depth-Anything-V2: a directory, an original weights file, a repository id, or `none`.
+    #[arg(long)]
+    depth_encoder: Option<String>,
+    /// CLIP with its tokenizer.
+    #[arg(long)]
+    language_encoder: Option<String>,
+}
+
+impl EncoderOverrides {
+    /// The run's encoders with these replacements, or `None` to keep the run's.
+    fn spec(&self, checkpoint: &std::path::Path) -> Result<Option<EncoderSpec>> {
+        if self.semantic_encoder.is_none() && self.depth_encoder.is_none() && self.language_encoder.is_none()
+        {
+            return Ok(None);
+        }
+        let dir = gaussvla_serve::runtime::resolve_checkpoint(checkpoint)?;
+        let train = gaussvla_train::config::TrainConfig::load(&dir.join(gaussvla_train::run::CONFIG_COPY))?;
+        let mut spec = train.encoders.with_context(|| {
+            format!("{}: the run was not trained on frozen encoders ([encoders])", dir.display())
+        })?;
+        if let Some(s) = &self.semantic_encoder {
+            spec.semantic = s.clone();
+        }
+        if let Some(d) = &self.depth_encoder {
+            spec.depth = Some(d.clone());
+        }
+        if let Some(l) = &self.language_encoder {
+            spec.language = l.clone();
+        }
+        Ok(Some(spec))
+    }
 }
 
 #[derive(clap::Args)]
@@ -71,7 +114,12 @@ fn address(host: &str, port: u16) -> Result<SocketAddr> {
 }
 
 pub fn serve(args: ServeArgs) -> Result<()> {
-    let policy = ServedPolicy::load(&args.checkpoint, args.seed, args.default_prompt.clone())?;
+    let policy = ServedPolicy::load_with(
+        &args.checkpoint,
+        args.seed,
+        args.default_prompt.clone(),
+        args.encoders.spec(&args.checkpoint)?,
+    )?;
     let keys: Vec<String> = policy.observation.expected_keys().iter().map(|k| format!("  {k}")).collect();
     let (dir, h, d) = (policy.dir.clone(), policy.config.horizon, policy.config.action_dim);
     let handle =

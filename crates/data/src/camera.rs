@@ -42,7 +42,8 @@ impl Flip {
         matmul(&f, k)
     }
 
-    fn apply<P: image::Pixel>(self, img: &mut ImageBuffer<P, Vec<P::Subpixel>>) {
+    /// Flips an image (RGB or depth) in place.
+    pub fn apply<P: image::Pixel>(self, img: &mut ImageBuffer<P, Vec<P::Subpixel>>) {
         let (h, v) = self.mirrors();
         if h {
             imageops::flip_horizontal_in_place(img);

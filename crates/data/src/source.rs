@@ -9,6 +9,7 @@
 
 use std::path::PathBuf;
 
+use image::{ImageBuffer, Luma};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{
@@ -17,6 +18,7 @@ use crate::camera::{
 };
 use crate::chunks::{ChunkPlan, Episode};
 use crate::error::{DataError, Result};
+use crate::feature_cache::FeatureCache;
 use crate::language::hashed_text_embedding;
 use crate::lerobot::LeRobotDataset;
 use crate::normalize::{FeatureStats, NormMode, Normalization, StatsAccumulator};
@@ -145,7 +147,18 @@ pub struct SampleSource {
     cameras: Vec<CameraData>,
     actions: Vec<f32>,
     task_of_frame: Vec<usize>,
+    /// The instruction of each task.
+    pub task_texts: Vec<String>,
     task_embeddings: Vec<Vec<f32>>,
+    /// Frozen-encoder outputs to read instead of `cameras`' streams.
+    cache: Option<FeatureCache>,
+}
+
+/// One frame as the cameras saw it, each flipped upright as the model sees it: the images for
+/// frozen encoders, and the sensor depth in metres where a camera has a depth feature.
+pub struct RawFrame {
+    pub images: Vec<image::RgbImage>,
+    pub depth: Vec<Option<ImageBuffer<Luma<f32>, Vec<f32>>>>,
 }
 
 fn config_err(message: String) -> DataError {
@@ -200,6 +213,7 @@ impl SampleSource {
             dataset.tasks.clone()
         };
         let task_embeddings = texts.iter().map(|t| hashed_text_embedding(t, shape.d_lang)).collect();
+        let task_texts = texts;
         let plan = ChunkPlan { t_obs: shape.t_obs, horizon: shape.horizon };
         Ok(Self {
             dataset,
@@ -210,8 +224,95 @@ impl SampleSource {
             cameras,
             actions,
             task_of_frame,
+            task_texts,
             task_embeddings,
+            cache: None,
         })
+    }
+
+    /// Reads semantic features, depth and instruction embeddings from a frozen-encoder cache
+    /// from now on (checked: one shard per episode, one embedding per task).
+    pub fn use_feature_cache(&mut self, cache: FeatureCache) -> Result<()> {
+        if cache.language.len() != self.task_texts.len() {
+            return Err(config_err(format!(
+                "the feature cache has {} task embeddings but the dataset has {} tasks",
+                cache.language.len(),
+                self.task_texts.len()
+            )));
+        }
+        self.task_embeddings = cache.language.clone();
+        self.semantic = SemanticKind::Features;
+        self.cache = Some(cache);
+        Ok(())
+    }
+
+    /// The cameras' images and sensor depth at global frame `t`.
+    pub fn raw_frame(&self, t: usize) -> Result<RawFrame> {
+        let episode = self.episode_of(t)?;
+        let mut images = Vec::with_capacity(self.cameras.len());
+        let mut depth = Vec::with_capacity(self.cameras.len());
+        for cam in &self.cameras {
+            let mut img = self.camera_image(cam, episode, t)?;
+            cam.spec.flip.apply(&mut img);
+            images.push(img);
+            depth.push(match self.sensor_depth(cam, episode, t)? {
+                Some(mut d) => {
+                    cam.spec.flip.apply(&mut d);
+                    Some(d)
+                }
+                None => None,
+            });
+        }
+        Ok(RawFrame { images, depth })
+    }
+
+    fn episode_of(&self, t: usize) -> Result<Episode> {
+        self.dataset.episodes.episode_of(t).copied().ok_or_else(|| {
+            config_err(format!(
+                "frame {t} is outside the dataset's {} frames",
+                self.dataset.info.total_frames
+            ))
+        })
+    }
+
+    fn field_err(&self, episode: Episode, frame: usize, field: &str, message: String) -> DataError {
+        DataError::Stats {
+            file: self.dataset.root.display().to_string(),
+            message: format!("episode {}, frame {frame}, field `{field}`: {message}", episode.index),
+        }
+    }
+
+    /// The stored image of a camera at global frame `frame` (before its flip).
+    fn camera_image(&self, cam: &CameraData, episode: Episode, frame: usize) -> Result<image::RgbImage> {
+        match &cam.stream {
+            Stream::Images(bytes) => decode_rgb(&bytes.get(&self.dataset, frame)?)
+                .map_err(|m| self.field_err(episode, frame, &cam.spec.image, m)),
+            #[cfg(feature = "video")]
+            Stream::Video { segments, timestamps } => {
+                decode_video_frame(&segments[&episode.index], timestamps[frame], self.dataset.info.fps)
+            }
+            Stream::Features(_) => Err(config_err(format!(
+                "camera `{}` gives precomputed `semantic` features, not images",
+                cam.spec.image
+            ))),
+        }
+    }
+
+    /// A camera's sensor depth in metres at global frame `frame` (before its flip).
+    fn sensor_depth(
+        &self,
+        cam: &CameraData,
+        episode: Episode,
+        frame: usize,
+    ) -> Result<Option<ImageBuffer<Luma<f32>, Vec<f32>>>> {
+        match (&cam.depth, &cam.spec.depth) {
+            (Some(bytes), Some(feature)) => {
+                decode_depth(&bytes.get(&self.dataset, frame)?, cam.spec.depth_scale)
+                    .map(Some)
+                    .map_err(|m| self.field_err(episode, frame, feature, m))
+            }
+            _ => Ok(None),
+        }
     }
 
     pub fn episodes(&self) -> &[Episode] {
@@ -232,14 +333,9 @@ impl SampleSource {
 
     /// The sample of global frame `t`.
     pub fn sample(&self, t: usize) -> Result<Sample> {
-        let episode = self.dataset.episodes.episode_of(t).ok_or_else(|| {
-            config_err(format!(
-                "frame {t} is outside the dataset's {} frames",
-                self.dataset.info.total_frames
-            ))
-        })?;
+        let episode = self.episode_of(t)?;
         let s = &self.shape;
-        let window = self.plan.window(episode, t);
+        let window = self.plan.window(&episode, t);
         let (size, p) = (s.image_size, s.num_patches());
         let per_image = match self.semantic {
             SemanticKind::Pixels => 3 * size * size,
@@ -248,41 +344,29 @@ impl SampleSource {
         let mut semantic = Vec::with_capacity(s.t_obs * s.num_cameras * per_image);
         let mut depth = Vec::with_capacity(s.t_obs * s.num_cameras * p);
         for &frame in &window.observation_frames {
+            if let Some(cache) = &self.cache {
+                let (sem, dep) = cache.frame(episode.index, frame - episode.from)?;
+                semantic.extend(sem);
+                depth.extend(dep);
+                continue;
+            }
             for cam in &self.cameras {
-                let at = |field: &str| format!("episode {}, frame {frame}, field `{field}`", episode.index);
-                let data_file = || self.dataset.root.display().to_string();
                 match &cam.stream {
-                    Stream::Images(bytes) => {
-                        let img =
-                            decode_rgb(&bytes.get(&self.dataset, frame)?).map_err(|m| DataError::Stats {
-                                file: data_file(),
-                                message: format!("{}: {m}", at(&cam.spec.image)),
-                            })?;
-                        semantic.extend(prepare_rgb(img, cam.spec.flip, size).pixels);
-                    }
-                    #[cfg(feature = "video")]
-                    Stream::Video { segments, timestamps } => {
-                        let fps = self.dataset.info.fps;
-                        let img = decode_video_frame(&segments[&episode.index], timestamps[frame], fps)?;
-                        semantic.extend(prepare_rgb(img, cam.spec.flip, size).pixels);
-                    }
                     Stream::Features(f) => {
                         semantic.extend_from_slice(&f[frame * per_image..(frame + 1) * per_image])
                     }
+                    _ => semantic.extend(
+                        prepare_rgb(self.camera_image(cam, episode, frame)?, cam.spec.flip, size).pixels,
+                    ),
                 }
-                match (&cam.depth, &cam.spec.depth) {
-                    (Some(bytes), Some(feature)) => {
-                        let bad = |m: String| DataError::Stats {
-                            file: data_file(),
-                            message: format!("{}: {m}", at(feature)),
-                        };
-                        let mut d = decode_depth(&bytes.get(&self.dataset, frame)?, cam.spec.depth_scale)
-                            .map_err(bad)?;
-                        depth.extend(
-                            sample_patch_depth(&mut d, cam.spec.flip, size, s.patch_size).map_err(bad)?,
-                        );
+                match self.sensor_depth(cam, episode, frame)? {
+                    Some(mut d) => {
+                        let field = cam.spec.depth.as_deref().unwrap_or_default();
+                        let patch_depth = sample_patch_depth(&mut d, cam.spec.flip, size, s.patch_size)
+                            .map_err(|m| self.field_err(episode, frame, field, m))?;
+                        depth.extend(patch_depth);
                     }
-                    _ => depth.extend(std::iter::repeat_n(1.0, p)),
+                    None => depth.extend(std::iter::repeat_n(1.0, p)),
                 }
             }
         }
@@ -295,7 +379,7 @@ impl SampleSource {
             })
             .collect();
         let language = self.task_embeddings[self.task_of_frame[t]].clone();
-        let (actions, action_mask) = self.plan.action_chunk(&self.actions, s.action_dim, episode, t);
+        let (actions, action_mask) = self.plan.action_chunk(&self.actions, s.action_dim, &episode, t);
         Ok(Sample { semantic, depth, intrinsics, language, actions, action_mask })
     }
 }

@@ -31,7 +31,8 @@ fn default_depth() -> Option<String> {
 pub struct EncoderSpec {
     #[serde(default = "default_semantic")]
     pub semantic: String,
-    /// Monocular depth; `None` when every camera has a depth sensor.
+    /// Monocular depth; `none` (or absent from the TOML when written as `depth = "none"`) when
+    /// every camera has a depth sensor.
     #[serde(default = "default_depth")]
     pub depth: Option<String>,
     #[serde(default = "default_language")]
@@ -82,7 +83,12 @@ pub struct FrozenEncoders {
 impl FrozenEncoders {
     pub fn load(spec: &EncoderSpec, dtype: DType, device: &Device) -> Result<Self> {
         let semantic = SemanticEncoder::load(&spec.semantic, dtype, device)?;
-        let depth = spec.depth.as_deref().map(|d| DepthEncoder::load(d, dtype, device)).transpose()?;
+        let depth = spec
+            .depth
+            .as_deref()
+            .filter(|d| *d != "none")
+            .map(|d| DepthEncoder::load(d, dtype, device))
+            .transpose()?;
         let language = LanguageEncoder::load(&spec.language, dtype, device)?;
         Ok(Self::new(semantic, depth, language))
     }

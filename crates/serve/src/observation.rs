@@ -15,6 +15,8 @@ use gaussvla_data::camera::{
 };
 use gaussvla_data::language::hashed_text_embedding;
 use gaussvla_data::source::{SampleShape, SemanticKind};
+use gaussvla_encoders::pipeline::{FrozenEncoders, SensorDepth};
+use gaussvla_encoders::RgbImage as EncoderImage;
 use image::RgbImage;
 use rmpv::Value;
 
@@ -81,6 +83,9 @@ pub struct ObservationSpec {
     pub semantic: SemanticKind,
     /// Used when a request has no `prompt`.
     pub default_prompt: Option<String>,
+    /// The frozen encoders that turn each request's images and prompt into features, when the
+    /// checkpoint was trained on them.
+    pub encoders: Option<Arc<FrozenEncoders>>,
     prompts: Mutex<HashMap<String, Arc<Vec<f32>>>>,
 }
 
@@ -94,6 +99,7 @@ impl ObservationSpec {
         shape: SampleShape,
         semantic: SemanticKind,
         default_prompt: Option<String>,
+        encoders: Option<Arc<FrozenEncoders>>,
     ) -> Result<Self, String> {
         if cameras.len() != shape.num_cameras {
             return Err(format!(
@@ -104,14 +110,16 @@ impl ObservationSpec {
         }
         for (m, cam) in cameras.iter().enumerate() {
             cam.intrinsics_source(&format!("data.cameras[{m}]"))?;
-            if shape.needs_depth && cam.depth.is_none() {
+            let depth_model = encoders.as_ref().is_some_and(|e| e.depth.is_some());
+            if shape.needs_depth && cam.depth.is_none() && !depth_model {
                 return Err(format!(
                     "data.cameras[{m}] (`{}`) has no depth feature, and the model reads depth",
                     cam.image
                 ));
             }
         }
-        Ok(Self { cameras, shape, semantic, default_prompt, prompts: Mutex::new(HashMap::new()) })
+        let semantic = if encoders.is_some() { SemanticKind::Features } else { semantic };
+        Ok(Self { cameras, shape, semantic, default_prompt, encoders, prompts: Mutex::new(HashMap::new()) })
     }
 
     /// The keys a request carries, each with its dtype and shape (for the metadata frame).
@@ -126,7 +134,7 @@ impl ObservationSpec {
         let mut keys = Vec::new();
         for cam in &self.cameras {
             match (&cam.semantic, self.semantic) {
-                (Some(f), SemanticKind::Features) => {
+                (Some(f), SemanticKind::Features) if self.encoders.is_none() => {
                     let (p, d) = (self.shape.num_patches() as i64, self.shape.d_sem as i64);
                     keys.push(key(f, "<f4", &[p, d], "semantic patch features (P, d_s)".into()))
                 }
@@ -151,17 +159,26 @@ impl ObservationSpec {
     }
 
     /// The instruction embedding of `text`, computed once per distinct text.
-    pub fn language(&self, text: &str) -> Arc<Vec<f32>> {
-        let mut cache = self.prompts.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(e) = cache.get(text) {
-            return e.clone();
+    /// The instruction's embedding: CLIP's with frozen encoders, else the hashed stand-in;
+    /// cached per prompt.
+    pub fn language(&self, text: &str) -> Result<Arc<Vec<f32>>, String> {
+        if let Some(e) = self.prompts.lock().unwrap_or_else(|e| e.into_inner()).get(text) {
+            return Ok(e.clone());
         }
+        let e = Arc::new(match &self.encoders {
+            Some(enc) => enc
+                .language
+                .encode(&[text])
+                .and_then(|t| Ok(t.flatten_all()?.to_vec1::<f32>()?))
+                .map_err(|e| format!("`{PROMPT_KEY}`: {e}"))?,
+            None => hashed_text_embedding(text, self.shape.d_lang),
+        });
+        let mut cache = self.prompts.lock().unwrap_or_else(|e| e.into_inner());
         if cache.len() >= PROMPT_CACHE_ENTRIES {
             cache.clear();
         }
-        let e = Arc::new(hashed_text_embedding(text, self.shape.d_lang));
         cache.insert(text.to_string(), e.clone());
-        e
+        Ok(e)
     }
 
     /// Validates and prepares one request (a msgpack map). Errors name the key and what it
@@ -193,10 +210,29 @@ impl ObservationSpec {
             depth: Vec::with_capacity(s.num_cameras * p),
         };
         let mut intrinsics = Vec::with_capacity(s.num_cameras * 9);
+        // With frozen encoders: each camera's upright image and sensor depth, encoded together.
+        let mut raw_images = Vec::new();
+        let mut sensor = Vec::new();
         for cam in &self.cameras {
             // The sent image's size (the size K from a field of view refers to); with
             // precomputed features, that of the depth map, else the encoder's.
             let image_size = match (&cam.semantic, self.semantic) {
+                _ if self.encoders.is_some() => {
+                    let mut img = rgb_image(&cam.image, &array(&cam.image)?)?;
+                    let dims = (img.width() as usize, img.height() as usize);
+                    cam.flip.apply(&mut img);
+                    raw_images
+                        .push(EncoderImage::new(dims.0, dims.1, img.into_raw()).map_err(|e| e.to_string())?);
+                    sensor.push(match (&cam.depth, s.needs_depth) {
+                        (Some(key), true) => {
+                            let mut depth = depth_image(key, &array(key)?, cam.depth_scale, Some(dims))?;
+                            cam.flip.apply(&mut depth);
+                            Some(SensorDepth { width: dims.0, height: dims.1, metres: depth.into_raw() })
+                        }
+                        _ => None,
+                    });
+                    Some(dims)
+                }
                 (Some(key), SemanticKind::Features) => {
                     let a = array(key)?;
                     let want = [p, s.d_sem];
@@ -217,6 +253,7 @@ impl ObservationSpec {
                 }
             };
             let depth_size = match (&cam.depth, s.needs_depth) {
+                _ if self.encoders.is_some() => None,
                 (Some(key), true) => {
                     let a = array(key)?;
                     let mut depth = depth_image(key, &a, cam.depth_scale, image_size)?;
@@ -240,6 +277,10 @@ impl ObservationSpec {
             let k = cam.model_intrinsics(&stored_k, width, height, size);
             intrinsics.extend(k.iter().flatten().map(|v| *v as f32));
         }
+        if let Some(enc) = &self.encoders {
+            let features = enc.encode_frame(&raw_images, &sensor).map_err(|e| e.to_string())?;
+            frame = PreparedFrame { semantic: features.semantic, depth: features.depth };
+        }
         let prompt = match map.get(PROMPT_KEY) {
             Some(Value::String(text)) => text
                 .as_str()
@@ -248,7 +289,7 @@ impl ObservationSpec {
             Some(other) => return Err(format!("`{PROMPT_KEY}`: expected a string, got {}", kind_of(other))),
             None => self.default_prompt.clone().ok_or_else(|| self.missing(PROMPT_KEY))?,
         };
-        Ok(PreparedObservation { frame, intrinsics, language: self.language(&prompt) })
+        Ok(PreparedObservation { frame, intrinsics, language: self.language(&prompt)? })
     }
 
     fn missing(&self, key: &str) -> String {

@@ -1,4 +1,5 @@
-//! A trained checkpoint as a policy: the model, its patch encoder, the data config that maps
+//! A trained checkpoint as a policy: the model, its patch encoder or frozen encoders (SigLIP,
+//! Depth-Anything-V2, CLIP, when it was trained on them), the data config that maps
 //! observation keys onto cameras, and the action normalisation that turns sampled chunks back
 //! into robot units. [`ServedPolicy::infer`] runs one batch of prepared observations.
 
@@ -9,6 +10,7 @@ use candle_core::{Device, Tensor};
 use gaussvla_data::normalize::{Normalization, NORMALIZATION_FILE};
 use gaussvla_data::source::SemanticKind;
 use gaussvla_data::Normalizer;
+use gaussvla_encoders::pipeline::{EncoderSpec, FrozenEncoders, PolicyShape};
 use gaussvla_model::checkpoint::{Checkpoint, CONFIG_FILE};
 use gaussvla_model::patch_encoder::PatchEncoder;
 use gaussvla_model::{GaussVla, GaussVlaConfig, PolicyInputs};
@@ -82,6 +84,17 @@ impl ServedPolicy {
     /// Loads a training checkpoint: model, patch encoder (when it has one), the data config
     /// (`train_config.toml`) and `normalization.json`. `seed` seeds the sampling noise.
     pub fn load(path: &Path, seed: u64, default_prompt: Option<String>) -> Result<Self, ServeError> {
+        Self::load_with(path, seed, default_prompt, None)
+    }
+
+    /// [`Self::load`], with the frozen encoders of `encoders` instead of those the run was
+    /// trained with (the same models elsewhere on disk, say).
+    pub fn load_with(
+        path: &Path,
+        seed: u64,
+        default_prompt: Option<String>,
+        encoders: Option<EncoderSpec>,
+    ) -> Result<Self, ServeError> {
         let dir = resolve_checkpoint(path)?;
         let device = Device::Cpu;
         let ckpt = Checkpoint::load(&dir, &device).map_err(|e| ServeError(e.to_string()))?;
@@ -100,16 +113,32 @@ impl ServedPolicy {
         let shape = sample_shape(&config);
         let semantic = SemanticKind::of_cameras(&train.data.cameras)
             .map_err(|e| ServeError(format!("{}: {e}", train_path.display())))?;
+        let frozen = match encoders.or_else(|| train.encoders.clone()) {
+            Some(spec) => {
+                let enc = FrozenEncoders::load(&spec, candle_core::DType::F32, &device)
+                    .map_err(|e| ServeError(e.to_string()))?;
+                enc.check(&PolicyShape {
+                    image_size: config.image_size,
+                    patch_size: config.patch_size,
+                    d_sem: config.d_sem,
+                    d_lang: config.d_lang,
+                })
+                .map_err(|e| ServeError(format!("{}: {e}", dir.display())))?;
+                Some(Arc::new(enc))
+            }
+            None => None,
+        };
         let encoder = load_encoder(&dir, &config, &device)?;
-        if semantic == SemanticKind::Pixels && encoder.is_none() {
+        if semantic == SemanticKind::Pixels && encoder.is_none() && frozen.is_none() {
             return Err(ServeError(format!(
                 "{}: the data config feeds images, but the checkpoint has no {SEMANTIC_ENCODER_FILE}",
                 dir.display()
             )));
         }
-        let observation = ObservationSpec::new(train.data.cameras.clone(), shape, semantic, default_prompt)
-            .map(Arc::new)
-            .map_err(|e| ServeError(format!("{}: {e}", train_path.display())))?;
+        let observation =
+            ObservationSpec::new(train.data.cameras.clone(), shape, semantic, default_prompt, frozen)
+                .map(Arc::new)
+                .map_err(|e| ServeError(format!("{}: {e}", train_path.display())))?;
         let norm_path = dir.join(NORMALIZATION_FILE);
         let normalizer = Normalization::load(&norm_path)
             .and_then(|n| n.normalizer(&train.data.action))

@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use gaussvla_data::source::DataSpec;
+use gaussvla_encoders::EncoderSpec;
 use gaussvla_model::GaussVlaConfig;
 use serde::{Deserialize, Serialize};
 
@@ -13,6 +14,11 @@ use serde::{Deserialize, Serialize};
 pub struct TrainConfig {
     pub model: ModelSection,
     pub data: DataSpec,
+    /// The frozen encoders (SigLIP, Depth-Anything-V2, CLIP) whose cached outputs the model
+    /// trains on; without this section the cameras' `semantic` features or the trainable patch
+    /// encoder feed the semantic stream, and instructions get hashed embeddings.
+    #[serde(default)]
+    pub encoders: Option<EncoderSpec>,
     #[serde(default)]
     pub train: TrainSection,
 }
@@ -68,6 +74,8 @@ pub struct TrainSection {
     /// Loader threads and batches kept ready.
     pub workers: usize,
     pub prefetch: usize,
+    /// Where the frozen encoders' outputs are cached (relative: to `output_dir`).
+    pub feature_cache: PathBuf,
 }
 
 impl Default for TrainSection {
@@ -89,6 +97,7 @@ impl Default for TrainSection {
             checkpoint_every: 1000,
             workers: 2,
             prefetch: 4,
+            feature_cache: PathBuf::from("features"),
         }
     }
 }
@@ -113,6 +122,21 @@ impl TrainConfig {
         {
             if p.is_relative() {
                 *p = base.join(&*p);
+            }
+        }
+        if cfg.train.feature_cache.is_relative() {
+            cfg.train.feature_cache = cfg.train.output_dir.join(&cfg.train.feature_cache);
+        }
+        // Encoders named by a path that exists beside the config are local; others are
+        // repository ids.
+        if let Some(enc) = cfg.encoders.as_mut() {
+            for name in
+                [Some(&mut enc.semantic), enc.depth.as_mut(), Some(&mut enc.language)].into_iter().flatten()
+            {
+                let local = base.join(&*name);
+                if Path::new(name.as_str()).is_relative() && local.exists() {
+                    *name = local.display().to_string();
+                }
             }
         }
         cfg.check().map_err(err)?;

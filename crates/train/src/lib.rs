@@ -4,6 +4,7 @@
 pub mod adamw;
 pub mod config;
 pub mod ema;
+pub mod features;
 pub mod plot;
 pub mod run;
 pub mod schedule;

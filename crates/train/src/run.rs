@@ -20,6 +20,7 @@ use candle_core::{Device, Tensor};
 use gaussvla_data::loader::{build_batch, Batch, BatchOrder, Loader};
 use gaussvla_data::normalize::NORMALIZATION_FILE;
 use gaussvla_data::source::{frames_of, split_episodes, SampleShape, SampleSource, SemanticKind};
+use gaussvla_encoders::pipeline::PolicyShape;
 use gaussvla_model::checkpoint::{write_text_atomic, Checkpoint};
 use gaussvla_model::init::initial_weights;
 use gaussvla_model::{GaussVlaConfig, VisualTokens};
@@ -49,7 +50,8 @@ from_error!(
     gaussvla_data::DataError,
     gaussvla_model::ModelError,
     crate::config::ConfigError,
-    crate::plot::PlotError
+    crate::plot::PlotError,
+    gaussvla_encoders::EncoderError
 );
 
 pub type RunResult<T> = Result<T, RunError>;
@@ -99,6 +101,47 @@ pub fn sample_shape(cfg: &GaussVlaConfig) -> SampleShape {
         action_dim: cfg.action_dim,
         needs_depth: cfg.visual_tokens != VisualTokens::Flat2d,
     }
+}
+
+/// The training samples: from the dataset's streams, or — with `[encoders]` — from the frozen
+/// encoders' feature cache, built first where it is missing.
+pub fn open_source(
+    cfg: &TrainConfig,
+    model_cfg: &GaussVlaConfig,
+    opts: &RunOptions,
+) -> RunResult<SampleSource> {
+    let mut shape = sample_shape(model_cfg);
+    let Some(spec) = &cfg.encoders else {
+        return Ok(SampleSource::open(&cfg.data, shape)?);
+    };
+    if cfg.data.cameras.iter().any(|c| c.semantic.is_some()) {
+        return Err(RunError(
+            "with [encoders], the cameras must not name precomputed `semantic` features".into(),
+        ));
+    }
+    let encoders = gaussvla_encoders::FrozenEncoders::load(spec, candle_core::DType::F32, &Device::Cpu)?;
+    encoders.check(&PolicyShape {
+        image_size: shape.image_size,
+        patch_size: shape.patch_size,
+        d_sem: shape.d_sem,
+        d_lang: shape.d_lang,
+    })?;
+    // Cameras without a depth sensor get depth from the depth encoder.
+    if encoders.depth.is_some() {
+        shape.needs_depth = false;
+    }
+    let mut source = SampleSource::open(&cfg.data, shape)?;
+    source.shape.needs_depth = sample_shape(model_cfg).needs_depth;
+    let expected = crate::features::manifest(spec, &cfg.data, &encoders);
+    let cache = crate::features::build_cache(
+        &source,
+        &encoders,
+        &expected,
+        &cfg.train.feature_cache,
+        opts.progress && !opts.quiet,
+    )?;
+    source.use_feature_cache(cache)?;
+    Ok(source)
 }
 
 /// A loader batch as tensors.
@@ -214,7 +257,7 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
 
     // Everything about the data is checked before the first step.
     let started = Instant::now();
-    let source = Arc::new(SampleSource::open(&cfg.data, shape)?);
+    let source = Arc::new(open_source(cfg, &model_cfg, opts)?);
     let (train_eps, val_eps) = split_episodes(source.episodes(), cfg.data.val_fraction, t.seed);
     if train_eps.is_empty() {
         return Err(RunError(format!("{}: no training episodes", cfg.data.root.display())));
@@ -228,9 +271,10 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
         train_eps.len(),
         val_eps.len(),
         source.dataset.info.total_frames,
-        match source.semantic {
-            SemanticKind::Pixels => "trainable patch encoder",
-            SemanticKind::Features => "precomputed features",
+        match (source.semantic, &cfg.encoders) {
+            (SemanticKind::Pixels, _) => "trainable patch encoder",
+            (SemanticKind::Features, Some(_)) => "frozen encoders (cached features)",
+            (SemanticKind::Features, None) => "precomputed features",
         },
         started.elapsed().as_secs_f64()
     ));

@@ -1,0 +1,127 @@
+//! Building the frozen-encoder feature cache of a dataset (`gaussvla_data::feature_cache`):
+//! every frame of every camera through SigLIP and Depth-Anything-V2 (or the camera's depth
+//! sensor), every task's instruction through CLIP, written episode by episode so that an
+//! interrupted build resumes where it stopped.
+
+use std::io::IsTerminal;
+use std::path::Path;
+use std::time::Instant;
+
+use gaussvla_data::feature_cache::{self, shard_path, CacheManifest, FeatureCache};
+use gaussvla_data::source::{DataSpec, SampleSource};
+use gaussvla_encoders::pipeline::{FrozenEncoders, SensorDepth};
+use gaussvla_encoders::{EncoderSpec, RgbImage};
+
+use crate::run::{RunError, RunResult};
+
+/// The manifest a cache of `source` under these encoders must have.
+pub fn manifest(spec: &EncoderSpec, data: &DataSpec, encoders: &FrozenEncoders) -> CacheManifest {
+    let shape = encoders.shape();
+    CacheManifest {
+        encoders: serde_json::to_value(spec).expect("an encoder spec serialises"),
+        dataset: data.root.clone(),
+        cameras: serde_json::to_value(&data.cameras).expect("cameras serialise"),
+        num_patches: (shape.image_size / shape.patch_size).pow(2),
+        d_sem: shape.d_sem,
+        d_lang: shape.d_lang,
+    }
+}
+
+/// Opens the cache at `dir`, first encoding the episodes that have no shard yet.
+pub fn build_cache(
+    source: &SampleSource,
+    encoders: &FrozenEncoders,
+    expected: &CacheManifest,
+    dir: &Path,
+    progress: bool,
+) -> RunResult<FeatureCache> {
+    let io = |e: std::io::Error| RunError(format!("{}: {e}", dir.display()));
+    match feature_cache::read_manifest(dir) {
+        Some(found) if &found != expected => {
+            return Err(RunError(format!(
+                "{}: this feature cache was made from other encoders, data or cameras ({}); delete it or set \
+                 train.feature_cache to another directory",
+                dir.display(),
+                dir.join(feature_cache::MANIFEST_FILE).display()
+            )))
+        }
+        Some(_) => {}
+        None => {
+            std::fs::create_dir_all(dir).map_err(io)?;
+            feature_cache::write_manifest(dir, expected)?;
+        }
+    }
+    let (m, p, d) = (source.shape.num_cameras, expected.num_patches, expected.d_sem);
+    let todo: Vec<_> =
+        source.episodes().iter().filter(|e| !shard_path(dir, e.index).is_file()).copied().collect();
+    let frames: usize = todo.iter().map(|e| e.len()).sum();
+    if frames > 0 {
+        let started = Instant::now();
+        let bar = (progress && std::io::stderr().is_terminal()).then(|| {
+            let bar = indicatif::ProgressBar::new(frames as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "encoding {elapsed_precise} [{bar:30}] {pos}/{len} frames {per_sec} ETA {eta}",
+                )
+                .expect("a valid template"),
+            );
+            bar
+        });
+        let mut done = 0usize;
+        for episode in &todo {
+            let mut semantic = Vec::with_capacity(episode.len() * m * p * d);
+            let mut depth = Vec::with_capacity(episode.len() * m * p);
+            for t in episode.from..episode.to {
+                let raw = source.raw_frame(t)?;
+                let images = raw
+                    .images
+                    .into_iter()
+                    .map(|img| RgbImage::new(img.width() as usize, img.height() as usize, img.into_raw()))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let sensor: Vec<Option<SensorDepth>> = raw
+                    .depth
+                    .into_iter()
+                    .map(|d| {
+                        d.map(|d| SensorDepth {
+                            width: d.width() as usize,
+                            height: d.height() as usize,
+                            metres: d.into_raw(),
+                        })
+                    })
+                    .collect();
+                let frame = encoders
+                    .encode_frame(&images, &sensor)
+                    .map_err(|e| RunError(format!("episode {}, frame {t}: {e}", episode.index)))?;
+                semantic.extend(frame.semantic);
+                depth.extend(frame.depth);
+                done += 1;
+                if let Some(bar) = &bar {
+                    bar.inc(1);
+                }
+            }
+            feature_cache::write_shard(
+                &shard_path(dir, episode.index),
+                episode.len(),
+                m,
+                p,
+                d,
+                &semantic,
+                &depth,
+            )?;
+            if bar.is_none() && progress {
+                eprintln!(
+                    "feature cache: episode {} done, {done}/{frames} frames, {:.1} frames/s",
+                    episode.index,
+                    done as f64 / started.elapsed().as_secs_f64()
+                );
+            }
+        }
+        if let Some(bar) = bar {
+            bar.finish_and_clear();
+        }
+    }
+    let language =
+        source.task_texts.iter().map(|text| encoders.encode_prompt(text)).collect::<Result<Vec<_>, _>>()?;
+    feature_cache::write_language(dir, &language, expected.d_lang)?;
+    Ok(FeatureCache::open(dir, source.episodes(), m, p, d, expected.d_lang)?)
+}

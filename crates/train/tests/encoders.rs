@@ -1,0 +1,143 @@
+//! Training on the frozen encoders' cached features: the cache is built once (SigLIP for the
+//! semantic stream, a depth sensor for one camera and Depth-Anything-V2 for the other, CLIP for
+//! the instructions), holds what the encoders give, is reused by the next run, and refuses to
+//! serve a run with other encoders. Uses the tiny parity fixtures of the encoders crate.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device};
+use gaussvla_data::feature_cache::{shard_path, FeatureCache, LANGUAGE_FILE, MANIFEST_FILE};
+use gaussvla_data::generate::{self, GenerateSpec};
+use gaussvla_encoders::pipeline::{EncoderSpec, FrozenEncoders, SensorDepth};
+use gaussvla_encoders::RgbImage;
+use gaussvla_train::config::TrainConfig;
+use gaussvla_train::run::{open_source, run, RunOptions};
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../encoders/tests/fixtures")
+}
+
+fn config(dir: &Path, depth_encoder: &str) -> TrainConfig {
+    let f = fixtures();
+    let text = format!(
+        r#"
+        [model]
+        preset = "tiny"
+        [model.set]
+        image_size = 32
+        patch_size = 8
+        d_sem = 32
+        d_lang = 16
+        [data]
+        root = "dataset"
+        val_fraction = 0.25
+        [[data.cameras]]
+        image = "observation.images.top"
+        depth = "observation.images.top_depth"
+        depth_scale = 0.001
+        fovy_deg = {fovy}
+        [[data.cameras]]
+        image = "observation.images.side"
+        flip = "rotate180"
+        fovy_deg = {fovy}
+        [encoders]
+        semantic = "{siglip}"
+        depth = "{depth}"
+        language = "{clip}"
+        [train]
+        output_dir = "run"
+        steps = 6
+        batch_size = 4
+        log_every = 2
+        val_every = 6
+        val_batches = 1
+        checkpoint_every = 6
+        workers = 1
+        "#,
+        fovy = generate::FOVY_DEG,
+        siglip = f.join("siglip").display(),
+        depth = f.join(depth_encoder).display(),
+        clip = f.join("clip").display(),
+    );
+    TrainConfig::from_toml(&text, "train.toml", dir).unwrap()
+}
+
+#[test]
+fn training_builds_reuses_and_guards_the_feature_cache() {
+    let dir = std::env::temp_dir().join(format!("gaussvla-encoders-run-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let spec = GenerateSpec { episodes: 6, frames: 5, image_size: 40, seed: 2, ..Default::default() };
+    generate::write_dataset(&dir.join("dataset"), &spec).unwrap();
+    let cfg = config(&dir, "depth-anything-v2-metric-hf");
+    let opts = RunOptions { quiet: true, ..Default::default() };
+    let summary = run(&cfg, &opts).unwrap();
+    assert!(summary.last_val.unwrap().loss.is_finite());
+
+    let cache_dir = dir.join("run/features");
+    for f in [MANIFEST_FILE, LANGUAGE_FILE] {
+        assert!(cache_dir.join(f).is_file(), "{f}");
+    }
+    let model_cfg = cfg.model_config().unwrap();
+    let source = open_source(&cfg, &model_cfg, &opts).unwrap();
+    let episodes = source.episodes().to_vec();
+    let shard = shard_path(&cache_dir, episodes[1].index);
+    let written = std::fs::metadata(&shard).unwrap().modified().unwrap();
+
+    // The cache holds what the encoders give for the frame (f16 features, f32 depth).
+    let encoders = FrozenEncoders::load(cfg.encoders.as_ref().unwrap(), DType::F32, &Device::Cpu).unwrap();
+    let t = episodes[1].from + 2;
+    let raw = source.raw_frame(t).unwrap();
+    let images: Vec<RgbImage> = raw
+        .images
+        .into_iter()
+        .map(|i| RgbImage::new(i.width() as usize, i.height() as usize, i.into_raw()).unwrap())
+        .collect();
+    assert!(raw.depth[0].is_some() && raw.depth[1].is_none(), "camera 0 has a sensor, camera 1 has none");
+    let sensor: Vec<Option<SensorDepth>> = raw
+        .depth
+        .into_iter()
+        .map(|d| {
+            d.map(|d| SensorDepth {
+                width: d.width() as usize,
+                height: d.height() as usize,
+                metres: d.into_raw(),
+            })
+        })
+        .collect();
+    let direct = encoders.encode_frame(&images, &sensor).unwrap();
+    let cache = FeatureCache::open(&cache_dir, &episodes, 2, 16, 32, 16).unwrap();
+    let (semantic, depth) = cache.frame(episodes[1].index, 2).unwrap();
+    let worst = semantic
+        .iter()
+        .zip(&direct.semantic)
+        .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
+        .fold(0f32, f32::max);
+    assert!(worst < 2e-3, "f16 semantic features differ by {worst}");
+    assert_eq!(depth, direct.depth);
+    // Sensor depth (camera 0) is in metres of the generated scene; the metric model's (camera 1)
+    // lies in (0, 20).
+    assert!(depth[..16].iter().all(|&d| d > 0.1 && d < 5.0), "{:?}", &depth[..16]);
+    assert!(depth[16..].iter().all(|&d| d > 0.0 && d < 20.0));
+    let sample = source.sample(t).unwrap();
+    let task_embeddings: Vec<Vec<f32>> =
+        source.task_texts.iter().map(|t| encoders.encode_prompt(t).unwrap()).collect();
+    assert!(task_embeddings.contains(&sample.language), "the instruction embedding is CLIP's");
+    assert_eq!(
+        std::fs::metadata(&shard).unwrap().modified().unwrap(),
+        written,
+        "the second open reused the shard"
+    );
+
+    // Other encoders, same cache: refused, naming the manifest.
+    let other = config(&dir, "depth-anything-v2-relative-hf");
+    let err = open_source(&other, &model_cfg, &opts).err().unwrap().to_string();
+    assert!(err.contains("other encoders") && err.contains(MANIFEST_FILE), "{err}");
+    // Encoders whose shapes the model cannot take: refused before any encoding.
+    let mut wrong = cfg.clone();
+    wrong.encoders = Some(EncoderSpec {
+        language: fixtures().join("siglip").display().to_string(),
+        ..cfg.encoders.clone().unwrap()
+    });
+    assert!(open_source(&wrong, &model_cfg, &opts).is_err());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
