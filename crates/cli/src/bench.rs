@@ -26,8 +26,9 @@ pub struct BenchArgs {
     /// Batch size of the training-step benchmark.
     #[arg(long, default_value_t = 8)]
     train_batch: usize,
-    /// Which benchmarks to run (comma-separated): gemm, sample, train, scan; `loader` (needs
-    /// --train-config) times the data loader alone and training steps on its batches.
+    /// Which benchmarks to run (comma-separated): gemm, sample, train, scan; `encoders` (the
+    /// frozen encoders at their released sizes); `loader` (needs --train-config) times the data
+    /// loader alone and training steps on its batches.
     #[arg(long, default_value = "gemm,sample,train,scan", value_delimiter = ',')]
     only: Vec<String>,
     /// A train.toml whose dataset, cameras, batch size, workers and model the `loader`
@@ -276,6 +277,12 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         print!("{}", &md[start..]);
     }
 
+    if wants("encoders") {
+        let start = md.len();
+        md.push_str(&encoder_benchmarks(iters, device)?);
+        print!("{}", &md[start..]);
+    }
+
     if wants("loader") {
         let path = args
             .train_config
@@ -360,4 +367,70 @@ fn loader_bench(md: &mut String, path: &std::path::Path, iters: usize, device: &
         (steps as usize * t.batch_size) as f64 / elapsed
     )?;
     Ok(())
+}
+
+/// The frozen encoders at their released sizes (random weights: the time depends on the
+/// shapes alone), batch 1, next to the paper's Table 8 (RTX Pro 6000 Blackwell, BF16).
+fn encoder_benchmarks(iters: usize, device: &Device) -> Result<String> {
+    use gaussvla_encoders::depth_anything::{DepthAnythingConfig, DepthSize};
+    use gaussvla_encoders::language::TextConfig;
+    use gaussvla_encoders::{random, RgbImage};
+    let mut md = String::new();
+    writeln!(md, "### Frozen encoders: released architectures, random weights, batch 1\n")?;
+    writeln!(md, "| encoder | input | parameters (M) | median ms | paper Table 8 ms (GPU, BF16) |\n|---|---|---|---|---|")?;
+    let siglip = random::semantic(gaussvla_encoders::semantic::so400m_patch14_224(), device)?;
+    let pixels = random_normal(&[1, 3, 224, 224], 5, device)?;
+    let s = time_it(iters, || {
+        siglip.encoder.forward(&pixels)?;
+        Ok(())
+    })?;
+    writeln!(
+        md,
+        "| SigLIP-SO400M/14 vision tower | 224×224 | {:.0} | {:.0} | 5.20 |",
+        siglip.parameters as f64 / 1e6,
+        s * 1e3
+    )?;
+    drop(siglip);
+    for (size, name, paper) in
+        [(DepthSize::Small, "S", "—"), (DepthSize::Base, "B", "—"), (DepthSize::Large, "L", "3.30")]
+    {
+        let depth = random::depth(&DepthAnythingConfig::released(size, None), device)?;
+        let pixels = random_normal(&[1, 3, 518, 518], 6, device)?;
+        let s = time_it(iters, || {
+            depth.encoder.forward(&pixels)?;
+            Ok(())
+        })?;
+        writeln!(
+            md,
+            "| Depth-Anything-V2 ViT-{name} | 518×518 | {:.0} | {:.0} | {paper} |",
+            depth.parameters as f64 / 1e6,
+            s * 1e3
+        )?;
+    }
+    let clip = random::language(TextConfig::vit_base_patch32(), device)?;
+    let ids = vec![vec![0u32; 77]];
+    let s = time_it(iters, || {
+        clip.encoder.forward(&ids)?;
+        Ok(())
+    })?;
+    writeln!(
+        md,
+        "| CLIP ViT-B/32 text tower | 77 tokens | {:.0} | {:.1} | — (once per instruction) |",
+        clip.parameters as f64 / 1e6,
+        s * 1e3
+    )?;
+    // The processors on a 640×480 camera frame (Pillow-exact bicubic resize, normalisation).
+    let frame = RgbImage::new(640, 480, (0..640 * 480 * 3).map(|i| (i * 7 % 251) as u8).collect())?;
+    for (name, processor) in [
+        ("SigLIP processor (→ 224×224)", gaussvla_encoders::ImageProcessor::siglip(224)),
+        ("DPT processor (→ 686×518)", gaussvla_encoders::ImageProcessor::depth_anything(518)),
+    ] {
+        let s = time_it(iters, || {
+            processor.preprocess(&frame);
+            Ok(())
+        })?;
+        writeln!(md, "| {name} | 640×480 RGB | — | {:.1} | — |", s * 1e3)?;
+    }
+    writeln!(md)?;
+    Ok(md)
 }

@@ -176,7 +176,7 @@ impl DepthEncoder {
     pub fn pixel_values(&self, image: &RgbImage) -> Result<Tensor> {
         let px = self.processor.preprocess(image);
         let p = self.model.config.patch_size;
-        if px.width % p != 0 || px.height % p != 0 {
+        if !px.width.is_multiple_of(p) || !px.height.is_multiple_of(p) {
             return Err(EncoderError::Input(format!(
                 "the processor gave a {}×{} image, not a multiple of the patch size {p}",
                 px.width, px.height

@@ -183,12 +183,7 @@ impl DepthAnythingConfig {
                 b.hidden_act
             ));
         }
-        if b.num_attention_heads == 0 || b.hidden_size % b.num_attention_heads != 0 {
-            return Err(format!(
-                "backbone_config.hidden_size {} is not a multiple of num_attention_heads {}",
-                b.hidden_size, b.num_attention_heads
-            ));
-        }
+        crate::error::check_heads(b.hidden_size, b.num_attention_heads, "backbone_config.")?;
         if b.patch_size != self.patch_size {
             return Err(format!(
                 "patch_size {} differs from backbone_config.patch_size {}",

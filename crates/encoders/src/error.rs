@@ -18,3 +18,13 @@ pub type Result<T> = std::result::Result<T, EncoderError>;
 pub(crate) fn in_checkpoint(what: &str) -> impl Fn(candle_core::Error) -> EncoderError + '_ {
     move |e| EncoderError::Checkpoint(format!("{what}: {e}"))
 }
+
+/// `hidden` split into `heads` equal heads, or why not.
+pub(crate) fn check_heads(hidden: usize, heads: usize, prefix: &str) -> std::result::Result<(), String> {
+    if heads == 0 || !hidden.is_multiple_of(heads) {
+        return Err(format!(
+            "{prefix}hidden_size {hidden} is not a multiple of {prefix}num_attention_heads {heads}"
+        ));
+    }
+    Ok(())
+}

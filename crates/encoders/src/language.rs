@@ -89,12 +89,7 @@ impl TextConfig {
                 cfg.layer_norm_eps
             ));
         }
-        if cfg.num_attention_heads == 0 || cfg.hidden_size % cfg.num_attention_heads != 0 {
-            return Err(format!(
-                "hidden_size {} is not a multiple of num_attention_heads {}",
-                cfg.hidden_size, cfg.num_attention_heads
-            ));
-        }
+        crate::error::check_heads(cfg.hidden_size, cfg.num_attention_heads, "")?;
         if cfg.projection_dim.is_none() {
             return Err("no `projection_dim`: the checkpoint needs a text projection".into());
         }

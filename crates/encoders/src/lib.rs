@@ -13,6 +13,7 @@ pub mod hub;
 pub mod language;
 pub mod pipeline;
 pub mod processor;
+pub mod random;
 pub mod resample;
 pub mod semantic;
 pub mod weights;

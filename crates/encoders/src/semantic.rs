@@ -42,13 +42,8 @@ pub fn parse_vision_config(text: &str) -> std::result::Result<siglip::VisionConf
     }
     let cfg: siglip::VisionConfig =
         serde_json::from_value(vision.clone()).map_err(|e| format!("vision config: {e}"))?;
-    if cfg.num_attention_heads == 0 || cfg.hidden_size % cfg.num_attention_heads != 0 {
-        return Err(format!(
-            "hidden_size {} is not a multiple of num_attention_heads {}",
-            cfg.hidden_size, cfg.num_attention_heads
-        ));
-    }
-    if cfg.patch_size == 0 || cfg.image_size % cfg.patch_size != 0 {
+    crate::error::check_heads(cfg.hidden_size, cfg.num_attention_heads, "")?;
+    if cfg.patch_size == 0 || !cfg.image_size.is_multiple_of(cfg.patch_size) {
         return Err(format!(
             "image_size {} is not a multiple of patch_size {}",
             cfg.image_size, cfg.patch_size

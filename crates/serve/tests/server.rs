@@ -213,12 +213,13 @@ fn bad_requests_get_errors_and_the_connection_survives() {
             "depth is 32×64 but its camera image is 64×64",
         )
         .await;
-        let mut nan = vec![1.0; 64 * 64];
-        nan[5] = f32::NAN;
+        // NaN and 0 mark pixels without a measurement; a map with no measurement at all is refused.
+        let mut holes = vec![0.0; 64 * 64];
+        holes[5] = f32::NAN;
         ask_error(
             &mut ws,
-            with(top_depth, Some(NdArray::from_f32(&[64, 64], &nan).to_value())),
-            "non-finite",
+            with(top_depth, Some(NdArray::from_f32(&[64, 64], &holes).to_value())),
+            "no valid pixel",
         )
         .await;
         ask_error(&mut ws, with(PROMPT_KEY, Some(Value::from(1))), "`prompt`: expected a string").await;

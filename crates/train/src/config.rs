@@ -257,6 +257,10 @@ mod tests {
             }
         }
         assert!(n >= 3);
+        let libero = TrainConfig::load(&dir.join("train-libero.toml")).unwrap();
+        let enc = libero.encoders.unwrap();
+        assert_eq!(enc.semantic, "google/siglip-so400m-patch14-224", "repository ids stay ids");
+        assert_eq!(libero.train.feature_cache, Path::new("/data/cache/libero-siglip-da2l-clip"));
     }
 
     #[test]
