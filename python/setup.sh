@@ -3,6 +3,8 @@
 #
 #   ./setup.sh                 everything (Meta-World, MuJoCo, pyarrow, openpi-client): requirements.txt
 #   ./setup.sh --client-only   only what a policy-server client needs: requirements-client.txt
+#   ./setup.sh --fixtures      the encoder-fixture generator's pinned closure (torch, transformers)
+#                              in fixtures/.venv, installed with --no-deps (fixtures/README.md)
 #
 # Idempotent: a stamp file in .venv records the hash of each requirements file installed, and
 # an unchanged one is skipped. PYTHON selects the interpreter (default python3; 3.10-3.12, as
@@ -12,16 +14,25 @@ set -euo pipefail
 cd "$(dirname "$0")"
 
 requirements=requirements.txt
+venv=.venv
+pip_flags=()
+check=""
 case "${1:-}" in
   "") ;;
   --client-only) requirements=requirements-client.txt ;;
-  -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
-  *) echo "setup.sh: unknown option '$1' (use --client-only or nothing)" >&2; exit 2 ;;
+  --fixtures)
+    # The complete pinned closure, without torch's GPU-only extras (see its header).
+    requirements=fixtures/requirements.txt
+    venv=fixtures/.venv
+    pip_flags=(--no-deps)
+    check='import torch, transformers, tokenizers, safetensors, PIL, numpy; torch.ones(2) @ torch.ones(2); print("setup.sh: torch", torch.__version__, "transformers", transformers.__version__, "import and run on CPU")'
+    ;;
+  -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
+  *) echo "setup.sh: unknown option '$1' (use --client-only, --fixtures or nothing)" >&2; exit 2 ;;
 esac
 
 python=${PYTHON:-python3}
-venv=.venv
-stamp="$venv/.installed-$requirements.sha256"
+stamp="$venv/.installed-$(basename "$requirements").sha256"
 hash=$(sha256sum "$requirements" | cut -d' ' -f1)
 
 if [[ -f "$stamp" && "$(cat "$stamp")" == "$hash" && -x "$venv/bin/python" ]]; then
@@ -40,6 +51,9 @@ if [[ ! -x "$venv/bin/python" ]]; then
 fi
 
 echo "setup.sh: installing $requirements into python/$venv"
-"$venv/bin/python" -m pip install --disable-pip-version-check --quiet -r "$requirements"
+"$venv/bin/python" -m pip install --disable-pip-version-check --quiet "${pip_flags[@]}" -r "$requirements"
+if [[ -n "$check" ]]; then
+  "$venv/bin/python" -c "$check"
+fi
 echo "$hash" > "$stamp"
 echo "setup.sh: done; use python/$venv/bin/python"

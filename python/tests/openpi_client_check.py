@@ -78,9 +78,10 @@ def main() -> None:
     expect_error(policy, {**obs, image_key: obs[image_key][:, :, :2].copy()}, "expected an RGB image")
     if depth_key is not None:
         expect_error(policy, {**obs, depth_key: obs[depth_key][:-1]}, "depth is")
-        nan = obs[depth_key].copy()
-        nan[0, 0] = np.nan
-        expect_error(policy, {**obs, depth_key: nan}, "non-finite")
+        # NaN and 0 mark pixels without a measurement; a map with none at all is refused.
+        holes = np.zeros_like(obs[depth_key])
+        holes[0, 0] = np.nan
+        expect_error(policy, {**obs, depth_key: holes}, "no valid pixel")
         millimetres = np.round(obs[depth_key] * 1000).astype(np.uint16)
         again = policy.infer({**obs, depth_key: millimetres})
         assert again["actions"].shape == (h, d)

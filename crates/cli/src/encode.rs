@@ -118,17 +118,30 @@ pub fn run(args: EncodeArgs, device: &Device) -> Result<()> {
             }
         })
         .collect::<Result<Vec<_>>>()?;
+    // K of each camera in pixels of its image, checked before the encoders load.
+    let stored_k = images
+        .iter()
+        .enumerate()
+        .map(|(i, img)| {
+            parse_intrinsics(
+                &args.intrinsics[if args.intrinsics.len() == 1 { 0 } else { i }],
+                img.width,
+                img.height,
+            )
+        })
+        .collect::<Result<Vec<_>>>()?;
     let encoders = FrozenEncoders::load(&args.encoders.spec(), DType::F32, device)?;
     let shape = encoders.shape();
+    let k_model: Vec<f32> = images
+        .iter()
+        .zip(&stored_k)
+        .flat_map(|(img, k)| {
+            resize_intrinsics(k, img.width, img.height, shape.image_size).into_iter().flatten()
+        })
+        .map(|v| v as f32)
+        .collect();
     let features = encoders.encode_frame(&images, &sensor)?;
     let language = encoders.encode_prompt(&args.prompt)?;
-    let mut k_model = Vec::with_capacity(m * 9);
-    for (i, img) in images.iter().enumerate() {
-        let text = &args.intrinsics[if args.intrinsics.len() == 1 { 0 } else { i }];
-        let k = parse_intrinsics(text, img.width, img.height)?;
-        let k = resize_intrinsics(&k, img.width, img.height, shape.image_size);
-        k_model.extend(k.iter().flatten().map(|&v| v as f32));
-    }
     let p = (shape.image_size / shape.patch_size).pow(2);
     let tensors: HashMap<String, Tensor> = [
         ("semantic", Tensor::from_vec(features.semantic, (1, 1, m, p, shape.d_sem), device)?),

@@ -358,3 +358,132 @@ fn generate_then_train_the_example_config_and_resume() {
     let e = fails(&gaussvla(&["serve", "--checkpoint", dir.join("nothing").to_str().unwrap()]));
     assert!(e.contains("neither a checkpoint (config.json) nor a training run"), "{e}");
 }
+
+#[test]
+fn encode_feeds_sample_and_missing_weights_say_how_to_fetch() {
+    let dir = workdir("encode");
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../encoders/tests/fixtures");
+    let f = |p: &str| fixtures.join(p).display().to_string();
+    let features = dir.join("features.safetensors");
+    let features_s = features.display().to_string();
+    // Camera 0 with a depth sensor (16-bit millimetres, with holes), camera 1 through the model.
+    let depth_png = dir.join("depth.png");
+    let depth: image::ImageBuffer<image::Luma<u16>, Vec<u16>> =
+        image::ImageBuffer::from_fn(40, 30, |x, y| {
+            image::Luma([if (x + y) % 7 == 0 { 0 } else { 800 + 10 * x as u16 }])
+        });
+    depth.save(&depth_png).unwrap();
+    let out = ok(&gaussvla(&[
+        "encode",
+        "--images",
+        &f("images/a.png"),
+        &f("images/c.png"),
+        "--prompt",
+        "pick up the red block",
+        "--intrinsics",
+        "fovy=60",
+        "40,40,32,32",
+        "--depth-images",
+        &depth_png.display().to_string(),
+        "-",
+        "--semantic-encoder",
+        &f("siglip"),
+        "--depth-encoder",
+        &f("depth-anything-v2-metric-hf"),
+        "--language-encoder",
+        &f("clip"),
+        "--out",
+        &features_s,
+    ]));
+    assert!(out.contains("semantic [1, 1, 2, 16, 32]") && out.contains("language [1, 16]"), "{out}");
+    let mut tensors = candle_core::safetensors::load(&features, &Device::Cpu).unwrap();
+    let depth_in: Vec<f32> = tensors["depth"].flatten_all().unwrap().to_vec1().unwrap();
+    // Sensor metres of image a (0.8 + 0.01·x, holes skipped) and the metric model's (0, 20).
+    assert!(depth_in[..16].iter().all(|&d| (0.79..1.2).contains(&d)), "{:?}", &depth_in[..16]);
+    assert!(depth_in[16..].iter().all(|&d| d > 0.0 && d < 20.0));
+    // K of camera 1 given for its 64×64 image, scaled to the 32×32 encoder image.
+    let k: Vec<f32> = tensors["intrinsics"].flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(&k[9..], &[20.0, 0.0, 16.0, 0.0, 20.0, 16.0, 0.0, 0.0, 1.0]);
+
+    // A policy of the encoders' shapes samples from them.
+    let ckpt = dir.join("ckpt").display().to_string();
+    ok(&gaussvla(&[
+        "init",
+        "--preset",
+        "tiny",
+        "--set",
+        "image_size=32",
+        "--set",
+        "patch_size=8",
+        "--set",
+        "d_sem=32",
+        "--set",
+        "d_lang=16",
+        "--out",
+        &ckpt,
+    ]));
+    let cfg = GaussVlaConfig::load(&dir.join("ckpt/config.json")).unwrap();
+    tensors
+        .insert("noise".into(), random_normal(&[1, cfg.horizon, cfg.action_dim], 4, &Device::Cpu).unwrap());
+    candle_core::safetensors::save(&tensors, &features).unwrap();
+    let actions = dir.join("actions.safetensors").display().to_string();
+    let out = ok(&gaussvla(&["sample", "--checkpoint", &ckpt, "--inputs", &features_s, "--out", &actions]));
+    assert!(out.contains(&format!("actions [1, {}, {}]", cfg.horizon, cfg.action_dim)), "{out}");
+
+    // The paper's encoders are not in this machine's (empty) cache: the error says how to get them.
+    let cache = dir.join("hf-cache");
+    let out = Command::new(env!("CARGO_BIN_EXE_gaussvla"))
+        .args([
+            "encode",
+            "--images",
+            &f("images/a.png"),
+            "--prompt",
+            "x",
+            "--intrinsics",
+            "fovy=60",
+            "--out",
+            &features_s,
+        ])
+        .env("HF_HUB_CACHE", &cache)
+        .output()
+        .unwrap();
+    let err = fails(&out);
+    assert!(err.contains("hf download google/siglip-so400m-patch14-224"), "{err}");
+    assert!(err.contains(&cache.display().to_string()), "{err}");
+    let err = fails(&gaussvla(&[
+        "encode",
+        "--images",
+        &f("images/a.png"),
+        "--prompt",
+        "x",
+        "--intrinsics",
+        "fovy=200",
+        "--semantic-encoder",
+        &f("siglip"),
+        "--depth-encoder",
+        "none",
+        "--language-encoder",
+        &f("clip"),
+        "--out",
+        &features_s,
+    ]));
+    assert!(err.contains("fovy must lie in (0, 180)"), "{err}");
+    let err = fails(&gaussvla(&[
+        "encode",
+        "--images",
+        &f("images/a.png"),
+        "--prompt",
+        "x",
+        "--intrinsics",
+        "fovy=60",
+        "--semantic-encoder",
+        &f("siglip"),
+        "--depth-encoder",
+        "none",
+        "--language-encoder",
+        &f("clip"),
+        "--out",
+        &features_s,
+    ]));
+    assert!(err.contains("no depth sensor and no depth encoder"), "{err}");
+}

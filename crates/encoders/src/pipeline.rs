@@ -8,6 +8,8 @@ use std::sync::Mutex;
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 
+use gaussvla_data::source::RawFrame;
+
 use crate::depth::{DepthEncoder, DEFAULT_DEPTH};
 use crate::error::{EncoderError, Result};
 use crate::language::{LanguageEncoder, DEFAULT_LANGUAGE};
@@ -173,6 +175,27 @@ impl FrozenEncoders {
             depth.extend(values);
         }
         Ok(FrameFeatures { semantic, depth })
+    }
+
+    /// [`Self::encode_frame`] of a dataset frame as the cameras saw it.
+    pub fn encode_raw(&self, raw: RawFrame) -> Result<FrameFeatures> {
+        let images = raw
+            .images
+            .into_iter()
+            .map(|img| RgbImage::new(img.width() as usize, img.height() as usize, img.into_raw()))
+            .collect::<Result<Vec<_>>>()?;
+        let sensor: Vec<Option<SensorDepth>> = raw
+            .depth
+            .into_iter()
+            .map(|d| {
+                d.map(|d| SensorDepth {
+                    width: d.width() as usize,
+                    height: d.height() as usize,
+                    metres: d.into_raw(),
+                })
+            })
+            .collect();
+        self.encode_frame(&images, &sensor)
     }
 
     /// The instruction embedding (d_l), cached per prompt.

@@ -235,3 +235,33 @@ fn corrupt_checkpoints_name_the_file() {
     assert!(err.contains("model.safetensors") && err.contains("neck."), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn the_released_configs_parse_to_the_released_architectures() {
+    use gaussvla_encoders::depth_anything::{DepthAnythingConfig, DepthSize};
+    use gaussvla_encoders::language::TextConfig;
+    let read = |f: &str| std::fs::read_to_string(fixtures().join("real-configs").join(f)).unwrap();
+    let siglip =
+        gaussvla_encoders::semantic::parse_vision_config(&read("siglip-so400m-patch14-224.json")).unwrap();
+    let so400m = gaussvla_encoders::semantic::so400m_patch14_224();
+    assert_eq!(
+        (siglip.hidden_size, siglip.intermediate_size, siglip.num_hidden_layers, siglip.num_attention_heads),
+        (so400m.hidden_size, so400m.intermediate_size, so400m.num_hidden_layers, so400m.num_attention_heads)
+    );
+    assert_eq!((siglip.image_size, siglip.patch_size, siglip.hidden_size), (224, 14, 1152));
+    assert_eq!(
+        TextConfig::parse(&read("clip-vit-base-patch32.json")).unwrap(),
+        TextConfig::vit_base_patch32()
+    );
+    for (file, size) in [
+        ("depth-anything-v2-small.json", DepthSize::Small),
+        ("depth-anything-v2-base.json", DepthSize::Base),
+        ("depth-anything-v2-large.json", DepthSize::Large),
+    ] {
+        let parsed = DepthAnythingConfig::parse(&read(file)).unwrap();
+        let mut released = DepthAnythingConfig::released(size, None);
+        released.max_depth = parsed.max_depth;
+        released.backbone_config.out_features = parsed.backbone_config.out_features.clone();
+        assert_eq!(parsed, released, "{file}");
+    }
+}

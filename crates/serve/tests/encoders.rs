@@ -2,7 +2,7 @@
 //! the camera without a depth sensor) and CLIP on each request, sees exactly the features
 //! training read from its cache, and answers with actions. Tiny parity-fixture encoders.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use futures_util::{SinkExt, StreamExt};
 use gaussvla_data::feature_cache::FeatureCache;
@@ -14,55 +14,15 @@ use gaussvla_serve::server::decode_request;
 use gaussvla_serve::{start, ServedPolicy, ServerConfig};
 use gaussvla_train::config::TrainConfig;
 use gaussvla_train::run::{open_source, run, RunOptions};
+
+#[path = "../../train/tests/support/tiny_encoders.rs"]
+mod tiny_encoders;
 use rmpv::Value;
+use tiny_encoders::config;
 use tokio_tungstenite::tungstenite::Message;
 
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../encoders/tests/fixtures")
-}
-
 fn train(dir: &Path) -> TrainConfig {
-    let f = fixtures();
-    let text = format!(
-        r#"
-        [model]
-        preset = "tiny"
-        [model.set]
-        image_size = 32
-        patch_size = 8
-        d_sem = 32
-        d_lang = 16
-        [data]
-        root = "dataset"
-        val_fraction = 0.25
-        [[data.cameras]]
-        image = "observation.images.top"
-        depth = "observation.images.top_depth"
-        depth_scale = 0.001
-        fovy_deg = {fovy}
-        [[data.cameras]]
-        image = "observation.images.side"
-        flip = "rotate180"
-        fovy_deg = {fovy}
-        [encoders]
-        semantic = "{siglip}"
-        depth = "{depth}"
-        language = "{clip}"
-        [train]
-        output_dir = "run"
-        steps = 4
-        batch_size = 4
-        val_every = 4
-        val_batches = 1
-        checkpoint_every = 4
-        workers = 1
-        "#,
-        fovy = generate::FOVY_DEG,
-        siglip = f.join("siglip").display(),
-        depth = f.join("depth-anything-v2-metric-hf").display(),
-        clip = f.join("clip").display(),
-    );
-    let cfg = TrainConfig::from_toml(&text, "train.toml", dir).unwrap();
+    let cfg = config(dir, "depth-anything-v2-metric-hf");
     run(&cfg, &RunOptions { quiet: true, ..Default::default() }).unwrap();
     cfg
 }

@@ -9,8 +9,8 @@ use std::time::Instant;
 
 use gaussvla_data::feature_cache::{self, shard_path, CacheManifest, FeatureCache};
 use gaussvla_data::source::{DataSpec, SampleSource};
-use gaussvla_encoders::pipeline::{FrozenEncoders, SensorDepth};
-use gaussvla_encoders::{EncoderSpec, RgbImage};
+use gaussvla_encoders::pipeline::FrozenEncoders;
+use gaussvla_encoders::EncoderSpec;
 
 use crate::run::{RunError, RunResult};
 
@@ -73,24 +73,8 @@ pub fn build_cache(
             let mut depth = Vec::with_capacity(episode.len() * m * p);
             for t in episode.from..episode.to {
                 let raw = source.raw_frame(t)?;
-                let images = raw
-                    .images
-                    .into_iter()
-                    .map(|img| RgbImage::new(img.width() as usize, img.height() as usize, img.into_raw()))
-                    .collect::<Result<Vec<_>, _>>()?;
-                let sensor: Vec<Option<SensorDepth>> = raw
-                    .depth
-                    .into_iter()
-                    .map(|d| {
-                        d.map(|d| SensorDepth {
-                            width: d.width() as usize,
-                            height: d.height() as usize,
-                            metres: d.into_raw(),
-                        })
-                    })
-                    .collect();
                 let frame = encoders
-                    .encode_frame(&images, &sensor)
+                    .encode_raw(raw)
                     .map_err(|e| RunError(format!("episode {}, frame {t}: {e}", episode.index)))?;
                 semantic.extend(frame.semantic);
                 depth.extend(frame.depth);

@@ -3,64 +3,16 @@
 //! the instructions), holds what the encoders give, is reused by the next run, and refuses to
 //! serve a run with other encoders. Uses the tiny parity fixtures of the encoders crate.
 
-use std::path::{Path, PathBuf};
-
 use candle_core::{DType, Device};
 use gaussvla_data::feature_cache::{shard_path, FeatureCache, LANGUAGE_FILE, MANIFEST_FILE};
 use gaussvla_data::generate::{self, GenerateSpec};
-use gaussvla_encoders::pipeline::{EncoderSpec, FrozenEncoders, SensorDepth};
-use gaussvla_encoders::RgbImage;
-use gaussvla_train::config::TrainConfig;
+use gaussvla_encoders::pipeline::{EncoderSpec, FrozenEncoders};
+
 use gaussvla_train::run::{open_source, run, RunOptions};
 
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../encoders/tests/fixtures")
-}
-
-fn config(dir: &Path, depth_encoder: &str) -> TrainConfig {
-    let f = fixtures();
-    let text = format!(
-        r#"
-        [model]
-        preset = "tiny"
-        [model.set]
-        image_size = 32
-        patch_size = 8
-        d_sem = 32
-        d_lang = 16
-        [data]
-        root = "dataset"
-        val_fraction = 0.25
-        [[data.cameras]]
-        image = "observation.images.top"
-        depth = "observation.images.top_depth"
-        depth_scale = 0.001
-        fovy_deg = {fovy}
-        [[data.cameras]]
-        image = "observation.images.side"
-        flip = "rotate180"
-        fovy_deg = {fovy}
-        [encoders]
-        semantic = "{siglip}"
-        depth = "{depth}"
-        language = "{clip}"
-        [train]
-        output_dir = "run"
-        steps = 6
-        batch_size = 4
-        log_every = 2
-        val_every = 6
-        val_batches = 1
-        checkpoint_every = 6
-        workers = 1
-        "#,
-        fovy = generate::FOVY_DEG,
-        siglip = f.join("siglip").display(),
-        depth = f.join(depth_encoder).display(),
-        clip = f.join("clip").display(),
-    );
-    TrainConfig::from_toml(&text, "train.toml", dir).unwrap()
-}
+#[path = "support/tiny_encoders.rs"]
+mod tiny_encoders;
+use tiny_encoders::config;
 
 #[test]
 fn training_builds_reuses_and_guards_the_feature_cache() {
@@ -87,24 +39,8 @@ fn training_builds_reuses_and_guards_the_feature_cache() {
     let encoders = FrozenEncoders::load(cfg.encoders.as_ref().unwrap(), DType::F32, &Device::Cpu).unwrap();
     let t = episodes[1].from + 2;
     let raw = source.raw_frame(t).unwrap();
-    let images: Vec<RgbImage> = raw
-        .images
-        .into_iter()
-        .map(|i| RgbImage::new(i.width() as usize, i.height() as usize, i.into_raw()).unwrap())
-        .collect();
     assert!(raw.depth[0].is_some() && raw.depth[1].is_none(), "camera 0 has a sensor, camera 1 has none");
-    let sensor: Vec<Option<SensorDepth>> = raw
-        .depth
-        .into_iter()
-        .map(|d| {
-            d.map(|d| SensorDepth {
-                width: d.width() as usize,
-                height: d.height() as usize,
-                metres: d.into_raw(),
-            })
-        })
-        .collect();
-    let direct = encoders.encode_frame(&images, &sensor).unwrap();
+    let direct = encoders.encode_raw(raw).unwrap();
     let cache = FeatureCache::open(&cache_dir, &episodes, 2, 16, 32, 16).unwrap();
     let (semantic, depth) = cache.frame(episodes[1].index, 2).unwrap();
     let worst = semantic
@@ -134,10 +70,8 @@ fn training_builds_reuses_and_guards_the_feature_cache() {
     assert!(err.contains("other encoders") && err.contains(MANIFEST_FILE), "{err}");
     // Encoders whose shapes the model cannot take: refused before any encoding.
     let mut wrong = cfg.clone();
-    wrong.encoders = Some(EncoderSpec {
-        language: fixtures().join("siglip").display().to_string(),
-        ..cfg.encoders.clone().unwrap()
-    });
+    let siglip = cfg.encoders.as_ref().unwrap().semantic.clone();
+    wrong.encoders = Some(EncoderSpec { language: siglip, ..cfg.encoders.clone().unwrap() });
     assert!(open_source(&wrong, &model_cfg, &opts).is_err());
     std::fs::remove_dir_all(&dir).unwrap();
 }
