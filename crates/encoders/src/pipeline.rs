@@ -56,6 +56,18 @@ pub struct PolicyShape {
     pub d_lang: usize,
 }
 
+impl PolicyShape {
+    /// The encoder-facing part of a policy's sample shape.
+    pub fn of(shape: &gaussvla_data::source::SampleShape) -> Self {
+        Self {
+            image_size: shape.image_size,
+            patch_size: shape.patch_size,
+            d_sem: shape.d_sem,
+            d_lang: shape.d_lang,
+        }
+    }
+}
+
 /// Depth measured by a sensor for one camera image, in metres, already registered to it
 /// (same view; any resolution). Non-finite or non-positive pixels are holes.
 #[derive(Debug, Clone, PartialEq)]

@@ -117,13 +117,8 @@ impl ServedPolicy {
             Some(spec) => {
                 let enc = FrozenEncoders::load(&spec, candle_core::DType::F32, &device)
                     .map_err(|e| ServeError(e.to_string()))?;
-                enc.check(&PolicyShape {
-                    image_size: config.image_size,
-                    patch_size: config.patch_size,
-                    d_sem: config.d_sem,
-                    d_lang: config.d_lang,
-                })
-                .map_err(|e| ServeError(format!("{}: {e}", dir.display())))?;
+                enc.check(&PolicyShape::of(&sample_shape(&config)))
+                    .map_err(|e| ServeError(format!("{}: {e}", dir.display())))?;
                 Some(Arc::new(enc))
             }
             None => None,

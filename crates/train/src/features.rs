@@ -9,14 +9,13 @@ use std::time::Instant;
 
 use gaussvla_data::feature_cache::{self, shard_path, CacheManifest, FeatureCache};
 use gaussvla_data::source::{DataSpec, SampleSource};
-use gaussvla_encoders::pipeline::FrozenEncoders;
+use gaussvla_encoders::pipeline::{FrozenEncoders, PolicyShape};
 use gaussvla_encoders::EncoderSpec;
 
 use crate::run::{RunError, RunResult};
 
-/// The manifest a cache of `source` under these encoders must have.
-pub fn manifest(spec: &EncoderSpec, data: &DataSpec, encoders: &FrozenEncoders) -> CacheManifest {
-    let shape = encoders.shape();
+/// The manifest a cache of `data` under these encoders, for a policy of `shape`, must have.
+pub fn manifest(spec: &EncoderSpec, data: &DataSpec, shape: &PolicyShape) -> CacheManifest {
     CacheManifest {
         encoders: serde_json::to_value(spec).expect("an encoder spec serialises"),
         dataset: data.root.clone(),
@@ -27,16 +26,18 @@ pub fn manifest(spec: &EncoderSpec, data: &DataSpec, encoders: &FrozenEncoders) 
     }
 }
 
-/// Opens the cache at `dir`, first encoding the episodes that have no shard yet.
+/// Opens the cache at `dir`, first encoding the episodes that have no shard yet (and the
+/// instructions, if they are not cached). `load` gives the encoders, called only when there is
+/// something to encode: a complete cache opens without them.
 pub fn build_cache(
     source: &SampleSource,
-    encoders: &FrozenEncoders,
+    load: impl FnOnce() -> RunResult<FrozenEncoders>,
     expected: &CacheManifest,
     dir: &Path,
     progress: bool,
 ) -> RunResult<FeatureCache> {
     let io = |e: std::io::Error| RunError(format!("{}: {e}", dir.display()));
-    match feature_cache::read_manifest(dir) {
+    let has_manifest = match feature_cache::read_manifest(dir) {
         Some(found) if &found != expected => {
             return Err(RunError(format!(
                 "{}: this feature cache was made from other encoders, data or cameras ({}); delete it or set \
@@ -45,17 +46,19 @@ pub fn build_cache(
                 dir.join(feature_cache::MANIFEST_FILE).display()
             )))
         }
-        Some(_) => {}
-        None => {
-            std::fs::create_dir_all(dir).map_err(io)?;
-            feature_cache::write_manifest(dir, expected)?;
-        }
-    }
+        found => found.is_some(),
+    };
     let (m, p, d) = (source.shape.num_cameras, expected.num_patches, expected.d_sem);
     let todo: Vec<_> =
         source.episodes().iter().filter(|e| !shard_path(dir, e.index).is_file()).copied().collect();
     let frames: usize = todo.iter().map(|e| e.len()).sum();
-    if frames > 0 {
+    let language_cached = dir.join(feature_cache::LANGUAGE_FILE).is_file();
+    let encoders = if frames > 0 || !language_cached { Some(load()?) } else { None };
+    if !has_manifest {
+        std::fs::create_dir_all(dir).map_err(io)?;
+        feature_cache::write_manifest(dir, expected)?;
+    }
+    if let (Some(encoders), true) = (&encoders, frames > 0) {
         let started = Instant::now();
         let bar = (progress && std::io::stderr().is_terminal()).then(|| {
             let bar = indicatif::ProgressBar::new(frames as u64);
@@ -104,8 +107,13 @@ pub fn build_cache(
             bar.finish_and_clear();
         }
     }
-    let language =
-        source.task_texts.iter().map(|text| encoders.encode_prompt(text)).collect::<Result<Vec<_>, _>>()?;
-    feature_cache::write_language(dir, &language, expected.d_lang)?;
+    if let Some(encoders) = &encoders {
+        let language = source
+            .task_texts
+            .iter()
+            .map(|text| encoders.encode_prompt(text))
+            .collect::<Result<Vec<_>, _>>()?;
+        feature_cache::write_language(dir, &language, expected.d_lang)?;
+    }
     Ok(FeatureCache::open(dir, source.episodes(), m, p, d, expected.d_lang)?)
 }

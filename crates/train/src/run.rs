@@ -119,27 +119,21 @@ pub fn open_source(
             "with [encoders], the cameras must not name precomputed `semantic` features".into(),
         ));
     }
-    let encoders = gaussvla_encoders::FrozenEncoders::load(spec, candle_core::DType::F32, &Device::Cpu)?;
-    encoders.check(&PolicyShape {
-        image_size: shape.image_size,
-        patch_size: shape.patch_size,
-        d_sem: shape.d_sem,
-        d_lang: shape.d_lang,
-    })?;
+    let policy = PolicyShape::of(&shape);
     // Cameras without a depth sensor get depth from the depth encoder.
-    if encoders.depth.is_some() {
+    if spec.depth.as_deref().is_some_and(|d| d != "none") {
         shape.needs_depth = false;
     }
     let mut source = SampleSource::open(&cfg.data, shape)?;
     source.shape.needs_depth = sample_shape(model_cfg).needs_depth;
-    let expected = crate::features::manifest(spec, &cfg.data, &encoders);
-    let cache = crate::features::build_cache(
-        &source,
-        &encoders,
-        &expected,
-        &cfg.train.feature_cache,
-        opts.progress && !opts.quiet,
-    )?;
+    let expected = crate::features::manifest(spec, &cfg.data, &policy);
+    let load = || -> RunResult<gaussvla_encoders::FrozenEncoders> {
+        let encoders = gaussvla_encoders::FrozenEncoders::load(spec, candle_core::DType::F32, &Device::Cpu)?;
+        encoders.check(&policy)?;
+        Ok(encoders)
+    };
+    let progress = opts.progress && !opts.quiet;
+    let cache = crate::features::build_cache(&source, load, &expected, &cfg.train.feature_cache, progress)?;
     source.use_feature_cache(cache)?;
     Ok(source)
 }

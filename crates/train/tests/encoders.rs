@@ -6,7 +6,7 @@
 use candle_core::{DType, Device};
 use gaussvla_data::feature_cache::{shard_path, FeatureCache, LANGUAGE_FILE, MANIFEST_FILE};
 use gaussvla_data::generate::{self, GenerateSpec};
-use gaussvla_encoders::pipeline::{EncoderSpec, FrozenEncoders};
+use gaussvla_encoders::pipeline::FrozenEncoders;
 
 use gaussvla_train::run::{open_source, run, RunOptions};
 
@@ -68,10 +68,13 @@ fn training_builds_reuses_and_guards_the_feature_cache() {
     let other = config(&dir, "depth-anything-v2-relative-hf");
     let err = open_source(&other, &model_cfg, &opts).err().unwrap().to_string();
     assert!(err.contains("other encoders") && err.contains(MANIFEST_FILE), "{err}");
-    // Encoders whose shapes the model cannot take: refused before any encoding.
-    let mut wrong = cfg.clone();
-    let siglip = cfg.encoders.as_ref().unwrap().semantic.clone();
-    wrong.encoders = Some(EncoderSpec { language: siglip, ..cfg.encoders.clone().unwrap() });
-    assert!(open_source(&wrong, &model_cfg, &opts).is_err());
+    // Encoders whose shapes the model cannot take: refused when they load, before any encoding.
+    let mut fresh = cfg.clone();
+    fresh.train.feature_cache = dir.join("other-cache");
+    let mut wider = model_cfg.clone();
+    wider.d_sem = 64;
+    let err = open_source(&fresh, &wider, &opts).err().unwrap().to_string();
+    assert!(err.contains("d_sem = 32 but the policy has d_sem = 64"), "{err}");
+    assert!(!shard_path(&fresh.train.feature_cache, episodes[0].index).exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
