@@ -169,7 +169,7 @@ impl FrozenEncoders {
         }
         .into_iter();
         let mut depth = Vec::with_capacity(images.len() * shape.image_size.pow(2) / shape.patch_size.pow(2));
-        for s in sensor {
+        for (m, s) in sensor.iter().enumerate() {
             let values = match s {
                 Some(s) => gaussvla_data::camera::patch_centre_depth(
                     &s.metres,
@@ -178,7 +178,7 @@ impl FrozenEncoders {
                     shape.patch_size,
                     gaussvla_data::camera::valid_sensor_depth,
                 )
-                .map_err(EncoderError::Input)?,
+                .map_err(|e| EncoderError::Input(format!("camera {m}'s sensor depth: {e}")))?,
                 None => predicted
                     .next()
                     .expect("one map per camera without a sensor")
