@@ -450,40 +450,29 @@ fn encode_feeds_sample_and_missing_weights_say_how_to_fetch() {
     let err = fails(&out);
     assert!(err.contains("hf download google/siglip-so400m-patch14-224"), "{err}");
     assert!(err.contains(&cache.display().to_string()), "{err}");
-    let err = fails(&gaussvla(&[
-        "encode",
-        "--images",
-        &f("images/a.png"),
-        "--prompt",
-        "x",
-        "--intrinsics",
-        "fovy=200",
-        "--semantic-encoder",
-        &f("siglip"),
-        "--depth-encoder",
-        "none",
-        "--language-encoder",
-        &f("clip"),
-        "--out",
-        &features_s,
-    ]));
+    // One camera, no depth sensor and no depth model, with the given intrinsics.
+    let without_depth = |intrinsics: &str| {
+        let (a, siglip, clip) = (f("images/a.png"), f("siglip"), f("clip"));
+        fails(&gaussvla(&[
+            "encode",
+            "--images",
+            &a,
+            "--prompt",
+            "x",
+            "--intrinsics",
+            intrinsics,
+            "--semantic-encoder",
+            &siglip,
+            "--depth-encoder",
+            "none",
+            "--language-encoder",
+            &clip,
+            "--out",
+            &features_s,
+        ]))
+    };
+    let err = without_depth("fovy=200");
     assert!(err.contains("fovy must lie in (0, 180)"), "{err}");
-    let err = fails(&gaussvla(&[
-        "encode",
-        "--images",
-        &f("images/a.png"),
-        "--prompt",
-        "x",
-        "--intrinsics",
-        "fovy=60",
-        "--semantic-encoder",
-        &f("siglip"),
-        "--depth-encoder",
-        "none",
-        "--language-encoder",
-        &f("clip"),
-        "--out",
-        &features_s,
-    ]));
+    let err = without_depth("fovy=60");
     assert!(err.contains("no depth sensor and no depth encoder"), "{err}");
 }
