@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::chunks::Episode;
 use crate::error::{DataError, Result};
+use crate::files::write_atomic;
 
 pub const MANIFEST_FILE: &str = "cache.json";
 pub const LANGUAGE_FILE: &str = "language.safetensors";
@@ -44,13 +45,6 @@ pub fn shard_path(dir: &Path, index: u64) -> PathBuf {
 
 fn cache_err(path: &Path, message: String) -> DataError {
     DataError::Stats { file: path.display().to_string(), message }
-}
-
-/// Writes `bytes` to `path` through a temporary file and a rename.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| DataError::Io { path: tmp.display().to_string(), source: e })?;
-    std::fs::rename(&tmp, path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })
 }
 
 fn serialize(path: &Path, tensors: Vec<(&str, TensorView<'_>)>) -> Result<Vec<u8>> {

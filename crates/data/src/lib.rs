@@ -7,6 +7,7 @@ pub mod camera;
 pub mod chunks;
 pub mod error;
 pub mod feature_cache;
+pub mod files;
 pub mod generate;
 pub mod language;
 pub mod lerobot;

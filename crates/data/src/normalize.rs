@@ -374,15 +374,8 @@ impl Normalization {
 
     /// Writes `path` atomically (temporary file, then rename).
     pub fn save(&self, path: &Path) -> Result<()> {
-        let io = |e| DataError::Io { path: path.display().to_string(), source: e };
-        let dir = path.parent().unwrap_or_else(|| Path::new("."));
-        let tmp = dir.join(format!(".{NORMALIZATION_FILE}.tmp-{}", std::process::id()));
         let text = serde_json::to_string_pretty(self).expect("normalization serialises") + "\n";
-        std::fs::write(&tmp, text).map_err(io)?;
-        std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            io(e)
-        })
+        crate::files::write_atomic(path, text.as_bytes())
     }
 
     /// Reads and checks `path`: every field named in errors.
