@@ -2,9 +2,6 @@
 //! in, the policy's MODEL.md §2 inputs out (`semantic`, `depth`, `language`). Depth comes from
 //! Depth-Anything-V2 or, for cameras that have one, from a depth sensor.
 
-use std::collections::HashMap;
-use std::sync::Mutex;
-
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
 
@@ -86,12 +83,11 @@ pub struct FrameFeatures {
     pub depth: Vec<f32>,
 }
 
-/// SigLIP, Depth-Anything-V2 (optional) and CLIP, with a cache of prompt embeddings.
+/// SigLIP, Depth-Anything-V2 (optional) and CLIP.
 pub struct FrozenEncoders {
     pub semantic: SemanticEncoder,
     pub depth: Option<DepthEncoder>,
     pub language: LanguageEncoder,
-    prompts: Mutex<HashMap<String, Vec<f32>>>,
 }
 
 impl FrozenEncoders {
@@ -108,7 +104,7 @@ impl FrozenEncoders {
     }
 
     pub fn new(semantic: SemanticEncoder, depth: Option<DepthEncoder>, language: LanguageEncoder) -> Self {
-        Self { semantic, depth, language, prompts: Mutex::new(HashMap::new()) }
+        Self { semantic, depth, language }
     }
 
     /// The policy shape these encoders produce.
@@ -210,13 +206,9 @@ impl FrozenEncoders {
         self.encode_frame(&images, &sensor)
     }
 
-    /// The instruction embedding (d_l), cached per prompt.
+    /// The instruction embedding (d_l). Callers that see a prompt again keep it (the server's
+    /// prompt cache, the feature cache's `language.safetensors`).
     pub fn encode_prompt(&self, prompt: &str) -> Result<Vec<f32>> {
-        if let Some(v) = self.prompts.lock().expect("prompt cache").get(prompt) {
-            return Ok(v.clone());
-        }
-        let v = self.language.encode(&[prompt])?.flatten_all()?.to_vec1::<f32>()?;
-        self.prompts.lock().expect("prompt cache").insert(prompt.to_string(), v.clone());
-        Ok(v)
+        Ok(self.language.encode(&[prompt])?.flatten_all()?.to_vec1::<f32>()?)
     }
 }

@@ -108,9 +108,9 @@ impl ObservationSpec {
                 shape.num_cameras
             ));
         }
+        let depth_model = encoders.as_ref().is_some_and(|e| e.depth.is_some());
         for (m, cam) in cameras.iter().enumerate() {
             cam.intrinsics_source(&format!("data.cameras[{m}]"))?;
-            let depth_model = encoders.as_ref().is_some_and(|e| e.depth.is_some());
             if shape.needs_depth && cam.depth.is_none() && !depth_model {
                 return Err(format!(
                     "data.cameras[{m}] (`{}`) has no depth feature, and the model reads depth",
@@ -158,19 +158,14 @@ impl ObservationSpec {
         keys
     }
 
-    /// The instruction embedding of `text`, computed once per distinct text.
-    /// The instruction's embedding: CLIP's with frozen encoders, else the hashed stand-in;
-    /// cached per prompt.
+    /// The instruction embedding of `text` (CLIP's with frozen encoders, else the hashed
+    /// stand-in), computed once per distinct text.
     pub fn language(&self, text: &str) -> Result<Arc<Vec<f32>>, String> {
         if let Some(e) = self.prompts.lock().unwrap_or_else(|e| e.into_inner()).get(text) {
             return Ok(e.clone());
         }
         let e = Arc::new(match &self.encoders {
-            Some(enc) => enc
-                .language
-                .encode(&[text])
-                .and_then(|t| Ok(t.flatten_all()?.to_vec1::<f32>()?))
-                .map_err(|e| format!("`{PROMPT_KEY}`: {e}"))?,
+            Some(enc) => enc.encode_prompt(text).map_err(|e| format!("`{PROMPT_KEY}`: {e}"))?,
             None => hashed_text_embedding(text, self.shape.d_lang),
         });
         let mut cache = self.prompts.lock().unwrap_or_else(|e| e.into_inner());
