@@ -16,7 +16,7 @@ use candle_nn::VarBuilder;
 use gaussvla_data::camera::{median, patch_centre_depth};
 
 use crate::depth_anything::{hub_name, original_to_hf, DepthAnything, DepthAnythingConfig, DepthSize};
-use crate::error::{EncoderError, Result};
+use crate::error::{in_checkpoint, parse_file, EncoderError, Result};
 use crate::hub::{locate, ModelFiles};
 use crate::processor::{ImageProcessor, RgbImage};
 use crate::weights::read_tensors;
@@ -148,10 +148,7 @@ impl DepthEncoder {
         what: &str,
     ) -> Result<Self> {
         let vb = VarBuilder::from_tensors(tensors, dtype, device);
-        Self::new(config, processor, vb).map_err(|e| match e {
-            EncoderError::Candle(c) => EncoderError::Checkpoint(format!("{what}: {c}")),
-            other => other,
-        })
+        Self::new(config, processor, vb).map_err(in_checkpoint(what))
     }
 
     /// Builds the model from a VarBuilder in transformers' naming.
@@ -233,10 +230,7 @@ fn to_hf_names(
 }
 
 fn read_config(path: &Path) -> Result<DepthAnythingConfig> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| EncoderError::Checkpoint(format!("{}: cannot read: {e}", path.display())))?;
-    DepthAnythingConfig::parse(&text)
-        .map_err(|e| EncoderError::Checkpoint(format!("{}: {e}", path.display())))
+    parse_file(path, DepthAnythingConfig::parse)
 }
 
 #[cfg(test)]

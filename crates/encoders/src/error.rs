@@ -14,9 +14,23 @@ pub enum EncoderError {
 
 pub type Result<T> = std::result::Result<T, EncoderError>;
 
-/// Prefixes a candle error (e.g. a missing tensor) with the checkpoint it came from.
-pub(crate) fn in_checkpoint(what: &str) -> impl Fn(candle_core::Error) -> EncoderError + '_ {
-    move |e| EncoderError::Checkpoint(format!("{what}: {e}"))
+/// Names the checkpoint in candle's errors (a missing or mis-shaped tensor), as building a
+/// model from `what`'s weights reports them.
+pub(crate) fn in_checkpoint(what: &str) -> impl Fn(EncoderError) -> EncoderError + '_ {
+    move |e| match e {
+        EncoderError::Candle(c) => EncoderError::Checkpoint(format!("{what}: {c}")),
+        other => other,
+    }
+}
+
+/// Reads a checkpoint's text file (a config) and parses it; errors name the file.
+pub(crate) fn parse_file<T>(
+    path: &std::path::Path,
+    parse: impl FnOnce(&str) -> std::result::Result<T, String>,
+) -> Result<T> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| EncoderError::Checkpoint(format!("{}: cannot read: {e}", path.display())))?;
+    parse(&text).map_err(|e| EncoderError::Checkpoint(format!("{}: {e}", path.display())))
 }
 
 /// `hidden` split into `heads` equal heads, or why not.

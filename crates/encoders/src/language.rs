@@ -9,7 +9,7 @@ use candle_transformers::models::clip::text_model::{Activation, ClipTextConfig, 
 use serde::Deserialize;
 use tokenizers::{PaddingParams, PaddingStrategy, Tokenizer, TruncationParams};
 
-use crate::error::{in_checkpoint, EncoderError, Result};
+use crate::error::{in_checkpoint, parse_file, EncoderError, Result};
 use crate::hub::{locate, ModelFiles};
 use crate::weights::mmap_var_builder;
 
@@ -149,10 +149,7 @@ impl LanguageEncoder {
 
     pub fn from_files(files: &ModelFiles, dtype: DType, device: &Device) -> Result<Self> {
         let config_path = files.require("config.json")?;
-        let text = std::fs::read_to_string(&config_path)
-            .map_err(|e| EncoderError::Checkpoint(format!("{}: cannot read: {e}", config_path.display())))?;
-        let config = TextConfig::parse(&text)
-            .map_err(|e| EncoderError::Checkpoint(format!("{}: {e}", config_path.display())))?;
+        let config = parse_file(&config_path, TextConfig::parse)?;
         let tokenizer_path = files.require("tokenizer.json")?;
         let tokenizer = Tokenizer::from_file(&tokenizer_path).map_err(|e| {
             EncoderError::Checkpoint(format!("{}: not a tokenizer: {e}", tokenizer_path.display()))
@@ -160,10 +157,7 @@ impl LanguageEncoder {
         let eos = special_token(files, "eos_token").unwrap_or_else(|| "<|endoftext|>".into());
         let pad = special_token(files, "pad_token").unwrap_or_else(|| eos.clone());
         let vb = mmap_var_builder(files, dtype, device)?;
-        Self::new(config, tokenizer, &eos, &pad, vb).map_err(|e| match e {
-            EncoderError::Candle(c) => in_checkpoint(&files.name)(c),
-            other => other,
-        })
+        Self::new(config, tokenizer, &eos, &pad, vb).map_err(in_checkpoint(&files.name))
     }
 
     /// Builds the tower from a VarBuilder holding `text_model.*` and `text_projection.weight`.

@@ -139,9 +139,7 @@ impl ImageProcessor {
 
     /// Reads `preprocessor_config.json`.
     pub fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| EncoderError::Checkpoint(format!("{}: cannot read: {e}", path.display())))?;
-        Self::parse(&text).map_err(|e| EncoderError::Checkpoint(format!("{}: {e}", path.display())))
+        crate::error::parse_file(path, Self::parse)
     }
 
     pub fn parse(text: &str) -> std::result::Result<Self, String> {

@@ -6,7 +6,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
 use candle_transformers::models::siglip;
 
-use crate::error::{in_checkpoint, EncoderError, Result};
+use crate::error::{in_checkpoint, parse_file, EncoderError, Result};
 use crate::hub::{locate, ModelFiles};
 use crate::processor::{ImageProcessor, RgbImage};
 use crate::weights::mmap_var_builder;
@@ -63,19 +63,13 @@ impl SemanticEncoder {
 
     pub fn from_files(files: &ModelFiles, dtype: DType, device: &Device) -> Result<Self> {
         let config_path = files.require("config.json")?;
-        let text = std::fs::read_to_string(&config_path)
-            .map_err(|e| EncoderError::Checkpoint(format!("{}: cannot read: {e}", config_path.display())))?;
-        let config = parse_vision_config(&text)
-            .map_err(|e| EncoderError::Checkpoint(format!("{}: {e}", config_path.display())))?;
+        let config = parse_file(&config_path, parse_vision_config)?;
         let processor = match files.get("preprocessor_config.json") {
             Some(p) => ImageProcessor::read(&p)?,
             None => ImageProcessor::siglip(config.image_size),
         };
         let vb = mmap_var_builder(files, dtype, device)?;
-        Self::new(config, processor, vb).map_err(|e| match e {
-            EncoderError::Candle(c) => in_checkpoint(&files.name)(c),
-            other => other,
-        })
+        Self::new(config, processor, vb).map_err(in_checkpoint(&files.name))
     }
 
     /// Builds the tower from a VarBuilder holding `vision_model.*` (full SigLIP checkpoints and

@@ -25,10 +25,8 @@ pub fn safetensors_files(files: &ModelFiles) -> Result<Vec<PathBuf>> {
             files.dir.display()
         ))
     })?;
-    let text = std::fs::read_to_string(&index)
-        .map_err(|e| EncoderError::Checkpoint(format!("{}: cannot read: {e}", index.display())))?;
-    let json: serde_json::Value = serde_json::from_str(&text)
-        .map_err(|e| EncoderError::Checkpoint(format!("{}: not JSON: {e}", index.display())))?;
+    let json: serde_json::Value =
+        crate::error::parse_file(&index, |t| serde_json::from_str(t).map_err(|e| format!("not JSON: {e}")))?;
     let map = json
         .get("weight_map")
         .and_then(|m| m.as_object())
