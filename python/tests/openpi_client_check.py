@@ -2,10 +2,11 @@
 
 Builds a request from the server's metadata (every key it lists, filled with a fixed pattern),
 checks the reply's shape and timing, that bad requests raise the server's error text on the
-client while the connection stays usable, and that integer depth is accepted. Prints one JSON
-line: the first reply's actions, which the Rust test compares with in-process inference.
+client while the connection stays usable, that integer depth is accepted and corrupted depth
+refused, and, with --api-key, that a client without the key is refused. Prints one JSON line: the
+first reply's actions, which the Rust test compares with in-process inference.
 
-    python python/tests/openpi_client_check.py --port 8000
+    python python/tests/openpi_client_check.py --port 8000 [--api-key KEY]
 """
 
 import argparse
@@ -55,9 +56,22 @@ def main() -> None:
     ap.add_argument("--port", type=int, required=True)
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--prompt", default="follow the square")
+    ap.add_argument("--api-key", default=None, help="the server's key (openpi-client's api_key)")
     args = ap.parse_args()
 
-    policy = websocket_client_policy.WebsocketClientPolicy(host=args.host, port=args.port)
+    if args.api_key is not None:
+        # openpi-client retries a refused handshake forever; one raw attempt shows the refusal.
+        import websockets.sync.client
+
+        for headers in (None, {"Authorization": "Api-Key wrong"}):
+            try:
+                websockets.sync.client.connect(f"ws://{args.host}:{args.port}", additional_headers=headers).close()
+            except websockets.exceptions.InvalidStatus as e:
+                assert e.response.status_code == 401, e.response.status_code
+            else:
+                raise AssertionError(f"a client with headers {headers} was let in without the API key")
+
+    policy = websocket_client_policy.WebsocketClientPolicy(host=args.host, port=args.port, api_key=args.api_key)
     meta = policy.get_server_metadata()
     assert meta["server"] == "gaussvla", meta
     h, d = meta["action_horizon"], meta["action_dim"]
@@ -82,6 +96,10 @@ def main() -> None:
         holes = np.zeros_like(obs[depth_key])
         holes[0, 0] = np.nan
         expect_error(policy, {**obs, depth_key: holes}, "no valid pixel")
+        # One flipped exponent bit makes a distance of about 1e38 m: refused, never answered.
+        corrupt = obs[depth_key].copy()
+        corrupt[3, 4] = np.float32(1e38)
+        expect_error(policy, {**obs, depth_key: corrupt}, "depth must be within 0")
         millimetres = np.round(obs[depth_key] * 1000).astype(np.uint16)
         again = policy.infer({**obs, depth_key: millimetres})
         assert again["actions"].shape == (h, d)

@@ -15,10 +15,20 @@ pub struct ServeArgs {
     /// A checkpoint of `gaussvla train`, or its run directory (serves the `latest`).
     #[arg(long)]
     checkpoint: PathBuf,
-    #[arg(long, default_value = "0.0.0.0")]
+    /// Address to listen on: loopback unless told otherwise (`0.0.0.0` for every interface,
+    /// which needs `--api-key` or `--insecure`).
+    #[arg(long, default_value = "127.0.0.1")]
     host: String,
     #[arg(long, default_value_t = 8000)]
     port: u16,
+    /// Clients must send `Authorization: Api-Key KEY` (openpi-client's `api_key`); others get
+    /// HTTP 401. Read from GAUSSVLA_API_KEY when not given.
+    #[arg(long, env = "GAUSSVLA_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// Listen on a non-loopback address without an API key: anyone who reaches the port can
+    /// drive the policy.
+    #[arg(long)]
+    insecure: bool,
     #[command(flatten)]
     limits: Limits,
     /// The instruction used when a request has no `prompt`.
@@ -90,7 +100,7 @@ struct Limits {
 }
 
 impl Limits {
-    fn config(&self, log_connections: bool) -> Result<ServerConfig> {
+    fn config(&self, log_connections: bool, api_key: Option<String>) -> Result<ServerConfig> {
         anyhow::ensure!(self.max_message_mb > 0.0, "--max-message-mb must be positive");
         anyhow::ensure!(self.max_batch >= 1, "--max-batch must be at least 1");
         anyhow::ensure!(self.write_timeout_s > 0.0, "--write-timeout-s must be positive");
@@ -100,6 +110,7 @@ impl Limits {
             max_connections: self.max_connections,
             write_timeout: Duration::from_secs_f64(self.write_timeout_s),
             log_connections,
+            api_key,
             ..ServerConfig::default()
         })
     }
@@ -113,7 +124,36 @@ fn address(host: &str, port: u16) -> Result<SocketAddr> {
         .with_context(|| format!("--host {host} resolves to no address"))
 }
 
+/// The API key, checked: printable ASCII without spaces (it travels in an HTTP header).
+fn api_key(key: Option<&String>) -> Result<Option<String>> {
+    match key.map(|k| k.trim()) {
+        None => Ok(None),
+        Some(k) => {
+            anyhow::ensure!(
+                !k.is_empty() && k.bytes().all(|b| b.is_ascii_graphic()),
+                "--api-key / GAUSSVLA_API_KEY must be printable ASCII without spaces"
+            );
+            Ok(Some(k.to_string()))
+        }
+    }
+}
+
+/// Refuses to listen beyond loopback without a key, unless `--insecure` says so.
+fn check_exposure(addr: &SocketAddr, key: Option<&str>, insecure: bool) -> Result<()> {
+    if !addr.ip().is_loopback() && key.is_none() && !insecure {
+        anyhow::bail!(
+            "--host {} is reachable from other machines and no API key is set: pass --api-key KEY (or set \
+             GAUSSVLA_API_KEY), or --insecure to accept anyone who reaches the port",
+            addr.ip()
+        );
+    }
+    Ok(())
+}
+
 pub fn serve(args: ServeArgs) -> Result<()> {
+    let addr = address(&args.host, args.port)?;
+    let key = api_key(args.api_key.as_ref())?;
+    check_exposure(&addr, key.as_deref(), args.insecure)?;
     let policy = ServedPolicy::load_with(
         &args.checkpoint,
         args.seed,
@@ -122,15 +162,19 @@ pub fn serve(args: ServeArgs) -> Result<()> {
     )?;
     let keys: Vec<String> = policy.observation.expected_keys().iter().map(|k| format!("  {k}")).collect();
     let (dir, h, d) = (policy.dir.clone(), policy.config.horizon, policy.config.action_dim);
-    let handle =
-        gaussvla_serve::start(policy, address(&args.host, args.port)?, args.limits.config(!args.quiet)?)?;
+    let keyed = key.is_some();
+    let handle = gaussvla_serve::start(policy, addr, args.limits.config(!args.quiet, key)?)?;
     println!(
-        "serving {} on ws://{} (actions {h} × {d}); requests carry:\n{}",
+        "serving {} on ws://{} (actions {h} × {d}){}; requests carry:\n{}",
         dir.display(),
         handle.addr,
+        if keyed { ", API key required" } else { "" },
         keys.join("\n")
     );
-    println!("GET /healthz answers 200; Ctrl-C stops");
+    if !handle.addr.ip().is_loopback() && !keyed {
+        eprintln!("warning: --insecure: anyone who reaches {} can drive this policy", handle.addr);
+    }
+    println!("GET /healthz answers 200, GET /metrics the counters (Prometheus); Ctrl-C stops");
     wait_for_interrupt()?;
     println!("shutting down");
     let stats = handle.stats.clone();
@@ -160,9 +204,21 @@ pub struct LoadtestArgs {
     image_size: Option<usize>,
     #[command(flatten)]
     limits: Limits,
+    /// The server's API key (GAUSSVLA_API_KEY when not given).
+    #[arg(long, env = "GAUSSVLA_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// Sample the server's /metrics (resident memory) every this many seconds: a soak test.
+    #[arg(long)]
+    sample_metrics_s: Option<f64>,
     /// Write the report as JSON.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Plot latency percentiles per window and the server's memory over time (PNG).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Width of the plot's latency windows, in seconds.
+    #[arg(long, default_value_t = 30.0)]
+    window_s: f64,
 }
 
 pub fn loadtest(args: LoadtestArgs) -> Result<()> {
@@ -171,10 +227,12 @@ pub fn loadtest(args: LoadtestArgs) -> Result<()> {
     let size = args.image_size.unwrap_or(policy.config.image_size);
     let mut request = Vec::new();
     rmpv::encode::write_value(&mut request, &policy.observation.example_request(size, "load test", 0))?;
+    let key = api_key(args.api_key.as_ref())?;
     let (handle, url) = match &args.url {
         Some(url) => (None, url.clone()),
         None => {
-            let handle = gaussvla_serve::start(policy, "127.0.0.1:0".parse()?, args.limits.config(false)?)?;
+            let config = args.limits.config(false, key.clone())?;
+            let handle = gaussvla_serve::start(policy, "127.0.0.1:0".parse()?, config)?;
             let url = format!("ws://{}", handle.addr);
             (Some(handle), url)
         }
@@ -186,15 +244,31 @@ pub fn loadtest(args: LoadtestArgs) -> Result<()> {
         args.duration_s,
         request.len() / 1024
     );
+    if let Some(s) = args.sample_metrics_s {
+        anyhow::ensure!(s > 0.0, "--sample-metrics-s must be positive");
+    }
+    anyhow::ensure!(args.window_s > 0.0, "--window-s must be positive");
     let report = loadtest::run_blocking(LoadSpec {
-        url,
-        clients: args.clients,
-        requests: args.requests,
-        duration: Duration::from_secs_f64(args.duration_s),
-        request,
-        reply_timeout: Duration::from_secs(60),
+        api_key: key,
+        sample_every: args.sample_metrics_s.map(Duration::from_secs_f64),
+        ..LoadSpec::new(url, args.clients, args.requests, Duration::from_secs_f64(args.duration_s), request)
     })?;
     println!("{}", report.summary());
+    if let (Some(first), Some(last)) = (report.memory.first(), report.memory.last()) {
+        let max = report.memory.iter().map(|m| m.1).fold(0.0, f64::max);
+        println!(
+            "server memory: {:.1} MiB at {:.0} s, {:.1} MiB at {:.0} s, at most {:.1} MiB ({} samples)",
+            first.1 / 1048576.0,
+            first.0,
+            last.1 / 1048576.0,
+            last.0,
+            max / 1048576.0,
+            report.memory.len()
+        );
+    }
+    if let Some(path) = &args.plot {
+        write_soak_plots(path, &report, args.window_s)?;
+    }
     if let Some(handle) = handle {
         println!("server: {}", handle.stats.summary());
         handle.shutdown()?;
@@ -206,4 +280,49 @@ pub fn loadtest(args: LoadtestArgs) -> Result<()> {
     }
     anyhow::ensure!(report.failures == 0 && report.errors == 0, "the load test saw errors");
     Ok(())
+}
+
+/// `PATH` gets latency p50 / p99 per window; `PATH` with `-memory` before its extension the
+/// server's resident memory over time (when sampled).
+fn write_soak_plots(path: &std::path::Path, report: &loadtest::LoadReport, window_s: f64) -> Result<()> {
+    use gaussvla_train::plot::{write_line_plot, Series};
+    let windows = report.windows(window_s);
+    let series = [
+        Series::new("p50", windows.iter().map(|w| (w.end_s, w.p50_ms)).collect()),
+        Series::new("p99", windows.iter().map(|w| (w.end_s, w.p99_ms)).collect()),
+    ];
+    let title = format!("{} clients: latency per {window_s:.0} s window", report.clients);
+    write_line_plot(path, &title, "seconds", "ms", &series)?;
+    println!("wrote {}", path.display());
+    if !report.memory.is_empty() {
+        let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("soak");
+        let memory_path = path.with_file_name(format!("{stem}-memory.png"));
+        let series =
+            [Series::new("resident", report.memory.iter().map(|(t, b)| (*t, b / 1048576.0)).collect())];
+        write_line_plot(&memory_path, "server memory", "seconds", "MiB", &series)?;
+        println!("wrote {}", memory_path.display());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exposure_beyond_loopback_needs_a_key_or_insecure() {
+        let local: SocketAddr = "127.0.0.1:8000".parse().unwrap();
+        let any: SocketAddr = "0.0.0.0:8000".parse().unwrap();
+        let v6: SocketAddr = "[::]:8000".parse().unwrap();
+        assert!(check_exposure(&local, None, false).is_ok());
+        for addr in [any, v6] {
+            let err = check_exposure(&addr, None, false).unwrap_err().to_string();
+            assert!(err.contains("--api-key") && err.contains("--insecure"), "{err}");
+            assert!(check_exposure(&addr, Some("k"), false).is_ok());
+            assert!(check_exposure(&addr, None, true).is_ok());
+        }
+        assert_eq!(api_key(Some(&" abc ".to_string())).unwrap().as_deref(), Some("abc"));
+        assert!(api_key(Some(&"a b".to_string())).is_err());
+        assert!(api_key(Some(&String::new())).is_err());
+    }
 }

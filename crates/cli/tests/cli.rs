@@ -352,9 +352,12 @@ fn generate_then_train_the_example_config_and_resume() {
     let mut rest = String::new();
     std::io::Read::read_to_string(&mut stdout, &mut rest).unwrap();
     assert!(
-        status.success() && rest.contains("served 2 connections, 10 requests (0 bad)"),
+        status.success() && rest.contains("served 2 connections, 10 requests (0 bad, 0 non-finite refused)"),
         "{status:?}: {rest}"
     );
+    // Closed by default: every interface without a key is refused before anything loads.
+    let e = fails(&gaussvla(&["serve", "--checkpoint", run, "--host", "0.0.0.0", "--port", "0"]));
+    assert!(e.contains("reachable from other machines") && e.contains("--insecure"), "{e}");
     let e = fails(&gaussvla(&["serve", "--checkpoint", dir.join("nothing").to_str().unwrap()]));
     assert!(e.contains("neither a checkpoint (config.json) nor a training run"), "{e}");
 }

@@ -10,26 +10,43 @@ use candle_nn::VarBuilder;
 
 use crate::config::GaussVlaConfig;
 use crate::error::{ModelError, Result};
+use crate::failpoint;
 use crate::init::parameter_specs;
 use crate::policy::GaussVla;
 
 pub const WEIGHTS_FILE: &str = "model.safetensors";
 pub const CONFIG_FILE: &str = "config.json";
 
-/// Writes `path` through a temporary file in the same directory, then a rename: readers see
-/// the old file or the new one, never a partial one.
+/// Writes `path` through a temporary file in the same directory, flushed to the disk, then a
+/// rename: readers see the old file or the new one, never a partial one, even after a crash or
+/// a power loss.
 pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let dir = path.parent().unwrap_or_else(|| Path::new("."));
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let io = |e| ModelError::Io { path: path.display().to_string(), source: e };
     let result = write(&tmp).and_then(|()| {
-        std::fs::rename(&tmp, path)
-            .map_err(|e| ModelError::Io { path: path.display().to_string(), source: e })
+        if failpoint::triggered(&format!("write-partial:{name}")) {
+            let len = std::fs::metadata(&tmp).map(|m| m.len()).unwrap_or(0);
+            let _ = std::fs::OpenOptions::new().write(true).open(&tmp).and_then(|f| f.set_len(len / 2));
+            failpoint::crash(&format!("write-partial:{name}"));
+        }
+        std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(io)?;
+        failpoint::hit(&format!("write:{name}"));
+        std::fs::rename(&tmp, path).map_err(io)?;
+        sync_dir(dir).map_err(io)
     });
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     result
+}
+
+/// Flushes a directory's entries (a rename into it) to the disk.
+pub fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    #[cfg(unix)]
+    std::fs::File::open(if dir.as_os_str().is_empty() { Path::new(".") } else { dir })?.sync_all()?;
+    Ok(())
 }
 
 /// Writes text to `path` atomically.

@@ -24,6 +24,7 @@ pub mod policy;
 
 pub use policy::{GaussVla, Losses, ObservationCache, PolicyInputs, VelocityOutput};
 pub mod checkpoint;
+pub mod failpoint;
 pub mod flops;
 pub mod init;
 pub mod interface;

@@ -7,7 +7,7 @@
 //! flip and resize. Other keys (e.g. `observation.state`, which the model does not read) are
 //! ignored.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 
 use gaussvla_data::camera::{
@@ -26,8 +26,16 @@ use crate::ndarray::{Dtype, NdArray};
 pub const PROMPT_KEY: &str = "prompt";
 /// Largest image side the server accepts.
 pub const MAX_IMAGE_SIDE: usize = 4096;
-/// Instruction embeddings kept before the cache is cleared.
-const PROMPT_CACHE_ENTRIES: usize = 4096;
+/// Longest instruction accepted, in bytes of UTF-8 (CLIP reads 77 tokens, a few hundred
+/// characters; the hashed stand-in reads the text whole).
+pub const MAX_PROMPT_BYTES: usize = 2048;
+/// Bytes of instruction texts and embeddings the cache keeps; the oldest go first.
+pub const PROMPT_CACHE_BYTES: usize = 8 << 20;
+/// Farthest depth accepted, in metres (sensors reach tens of metres, simulators' far planes about
+/// a hundred); beyond it a value is a corrupted reading, not a distance.
+pub const MAX_DEPTH_M: f32 = 1000.0;
+/// Largest magnitude of a precomputed semantic feature.
+pub const MAX_FEATURE_ABS: f32 = 1e6;
 
 /// One time step of all M cameras, prepared for the model.
 #[derive(Debug, Clone, PartialEq)]
@@ -86,7 +94,38 @@ pub struct ObservationSpec {
     /// The frozen encoders that turn each request's images and prompt into features, when the
     /// checkpoint was trained on them.
     pub encoders: Option<Arc<FrozenEncoders>>,
-    prompts: Mutex<HashMap<String, Arc<Vec<f32>>>>,
+    prompts: Mutex<PromptCache>,
+}
+
+/// Instruction embeddings by text, bounded by bytes: the oldest entry goes first.
+#[derive(Default)]
+struct PromptCache {
+    entries: HashMap<String, Arc<Vec<f32>>>,
+    order: VecDeque<String>,
+    bytes: usize,
+}
+
+impl PromptCache {
+    fn cost(text: &str, embedding: &[f32]) -> usize {
+        // The text twice (map key and order), the embedding, and bookkeeping.
+        2 * text.len() + 4 * embedding.len() + 128
+    }
+
+    fn insert(&mut self, text: &str, embedding: Arc<Vec<f32>>, budget: usize) {
+        let cost = Self::cost(text, &embedding);
+        if cost > budget || self.entries.contains_key(text) {
+            return;
+        }
+        while self.bytes + cost > budget {
+            let Some(old) = self.order.pop_front() else { break };
+            if let Some(e) = self.entries.remove(&old) {
+                self.bytes -= Self::cost(&old, &e);
+            }
+        }
+        self.bytes += cost;
+        self.order.push_back(text.to_string());
+        self.entries.insert(text.to_string(), embedding);
+    }
 }
 
 fn describe(dtype: Dtype, shape: &[usize]) -> String {
@@ -119,7 +158,10 @@ impl ObservationSpec {
             }
         }
         let semantic = if encoders.is_some() { SemanticKind::Features } else { semantic };
-        Ok(Self { cameras, shape, semantic, default_prompt, encoders, prompts: Mutex::new(HashMap::new()) })
+        if let Some(p) = &default_prompt {
+            check_prompt(p).map_err(|e| format!("the default prompt: {e}"))?;
+        }
+        Ok(Self { cameras, shape, semantic, default_prompt, encoders, prompts: Mutex::default() })
     }
 
     /// The keys a request carries, each with its dtype and shape (for the metadata frame).
@@ -159,21 +201,23 @@ impl ObservationSpec {
     }
 
     /// The instruction embedding of `text` (CLIP's with frozen encoders, else the hashed
-    /// stand-in), computed once per distinct text.
+    /// stand-in), computed once per distinct text and kept within [`PROMPT_CACHE_BYTES`].
     pub fn language(&self, text: &str) -> Result<Arc<Vec<f32>>, String> {
-        if let Some(e) = self.prompts.lock().unwrap_or_else(|e| e.into_inner()).get(text) {
+        check_prompt(text).map_err(|e| format!("`{PROMPT_KEY}`: {e}"))?;
+        if let Some(e) = self.prompts.lock().unwrap_or_else(|e| e.into_inner()).entries.get(text) {
             return Ok(e.clone());
         }
         let e = Arc::new(match &self.encoders {
             Some(enc) => enc.encode_prompt(text).map_err(|e| format!("`{PROMPT_KEY}`: {e}"))?,
             None => hashed_text_embedding(text, self.shape.d_lang),
         });
-        let mut cache = self.prompts.lock().unwrap_or_else(|e| e.into_inner());
-        if cache.len() >= PROMPT_CACHE_ENTRIES {
-            cache.clear();
-        }
-        cache.insert(text.to_string(), e.clone());
+        self.prompts.lock().unwrap_or_else(|e| e.into_inner()).insert(text, e.clone(), PROMPT_CACHE_BYTES);
         Ok(e)
+    }
+
+    /// Bytes the instruction cache holds now.
+    pub fn prompt_cache_bytes(&self) -> usize {
+        self.prompts.lock().unwrap_or_else(|e| e.into_inner()).bytes
     }
 
     /// Validates and prepares one request (a msgpack map). Errors name the key and what it
@@ -197,6 +241,14 @@ impl ObservationSpec {
             NdArray::from_value(v)
                 .map_err(|e| format!("`{key}`: {e}"))?
                 .ok_or_else(|| format!("`{key}`: expected a numpy array, got {}", kind_of(v)))
+        };
+        // The instruction first: it is cheap to check, and its embedding is usually cached.
+        let language = match map.get(PROMPT_KEY) {
+            Some(Value::String(text)) => self.language(
+                text.as_str().ok_or_else(|| format!("`{PROMPT_KEY}`: the instruction is not valid UTF-8"))?,
+            )?,
+            Some(other) => return Err(format!("`{PROMPT_KEY}`: expected a string, got {}", kind_of(other))),
+            None => self.language(self.default_prompt.as_deref().ok_or_else(|| self.missing(PROMPT_KEY))?)?,
         };
         let s = &self.shape;
         let (size, p) = (s.image_size, s.num_patches());
@@ -237,7 +289,7 @@ impl ObservationSpec {
                             describe(a.dtype, &a.shape)
                         ));
                     }
-                    frame.semantic.extend(finite(key, a.to_f32())?);
+                    frame.semantic.extend(bounded(key, a.to_f32(), MAX_FEATURE_ABS)?);
                     None
                 }
                 _ => {
@@ -267,7 +319,11 @@ impl ObservationSpec {
             let stored_k = match cam.intrinsics_source("camera")? {
                 IntrinsicsSource::Fovy(f) => intrinsics_from_fovy(f, width, height),
                 IntrinsicsSource::Fixed(k) => k,
-                IntrinsicsSource::Feature(key) => intrinsics_matrix(&key, &array(&key)?)?,
+                IntrinsicsSource::Feature(key) => {
+                    let k = intrinsics_matrix(&key, &array(&key)?)?;
+                    check_intrinsics(&key, &k, width, height)?;
+                    k
+                }
             };
             let k = cam.model_intrinsics(&stored_k, width, height, size);
             intrinsics.extend(k.iter().flatten().map(|v| *v as f32));
@@ -276,15 +332,7 @@ impl ObservationSpec {
             let features = enc.encode_frame(&raw_images, &sensor).map_err(|e| e.to_string())?;
             frame = PreparedFrame { semantic: features.semantic, depth: features.depth };
         }
-        let prompt = match map.get(PROMPT_KEY) {
-            Some(Value::String(text)) => text
-                .as_str()
-                .ok_or_else(|| format!("`{PROMPT_KEY}`: the instruction is not valid UTF-8"))?
-                .to_string(),
-            Some(other) => return Err(format!("`{PROMPT_KEY}`: expected a string, got {}", kind_of(other))),
-            None => self.default_prompt.clone().ok_or_else(|| self.missing(PROMPT_KEY))?,
-        };
-        Ok(PreparedObservation { frame, intrinsics, language: self.language(&prompt)? })
+        Ok(PreparedObservation { frame, intrinsics, language })
     }
 
     fn missing(&self, key: &str) -> String {
@@ -307,10 +355,60 @@ fn kind_of(v: &Value) -> &'static str {
     }
 }
 
-fn finite(key: &str, values: Vec<f32>) -> Result<Vec<f32>, String> {
-    match values.iter().position(|v| !v.is_finite()) {
-        Some(i) => Err(format!("`{key}`: element {i} is {}", values[i])),
+/// `values`, when each is finite and at most `max` in magnitude.
+fn bounded(key: &str, values: Vec<f32>, max: f32) -> Result<Vec<f32>, String> {
+    match values.iter().position(|v| v.is_nan() || v.abs() > max) {
+        Some(i) => Err(format!(
+            "`{key}`: element {i} is {} (values must be finite, within ±{})",
+            readable(values[i]),
+            readable(max)
+        )),
         None => Ok(values),
+    }
+}
+
+/// A number as a person reads it: 1e38 rather than 39 digits.
+fn readable(v: f32) -> String {
+    if v.abs() >= 1e6 {
+        format!("{v:e}")
+    } else {
+        v.to_string()
+    }
+}
+
+/// An instruction the server accepts: at most [`MAX_PROMPT_BYTES`].
+fn check_prompt(text: &str) -> Result<(), String> {
+    if text.len() > MAX_PROMPT_BYTES {
+        return Err(format!(
+            "the instruction is {} bytes long; at most {MAX_PROMPT_BYTES} are accepted (CLIP reads 77 tokens)",
+            text.len()
+        ));
+    }
+    Ok(())
+}
+
+/// A pinhole K of a `width` × `height` image within physical ranges: finite, last row
+/// (0, 0, 1), focal lengths from 0.005 to 200 image sides (fields of view from about 180° down
+/// to 0.3°), skew below the focal length, principal point within one side of the image.
+pub fn check_intrinsics(key: &str, k: &Mat3, width: usize, height: usize) -> Result<(), String> {
+    let side = width.max(height).max(1) as f64;
+    let [[fx, skew, cx], [zero_x, fy, cy], last] = *k;
+    let problem = if k.iter().flatten().any(|v| !v.is_finite()) {
+        Some("it holds a non-finite value".to_string())
+    } else if zero_x != 0.0 || last != [0.0, 0.0, 1.0] {
+        Some("its last row must be (0, 0, 1) and K[1][0] zero".to_string())
+    } else if [fx, fy].iter().any(|&f| !(0.005 * side..=200.0 * side).contains(&f)) {
+        Some(format!("focal lengths {fx} and {fy} px must be within 0.005 … 200 × {side} px"))
+    } else if skew.abs() >= fx {
+        Some(format!("the skew {skew} must be smaller than fx = {fx}"))
+    } else if !(-side..=2.0 * side).contains(&cx) || !(-side..=2.0 * side).contains(&cy) {
+        Some(format!("the principal point ({cx}, {cy}) lies more than one side outside the image"))
+    } else {
+        None
+    };
+    match problem {
+        Some(p) => Err(format!("`{key}`: not a camera's intrinsics for a {width}×{height} image: {p}")),
+        None => Ok(()),
     }
 }
 
@@ -357,7 +455,14 @@ fn depth_image(
         ));
     }
     let values = match a.dtype {
-        Dtype::F32 | Dtype::F64 => a.to_f32(),
+        Dtype::F32 => a.to_f32(),
+        // A finite f64 beyond f32's range stays finite (and is refused below), not +inf (a hole).
+        Dtype::F64 => a
+            .data
+            .chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+            .map(|v| if v.is_finite() { v.clamp(-f32::MAX as f64, f32::MAX as f64) as f32 } else { v as f32 })
+            .collect(),
         Dtype::U8 | Dtype::U16 => a.to_f32().into_iter().map(|v| (v as f64 * scale) as f32).collect(),
         other => {
             return Err(format!(
@@ -366,6 +471,17 @@ fn depth_image(
             ))
         }
     };
+    // NaN, +inf and 0 mark pixels without a measurement; anything else must be a distance.
+    let corrupt = |v: f32| v < 0.0 || (v.is_finite() && v > MAX_DEPTH_M);
+    if let Some(i) = values.iter().position(|&v| corrupt(v)) {
+        return Err(format!(
+            "`{key}`: pixel (row {}, column {}) holds {} m; depth must be within 0 … {MAX_DEPTH_M} m (0, NaN \
+             or +inf mark a pixel without a measurement)",
+            i / w,
+            i % w,
+            readable(values[i])
+        ));
+    }
     depth_map(w as u32, h as u32, values).map_err(|e| format!("`{key}`: {e}"))
 }
 
@@ -374,7 +490,7 @@ fn intrinsics_matrix(key: &str, a: &NdArray) -> Result<Mat3, String> {
     if !a.dtype.is_float() || !(a.shape == [3, 3] || a.shape == [9]) {
         return Err(format!("`{key}`: expected intrinsics <f4 [3, 3], got {}", describe(a.dtype, &a.shape)));
     }
-    let v = finite(key, a.to_f32())?;
+    let v = bounded(key, a.to_f32(), f32::MAX)?;
     Ok([[v[0], v[1], v[2]], [v[3], v[4], v[5]], [v[6], v[7], v[8]]].map(|r| r.map(f64::from)))
 }
 
@@ -413,5 +529,62 @@ impl ObservationSpec {
         }
         entries.push((Value::from(PROMPT_KEY), Value::from(prompt)));
         Value::Map(entries)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_prompt_cache_stays_within_its_bytes() {
+        let mut cache = PromptCache::default();
+        let embedding = Arc::new(vec![0.5f32; 64]);
+        let budget = 10 * PromptCache::cost(&"p".repeat(100), &embedding);
+        for i in 0..1000 {
+            let text = format!("{i:0100}");
+            cache.insert(&text, embedding.clone(), budget);
+            assert!(cache.bytes <= budget, "{} > {budget} after {i}", cache.bytes);
+            assert_eq!(cache.entries.len(), cache.order.len());
+        }
+        // The newest ten are kept, the oldest gone; the byte count is exact.
+        assert_eq!(cache.entries.len(), 10);
+        assert!(cache.entries.contains_key(&format!("{:0100}", 999)));
+        assert!(!cache.entries.contains_key(&format!("{:0100}", 989)));
+        let exact: usize = cache.entries.iter().map(|(t, e)| PromptCache::cost(t, e)).sum();
+        assert_eq!(cache.bytes, exact);
+        // An entry larger than the whole budget is not kept, and evicts nothing.
+        let before = cache.bytes;
+        cache.insert(&"q".repeat(budget), embedding.clone(), budget);
+        assert!(!cache.entries.contains_key(&"q".repeat(budget)) && cache.bytes == before);
+        // Re-inserting a cached text changes nothing.
+        let before = cache.bytes;
+        cache.insert(&format!("{:0100}", 999), embedding, budget);
+        assert_eq!(cache.bytes, before);
+        assert!(check_prompt(&"é".repeat(MAX_PROMPT_BYTES / 2)).is_ok());
+        assert!(check_prompt(&"é".repeat(MAX_PROMPT_BYTES / 2 + 1)).unwrap_err().contains("2050 bytes"));
+    }
+
+    #[test]
+    fn intrinsics_outside_physical_ranges_are_refused() {
+        let k = intrinsics_from_fovy(60.0, 640, 480);
+        assert!(check_intrinsics("k", &k, 640, 480).is_ok());
+        let with = |f: &dyn Fn(&mut Mat3)| {
+            let mut bad = k;
+            f(&mut bad);
+            check_intrinsics("k", &bad, 640, 480).unwrap_err()
+        };
+        assert!(with(&|k| k[0][0] = f64::NAN).contains("non-finite"));
+        assert!(with(&|k| k[0][0] = -400.0).contains("focal lengths"));
+        assert!(with(&|k| k[1][1] = 1e38).contains("focal lengths"));
+        assert!(with(&|k| k[0][0] = 1.0).contains("within 0.005 … 200 × 640 px"));
+        assert!(with(&|k| k[2][2] = 0.0).contains("last row"));
+        assert!(with(&|k| k[1][0] = 3.0).contains("last row"));
+        assert!(with(&|k| k[0][1] = 1e4).contains("skew"));
+        assert!(with(&|k| k[0][2] = 5000.0).contains("principal point"));
+        assert!(with(&|k| k[1][2] = -700.0).contains("principal point"));
+        // Wide and narrow lenses within range pass.
+        assert!(check_intrinsics("k", &intrinsics_from_fovy(170.0, 640, 480), 640, 480).is_ok());
+        assert!(check_intrinsics("k", &intrinsics_from_fovy(1.0, 640, 480), 640, 480).is_ok());
     }
 }

@@ -1,6 +1,9 @@
 //! The websocket server of openpi's policy protocol.
 //!
-//! - `GET /healthz` answers 200; any other path upgrades to a websocket (as openpi's server).
+//! - `GET /healthz` answers 200; `GET /metrics` gives the counters in Prometheus' text format;
+//!   any other path upgrades to a websocket (as openpi's server).
+//! - With an API key, `/metrics` and the websocket need openpi-client's `Authorization: Api-Key
+//!   KEY` header; others get 401 (`/healthz` stays open, for load balancers).
 //! - On connect the server sends one binary frame: a msgpack map of metadata.
 //! - Each binary frame the client sends is one request (a msgpack map of observations); the
 //!   reply is one binary frame `{actions: (H, d_a) float32, server_timing: {infer_ms,
@@ -8,6 +11,9 @@
 //!   connection stays open.
 //! - Frames above `max_message_bytes` close the connection (code 1009); a client that does
 //!   not read its replies for `write_timeout` is dropped; `max_connections` bounds clients.
+//! - Requests are decoded with limits ([`crate::msgpack`]) and checked against physical ranges
+//!   ([`crate::observation`]); a chunk with a NaN or infinite action is never sent: the client
+//!   gets an error text frame instead, and the refusal is counted.
 //! - Requests of all connections queue for one inference thread, which batches whatever is
 //!   waiting (up to `max_batch`) into one forward pass.
 //! - Shutdown (Ctrl-C in `gaussvla serve`) stops accepting, answers requests in flight, closes
@@ -15,7 +21,7 @@
 
 use std::collections::VecDeque;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -30,6 +36,8 @@ use tokio_tungstenite::tungstenite::protocol::{CloseFrame, Role, WebSocketConfig
 use tokio_tungstenite::tungstenite::{Error as WsError, Message};
 use tokio_tungstenite::WebSocketStream;
 
+pub use crate::metrics::ServerStats;
+use crate::msgpack::{decode_map, REQUEST_LIMITS};
 use crate::ndarray::NdArray;
 use crate::observation::{ObservationSpec, PreparedFrame};
 use crate::runtime::{InferInput, ServeError, ServedPolicy};
@@ -53,6 +61,8 @@ pub struct ServerConfig {
     pub send_buffer_bytes: Option<usize>,
     /// Print one line per connection.
     pub log_connections: bool,
+    /// Clients must send `Authorization: Api-Key KEY` (openpi-client's `api_key`).
+    pub api_key: Option<String>,
 }
 
 impl Default for ServerConfig {
@@ -66,36 +76,8 @@ impl Default for ServerConfig {
             write_timeout: Duration::from_secs(30),
             send_buffer_bytes: None,
             log_connections: true,
+            api_key: None,
         }
-    }
-}
-
-/// Counters of a server's life.
-#[derive(Debug, Default)]
-pub struct ServerStats {
-    pub connections: AtomicU64,
-    pub requests: AtomicU64,
-    /// Requests answered with an error text frame.
-    pub bad_requests: AtomicU64,
-    /// Connections closed for a protocol violation, an oversized frame or a slow reader.
-    pub dropped: AtomicU64,
-    /// Forward passes, and requests they carried (their ratio is the mean batch).
-    pub batches: AtomicU64,
-    pub batched_requests: AtomicU64,
-}
-
-impl ServerStats {
-    pub fn summary(&self) -> String {
-        let get = |c: &AtomicU64| c.load(Ordering::Relaxed);
-        let batches = get(&self.batches).max(1);
-        format!(
-            "{} connections, {} requests ({} bad), {} connections dropped, mean batch {:.2}",
-            get(&self.connections),
-            get(&self.requests),
-            get(&self.bad_requests),
-            get(&self.dropped),
-            get(&self.batched_requests) as f64 / batches as f64
-        )
     }
 }
 
@@ -114,6 +96,8 @@ struct Shared {
     jobs: mpsc::Sender<Job>,
     stats: Arc<ServerStats>,
     connections: Semaphore,
+    /// Requests decoded and prepared at once (each may hold a copy of its frame).
+    preparing: Arc<Semaphore>,
 }
 
 /// A running server.
@@ -191,6 +175,9 @@ pub fn start(
         jobs,
         stats: stats.clone(),
         connections: Semaphore::new(config.max_connections.max(1)),
+        preparing: Arc::new(Semaphore::new(
+            2 * std::thread::available_parallelism().map(usize::from).unwrap_or(2),
+        )),
         config,
     });
     let max_batch = shared.config.max_batch.max(1);
@@ -213,13 +200,15 @@ pub fn start(
 }
 
 /// The inference thread: takes the first waiting request, adds whatever else is queued (up to
-/// `max_batch`), and answers them from one forward pass.
+/// `max_batch`), and answers them from one forward pass. A chunk holding a NaN or infinite
+/// action is answered with an error, never sent.
 fn inference_loop(
     mut policy: ServedPolicy,
     mut queue: mpsc::Receiver<Job>,
     max_batch: usize,
     stats: &ServerStats,
 ) {
+    let action_dim = policy.config.action_dim.max(1);
     while let Some(first) = queue.blocking_recv() {
         let mut jobs = vec![first];
         while jobs.len() < max_batch {
@@ -231,13 +220,28 @@ fn inference_loop(
         let start = Instant::now();
         let inputs: Vec<&InferInput> = jobs.iter().map(|j| &j.input).collect();
         let result = policy.infer(&inputs);
-        let infer_ms = start.elapsed().as_secs_f64() * 1e3;
+        let seconds = start.elapsed().as_secs_f64();
         stats.batches.fetch_add(1, Ordering::Relaxed);
         stats.batched_requests.fetch_add(jobs.len() as u64, Ordering::Relaxed);
+        stats.batch_size.observe(jobs.len() as f64);
+        stats.infer_seconds.observe(seconds);
         match result {
             Ok(chunks) => {
                 for (job, chunk) in jobs.into_iter().zip(chunks) {
-                    let _ = job.reply.send(Ok((chunk, infer_ms)));
+                    let reply = match chunk.iter().position(|a| !a.is_finite()) {
+                        None => Ok((chunk, seconds * 1e3)),
+                        Some(i) => {
+                            stats.nonfinite_refused.fetch_add(1, Ordering::Relaxed);
+                            Err(format!(
+                                "refused: the policy produced a non-finite action ({} at step {}, dimension {}) \
+                                 for this observation; nothing was sent to execute",
+                                chunk[i],
+                                i / action_dim,
+                                i % action_dim
+                            ))
+                        }
+                    };
+                    let _ = job.reply.send(reply);
                 }
             }
             Err(e) => {
@@ -300,8 +304,19 @@ async fn read_request_head(stream: &mut TcpStream) -> std::io::Result<(Vec<u8>, 
 }
 
 async fn http_reply(stream: &mut TcpStream, status: &str, body: &str) {
+    http_reply_with(stream, status, "text/plain", "", body).await
+}
+
+async fn http_reply_with(
+    stream: &mut TcpStream,
+    status: &str,
+    content_type: &str,
+    headers: &str,
+    body: &str,
+) {
     let reply = format!(
-        "HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        "HTTP/1.1 {status}\r\nContent-Type: {content_type}\r\nContent-Length: {}\r\n{headers}Connection: \
+         close\r\n\r\n{body}",
         body.len()
     );
     let _ = stream.write_all(reply.as_bytes()).await;
@@ -309,13 +324,26 @@ async fn http_reply(stream: &mut TcpStream, status: &str, body: &str) {
 }
 
 /// What the request head asks for.
+#[derive(Debug, PartialEq)]
 enum Upgrade {
     Health,
+    Metrics,
     Websocket { accept_key: String },
+    Unauthorized,
     Refuse { status: &'static str, body: String },
 }
 
-fn parse_head(head: &[u8]) -> Upgrade {
+/// Whether an `Authorization` header value is `Api-Key KEY` (openpi-client's form) for `key`,
+/// compared in time independent of where they differ.
+fn authorized(header: Option<&str>, key: &str) -> bool {
+    let Some((scheme, token)) = header.and_then(|h| h.trim().split_once(' ')) else { return false };
+    let token = token.trim().as_bytes();
+    scheme.eq_ignore_ascii_case("api-key")
+        && token.len() == key.len()
+        && token.iter().zip(key.as_bytes()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
+}
+
+fn parse_head(head: &[u8], api_key: Option<&str>) -> Upgrade {
     let mut headers = [httparse::EMPTY_HEADER; 64];
     let mut req = httparse::Request::new(&mut headers);
     if !matches!(req.parse(head), Ok(httparse::Status::Complete(_))) {
@@ -335,6 +363,14 @@ fn parse_head(head: &[u8]) -> Upgrade {
             .and_then(|h| std::str::from_utf8(h.value).ok())
             .map(str::trim)
     };
+    if let Some(key) = api_key {
+        if !authorized(header("authorization"), key) {
+            return Upgrade::Unauthorized;
+        }
+    }
+    if path == "/metrics" {
+        return Upgrade::Metrics;
+    }
     let upgrade = header("upgrade").is_some_and(|u| u.eq_ignore_ascii_case("websocket"));
     match (upgrade, header("sec-websocket-key"), header("sec-websocket-version")) {
         (true, Some(key), Some("13")) => Upgrade::Websocket { accept_key: derive_accept_key(key.as_bytes()) },
@@ -367,8 +403,30 @@ async fn connection(
         http_reply(&mut stream, "408 Request Timeout", "no complete HTTP request\n").await;
         return;
     };
-    let accept_key = match parse_head(&head) {
+    let accept_key = match parse_head(&head, cfg.api_key.as_deref()) {
         Upgrade::Health => return http_reply(&mut stream, "200 OK", "OK\n").await,
+        Upgrade::Metrics => {
+            shared.stats.prompt_cache_bytes.store(shared.spec.prompt_cache_bytes() as u64, Ordering::Relaxed);
+            let text = shared.stats.prometheus();
+            let kind = "text/plain; version=0.0.4; charset=utf-8";
+            return http_reply_with(&mut stream, "200 OK", kind, "", &text).await;
+        }
+        Upgrade::Unauthorized => {
+            shared.stats.unauthorized.fetch_add(1, Ordering::Relaxed);
+            if cfg.log_connections {
+                eprintln!("serve: {peer} refused: no valid API key");
+            }
+            let body =
+                "this server needs an API key: `Authorization: Api-Key KEY` (openpi-client: api_key=...)\n";
+            return http_reply_with(
+                &mut stream,
+                "401 Unauthorized",
+                "text/plain",
+                "WWW-Authenticate: Api-Key\r\n",
+                body,
+            )
+            .await;
+        }
         Upgrade::Refuse { status, body } => return http_reply(&mut stream, status, &body).await,
         Upgrade::Websocket { accept_key } => accept_key,
     };
@@ -388,10 +446,12 @@ async fn connection(
         .max_write_buffer_size(4 * cfg.max_message_bytes.max(1 << 20));
     let ws = WebSocketStream::from_partially_read(stream, rest, Role::Server, Some(ws_config)).await;
     shared.stats.connections.fetch_add(1, Ordering::Relaxed);
+    shared.stats.open_connections.fetch_add(1, Ordering::Relaxed);
     if cfg.log_connections {
         eprintln!("serve: {peer} connected");
     }
     let outcome = session(ws, &shared, stop).await;
+    shared.stats.open_connections.fetch_sub(1, Ordering::Relaxed);
     if let Err(reason) = &outcome {
         shared.stats.dropped.fetch_add(1, Ordering::Relaxed);
         if cfg.log_connections {
@@ -433,9 +493,19 @@ async fn session(mut ws: Ws, shared: &Shared, mut stop: watch::Receiver<bool>) -
             }
         };
         let bytes = match message {
-            None | Some(Ok(Message::Close(_))) => return Ok(()),
+            None => return Ok(()),
+            Some(Ok(Message::Close(_))) => {
+                // tungstenite has queued the reply (1002 for a code that may not be sent);
+                // reading on until the end flushes it and completes the closing handshake.
+                let _ = tokio::time::timeout(Duration::from_secs(1), async {
+                    while let Some(Ok(_)) = ws.next().await {}
+                })
+                .await;
+                return Ok(());
+            }
             Some(Ok(Message::Binary(b))) => b,
             Some(Ok(Message::Text(_))) => {
+                shared.stats.requests.fetch_add(1, Ordering::Relaxed);
                 shared.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
                 let msg = "requests are binary frames of msgpack (openpi's protocol), not text";
                 send(&mut ws, Message::text(msg), timeout).await?;
@@ -449,6 +519,11 @@ async fn session(mut ws: Ws, shared: &Shared, mut stop: watch::Receiver<bool>) -
             }
             Some(Err(WsError::ConnectionClosed | WsError::AlreadyClosed)) => return Ok(()),
             Some(Err(WsError::Io(e))) if e.kind() != std::io::ErrorKind::InvalidData => return Ok(()),
+            Some(Err(WsError::Utf8(e))) => {
+                let reason = format!("a text frame that is not UTF-8: {e}");
+                close(&mut ws, CloseCode::Invalid, &reason).await;
+                return Err(reason);
+            }
             Some(Err(e)) => {
                 let reason = format!("protocol error: {e}");
                 close(&mut ws, CloseCode::Protocol, &reason).await;
@@ -458,8 +533,13 @@ async fn session(mut ws: Ws, shared: &Shared, mut stop: watch::Receiver<bool>) -
         let start = Instant::now();
         shared.stats.requests.fetch_add(1, Ordering::Relaxed);
         let spec = shared.spec.clone();
+        let Ok(permit) = shared.preparing.clone().acquire_owned().await else {
+            return Ok(());
+        };
         let prepared = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
             let value = decode_request(&bytes)?;
+            drop(bytes);
             spec.prepare(&value)
         })
         .await
@@ -469,6 +549,7 @@ async fn session(mut ws: Ws, shared: &Shared, mut stop: watch::Receiver<bool>) -
             Err(e) => {
                 shared.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
                 send(&mut ws, Message::text(format!("bad request: {e}")), timeout).await?;
+                shared.stats.latency.observe(start.elapsed().as_secs_f64());
                 continue;
             }
         };
@@ -508,19 +589,15 @@ async fn session(mut ws: Ws, shared: &Shared, mut stop: watch::Receiver<bool>) -
             Err(_) => Message::text("the inference thread stopped"),
         };
         send(&mut ws, reply, timeout).await?;
-        prev_total_ms = Some(start.elapsed().as_secs_f64() * 1e3);
+        let total = start.elapsed().as_secs_f64();
+        shared.stats.latency.observe(total);
+        prev_total_ms = Some(total * 1e3);
     }
 }
 
-/// One msgpack value filling the whole frame.
+/// One msgpack map filling the whole frame, decoded within [`REQUEST_LIMITS`].
 pub fn decode_request(bytes: &[u8]) -> Result<Value, String> {
-    let mut rest = bytes;
-    let value = rmpv::decode::read_value_with_max_depth(&mut rest, 16)
-        .map_err(|e| format!("not a msgpack value: {e}"))?;
-    if !rest.is_empty() {
-        return Err(format!("{} bytes after the msgpack value", rest.len()));
-    }
-    Ok(value)
+    decode_map(bytes, REQUEST_LIMITS)
 }
 
 /// Blocks until the process receives Ctrl-C (SIGINT) or SIGTERM.

@@ -16,8 +16,9 @@ use gaussvla_data::source::{DataSpec, SampleSource};
 use gaussvla_model::checkpoint::Checkpoint;
 use gaussvla_model::PolicyInputs;
 use gaussvla_serve::loadtest::{self, LoadSpec};
+use gaussvla_serve::metrics::scrape;
 use gaussvla_serve::ndarray::{field, Dtype, NdArray};
-use gaussvla_serve::observation::PROMPT_KEY;
+use gaussvla_serve::observation::{MAX_PROMPT_BYTES, PROMPT_KEY};
 use gaussvla_serve::server::decode_request;
 use gaussvla_serve::{resolve_checkpoint, start, ServedPolicy, ServerConfig, ServerHandle};
 use gaussvla_train::config::TrainConfig;
@@ -224,6 +225,21 @@ fn bad_requests_get_errors_and_the_connection_survives() {
         .await;
         ask_error(&mut ws, with(PROMPT_KEY, Some(Value::from(1))), "`prompt`: expected a string").await;
         ask_error(&mut ws, with(PROMPT_KEY, None), "has no `prompt`").await;
+        let long = Value::from("x".repeat(MAX_PROMPT_BYTES + 1));
+        ask_error(&mut ws, with(PROMPT_KEY, Some(long)), "at most 2048 are accepted").await;
+        // Corrupted depth: one pixel of about 1e38 m (a flipped exponent bit), a negative one.
+        for (value, shown) in [(1e38f32, "1e38 m"), (-0.5, "-0.5 m")] {
+            let mut depth = vec![1.0f32; 64 * 64];
+            depth[64 * 5 + 9] = value;
+            let bad = NdArray::from_f32(&[64, 64], &depth).to_value();
+            let expected = format!("pixel (row 5, column 9) holds {shown}; depth must be within 0 … 1000 m");
+            ask_error(&mut ws, with(top_depth, Some(bad)), &expected).await;
+        }
+        // A list of a million nils is refused from its first byte, never decoded.
+        let mut nils = vec![0xdd, 0x00, 0x0f, 0x42, 0x40];
+        nils.resize(5 + 1_000_000, 0xc0);
+        ask_error(&mut ws, nils[..200_000].to_vec(), "must be a msgpack map of observations, got a list")
+            .await;
         ws.send(Message::text("hello")).await.unwrap();
         match ws.next().await.unwrap().unwrap() {
             Message::Text(t) => assert!(t.contains("binary frames of msgpack"), "{t}"),
@@ -267,7 +283,7 @@ fn bad_requests_get_errors_and_the_connection_survives() {
     let stats = handle.stats.clone();
     handle.shutdown().unwrap();
     let bad = stats.bad_requests.load(std::sync::atomic::Ordering::Relaxed);
-    assert_eq!(bad, 11, "{}", stats.summary());
+    assert_eq!(bad, 15, "{}", stats.summary());
 }
 
 #[test]
@@ -341,13 +357,10 @@ fn concurrent_clients_are_batched_and_shutdown_closes_them() {
     let handle = server(ServerConfig::default());
     let policy = ServedPolicy::load(run_dir, 0, None).unwrap();
     let request = packed(&policy.observation.example_request(64, "follow the square", 1));
+    let url = format!("ws://{}", handle.addr);
     let report = loadtest::run_blocking(LoadSpec {
-        url: format!("ws://{}", handle.addr),
-        clients: 4,
-        requests: 120,
-        duration: Duration::from_secs(60),
-        request: request.clone(),
-        reply_timeout: Duration::from_secs(30),
+        sample_every: Some(Duration::from_millis(200)),
+        ..LoadSpec::new(url.clone(), 4, 120, Duration::from_secs(60), request.clone())
     })
     .unwrap();
     eprintln!("{}; server: {}", report.summary(), handle.stats.summary());
@@ -357,6 +370,21 @@ fn concurrent_clients_are_batched_and_shutdown_closes_them() {
     let stats = &handle.stats;
     let batches = stats.batches.load(std::sync::atomic::Ordering::Relaxed);
     assert!(batches < 120, "4 clients in {batches} forward passes for 120 requests: never batched");
+    // The memory was sampled from /metrics, whose counters agree with the clients'.
+    assert!(report.memory.len() >= 2 && report.memory.iter().all(|m| m.1 > 1e6), "{:?}", report.memory);
+    let text = runtime().block_on(loadtest::http_get(&url, "/metrics", None)).unwrap();
+    let metric = |name: &str| scrape(&text, name).unwrap_or_else(|| panic!("no {name} in:\n{text}"));
+    assert_eq!(metric("gaussvla_requests_total"), 120.0);
+    assert_eq!(metric("gaussvla_request_errors_total"), 0.0);
+    assert_eq!(metric("gaussvla_batches_total"), batches as f64);
+    assert_eq!(metric("gaussvla_batch_size_count"), batches as f64);
+    assert_eq!(metric("gaussvla_batch_size_sum"), 120.0);
+    assert_eq!(metric("gaussvla_request_duration_seconds_count"), 120.0);
+    assert_eq!(metric("gaussvla_connections_total"), 4.0);
+    assert!(metric("gaussvla_prompt_cache_bytes") > 0.0);
+    let windows = report.windows(1.0);
+    assert_eq!(windows.iter().map(|w| w.replies).sum::<usize>(), 120);
+    assert!(windows.iter().all(|w| w.p50_ms <= w.p99_ms));
 
     // Shutdown with clients connected: each gets close 1001, and the server stops promptly.
     runtime().block_on(async {
@@ -394,11 +422,11 @@ fn client_python() -> PathBuf {
 #[test]
 fn openpi_client_from_pypi_drives_the_server() {
     let (run_dir, _) = trained_run();
-    let handle = server(ServerConfig::default());
+    let handle = server(ServerConfig { api_key: Some("openpi-key".into()), ..Default::default() });
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python/tests/openpi_client_check.py");
     let out = Command::new(client_python())
         .arg(&script)
-        .args(["--port", &handle.addr.port().to_string(), "--image-size", "64"])
+        .args(["--port", &handle.addr.port().to_string(), "--image-size", "64", "--api-key", "openpi-key"])
         .output()
         .expect("running the openpi-client check");
     let stdout = String::from_utf8_lossy(&out.stdout);
@@ -407,6 +435,8 @@ fn openpi_client_from_pypi_drives_the_server() {
         "openpi-client check failed:\n{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // The two keyless handshakes the script tried were refused and counted.
+    assert_eq!(handle.stats.unauthorized.load(std::sync::atomic::Ordering::Relaxed), 2);
     handle.shutdown().unwrap();
 
     // The first reply equals in-process inference on the same observation and seed.
@@ -485,4 +515,138 @@ fn each_connection_keeps_its_last_t_obs_frames() {
         }
     }
     assert_ne!(served[0], served[1]);
+}
+
+/// A copy of the trained checkpoint whose velocity head is poisoned with finite but huge
+/// weights, so that the policy's actions overflow.
+fn poisoned_checkpoint() -> PathBuf {
+    let src = resolve_checkpoint(&trained_run().0).unwrap();
+    let dst = std::env::temp_dir().join(format!("gaussvla-serve-poisoned-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dst);
+    std::fs::create_dir_all(&dst).unwrap();
+    for entry in std::fs::read_dir(&src).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), dst.join(entry.file_name())).unwrap();
+    }
+    let weights_path = dst.join("model.safetensors");
+    let mut weights = candle_core::safetensors::load(&weights_path, &Device::Cpu).unwrap();
+    let head = weights.get_mut("velocity_head.weight").expect("the velocity head's weight");
+    *head = (head.ones_like().unwrap() * 1e38).unwrap();
+    candle_core::safetensors::save(&weights, &weights_path).unwrap();
+    dst
+}
+
+#[test]
+fn nonfinite_actions_are_never_sent() {
+    let (_, cfg) = trained_run();
+    let policy = ServedPolicy::load(&poisoned_checkpoint(), SEED, None).unwrap();
+    let handle = start(
+        policy,
+        "127.0.0.1:0".parse().unwrap(),
+        ServerConfig { log_connections: false, ..Default::default() },
+    )
+    .unwrap();
+    let good = packed(&dataset_request(&cfg.data.root, 3, generate::TASK));
+    runtime().block_on(async {
+        let mut ws = connect(&handle).await;
+        for _ in 0..2 {
+            ask_error(&mut ws, good.clone(), "refused: the policy produced a non-finite action").await;
+        }
+        let text = loadtest::http_get(&format!("ws://{}", handle.addr), "/metrics", None).await.unwrap();
+        assert_eq!(scrape(&text, "gaussvla_nonfinite_actions_refused_total"), Some(2.0), "{text}");
+        assert_eq!(scrape(&text, "gaussvla_request_errors_total"), Some(2.0), "{text}");
+    });
+    handle.shutdown().unwrap();
+}
+
+#[test]
+fn the_api_key_guards_the_websocket_and_metrics() {
+    let handle = server(ServerConfig { api_key: Some("s3cret".into()), ..Default::default() });
+    let url = format!("ws://{}", handle.addr);
+    let http = |request: String| {
+        let mut s = std::net::TcpStream::connect(handle.addr).unwrap();
+        s.write_all(request.as_bytes()).unwrap();
+        let mut reply = String::new();
+        s.read_to_string(&mut reply).unwrap();
+        reply
+    };
+    let upgrade = |auth: &str| {
+        http(format!(
+            "GET / HTTP/1.1\r\nHost: x\r\n{auth}Upgrade: websocket\r\nConnection: Upgrade\r\n\
+             Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
+        ))
+    };
+    for auth in [
+        "",
+        "Authorization: Api-Key wrong\r\n",
+        "Authorization: Bearer s3cret\r\n",
+        "Authorization: Api-Key s3cret0\r\n",
+    ] {
+        let reply = upgrade(auth);
+        assert!(reply.starts_with("HTTP/1.1 401 Unauthorized"), "{auth}: {reply}");
+        assert!(reply.contains("WWW-Authenticate: Api-Key") && reply.contains("api_key"), "{reply}");
+    }
+    // /healthz stays open for load balancers; /metrics needs the key.
+    assert!(http("GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n".into()).starts_with("HTTP/1.1 200 OK"));
+    assert!(http("GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n".into()).starts_with("HTTP/1.1 401"));
+    runtime().block_on(async {
+        let text = loadtest::http_get(&url, "/metrics", Some("s3cret")).await.unwrap();
+        assert_eq!(scrape(&text, "gaussvla_unauthorized_total"), Some(5.0), "{text}");
+        assert_eq!(scrape(&text, "gaussvla_connections_total"), Some(0.0), "{text}");
+        // With the key (any case of the scheme), the websocket opens and answers.
+        let mut request =
+            tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(url.as_str())
+                .unwrap();
+        request.headers_mut().insert("Authorization", "api-key s3cret".parse().unwrap());
+        let (mut ws, _) = tokio_tungstenite::connect_async(request).await.unwrap();
+        assert!(matches!(ws.next().await, Some(Ok(Message::Binary(_)))));
+    });
+    handle.shutdown().unwrap();
+}
+
+/// A masked client frame (RFC 6455 §5.2) of `opcode` with a payload under 126 bytes.
+fn client_frame(opcode: u8, payload: &[u8]) -> Vec<u8> {
+    let mask = [0x37, 0xfa, 0x21, 0x3d];
+    let mut frame = vec![0x80 | opcode, 0x80 | payload.len() as u8];
+    frame.extend_from_slice(&mask);
+    frame.extend(payload.iter().enumerate().map(|(i, b)| b ^ mask[i % 4]));
+    frame
+}
+
+/// The close code of the close frame the server answers `frame` with, on a fresh connection.
+fn close_reply(handle: &ServerHandle, frame: Vec<u8>) -> Option<u16> {
+    runtime().block_on(async {
+        let ws = connect(handle).await;
+        let mut raw = ws.into_inner();
+        tokio::io::AsyncWriteExt::write_all(&mut raw, &frame).await.unwrap();
+        let mut reply = Vec::new();
+        let _ = tokio::time::timeout(
+            Duration::from_secs(5),
+            tokio::io::AsyncReadExt::read_to_end(&mut raw, &mut reply),
+        )
+        .await;
+        // An unmasked server close frame: 0x88, length, then the code.
+        match reply.as_slice() {
+            [0x88, len, hi, lo, ..] if *len >= 2 => Some(u16::from_be_bytes([*hi, *lo])),
+            _ => None,
+        }
+    })
+}
+
+#[test]
+fn close_frames_and_invalid_text_get_their_close_codes() {
+    let handle = server(ServerConfig::default());
+    // A close with a code that may not be sent (999) is answered with 1002, a normal one echoed.
+    assert_eq!(close_reply(&handle, client_frame(0x8, &999u16.to_be_bytes())), Some(1002));
+    assert_eq!(close_reply(&handle, client_frame(0x8, &1000u16.to_be_bytes())), Some(1000));
+    // A text frame that is not UTF-8 closes with 1007 (invalid frame payload data).
+    assert_eq!(close_reply(&handle, client_frame(0x1, &[b'o', 0xff, 0xfe])), Some(1007));
+    // The server still serves.
+    let (_, cfg) = trained_run();
+    let good = packed(&dataset_request(&cfg.data.root, 1, generate::TASK));
+    runtime().block_on(async {
+        let mut ws = connect(&handle).await;
+        assert!(matches!(ask(&mut ws, good).await, Message::Binary(_)));
+    });
+    handle.shutdown().unwrap();
 }

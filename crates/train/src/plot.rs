@@ -77,7 +77,18 @@ pub enum PlotError {
 /// linear otherwise. Non-finite points (and any coordinate beyond 1e300 in size) and empty series are
 /// skipped; with no points at all the image shows the title and "no data yet".
 pub fn write_loss_plot(path: &Path, title: &str, y_label: &str, series: &[Series]) -> Result<(), PlotError> {
-    let rgb = render(title, y_label, series)
+    write_line_plot(path, title, "step", y_label, series)
+}
+
+/// [`write_loss_plot`] with another quantity than the training step on x (seconds, say).
+pub fn write_line_plot(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series],
+) -> Result<(), PlotError> {
+    let rgb = render(title, x_label, y_label, series)
         .map_err(|e| PlotError::Render { path: path.to_path_buf(), message: e.to_string() })?;
     let png = encode_png(&rgb).map_err(|source| PlotError::Encode { path: path.to_path_buf(), source })?;
     write_atomically(path, &png).map_err(|source| PlotError::Io { path: path.to_path_buf(), source })
@@ -104,7 +115,7 @@ fn font() -> Option<&'static FontRef<'static>> {
 }
 
 /// Draws the plot into an RGB buffer of `PLOT_WIDTH` x `PLOT_HEIGHT`.
-fn render(title: &str, y_label: &str, series: &[Series]) -> DrawResult<Vec<u8>> {
+fn render(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> DrawResult<Vec<u8>> {
     let font = font().ok_or("the embedded font DejaVuSans.ttf could not be parsed")?;
     let curves: Vec<Curve> = series
         .iter()
@@ -130,14 +141,14 @@ fn render(title: &str, y_label: &str, series: &[Series]) -> DrawResult<Vec<u8>> 
                 let (bold, light) = log_ticks(lo, hi);
                 let y = (lo..hi).log_scale().with_key_points(bold).with_light_points(light);
                 let y_frac = |v: f64| (v / lo).ln() / (hi / lo).ln();
-                let plot = Plot { title, y_label, curves: &curves, x };
+                let plot = Plot { title, x_label, y_label, curves: &curves, x };
                 plot.draw(&root, y, &|v| fmt_log_tick(*v), &y_frac)?;
             }
             Some((x, (lo, hi))) => {
                 let y = pad_linear(lo, hi);
                 let axis = y.clone();
                 let y_frac = |v: f64| (v - axis.start) / (axis.end - axis.start);
-                let plot = Plot { title, y_label, curves: &curves, x };
+                let plot = Plot { title, x_label, y_label, curves: &curves, x };
                 plot.draw(&root, y, &|v| fmt_linear_tick(*v, &axis), &y_frac)?;
             }
         }
@@ -312,6 +323,7 @@ fn fmt_step_tick(v: f64, axis: &Range<f64>) -> String {
 /// A chart to draw: everything but its y axis.
 struct Plot<'a> {
     title: &'a str,
+    x_label: &'a str,
     y_label: &'a str,
     curves: &'a [Curve<'a>],
     x: Range<f64>,
@@ -342,7 +354,7 @@ impl Plot<'_> {
             .build_cartesian_2d(self.x.clone(), y)?;
         chart
             .configure_mesh()
-            .x_desc("step")
+            .x_desc(self.x_label)
             .y_desc(self.y_label)
             .x_labels(10)
             .y_labels(8)

@@ -21,7 +21,8 @@ use gaussvla_data::loader::{build_batch, Batch, BatchOrder, Loader};
 use gaussvla_data::normalize::NORMALIZATION_FILE;
 use gaussvla_data::source::{frames_of, split_episodes, SampleShape, SampleSource, SemanticKind};
 use gaussvla_encoders::pipeline::PolicyShape;
-use gaussvla_model::checkpoint::{write_text_atomic, Checkpoint};
+use gaussvla_model::checkpoint::{sync_dir, write_text_atomic, Checkpoint};
+use gaussvla_model::failpoint;
 use gaussvla_model::init::initial_weights;
 use gaussvla_model::{GaussVlaConfig, VisualTokens};
 
@@ -179,7 +180,12 @@ fn metrics_upto(path: &Path, upto: u64) -> RunResult<String> {
         Err(e) => return Err(io_err(path)(e)),
     };
     let mut kept = String::new();
-    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+    // A line without its newline was being written when the run stopped: it is dropped.
+    let complete = match text.rfind('\n') {
+        Some(end) => &text[..=end],
+        None => "",
+    };
+    for (i, line) in complete.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         let v: serde_json::Value = serde_json::from_str(line)
             .map_err(|e| RunError(format!("{}: line {}: {e}", path.display(), i + 1)))?;
         let step = v
@@ -292,7 +298,13 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
     let checkpoints = out_dir.join("checkpoints");
     let config_text = cfg.to_toml();
     let latest_path = out_dir.join(LATEST_FILE);
-    let (mut trainer, metrics_text) = if opts.resume {
+    remove_stale_checkpoints(&checkpoints);
+    // A run stopped before its first checkpoint resumes from the start.
+    let resume = opts.resume && latest_path.is_file();
+    if opts.resume && !resume {
+        say(format!("{}: no checkpoint yet; starting from step 0", out_dir.display()));
+    }
+    let (mut trainer, metrics_text) = if resume {
         let saved_path = out_dir.join(CONFIG_COPY);
         let saved = std::fs::read_to_string(&saved_path).map_err(io_err(&saved_path))?;
         if saved != config_text {
@@ -309,7 +321,14 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
         say(format!("resuming from {} at step {start}", dir.display()));
         (trainer, metrics_upto(&out_dir.join(METRICS_FILE), start)?)
     } else {
-        if latest_path.exists() || out_dir.join(METRICS_FILE).exists() {
+        let saved_path = out_dir.join(CONFIG_COPY);
+        if opts.resume && std::fs::read_to_string(&saved_path).is_ok_and(|saved| saved != config_text) {
+            return Err(RunError(format!(
+                "{}: the run was started with another config; resume with that config (or start a new output_dir)",
+                saved_path.display()
+            )));
+        }
+        if !opts.resume && (latest_path.exists() || out_dir.join(METRICS_FILE).exists()) {
             return Err(RunError(format!(
                 "{}: holds an earlier run; pass --resume to continue it, or choose another train.output_dir",
                 out_dir.display()
@@ -459,7 +478,22 @@ fn progress_style() -> indicatif::ProgressStyle {
     .expect("a valid progress template (tested)")
 }
 
-/// Writes `checkpoints/step-N` through a temporary directory renamed into place, then `latest`.
+/// Removes the temporary directories of checkpoints whose writing was cut short (a crash, a
+/// kill): `latest` never names them.
+fn remove_stale_checkpoints(checkpoints: &Path) {
+    let Ok(entries) = std::fs::read_dir(checkpoints) else { return };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if name.starts_with(".step-") && (name.contains(".tmp-") || name.contains(".old-")) {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
+/// Writes `checkpoints/step-N` through a temporary directory, flushed to the disk and renamed
+/// into place, then `latest`. A crash at any point leaves `latest` naming a complete checkpoint
+/// (`tests/crash.rs` in the CLI crate kills a run at each step of this).
 fn save_checkpoint(
     trainer: &Trainer,
     source: &SampleSource,
@@ -475,12 +509,20 @@ fn save_checkpoint(
     std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
     trainer.save(&tmp)?;
     source.normalization.save(&tmp.join(NORMALIZATION_FILE))?;
-    std::fs::write(tmp.join(CONFIG_COPY), config_text).map_err(io_err(&tmp))?;
+    write_text_atomic(&tmp.join(CONFIG_COPY), config_text)?;
+    sync_dir(&tmp).map_err(io_err(&tmp))?;
+    failpoint::hit("checkpoint:before-rename");
+    // A checkpoint of this step from a run that stopped before updating `latest` (so `latest`
+    // names an earlier one) is moved aside, not deleted before its replacement is in place.
+    let old = checkpoints.join(format!(".{name}.old-{}", std::process::id()));
     if dir.exists() {
-        std::fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
+        std::fs::rename(&dir, &old).map_err(io_err(&dir))?;
     }
     std::fs::rename(&tmp, &dir).map_err(io_err(&dir))?;
+    sync_dir(checkpoints).map_err(io_err(checkpoints))?;
+    failpoint::hit("checkpoint:before-latest");
     write_text_atomic(latest, &format!("{name}\n"))?;
+    let _ = std::fs::remove_dir_all(&old);
     Ok(dir)
 }
 
