@@ -3,6 +3,8 @@
 #
 #   ./setup.sh                 everything (Meta-World, MuJoCo, pyarrow, openpi-client): requirements.txt
 #   ./setup.sh --client-only   only what a policy-server client needs: requirements-client.txt
+#   ./setup.sh --robot         a robot's side (lerobot with SO-101 and RealSense support, torch,
+#                              openpi-client) in .venv-robot: requirements-robot.txt (docs/robot.md)
 #   ./setup.sh --fixtures      the encoder-fixture generator's pinned closure (torch, transformers)
 #                              in fixtures/.venv, installed with --no-deps (fixtures/README.md)
 #
@@ -17,8 +19,17 @@ requirements=requirements.txt
 venv=.venv
 pip_flags=()
 check=""
+# Installed after `requirements`, without dependencies.
+nodeps=""
 case "${1:-}" in
-  "") ;;
+  "") nodeps=requirements-lerobot.txt ;;
+  --robot)
+    requirements=requirements-robot.txt
+    venv=.venv-robot
+    # openpi-client declares numpy<2, which lerobot's closure cannot meet; it runs on numpy 2.
+    nodeps=requirements-robot-nodeps.txt
+    check='import lerobot.robots, openpi_client.websocket_client_policy, gaussvla_robot.robot_api as r; assert r.LEROBOT; print("setup.sh: lerobot", __import__("lerobot").__version__, "imports; gaussvla_robot uses its Robot")'
+    ;;
   --client-only) requirements=requirements-client.txt ;;
   --fixtures)
     # The complete pinned closure, without torch's GPU-only extras (see its header).
@@ -28,12 +39,12 @@ case "${1:-}" in
     check='import torch, transformers, tokenizers, safetensors, PIL, numpy; torch.ones(2) @ torch.ones(2); print("setup.sh: torch", torch.__version__, "transformers", transformers.__version__, "import and run on CPU")'
     ;;
   -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
-  *) echo "setup.sh: unknown option '$1' (use --client-only, --fixtures or nothing)" >&2; exit 2 ;;
+  *) echo "setup.sh: unknown option '$1' (use --client-only, --robot, --fixtures or nothing)" >&2; exit 2 ;;
 esac
 
 python=${PYTHON:-python3}
 stamp="$venv/.installed-$(basename "$requirements").sha256"
-hash=$(sha256sum "$requirements" | cut -d' ' -f1)
+hash=$(cat "$requirements" ${nodeps:+"$nodeps"} | sha256sum | cut -d' ' -f1)
 
 if [[ -f "$stamp" && "$(cat "$stamp")" == "$hash" && -x "$venv/bin/python" ]]; then
   echo "setup.sh: $requirements already installed in python/$venv (unchanged); nothing to do"
@@ -52,8 +63,11 @@ fi
 
 echo "setup.sh: installing $requirements into python/$venv"
 "$venv/bin/python" -m pip install --disable-pip-version-check --quiet "${pip_flags[@]}" -r "$requirements"
+if [[ -n "$nodeps" ]]; then
+  "$venv/bin/python" -m pip install --disable-pip-version-check --quiet --no-deps -r "$nodeps"
+fi
 if [[ -n "$check" ]]; then
-  "$venv/bin/python" -c "$check"
+  PYTHONPATH=. "$venv/bin/python" -c "$check"
 fi
 echo "$hash" > "$stamp"
 echo "setup.sh: done; use python/$venv/bin/python"

@@ -192,8 +192,26 @@ impl DatasetInfo {
     }
 }
 
+/// Runs parquet's reader on `path`, turning a panic of it into an error naming the file: the
+/// parquet crate (60.2) panics on some corrupted files instead of returning an error (found by
+/// fuzzing, `docs/fuzzing.md`).
+fn parquet_guard<T>(path: &Path, read: impl FnOnce() -> Result<T>) -> Result<T> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(read)).unwrap_or_else(|panic| {
+        let what = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        Err(err(path, format!("not a readable parquet file (corrupted: {what})")))
+    })
+}
+
 /// Reads the named columns of every row of a parquet file as record batches.
 fn read_batches(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>> {
+    parquet_guard(path, || read_batches_unguarded(path, columns))
+}
+
+fn read_batches_unguarded(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>> {
     let file = File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
@@ -214,12 +232,13 @@ fn read_batches(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>> {
 /// Task texts of a v3.0 `meta/tasks.parquet`, in `task_index` order. pandas writes the text as
 /// the frame's index (`task` or `__index_level_0__`).
 fn read_tasks_v30(path: &Path) -> Result<Vec<String>> {
-    let file = File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
-    let text_column =
-        ["task", "__index_level_0__"].into_iter().find(|c| builder.schema().index_of(c).is_ok());
-    drop(builder);
+    let text_column = parquet_guard(path, || {
+        let file =
+            File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
+        Ok(["task", "__index_level_0__"].into_iter().find(|c| builder.schema().index_of(c).is_ok()))
+    })?;
     let mut columns = vec!["task_index"];
     columns.extend(text_column);
     let mut tasks = Vec::new();
@@ -503,21 +522,28 @@ impl LeRobotDataset {
     /// The encoded image of feature `name` in the row at `at`, read from its data file alone
     /// (only the row group holding it, only the pages holding the row).
     pub fn read_image_at(&self, name: &str, at: RowLocation) -> Result<Vec<u8>> {
-        use parquet::arrow::arrow_reader::{RowSelection, RowSelector};
         let path = self.data_files.get(at.file).ok_or_else(|| err(&self.info_path(), "no such data file"))?;
+        parquet_guard(path, || Self::read_image_unguarded(path, name, at))
+    }
+
+    fn read_image_unguarded(path: &Path, name: &str, at: RowLocation) -> Result<Vec<u8>> {
+        use parquet::arrow::arrow_reader::{RowSelection, RowSelector};
         let file =
             File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
         let builder = ParquetRecordBatchReaderBuilder::try_new(file)
             .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
-        let (mut group, mut first) = (0, 0usize);
+        // The row group holding the row, and the index of its first row.
+        let mut first = 0usize;
+        let mut found = None;
         for (g, meta) in builder.metadata().row_groups().iter().enumerate() {
-            let rows = meta.num_rows() as usize;
+            let rows = meta.num_rows().max(0) as usize;
             if at.row < first + rows {
-                group = g;
+                found = Some((g, first));
                 break;
             }
             first += rows;
         }
+        let (group, first) = found.ok_or_else(|| err(path, format!("row {} is not in the file", at.row)))?;
         let column =
             builder.schema().index_of(name).map_err(|_| err(path, format!("missing column `{name}`")))?;
         let mask = ProjectionMask::roots(builder.parquet_schema(), [column]);

@@ -6,6 +6,12 @@ use std::path::Path;
 
 use crate::error::{ModelError, Result};
 
+/// Largest count a config may set: layers, heads, queries, Fourier bands, cameras, frames,
+/// horizon, Euler steps, the FFN multiplier and the conv width.
+pub const MAX_COUNT: usize = 1024;
+/// Largest width a config may set: feature and model dimensions, image and patch sides.
+pub const MAX_WIDTH: usize = 65536;
+
 /// Which visual tokens feed DA-CoT and the backbone (MODEL.md §7).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -287,6 +293,43 @@ impl GaussVlaConfig {
         for (name, v) in positive {
             if v == 0 {
                 return err(format!("`{name}` must be at least 1"));
+            }
+        }
+        // Bounds far above any configuration of the paper, so that a corrupted or mistyped
+        // config is refused before anything is sized from it (found by fuzzing the checkpoint
+        // loader: `mamba_layers` = 2^64 − 1 built layers without end).
+        let counts = [
+            ("t_obs", self.t_obs),
+            ("num_cameras", self.num_cameras),
+            ("fourier_bands", self.fourier_bands),
+            ("gst_queries", self.gst_queries),
+            ("gst_heads", self.gst_heads),
+            ("cot_queries", self.cot_queries),
+            ("cot_heads", self.cot_heads),
+            ("mamba_layers", self.mamba_layers),
+            ("decoder_layers", self.decoder_layers),
+            ("decoder_heads", self.decoder_heads),
+            ("d_conv", self.d_conv),
+            ("ffn_mult", self.ffn_mult),
+            ("horizon", self.horizon),
+            ("euler_steps", self.euler_steps),
+        ];
+        let widths = [
+            ("image_size", self.image_size),
+            ("patch_size", self.patch_size),
+            ("d_sem", self.d_sem),
+            ("d_lang", self.d_lang),
+            ("d_gst", self.d_gst),
+            ("d_cot", self.d_cot),
+            ("d_model", self.d_model),
+            ("d_inner", self.d_inner),
+            ("d_state", self.d_state),
+            ("dt_rank", self.dt_rank),
+            ("action_dim", self.action_dim),
+        ];
+        for (limit, fields) in [(MAX_COUNT, &counts[..]), (MAX_WIDTH, &widths[..])] {
+            if let Some((name, v)) = fields.iter().find(|(_, v)| *v > limit) {
+                return err(format!("`{name}` is {v}; at most {limit} is accepted"));
             }
         }
         if !self.image_size.is_multiple_of(self.patch_size) {

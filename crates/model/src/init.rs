@@ -93,7 +93,33 @@ fn sample_hint(h: Init, n: usize, rng: &mut StdRng) -> Result<Vec<f32>> {
 
 /// Random initial weights of a configuration, reproducible from `seed`.
 pub fn initial_weights(cfg: &GaussVlaConfig, seed: u64, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let count = parameter_count(cfg)?;
+    if count > MAX_PARAMETERS {
+        candle_core::bail!(
+            "the configuration has {:.2} G parameters; at most {:.2} G are initialised (check its dimensions)",
+            count as f64 / 1e9,
+            MAX_PARAMETERS as f64 / 1e9
+        );
+    }
     seeded_weights(cfg, seed, device, |vb| GaussVla::new(cfg, vb).map(|_| ()))
+}
+
+/// The most parameters [`initial_weights`] draws (8 GiB of f32): a guard against a
+/// dimension mistyped by orders of magnitude, far above any configuration of the paper.
+pub const MAX_PARAMETERS: u64 = 2 << 30;
+
+/// Parameters of a configuration, counted from its shapes without allocating them.
+pub fn parameter_count(cfg: &GaussVlaConfig) -> Result<u64> {
+    parameter_specs(cfg)?.iter().try_fold(0u64, |total, spec| {
+        let n = spec.shape.dims().iter().try_fold(1u64, |acc, &d| acc.checked_mul(d as u64));
+        n.and_then(|n| total.checked_add(n)).ok_or_else(|| {
+            candle_core::Error::Msg(format!(
+                "the configuration's parameter `{}` of shape {:?} has more elements than can be counted",
+                spec.name,
+                spec.shape.dims()
+            ))
+        })
+    })
 }
 
 /// Random initial weights of whatever `build` constructs from a `VarBuilder` (modules beside

@@ -30,7 +30,9 @@ pub struct Linear {
 
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        let weight_t = if weight.track_op() || weight.is_variable() {
+        // Trainable weights keep their graph; a zero-stride placeholder (the parameter
+        // inventory's) is not copied into a real matrix.
+        let weight_t = if weight.track_op() || weight.is_variable() || !weight.is_contiguous() {
             None
         } else {
             weight.t().and_then(|t| t.contiguous()).ok()

@@ -650,3 +650,22 @@ fn close_frames_and_invalid_text_get_their_close_codes() {
     });
     handle.shutdown().unwrap();
 }
+
+#[test]
+fn robot_client_drives_a_fake_lerobot_robot() {
+    // python/tests/robot_check.py: a fake LeRobot robot at 15 Hz through the real client, with a
+    // stalled server, a dropped connection, refused requests and Ctrl-C injected.
+    let handle = server(ServerConfig { api_key: Some("robot-key".into()), ..Default::default() });
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python/tests/robot_check.py");
+    let out = Command::new(client_python())
+        .arg(&script)
+        .args(["--port", &handle.addr.port().to_string(), "--api-key", "robot-key"])
+        .output()
+        .expect("running the robot check");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "robot check failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    eprintln!("robot check: {report}");
+    assert!(report["faults"]["server_disconnects"].as_u64().unwrap() >= 1);
+    handle.shutdown().unwrap();
+}

@@ -1,0 +1,88 @@
+"""The robot interface: LeRobot's `Robot` when lerobot is installed, else a stand-in with the
+same abstract members (lerobot 0.4.4's `lerobot/robots/robot.py`), so the control loop and its
+tests run without lerobot's torch dependency. `tests/test_robot.py` checks the stand-in against
+lerobot's source, member by member."""
+
+import abc
+
+try:  # pragma: no cover - exercised where lerobot is installed (python/setup.sh --robot)
+    from lerobot.robots import Robot  # type: ignore
+
+    LEROBOT = True
+except Exception:  # ImportError, or lerobot without its torch dependency
+    LEROBOT = False
+
+    class Robot(abc.ABC):  # type: ignore[no-redef]
+        """Stand-in for `lerobot.robots.Robot` (same abstract members; no calibration files)."""
+
+        config_class: type
+        name: str
+
+        def __init__(self, config):
+            self.robot_type = self.name
+            self.id = getattr(config, "id", None)
+            self.calibration = {}
+
+        def __enter__(self):
+            self.connect()
+            return self
+
+        def __exit__(self, exc_type, exc_value, traceback) -> None:
+            self.disconnect()
+
+        @property
+        @abc.abstractmethod
+        def observation_features(self) -> dict: ...
+
+        @property
+        @abc.abstractmethod
+        def action_features(self) -> dict: ...
+
+        @property
+        @abc.abstractmethod
+        def is_connected(self) -> bool: ...
+
+        @abc.abstractmethod
+        def connect(self, calibrate: bool = True) -> None: ...
+
+        @property
+        @abc.abstractmethod
+        def is_calibrated(self) -> bool: ...
+
+        @abc.abstractmethod
+        def calibrate(self) -> None: ...
+
+        @abc.abstractmethod
+        def configure(self) -> None: ...
+
+        @abc.abstractmethod
+        def get_observation(self) -> dict: ...
+
+        @abc.abstractmethod
+        def send_action(self, action: dict) -> dict: ...
+
+        @abc.abstractmethod
+        def disconnect(self) -> None: ...
+
+
+def motor_keys(robot) -> list:
+    """The robot's scalar action keys in order (`shoulder_pan.pos`, …)."""
+    return [k for k, v in robot.action_features.items() if v is float or v == float]
+
+
+def hold_position_and_close(robot, release: bool = False) -> None:
+    """Closes the robot without letting the arm fall: LeRobot's `disconnect()` disables the
+    motors' torque by default (SO-101: `disable_torque_on_disconnect`), so where the robot has a
+    motor bus, it is closed with torque kept on unless `release`."""
+    bus = getattr(robot, "bus", None)
+    if bus is not None and hasattr(bus, "disconnect") and not release:
+        try:
+            bus.disconnect(disable_torque=False)
+        finally:
+            for cam in getattr(robot, "cameras", {}).values():
+                try:
+                    cam.disconnect()
+                except Exception:
+                    pass
+        return
+    robot.disconnect()

@@ -1,0 +1,130 @@
+"""Runs a LeRobot robot (an SO-101 follower by default) from a running `gaussvla serve`.
+
+    python python/run_robot.py --host WORKSTATION --api-key KEY --task "pick up the cube" \
+        --robot.type=so101_follower --robot.port=/dev/ttyACM0 --robot.id=follower \
+        --robot.cameras="{front: {type: intelrealsense, serial_number_or_name: '0123', width: 640, height: 480, fps: 30, use_depth: true}}"
+
+    python python/run_robot.py --fake --dry-run --duration-s 5     # no hardware: a fake robot
+
+Each tick (--rate-hz, 15 by default) reads the robot, sends the server the keys its metadata
+lists (images, depth from the cameras, the joint vector, the task), and commands the next action
+of the current chunk through the safety rules: joint limits (--limits, else the robot's own
+ranges), a maximum change per step (--max-step, else the robot config's max_relative_target),
+hold on a stale chunk (--stale-timeout-s), a server error or a dropped connection. Ctrl-C holds
+the arm and closes the robot with torque kept on (--release-on-exit lets it go limp). See
+docs/robot.md.
+"""
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from gaussvla_robot.chunking import ChunkSchedule  # noqa: E402
+from gaussvla_robot.loop import ControlLoop  # noqa: E402
+from gaussvla_robot.observation import ObservationMapper  # noqa: E402
+from gaussvla_robot.policy_worker import PolicyWorker  # noqa: E402
+from gaussvla_robot.robot_api import hold_position_and_close, motor_keys  # noqa: E402
+from gaussvla_robot.safety import SafetyLimits, limits_from_robot, max_step_from_robot  # noqa: E402
+
+
+def make_robot(args, rest: list):
+    if args.fake:
+        from gaussvla_robot.fake import FakeRobot, FakeRobotConfig
+
+        return FakeRobot(FakeRobotConfig())
+    try:
+        import draccus
+        from lerobot.robots import RobotConfig, make_robot_from_config
+    except Exception as e:  # pragma: no cover - needs the robot venv
+        raise SystemExit(f"run_robot.py: lerobot is needed for a real robot (python/setup.sh --robot): {e}")
+    robot_args = [a[len("--robot."):] for a in rest if a.startswith("--robot.")]
+    unknown = [a for a in rest if not a.startswith("--robot.")]
+    if unknown:
+        raise SystemExit(f"run_robot.py: unknown arguments {unknown}")
+    config = draccus.parse(RobotConfig, args=[f"--{a}" for a in robot_args])  # pragma: no cover
+    return make_robot_from_config(config)  # pragma: no cover
+
+
+def build(args, robot, connect):
+    """The worker, mapper, limits, schedule and loop for `robot` (connected)."""
+    worker = PolicyWorker(connect)
+    metadata = worker.start()
+    joints = args.action_keys.split(",") if args.action_keys else motor_keys(robot)
+    if len(joints) != metadata["action_dim"]:
+        raise SystemExit(
+            f"run_robot.py: the policy's actions have {metadata['action_dim']} dimensions, the robot's action keys "
+            f"{joints} {len(joints)}; name them in order with --action-keys"
+        )
+    overrides = dict(m.split("=", 1) for m in args.map)
+    mapper = ObservationMapper(metadata, robot, args.task, joints, overrides)
+    limits = json.loads(Path(args.limits).read_text()) if args.limits else limits_from_robot(robot)
+    max_step = args.max_step if args.max_step is not None else max_step_from_robot(robot)
+    if max_step is None:
+        raise SystemExit("run_robot.py: the robot's config sets no max_relative_target: give --max-step")
+    safety = SafetyLimits.build(joints, limits, max_step)
+    horizon = metadata["action_horizon"]
+    execute = args.replan_every or min(horizon, 10 if args.mode == "sync" else max(1, horizon // 2))
+    schedule = ChunkSchedule(args.mode, execute, horizon, blend=not args.no_blend)
+    loop = ControlLoop(robot, worker, mapper, safety, schedule, args.rate_hz, args.stale_timeout_s,
+                       dry_run=args.dry_run, log_path=args.log)
+    return worker, metadata, loop
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog="--robot.* options go to LeRobot's RobotConfig")
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--port", type=int, default=8000)
+    ap.add_argument("--api-key", default=None, help="the server's key (default: GAUSSVLA_API_KEY)")
+    ap.add_argument("--task", default="", help="the instruction sent as `prompt`")
+    ap.add_argument("--rate-hz", type=float, default=15.0)
+    ap.add_argument("--mode", choices=["sync", "async"], default="async")
+    ap.add_argument("--replan-every", type=int, default=None,
+                    help="actions executed per chunk (sync), or left when the next is requested (async)")
+    ap.add_argument("--no-blend", action="store_true", help="async: switch to a new chunk without a crossfade")
+    ap.add_argument("--stale-timeout-s", type=float, default=1.0,
+                    help="no action whose observation is older than this is executed; the arm holds")
+    ap.add_argument("--max-step", type=float, default=None, help="largest change of a joint command per step")
+    ap.add_argument("--limits", default=None, help="JSON {action key: [lower, upper]}")
+    ap.add_argument("--action-keys", default=None, help="the robot's action keys in the policy's order (comma-separated)")
+    ap.add_argument("--map", action="append", default=[], help="SERVER_KEY=ROBOT_KEY for observation keys")
+    ap.add_argument("--dry-run", action="store_true", help="log the actions, move nothing")
+    ap.add_argument("--log", default=None, help="append one JSON line per control step")
+    ap.add_argument("--duration-s", type=float, default=None)
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--release-on-exit", action="store_true", help="disable the motors' torque when done")
+    ap.add_argument("--fake", action="store_true", help="a fake robot (gaussvla_robot.fake), no hardware")
+    return ap
+
+
+def main(argv=None) -> int:
+    import os
+
+    args, rest = parser().parse_known_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    api_key = args.api_key or os.environ.get("GAUSSVLA_API_KEY")
+    from openpi_client import websocket_client_policy
+
+    def connect():
+        return websocket_client_policy.WebsocketClientPolicy(host=args.host, port=args.port, api_key=api_key)
+
+    robot = make_robot(args, rest)
+    robot.connect()
+    try:
+        worker, metadata, loop = build(args, robot, connect)
+        print(f"run_robot: {metadata.get('checkpoint')} → {robot}: {loop.schedule.mode}, "
+              f"{loop.schedule.execute} of {metadata['action_horizon']} actions per chunk at {args.rate_hz} Hz"
+              + (" (dry run: nothing moves)" if args.dry_run else ""), flush=True)
+        summary = loop.run(steps=args.steps, duration_s=args.duration_s)
+        worker.stop()
+        print(json.dumps(summary), flush=True)
+    finally:
+        hold_position_and_close(robot, release=args.release_on_exit)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
