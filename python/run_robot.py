@@ -41,11 +41,25 @@ def make_robot(args, rest: list):
         from lerobot.robots import RobotConfig, make_robot_from_config
     except Exception as e:  # pragma: no cover - needs the robot venv
         raise SystemExit(f"run_robot.py: lerobot is needed for a real robot (python/setup.sh --robot): {e}")
-    robot_args = [a[len("--robot."):] for a in rest if a.startswith("--robot.")]
+    import importlib
+    from dataclasses import dataclass
+
+    # Robots and cameras register their config types when imported (as lerobot-record does).
+    for module in ["robots.so_follower", "robots.koch_follower", "robots.bi_so_follower", "robots.omx_follower",
+                   "robots.lekiwi", "cameras.opencv", "cameras.realsense"]:
+        try:
+            importlib.import_module(f"lerobot.{module}")
+        except Exception:
+            pass
     unknown = [a for a in rest if not a.startswith("--robot.")]
     if unknown:
         raise SystemExit(f"run_robot.py: unknown arguments {unknown}")
-    config = draccus.parse(RobotConfig, args=[f"--{a}" for a in robot_args])  # pragma: no cover
+
+    @dataclass
+    class RobotArgs:  # as lerobot-record parses `--robot.*`
+        robot: RobotConfig
+
+    config = draccus.parse(RobotArgs, args=rest).robot  # pragma: no cover
     return make_robot_from_config(config)  # pragma: no cover
 
 

@@ -8,6 +8,8 @@ use candle_core::{Device, Tensor};
 use gaussvla_model::synthetic::{random_inputs, random_normal};
 use gaussvla_model::GaussVlaConfig;
 
+mod common;
+
 fn gaussvla(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_gaussvla")).args(args).output().expect("run gaussvla")
 }
@@ -262,16 +264,15 @@ fn generate_then_train_the_example_config_and_resume() {
         "{check}"
     );
     // The example config, shortened and pointed at this directory.
-    let example =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/train-generated.toml"))
-            .unwrap()
-            .replace("../runs/demo-data", "demo-data")
-            .replace("../runs/demo", "run")
-            .replace("steps = 300", "steps = 6")
-            .replace("batch_size = 32", "batch_size = 4")
-            .replace("log_every = 25", "log_every = 2")
-            .replace("val_every = 100", "val_every = 3")
-            .replace("checkpoint_every = 100", "checkpoint_every = 3");
+    let example = common::example_config(&[
+        ("../runs/demo-data", "demo-data"),
+        ("../runs/demo", "run"),
+        ("steps = 300", "steps = 6"),
+        ("batch_size = 32", "batch_size = 4"),
+        ("log_every = 25", "log_every = 2"),
+        ("val_every = 100", "val_every = 3"),
+        ("checkpoint_every = 100", "checkpoint_every = 3"),
+    ]);
     let config = dir.join("train.toml");
     std::fs::write(&config, example).unwrap();
     let cfg = config.to_str().unwrap();

@@ -6,6 +6,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+mod common;
+
 fn gaussvla(args: &[&str], failpoint: Option<&str>) -> Output {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_gaussvla"));
     cmd.args(args).env_remove(gaussvla_model::failpoint::ENV);
@@ -22,16 +24,15 @@ fn ok(out: &Output) -> String {
 
 /// A training config of 8 steps with a checkpoint every 2, writing to `dir/run`.
 fn config(dir: &Path, data: &Path) -> PathBuf {
-    let text =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/train-generated.toml"))
-            .unwrap()
-            .replace("../runs/demo-data", data.to_str().unwrap())
-            .replace("../runs/demo", "run")
-            .replace("steps = 300", "steps = 8")
-            .replace("batch_size = 32", "batch_size = 4")
-            .replace("log_every = 25", "log_every = 1")
-            .replace("val_every = 100", "val_every = 4")
-            .replace("checkpoint_every = 100", "checkpoint_every = 2");
+    let text = common::example_config(&[
+        ("../runs/demo-data", data.to_str().unwrap()),
+        ("../runs/demo", "run"),
+        ("steps = 300", "steps = 8"),
+        ("batch_size = 32", "batch_size = 4"),
+        ("log_every = 25", "log_every = 1"),
+        ("val_every = 100", "val_every = 4"),
+        ("checkpoint_every = 100", "checkpoint_every = 2"),
+    ]);
     let path = dir.join("train.toml");
     std::fs::write(&path, text).unwrap();
     path
