@@ -146,7 +146,7 @@ def main() -> None:
     # During the stall, once the plan went stale (0.5 s), every command held the same pose.
     held = cmds[stall_at + 12: stall_at + 26]
     check(len(held) > 5 and (np.abs(np.diff(held, axis=0)) == 0).all(), f"moved during the stall: {held.tolist()}")
-    check(s["abandoned_requests"] >= 1 and s["held_waiting"] > 10, s)
+    check(s["abandoned_requests"] >= 1 and s["held"] > 10, s)
     check(s["server_disconnects"] >= 1, s)
     # After the stall and the drop, chunks flowed again.
     check(s["chunks"] >= 15, s)
