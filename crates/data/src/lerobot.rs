@@ -402,11 +402,15 @@ impl LeRobotDataset {
             rows.push((idx, len as usize));
         }
         rows.sort();
-        let mut from = 0;
+        let mut from = 0usize;
         let mut episodes = Vec::new();
         let mut data = Vec::new();
         for (idx, len) in rows {
-            let episode = Episode { index: idx, from, to: from + len };
+            // Checked: a `length` of 2⁶⁴ − 1 (found by fuzzing) would overflow the frame count.
+            let to = from.checked_add(len).ok_or_else(|| {
+                err(&path, format!("episode {idx}: `length` {len} takes the frame count past any dataset's"))
+            })?;
+            let episode = Episode { index: idx, from, to };
             let chunk = idx as usize / info.chunks_size;
             let file = root.join(fill_template(
                 &info.data_path,
@@ -414,7 +418,7 @@ impl LeRobotDataset {
             ));
             episodes.push(episode);
             data.push(file);
-            from += len;
+            from = to;
         }
         let tasks_path = root.join("meta/tasks.jsonl");
         let tasks = match std::fs::read_to_string(&tasks_path) {
