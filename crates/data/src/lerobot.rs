@@ -206,9 +206,64 @@ fn parquet_guard<T>(path: &Path, read: impl FnOnce() -> Result<T>) -> Result<T> 
     })
 }
 
+/// Checks the dictionary pages of the named columns against their own size before the reader
+/// decodes them: parquet (60.2) sizes a dictionary from its page header's value count alone, so
+/// one corrupted header in a file of a few kilobytes makes it allocate gigabytes (found by
+/// fuzzing). A dictionary's values are plain-encoded, at least `min_size` bytes each.
+fn check_dictionaries(path: &Path, columns: &[&str]) -> Result<()> {
+    use parquet::basic::Type as Physical;
+    use parquet::column::page::Page;
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    let file = File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+    let reader = SerializedFileReader::new(file)
+        .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
+    let schema = reader.metadata().file_metadata().schema_descr_ptr();
+    let leaves: Vec<usize> = (0..schema.num_columns())
+        .filter(|&i| {
+            schema.column(i).path().parts().first().is_some_and(|root| columns.contains(&root.as_str()))
+        })
+        .collect();
+    for g in 0..reader.num_row_groups() {
+        let group = reader.get_row_group(g).map_err(|e| err(path, format!("row group {g}: {e}")))?;
+        for &leaf in &leaves {
+            if group.metadata().column(leaf).dictionary_page_offset().is_none() {
+                continue;
+            }
+            let column = schema.column(leaf);
+            let min_size = match column.physical_type() {
+                Physical::BOOLEAN => 0,
+                Physical::INT32 | Physical::FLOAT | Physical::BYTE_ARRAY => 4,
+                Physical::INT64 | Physical::DOUBLE => 8,
+                Physical::INT96 => 12,
+                Physical::FIXED_LEN_BYTE_ARRAY => column.type_length().max(0) as usize,
+            };
+            let mut pages = group.get_column_page_reader(leaf).map_err(|e| err(path, e.to_string()))?;
+            if let Some(Page::DictionaryPage { buf, num_values, .. }) =
+                pages.get_next_page().map_err(|e| err(path, format!("unreadable (truncated?): {e}")))?
+            {
+                if (num_values as usize).saturating_mul(min_size) > buf.len() {
+                    return Err(err(
+                        path,
+                        format!(
+                            "not a readable parquet file (corrupted: column `{}`, row group {g}: a dictionary of \
+                             {num_values} values in {} bytes)",
+                            column.path(),
+                            buf.len()
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Reads the named columns of every row of a parquet file as record batches.
 fn read_batches(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>> {
-    parquet_guard(path, || read_batches_unguarded(path, columns))
+    parquet_guard(path, || {
+        check_dictionaries(path, columns)?;
+        read_batches_unguarded(path, columns)
+    })
 }
 
 fn read_batches_unguarded(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>> {
@@ -527,6 +582,8 @@ impl LeRobotDataset {
     /// (only the row group holding it, only the pages holding the row).
     pub fn read_image_at(&self, name: &str, at: RowLocation) -> Result<Vec<u8>> {
         let path = self.data_files.get(at.file).ok_or_else(|| err(&self.info_path(), "no such data file"))?;
+        // The location came from `image_rows`, whose pass over the column checked its
+        // dictionaries (`check_dictionaries`); the per-sample read need not again.
         parquet_guard(path, || Self::read_image_unguarded(path, name, at))
     }
 

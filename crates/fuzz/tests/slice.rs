@@ -39,7 +39,8 @@ fn every_target_survives_a_slice_of_mutated_inputs() {
 /// Inputs the long campaign found (a panic of the parquet reader on two corrupted files, and a
 /// checkpoint whose `d_lang` of 2³² made building the parameter list allocate without bound, and
 /// one whose `mamba_layers` of 2⁶⁴ − 1 built layers without end; the coverage campaign: an
-/// episode `length` of 2⁶⁴ − 1 in a v2.1 `episodes.jsonl` overflowed the frame count):
+/// episode `length` of 2⁶⁴ − 1 in a v2.1 `episodes.jsonl` overflowed the frame count, and a parquet
+/// dictionary page claiming 1.35 G values in 8 bytes made the parquet reader allocate 5 GiB):
 /// each is now refused with an error, within the memory limit.
 #[test]
 fn what_the_campaign_found_stays_fixed() {
@@ -59,6 +60,6 @@ fn what_the_campaign_found_stays_fixed() {
         assert!(outcome.starts_with("refused: "), "{name}: {outcome}");
         replayed += 1;
     }
-    assert_eq!(replayed, 5);
+    assert_eq!(replayed, 6);
     let _ = std::fs::remove_dir_all(&work);
 }
