@@ -183,8 +183,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except AssertionError as e:
-        print(f"check failed: {e}", file=sys.stderr)
-        raise
+    main()  # a failed check raises AssertionError with what was measured
