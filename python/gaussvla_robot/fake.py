@@ -20,7 +20,6 @@ class FakeRobotConfig:
     max_relative_target: float | None = 5.0
     # Largest joint motion per `send_action` the simulated motors make.
     speed: float = 1e9
-    calibration_dir: object = None
 
 
 class FakeDepthCamera:

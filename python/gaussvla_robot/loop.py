@@ -54,6 +54,13 @@ class ControlLoop:
         self.stats[f"held_{reason}"] += 1
         self._send(self.limits.apply(joints, self.last_command), f"hold:{reason}", now, step)
 
+    def _drop_plan(self, reason: str, counter: str) -> None:
+        """Forgets the plan (the arm holds for `reason` until the next chunk)."""
+        self.stats[counter] += 1
+        self.hold_reason = reason
+        self.schedule.clear()
+        self.plan_obs_time = None
+
     def _take_result(self, now: float, step: int) -> None:
         """Takes a finished request into the schedule."""
         result = self.worker.poll()
@@ -62,19 +69,13 @@ class ControlLoop:
         self.request_time = None
         chunk, asked_at, seconds = result
         if isinstance(chunk, str):
-            self.stats["server_errors"] += 1
-            self.hold_reason = "error"
-            self.schedule.clear()
-            self.plan_obs_time = None
+            self._drop_plan("error", "server_errors")
             self.next_request = now + self.retry_s
             return
         self.latencies.append(seconds)
         obs_time = now - seconds
         if chunk.ndim != 2 or chunk.shape[1] != self.action_dim or not np.isfinite(chunk).all():
-            self.stats["nonfinite_chunks"] += 1
-            self.hold_reason = "error"
-            self.schedule.clear()
-            self.plan_obs_time = None
+            self._drop_plan("error", "nonfinite_chunks")
             return
         if seconds > self.stale_timeout_s or not self.schedule.receive(chunk, step - asked_at):
             self.stats["stale_chunks"] += 1
@@ -98,10 +99,9 @@ class ControlLoop:
         # No action older than the stale timeout is executed.
         if self.plan_obs_time is not None and now - self.plan_obs_time > self.stale_timeout_s:
             if self.schedule.queue:
-                self.stats["stale_chunks"] += 1
-                self.hold_reason = "stale"
-            self.schedule.clear()
-            self.plan_obs_time = None
+                self._drop_plan("stale", "stale_chunks")
+            else:
+                self.plan_obs_time = None
         if not self.worker.in_flight and self.schedule.wants_request() and now >= self.next_request:
             self.worker.request(self.mapper.request(obs), step)
             self.request_time = now

@@ -28,7 +28,7 @@ class PolicyWorker:
         self._thread = threading.Thread(target=self._run, name="gaussvla-policy", daemon=True)
         self.in_flight = False
 
-    def start(self, timeout_s: float = 10.0) -> dict:
+    def start(self) -> dict:
         """Connects (raising if the server cannot be reached) and returns its metadata."""
         self._policy = self._connect()
         metadata = self._policy.get_server_metadata()

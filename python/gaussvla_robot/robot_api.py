@@ -67,7 +67,7 @@ except Exception:  # ImportError, or lerobot without its torch dependency
 
 def motor_keys(robot) -> list:
     """The robot's scalar action keys in order (`shoulder_pan.pos`, …)."""
-    return [k for k, v in robot.action_features.items() if v is float or v == float]
+    return [k for k, v in robot.action_features.items() if v is float]
 
 
 def hold_position_and_close(robot, release: bool = False) -> None:

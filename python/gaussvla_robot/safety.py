@@ -1,6 +1,6 @@
 """Safety rules applied to every command before it reaches the robot."""
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,7 +21,6 @@ class SafetyLimits:
     clipped_limit: int = 0
     clipped_step: int = 0
     refused: int = 0
-    counts: dict = field(default_factory=dict)
 
     @classmethod
     def build(cls, names, limits: dict, max_step) -> "SafetyLimits":

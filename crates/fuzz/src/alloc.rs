@@ -105,8 +105,3 @@ pub fn begin_input() -> u64 {
 pub fn peak_since(base: u64) -> u64 {
     PEAK.load(Ordering::Relaxed).saturating_sub(base)
 }
-
-/// Bytes live now (0 without the allocator installed).
-pub fn live() -> u64 {
-    LIVE.load(Ordering::Relaxed)
-}

@@ -20,9 +20,9 @@ use gaussvla_data::normalize::{
 use gaussvla_data::source::{SampleShape, SemanticKind};
 use gaussvla_data::LeRobotDataset;
 use gaussvla_model::checkpoint::{Checkpoint, CONFIG_FILE, WEIGHTS_FILE};
-use gaussvla_serve::msgpack::{decode_map, REQUEST_LIMITS};
 use gaussvla_serve::ndarray::NdArray;
 use gaussvla_serve::observation::ObservationSpec;
+use gaussvla_serve::server::decode_request;
 use gaussvla_train::config::TrainConfig;
 use rmpv::Value;
 
@@ -100,7 +100,7 @@ impl Target for Request {
     }
 
     fn run(&self, input: &[u8]) -> Result<(), String> {
-        decode_map(input, REQUEST_LIMITS).map(|_| ())
+        decode_request(input).map(|_| ())
     }
 }
 
@@ -257,7 +257,7 @@ impl Target for Observation {
     fn run(&self, input: &[u8]) -> Result<(), String> {
         let (which, frame) = input.split_first().ok_or("empty input")?;
         let spec = &self.specs[*which as usize % self.specs.len()];
-        let request = decode_map(frame, REQUEST_LIMITS)?;
+        let request = decode_request(frame)?;
         let prepared = spec.prepare(&request)?;
         let s = &spec.shape;
         let per_camera = match spec.semantic {
@@ -280,7 +280,7 @@ impl Target for Observation {
 
     fn mutate(&self, input: &[u8], rng: &mut Rng) -> Option<Vec<u8>> {
         let (which, frame) = input.split_first()?;
-        let mut value = decode_map(frame, REQUEST_LIMITS).ok()?;
+        let mut value = decode_request(frame).ok()?;
         let spec = &self.specs[*which as usize % self.specs.len()];
         let mut keys: Vec<String> = spec.expected_keys().into_iter().map(|k| k.key).collect();
         keys.extend(["__ndarray__", "data", "dtype", "shape", "__npgeneric__"].map(String::from));

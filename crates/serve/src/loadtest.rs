@@ -123,13 +123,6 @@ impl LoadReport {
             .collect()
     }
 
-    /// Growth of the server's resident memory from the first sample after `warmup_s` to the
-    /// last, in MiB (None without samples after the warm-up).
-    pub fn memory_growth_mib(&self, warmup_s: f64) -> Option<f64> {
-        let after: Vec<f64> = self.memory.iter().filter(|(t, _)| *t >= warmup_s).map(|m| m.1).collect();
-        Some((after.last()? - after.first()?) / 1048576.0)
-    }
-
     pub fn summary(&self) -> String {
         format!(
             "{} clients: {} replies in {:.1} s ({:.1} req/s), latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms; \
@@ -163,8 +156,8 @@ impl LoadReport {
 
 #[derive(Default)]
 struct ClientResult {
-    /// (send time since the start in s, latency in ms).
-    latencies_ms: Vec<(f64, f64)>,
+    /// (send time since the start in s, latency in ms) of each good reply.
+    replies: Vec<(f64, f64)>,
     errors: usize,
     failed: bool,
     action_shape: Vec<usize>,
@@ -212,7 +205,7 @@ async fn client(spec: Arc<LoadSpec>, issued: Arc<AtomicUsize>, start: Instant) -
                 match actions {
                     Some(a) => {
                         let at = sent.duration_since(start).as_secs_f64();
-                        out.latencies_ms.push((at, sent.elapsed().as_secs_f64() * 1e3));
+                        out.replies.push((at, sent.elapsed().as_secs_f64() * 1e3));
                         out.action_shape = a.shape;
                     }
                     None => out.errors += 1,
@@ -282,9 +275,8 @@ pub async fn run(spec: LoadSpec) -> LoadReport {
     let mut report = LoadReport { clients: spec.clients, ..Default::default() };
     for task in tasks {
         let r = task.await.unwrap_or(ClientResult { failed: true, ..Default::default() });
-        report.ok += r.latencies_ms.len();
-        report.latencies_ms.extend(r.latencies_ms.iter().map(|l| l.1));
-        report.timeline.extend(r.latencies_ms);
+        report.ok += r.replies.len();
+        report.timeline.extend(r.replies);
         report.errors += r.errors;
         report.failures += usize::from(r.failed);
         if !r.action_shape.is_empty() {
@@ -292,8 +284,9 @@ pub async fn run(spec: LoadSpec) -> LoadReport {
         }
     }
     report.wall_s = start.elapsed().as_secs_f64();
-    report.latencies_ms.sort_by(f64::total_cmp);
     report.timeline.sort_by(|a, b| a.0.total_cmp(&b.0));
+    report.latencies_ms = report.timeline.iter().map(|r| r.1).collect();
+    report.latencies_ms.sort_by(f64::total_cmp);
     done.store(true, Ordering::Relaxed);
     if let Some(Ok((memory, last))) = match sampler {
         Some(task) => Some(task.await),

@@ -79,8 +79,6 @@ pub struct ServerStats {
     pub latency: Histogram,
     pub infer_seconds: Histogram,
     pub batch_size: Histogram,
-    /// Bytes of instruction embeddings (and their texts) cached now.
-    pub prompt_cache_bytes: AtomicU64,
 }
 
 impl Default for ServerStats {
@@ -99,7 +97,6 @@ impl Default for ServerStats {
             latency: Histogram::new(LATENCY_BOUNDS),
             infer_seconds: Histogram::new(LATENCY_BOUNDS),
             batch_size: Histogram::new(BATCH_BOUNDS),
-            prompt_cache_bytes: zero(),
         }
     }
 }
@@ -124,8 +121,9 @@ impl ServerStats {
         )
     }
 
-    /// The Prometheus text exposition of these counters and the process' memory.
-    pub fn prometheus(&self) -> String {
+    /// The Prometheus text exposition of these counters, the prompt cache's size and the
+    /// process' memory.
+    pub fn prometheus(&self, prompt_cache_bytes: u64) -> String {
         let mut out = String::new();
         let mut metric = |name: &str, kind: &str, help: &str, value: u64| {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}");
@@ -172,7 +170,7 @@ impl ServerStats {
             "gaussvla_prompt_cache_bytes",
             "gauge",
             "Bytes of cached instruction embeddings.",
-            get(&self.prompt_cache_bytes),
+            prompt_cache_bytes,
         );
         if let Some(rss) = resident_memory_bytes() {
             metric("process_resident_memory_bytes", "gauge", "Resident memory size in bytes.", rss);
@@ -218,7 +216,7 @@ mod tests {
             stats.latency.observe(v);
         }
         stats.requests.fetch_add(4, Ordering::Relaxed);
-        let text = stats.prometheus();
+        let text = stats.prometheus(0);
         assert_eq!(scrape(&text, "gaussvla_requests_total"), Some(4.0));
         assert!(text.contains("gaussvla_request_duration_seconds_bucket{le=\"0.001\"} 1\n"), "{text}");
         assert!(text.contains("gaussvla_request_duration_seconds_bucket{le=\"0.005\"} 3\n"), "{text}");

@@ -152,7 +152,9 @@ impl NdArray {
         self.len() == 0
     }
 
-    /// The elements as f32 (integers converted, booleans as 0/1).
+    /// The elements as f32 (integers converted, booleans as 0/1). A finite f64 beyond f32's
+    /// range saturates at ±f32::MAX rather than becoming infinite, so that range checks see a
+    /// corrupted value, not a depth sensor's "no return" (+inf).
     pub fn to_f32(&self) -> Vec<f32> {
         let n = self.dtype.item_size();
         self.data
@@ -163,7 +165,14 @@ impl NdArray {
                 Dtype::I32 => i32::from_le_bytes(b.try_into().expect("4 bytes")) as f32,
                 Dtype::I64 => i64::from_le_bytes(b.try_into().expect("8 bytes")) as f32,
                 Dtype::F32 => f32::from_le_bytes(b.try_into().expect("4 bytes")),
-                Dtype::F64 => f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32,
+                Dtype::F64 => {
+                    let v = f64::from_le_bytes(b.try_into().expect("8 bytes"));
+                    if v.is_finite() {
+                        v.clamp(-f32::MAX as f64, f32::MAX as f64) as f32
+                    } else {
+                        v as f32
+                    }
+                }
             })
             .collect()
     }

@@ -455,14 +455,7 @@ fn depth_image(
         ));
     }
     let values = match a.dtype {
-        Dtype::F32 => a.to_f32(),
-        // A finite f64 beyond f32's range stays finite (and is refused below), not +inf (a hole).
-        Dtype::F64 => a
-            .data
-            .chunks_exact(8)
-            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
-            .map(|v| if v.is_finite() { v.clamp(-f32::MAX as f64, f32::MAX as f64) as f32 } else { v as f32 })
-            .collect(),
+        Dtype::F32 | Dtype::F64 => a.to_f32(),
         Dtype::U8 | Dtype::U16 => a.to_f32().into_iter().map(|v| (v as f64 * scale) as f32).collect(),
         other => {
             return Err(format!(

@@ -324,7 +324,6 @@ async fn http_reply_with(
 }
 
 /// What the request head asks for.
-#[derive(Debug, PartialEq)]
 enum Upgrade {
     Health,
     Metrics,
@@ -406,8 +405,7 @@ async fn connection(
     let accept_key = match parse_head(&head, cfg.api_key.as_deref()) {
         Upgrade::Health => return http_reply(&mut stream, "200 OK", "OK\n").await,
         Upgrade::Metrics => {
-            shared.stats.prompt_cache_bytes.store(shared.spec.prompt_cache_bytes() as u64, Ordering::Relaxed);
-            let text = shared.stats.prometheus();
+            let text = shared.stats.prometheus(shared.spec.prompt_cache_bytes() as u64);
             let kind = "text/plain; version=0.0.4; charset=utf-8";
             return http_reply_with(&mut stream, "200 OK", kind, "", &text).await;
         }

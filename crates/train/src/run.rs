@@ -304,15 +304,23 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
     if opts.resume && !resume {
         say(format!("{}: no checkpoint yet; starting from step 0", out_dir.display()));
     }
-    let (mut trainer, metrics_text) = if resume {
+    // A resumed run must have been started with this config (one stopped before its first
+    // checkpoint may not have written it yet).
+    if opts.resume {
         let saved_path = out_dir.join(CONFIG_COPY);
-        let saved = std::fs::read_to_string(&saved_path).map_err(io_err(&saved_path))?;
-        if saved != config_text {
-            return Err(RunError(format!(
-                "{}: the run was started with another config; resume with that config (or start a new output_dir)",
-                saved_path.display()
-            )));
+        match std::fs::read_to_string(&saved_path) {
+            Ok(saved) if saved != config_text => {
+                return Err(RunError(format!(
+                    "{}: the run was started with another config; resume with that config (or start a new \
+                     output_dir)",
+                    saved_path.display()
+                )))
+            }
+            Err(e) if resume => return Err(io_err(&saved_path)(e)),
+            _ => {}
         }
+    }
+    let (mut trainer, metrics_text) = if resume {
         let name = std::fs::read_to_string(&latest_path).map_err(io_err(&latest_path))?;
         let dir = checkpoints.join(name.trim());
         let trainer = Trainer::resume(&dir, optimizer, schedule, steps_per_epoch, t.seed, &device)
@@ -321,13 +329,6 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
         say(format!("resuming from {} at step {start}", dir.display()));
         (trainer, metrics_upto(&out_dir.join(METRICS_FILE), start)?)
     } else {
-        let saved_path = out_dir.join(CONFIG_COPY);
-        if opts.resume && std::fs::read_to_string(&saved_path).is_ok_and(|saved| saved != config_text) {
-            return Err(RunError(format!(
-                "{}: the run was started with another config; resume with that config (or start a new output_dir)",
-                saved_path.display()
-            )));
-        }
         if !opts.resume && (latest_path.exists() || out_dir.join(METRICS_FILE).exists()) {
             return Err(RunError(format!(
                 "{}: holds an earlier run; pass --resume to continue it, or choose another train.output_dir",
