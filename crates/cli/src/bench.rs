@@ -71,7 +71,10 @@ fn machine() -> String {
         })
         .unwrap_or_else(|| "unknown CPU".into());
     let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    format!("{model}, {threads} threads, candle {} CPU backend (gemm crate), f32", "0.11")
+    format!(
+        "{model}, {threads} threads, candle 0.11 CPU backend, f32; products on {}",
+        gaussvla_model::ops::matmul::backend_description()
+    )
 }
 
 pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
@@ -90,27 +93,10 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
     let mut gemm_peak = None;
 
     if wants("gemm") {
-        writeln!(
-            md,
-            "### GEMM (candle matmul, f32)\n\n| shape (m×k·k×n) | median ms | GFLOP/s |\n|---|---|---|"
-        )?;
-        let mut best = 0f64;
-        for (m, k, n) in
-            [(272usize, 512usize, 2048usize), (272, 1024, 512), (1024, 1024, 1024), (2176, 512, 2048)]
-        {
-            let a = random_normal(&[m, k], 1, device)?;
-            let b = random_normal(&[k, n], 2, device)?;
-            let s = time_it(iters, || {
-                a.matmul(&b)?;
-                Ok(())
-            })?;
-            let gf = 2.0 * (m * k * n) as f64 / s / 1e9;
-            best = best.max(gf);
-            writeln!(md, "| {m}×{k}·{k}×{n} | {:.2} | {gf:.1} |", s * 1e3)?;
-        }
-        writeln!(md, "\nBest GEMM rate: **{best:.1} GFLOP/s** (the reference for the rates below).\n")?;
+        let start = md.len();
+        let best = gemm_table(&mut md, iters, device)?;
         gemm_peak = Some(best);
-        println!("{md}");
+        print!("{}", &md[start..]);
     }
 
     let rate = |flops: f64, secs: f64| -> String {
@@ -298,6 +284,85 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         println!("wrote {}", path.display());
     }
     Ok(())
+}
+
+/// The shapes of the model's products (m×k·k×n): Mamba `in_proj`, `out_proj`, `x_proj` and
+/// `dt_proj` at batch 1 and `in_proj` at batch 8, a decoder-sized product and a square one.
+const GEMM_SHAPES: [(usize, usize, usize); 7] = [
+    (272, 512, 2048),
+    (272, 1024, 512),
+    (272, 1024, 64),
+    (272, 32, 1024),
+    (2176, 512, 2048),
+    (10, 512, 2048),
+    (1024, 1024, 1024),
+];
+
+/// GEMM rates of candle's matmul and of every backend this machine offers, on the model's
+/// shapes; returns the best rate of the backend the model uses (the reference of "% of GEMM").
+fn gemm_table(md: &mut String, iters: usize, device: &Device) -> Result<f64> {
+    use gaussvla_model::ops::matmul::{backend, Backend, Operand};
+    let backends = Backend::available();
+    let chosen = backend();
+    writeln!(md, "### GEMM (f32, row-major operands), GFLOP/s\n")?;
+    let mut header = "| shape (m×k·k×n) | candle matmul |".to_string();
+    for b in &backends {
+        let mark = if b.same_as(chosen) { " **(used)**" } else { "" };
+        write!(header, " {}{mark} |", short_name(&b.description()))?;
+    }
+    writeln!(md, "{header}\n|---|---|{}", "---|".repeat(backends.len()))?;
+    let mut best = vec![0f64; backends.len() + 1];
+    for (m, k, n) in GEMM_SHAPES {
+        let a = random_normal(&[m, k], 1, device)?;
+        let b = random_normal(&[k, n], 2, device)?;
+        let gflops = |s: f64| 2.0 * (m * k * n) as f64 / s / 1e9;
+        let candle = gflops(time_it(iters, || {
+            a.matmul(&b)?;
+            Ok(())
+        })?);
+        best[0] = best[0].max(candle);
+        let mut row = format!("| {m}×{k}·{k}×{n} | {candle:.1} |");
+        let (av, bv) = (a.flatten_all()?.to_vec1::<f32>()?, b.flatten_all()?.to_vec1::<f32>()?);
+        let mut out = vec![0f32; m * n];
+        for (i, backend) in backends.iter().enumerate() {
+            let rate = gflops(time_it(iters, || {
+                backend.sgemm((m, n, k), &mut out, false, Operand::rows(&av, k), Operand::rows(&bv, n));
+                Ok(())
+            })?);
+            best[i + 1] = best[i + 1].max(rate);
+            write!(row, " {rate:.1} |")?;
+        }
+        writeln!(md, "{row}")?;
+    }
+    let mut row = "| **best** | **".to_string() + &format!("{:.1}** |", best[0]);
+    for b in &best[1..] {
+        write!(row, " **{b:.1}** |")?;
+    }
+    writeln!(md, "{row}\n")?;
+    for b in &backends {
+        writeln!(md, "- {}: {}", short_name(&b.description()), b.description())?;
+    }
+    let used = backends.iter().position(|b| b.same_as(chosen)).map_or(best[0], |i| best[i + 1]);
+    writeln!(
+        md,
+        "\nThe model's products use **{}** (`GAUSSVLA_GEMM` chooses); its best rate, \
+         **{used:.1} GFLOP/s**, is the reference of the rates below.\n",
+        short_name(&chosen.description())
+    )?;
+    Ok(used)
+}
+
+/// "OpenBLAS 0.3.21 DYNAMIC_ARCH … (libopenblas.so.0)" → "OpenBLAS 0.3.21".
+fn short_name(description: &str) -> String {
+    let words: Vec<&str> = description.split_whitespace().collect();
+    match words.as_slice() {
+        ["gemm", "crate", version, ..] => format!("gemm crate {version}"),
+        ["Intel(R)", "oneAPI", "Math", "Kernel", "Library", "Version", version, ..] => {
+            format!("MKL {version}")
+        }
+        [name, version, ..] => format!("{name} {version}"),
+        _ => description.to_string(),
+    }
 }
 
 fn dur_ms(d: Duration) -> f64 {

@@ -67,20 +67,16 @@ impl Module for Linear {
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
         let x2 = x.reshape((rows, in_dim))?;
+        let on_cpu = x.device().is_cpu() && x.dtype() == candle_core::DType::F32;
         let y = match (&self.weight_t, &self.bias) {
-            (Some(t), bias) => {
-                let y = x2.matmul(t)?;
-                match bias {
-                    Some(b) => y.broadcast_add(b)?,
-                    None => y,
-                }
-            }
-            // Trainable and on the CPU: the fused op with its own backward.
-            (None, bias) if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 => {
-                ops::linear::linear_2d(&x2, &self.weight, bias.as_ref())?
-            }
-            (None, bias) => {
-                let y = x2.matmul(&self.weight.t()?)?;
+            // On the CPU: the fused op (the machine's fastest GEMM, its own backward).
+            (Some(t), bias) if on_cpu => ops::linear::linear_2d_transposed(&x2, t, bias.as_ref())?,
+            (None, bias) if on_cpu => ops::linear::linear_2d(&x2, &self.weight, bias.as_ref())?,
+            (weight_t, bias) => {
+                let y = match weight_t {
+                    Some(t) => x2.matmul(t)?,
+                    None => x2.matmul(&self.weight.t()?)?,
+                };
                 match bias {
                     Some(b) => y.broadcast_add(b)?,
                     None => y,
@@ -279,12 +275,12 @@ impl MultiHeadAttention {
     /// softmax(q·kᵀ + bias)·v then `out_proj`. `queries` (B, H, L_q, d_h) from
     /// [`Self::project_queries`]; `key_bias` (B, L_k) is added to every head's logits.
     pub fn attend(&self, queries: &Tensor, kv: &KeyValues, key_bias: Option<&Tensor>) -> Result<Tensor> {
-        let mut logits = queries.matmul(&kv.keys.t()?)?;
+        let mut logits = ops::matmul(queries, &kv.keys.t()?)?;
         if let Some(bias) = key_bias {
             logits = logits.broadcast_add(&bias.unsqueeze(1)?.unsqueeze(1)?)?;
         }
         let weights = ops::softmax_last_dim(&logits)?;
-        let mixed = weights.matmul(&kv.values)?; // (B, H, L_q, d_h)
+        let mixed = ops::matmul(&weights, &kv.values)?; // (B, H, L_q, d_h)
         let (b, _, lq, _) = mixed.dims4()?;
         let merged = mixed.transpose(1, 2)?.reshape((b, lq, self.heads * self.head_dim))?;
         self.out_proj.forward(&merged)
@@ -301,15 +297,15 @@ impl MultiHeadAttention {
                                                  // (H, B·L_q, d_h) · (H, d_h, d) → (H, B·L_q, d)
         let q_heads = q.transpose(0, 1)?.reshape((h, b * lq, dh))?;
         let w_k = self.k_proj.weight.reshape((h, dh, dim))?;
-        let q_mem = q_heads.matmul(&w_k)?; // (H, B·L_q, d)
+        let q_mem = ops::matmul(&q_heads, &w_k)?; // (H, B·L_q, d)
         let q_mem = q_mem.reshape((h, b, lq, dim))?.transpose(0, 1)?.reshape((b, h * lq, dim))?;
-        let logits = q_mem.matmul(&memory.t()?)?; // (B, H·L_q, L_k)
+        let logits = ops::matmul(&q_mem, &memory.t()?)?; // (B, H·L_q, L_k)
         let weights = ops::softmax_last_dim(&logits)?;
-        let mixed = weights.matmul(&memory.contiguous()?)?; // (B, H·L_q, d)
-                                                            // (H, B·L_q, d) · (H, d, d_h) → (H, B·L_q, d_h), plus b_v
+        let mixed = ops::matmul(&weights, memory)?; // (B, H·L_q, d)
+                                                    // (H, B·L_q, d) · (H, d, d_h) → (H, B·L_q, d_h), plus b_v
         let mixed = mixed.reshape((b, h, lq, dim))?.transpose(0, 1)?.reshape((h, b * lq, dim))?;
         let w_v_t = self.v_proj.weight.reshape((h, dh, dim))?.transpose(1, 2)?;
-        let mut values = mixed.matmul(&w_v_t)?; // (H, B·L_q, d_h)
+        let mut values = ops::matmul(&mixed, &w_v_t)?; // (H, B·L_q, d_h)
         if let Some(bias) = &self.v_proj.bias {
             values = values.broadcast_add(&bias.reshape((h, 1, dh))?)?;
         }

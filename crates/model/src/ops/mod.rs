@@ -42,6 +42,7 @@ macro_rules! dispatch {
 
 pub mod conv;
 pub mod linear;
+pub mod matmul;
 pub mod norm;
 pub mod scan;
 pub mod softmax;
@@ -52,6 +53,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, Layout, Result, Shape, Tensor};
 
 pub use conv::causal_depthwise_conv1d;
+pub use matmul::matmul;
 pub use norm::{layer_norm, rms_norm};
 pub use scan::selective_scan;
 pub use softmax::softmax_last_dim;
