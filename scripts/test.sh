@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Every test of the project, as CI runs it:
 #   - the Python venv (python/setup.sh), which the server test needs for openpi-client;
-#   - the Rust tests (cargo test --workspace --locked);
+#   - the Rust tests (cargo test --workspace --locked), and the model's again on the pure-Rust
+#     GEMM (GAUSSVLA_GEMM=rust) when a system BLAS made the first run use it;
 #   - the Python tests (simulator, dataset writer, evaluation loop), none skipped;
 #   - a closed-loop smoke run of the main job (scripts/metaworld.sh on one task with a tiny
 #     budget): demos → dataset check → training → serve → evaluation → results table.
@@ -13,6 +14,11 @@ python/setup.sh
 
 echo "== cargo test --workspace --locked"
 cargo test --workspace --locked
+
+# The products run on a system BLAS when one loads (crates/model/src/ops/matmul.rs); the
+# model's tests again on the pure-Rust GEMM, the fallback of machines without one.
+echo "== cargo test -p gaussvla-model --locked (GAUSSVLA_GEMM=rust)"
+GAUSSVLA_GEMM=rust cargo test -p gaussvla-model --locked
 
 echo "== python tests"
 if ! out=$(cd python && .venv/bin/python -m unittest discover -s tests 2>&1); then

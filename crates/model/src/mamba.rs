@@ -222,8 +222,10 @@ mod tests {
         let rows = bb.precompute_rows(&x.narrow(1, 3, 5)?, 3)?;
         let full = bb.forward(&x, None)?;
         let cached = bb.forward(&x, Some(&rows))?;
+        // The same rows, multiplied in products of other sizes: a BLAS may round those
+        // differently (its kernels depend on the shape), so equal to float tolerance.
         let diff = (full - cached)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-        assert_eq!(diff, 0.0);
+        assert!(diff < 1e-5, "{diff}");
         Ok(())
     }
 

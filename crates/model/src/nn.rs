@@ -18,26 +18,18 @@ fn default_uniform(fan_in: usize) -> Init {
 }
 
 /// `y = x·Wᵀ + b` over the last axis of an input of any rank.
-///
-/// A constant weight (inference) is transposed once into a contiguous (in, out) copy, which
-/// the GEMM reads faster; a trainable one is transposed (as a view) in every forward.
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
-    weight_t: Option<Tensor>,
+    /// Whether the weight is a trainable variable (or derived from one).
+    trainable: bool,
 }
 
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        // Trainable weights keep their graph; a zero-stride placeholder (the parameter
-        // inventory's) is not copied into a real matrix.
-        let weight_t = if weight.track_op() || weight.is_variable() || !weight.is_contiguous() {
-            None
-        } else {
-            weight.t().and_then(|t| t.contiguous()).ok()
-        };
-        Self { weight, bias, weight_t }
+        let trainable = weight.track_op() || weight.is_variable();
+        Self { weight, bias, trainable }
     }
 
     /// One layer computing several layers of the same input side by side: outputs concatenated.
@@ -57,7 +49,7 @@ impl Linear {
 
     /// Whether the weight is a trainable variable (or derived from one).
     pub fn is_trainable(&self) -> bool {
-        self.weight_t.is_none()
+        self.trainable
     }
 }
 
@@ -67,20 +59,14 @@ impl Module for Linear {
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
         let x2 = x.reshape((rows, in_dim))?;
-        let on_cpu = x.device().is_cpu() && x.dtype() == candle_core::DType::F32;
-        let y = match (&self.weight_t, &self.bias) {
-            // On the CPU: the fused op (the machine's fastest GEMM, its own backward).
-            (Some(t), bias) if on_cpu => ops::linear::linear_2d_transposed(&x2, t, bias.as_ref())?,
-            (None, bias) if on_cpu => ops::linear::linear_2d(&x2, &self.weight, bias.as_ref())?,
-            (weight_t, bias) => {
-                let y = match weight_t {
-                    Some(t) => x2.matmul(t)?,
-                    None => x2.matmul(&self.weight.t()?)?,
-                };
-                match bias {
-                    Some(b) => y.broadcast_add(b)?,
-                    None => y,
-                }
+        let y = if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+            // The fused op: the machine's fastest GEMM (ops::matmul), its own backward.
+            ops::linear::linear_2d(&x2, &self.weight, self.bias.as_ref())?
+        } else {
+            let y = x2.matmul(&self.weight.t()?)?;
+            match &self.bias {
+                Some(b) => y.broadcast_add(b)?,
+                None => y,
             }
         };
         let mut out_dims = dims.to_vec();

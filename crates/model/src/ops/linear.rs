@@ -2,23 +2,13 @@
 //! the autograd graph instead of five (reshape, transpose, matmul, broadcast, add), and no
 //! input gradient when the input needs none (frozen-encoder features).
 
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use super::matmul::{sgemm, Operand};
 use super::{f32_data, f32_result, unpack};
-use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 /// `x` (rows, in) · `weight`ᵀ (in, out) [+ `bias` (out)] → (rows, out).
 pub fn linear_2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    linear_op(x, weight, bias, false)
-}
-
-/// The same product with the weight given already transposed, (in, out) (constant weights
-/// are stored so for inference).
-pub fn linear_2d_transposed(x: &Tensor, weight_t: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    linear_op(x, weight_t, bias, true)
-}
-
-fn linear_op(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, transposed: bool) -> Result<Tensor> {
-    let op = LinearOp { input_grad: x.track_op(), transposed };
+    let op = LinearOp { input_grad: x.track_op() };
     let (x, w) = (x.contiguous()?, weight.contiguous()?);
     match bias {
         Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
@@ -26,74 +16,45 @@ fn linear_op(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, transposed: boo
     }
 }
 
-/// Forward of both forms: y = x·Wᵀ (+ b); `w` is W (out, in), or Wᵀ (in, out) if `transposed`.
+/// Forward of both forms: y = x·Wᵀ (+ b).
 fn forward(
     x: &[f32],
     xl: &Layout,
     w: &[f32],
     wl: &Layout,
     bias: Option<&[f32]>,
-    transposed: bool,
 ) -> Result<(CpuStorage, Shape)> {
     let (rows, in_dim) = xl.shape().dims2()?;
-    let (out_dim, w_in) = weight_dims(wl, transposed)?;
+    let (out_dim, w_in) = wl.shape().dims2()?;
     if w_in != in_dim || rows == 0 || in_dim == 0 || out_dim == 0 || bias.is_some_and(|b| b.len() != out_dim)
     {
         bail!("linear: input {:?} and weight {:?} do not agree", xl.dims(), wl.dims());
     }
-    let mut y = match bias {
-        Some(b) => b.iter().copied().cycle().take(rows * out_dim).collect(),
-        None => vec![0f32; rows * out_dim],
+    let (mut y, accumulate) = match bias {
+        Some(b) => {
+            let mut y = Vec::with_capacity(rows * out_dim);
+            for _ in 0..rows {
+                y.extend_from_slice(b);
+            }
+            (y, true)
+        }
+        None => (vec![0f32; rows * out_dim], false),
     };
-    // y += x · Wᵀ
-    sgemm(
-        (rows, out_dim, in_dim),
-        &mut y,
-        true,
-        Operand::rows(x, in_dim),
-        weight_t(w, in_dim, out_dim, transposed),
-    );
+    // y [+]= x · Wᵀ, reading W (out, in) as its transpose (in, out).
+    sgemm((rows, out_dim, in_dim), &mut y, accumulate, Operand::rows(x, in_dim), Operand::transposed(w, in_dim));
     f32_result(y, (rows, out_dim))
-}
-
-/// (out, in) of a weight stored as (out, in), or as (in, out) if `transposed`.
-fn weight_dims(wl: &Layout, transposed: bool) -> Result<(usize, usize)> {
-    let (a, b) = wl.shape().dims2()?;
-    Ok(if transposed { (b, a) } else { (a, b) })
-}
-
-/// Wᵀ (in × out) as an operand, from W (out, in) or from Wᵀ stored row-major.
-fn weight_t(w: &[f32], in_dim: usize, out_dim: usize, transposed: bool) -> Operand<'_> {
-    if transposed {
-        Operand::rows(w, out_dim)
-    } else {
-        Operand::transposed(w, in_dim)
-    }
-}
-
-/// W (out × in) as an operand.
-fn weight_plain(w: &[f32], in_dim: usize, out_dim: usize, transposed: bool) -> Operand<'_> {
-    if transposed {
-        Operand::transposed(w, out_dim)
-    } else {
-        Operand::rows(w, in_dim)
-    }
 }
 
 /// The backward of both forms as one packed tensor, unpacked to (dx, dW, db).
 fn backward(
     input_grad: bool,
-    transposed: bool,
     x: &Tensor,
     w: &Tensor,
     bias: Option<&Tensor>,
     grad: &Tensor,
 ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-    let packed = x.apply_op3_no_bwd(
-        w,
-        &grad.contiguous()?,
-        &LinearBwd { input_grad, bias: bias.is_some(), transposed },
-    )?;
+    let packed =
+        x.apply_op3_no_bwd(w, &grad.contiguous()?, &LinearBwd { input_grad, bias: bias.is_some() })?;
     let mut shapes = Vec::new();
     if input_grad {
         shapes.push(x.shape());
@@ -112,8 +73,6 @@ fn backward(
 struct LinearOp {
     /// Whether the input is part of the graph (otherwise its gradient is not computed).
     input_grad: bool,
-    /// Whether the weight is stored transposed, (in, out).
-    transposed: bool,
 }
 
 impl CustomOp2 for LinearOp {
@@ -128,7 +87,7 @@ impl CustomOp2 for LinearOp {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        forward(f32_data(xs, xl, "linear")?, xl, f32_data(ws, wl, "linear")?, wl, None, self.transposed)
+        forward(f32_data(xs, xl, "linear")?, xl, f32_data(ws, wl, "linear")?, wl, None)
     }
 
     fn bwd(
@@ -138,7 +97,7 @@ impl CustomOp2 for LinearOp {
         _y: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, _) = backward(self.input_grad, self.transposed, x, w, None, grad)?;
+        let (dx, dw, _) = backward(self.input_grad, x, w, None, grad)?;
         Ok((dx, dw))
     }
 }
@@ -158,7 +117,7 @@ impl CustomOp3 for LinearOp {
         bl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let b = f32_data(bs, bl, "linear")?;
-        forward(f32_data(xs, xl, "linear")?, xl, f32_data(ws, wl, "linear")?, wl, Some(b), self.transposed)
+        forward(f32_data(xs, xl, "linear")?, xl, f32_data(ws, wl, "linear")?, wl, Some(b))
     }
 
     fn bwd(
@@ -169,15 +128,14 @@ impl CustomOp3 for LinearOp {
         _y: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        backward(self.input_grad, self.transposed, x, w, Some(b), grad)
+        backward(self.input_grad, x, w, Some(b), grad)
     }
 }
 
-/// Packs [dx (when wanted), dW (in the weight's own layout), db (when there is a bias)].
+/// Packs [dx (when wanted), dW, db (when there is a bias)].
 struct LinearBwd {
     input_grad: bool,
     bias: bool,
-    transposed: bool,
 }
 
 impl CustomOp3 for LinearBwd {
@@ -200,7 +158,7 @@ impl CustomOp3 for LinearBwd {
             f32_data(gs, gl, "linear_bwd")?,
         );
         let (rows, in_dim) = xl.shape().dims2()?;
-        let (out_dim, _) = weight_dims(wl, self.transposed)?;
+        let out_dim = wl.dims()[0];
         let n_dx = if self.input_grad { rows * in_dim } else { 0 };
         let n_db = if self.bias { out_dim } else { 0 };
         let mut out = vec![0f32; n_dx + out_dim * in_dim + n_db];
@@ -208,28 +166,10 @@ impl CustomOp3 for LinearBwd {
         let (dw, db) = rest.split_at_mut(out_dim * in_dim);
         if self.input_grad {
             // dx = g · W
-            let w = weight_plain(w, in_dim, out_dim, self.transposed);
-            sgemm((rows, in_dim, out_dim), dx, false, Operand::rows(g, out_dim), w);
+            sgemm((rows, in_dim, out_dim), dx, false, Operand::rows(g, out_dim), Operand::rows(w, in_dim));
         }
-        if self.transposed {
-            // dWᵀ = xᵀ · g
-            sgemm(
-                (in_dim, out_dim, rows),
-                dw,
-                false,
-                Operand::transposed(x, in_dim),
-                Operand::rows(g, out_dim),
-            );
-        } else {
-            // dW = gᵀ · x
-            sgemm(
-                (out_dim, in_dim, rows),
-                dw,
-                false,
-                Operand::transposed(g, out_dim),
-                Operand::rows(x, in_dim),
-            );
-        }
+        // dW = gᵀ · x
+        sgemm((out_dim, in_dim, rows), dw, false, Operand::transposed(g, out_dim), Operand::rows(x, in_dim));
         for row in g.chunks(out_dim) {
             for (o, v) in db.iter_mut().zip(row) {
                 *o += v;
@@ -277,24 +217,6 @@ mod tests {
         let gr = grads_of(&(reference * &coeff)?.sum_all()?, &[&x, &w])?;
         assert_close(&gf[0], &gr[0], 1e-4)?;
         assert_close(&gf[1], &gr[1], 1e-4)
-    }
-
-    #[test]
-    fn a_transposed_weight_matches_matmul_in_value_and_gradient() -> Result<()> {
-        let dev = Device::Cpu;
-        let x = Var::from_tensor(&Tensor::randn(0f32, 1., (13, 19), &dev)?)?;
-        let w_t = Var::from_tensor(&Tensor::randn(0f32, 1., (19, 23), &dev)?)?;
-        let b = Var::from_tensor(&Tensor::randn(0f32, 1., 23, &dev)?)?;
-        let coeff = Tensor::randn(0f32, 1., (13, 23), &dev)?;
-        let fused = linear_2d_transposed(&x, &w_t, Some(&b))?;
-        let reference = x.matmul(&w_t)?.broadcast_add(&b)?;
-        assert_close(&fused, &reference, 1e-5)?;
-        let gf = grads_of(&(fused * &coeff)?.sum_all()?, &[&x, &w_t, &b])?;
-        let gr = grads_of(&(reference * &coeff)?.sum_all()?, &[&x, &w_t, &b])?;
-        for (f, r) in gf.iter().zip(&gr) {
-            assert_close(f, r, 1e-4)?;
-        }
-        Ok(())
     }
 
     #[test]
