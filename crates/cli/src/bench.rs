@@ -23,6 +23,9 @@ pub struct BenchArgs {
     /// Timed repetitions per benchmark (the median is reported).
     #[arg(long, default_value_t = 7)]
     iters: usize,
+    /// Batch size of the sampling benchmark.
+    #[arg(long, default_value_t = 1)]
+    sample_batch: usize,
     /// Batch size of the training-step benchmark.
     #[arg(long, default_value_t = 8)]
     train_batch: usize,
@@ -111,8 +114,9 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         let start = md.len();
         let weights = initial_weights(&cfg, 0, device)?;
         let model = policy_from_weights(&cfg, &weights, device)?;
-        let inputs = random_inputs(&cfg, 1, 1, device)?;
-        let noise = random_normal(&[1, cfg.horizon, cfg.action_dim], 2, device)?;
+        let sb = args.sample_batch.max(1);
+        let inputs = random_inputs(&cfg, sb, 1, device)?;
+        let noise = random_normal(&[sb, cfg.horizon, cfg.action_dim], 2, device)?;
         model.sample(&inputs, &noise)?; // warm-up
         let mut totals = Vec::new();
         let mut parts: Vec<Vec<f64>> = vec![Vec::new(); Component::ALL.len()];
@@ -128,7 +132,12 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         }
         let total = median(totals);
         let (obs, vel, full) = (observation_flops(&cfg), velocity_flops(&cfg), sampling_flops(&cfg));
-        writeln!(md, "### Sampling: batch 1, {} Euler steps (observation encoded once)\n", cfg.euler_steps)?;
+        let sbf = sb as f64; // FLOPs below are per sample
+        writeln!(
+            md,
+            "### Sampling: batch {sb}, {} Euler steps (observation encoded once)\n",
+            cfg.euler_steps
+        )?;
         writeln!(md, "| component | median ms | share | GFLOP | GFLOP/s |\n|---|---|---|---|---|")?;
         for (i, c) in Component::ALL.iter().enumerate() {
             let ms = median(parts[i].clone());
@@ -138,28 +147,32 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
                 c.name(),
                 ms * 1e3,
                 100.0 * ms / total,
-                full.get(*c) / 1e9,
-                rate(full.get(*c), ms)
+                sbf * full.get(*c) / 1e9,
+                rate(sbf * full.get(*c), ms)
             )?;
         }
         writeln!(
             md,
             "| **total** | **{:.1}** | | {:.3} | {} |",
             total * 1e3,
-            full.total() / 1e9,
-            rate(full.total(), total)
+            sbf * full.total() / 1e9,
+            rate(sbf * full.total(), total)
         )?;
+        let achieved = sbf * full.total() / total / 1e9;
         writeln!(
             md,
-            "\nFLOPs: observation {:.3} GFLOP once + {} × {:.3} GFLOP per velocity evaluation. \
-            Target ≤ 750 ms: {}.\n",
+            "\nFLOPs per sample: observation {:.3} GFLOP once + {} × {:.3} GFLOP per velocity \
+            evaluation. {}\n",
             obs.total() / 1e9,
             cfg.euler_steps,
             vel.total() / 1e9,
-            if total <= 0.75 {
-                format!("met ({:.0} ms)", total * 1e3)
-            } else {
-                format!("missed by {:.0} ms", (total - 0.75) * 1e3)
+            match gemm_peak {
+                Some(p) => format!(
+                    "Target ≥ 75% of the GEMM rate: {} ({:.0}%).",
+                    if achieved >= 0.75 * p { "met" } else { "missed" },
+                    100.0 * achieved / p
+                ),
+                None => "(`--only gemm,sample` compares the rate with the GEMM's.)".to_string(),
             }
         )?;
         print!("{}", &md[start..]);
@@ -304,7 +317,7 @@ fn gemm_table(md: &mut String, iters: usize, device: &Device) -> Result<f64> {
     use gaussvla_model::ops::matmul::{backend, Backend, Operand};
     let backends = Backend::available();
     let chosen = backend();
-    writeln!(md, "### GEMM (f32, row-major operands), GFLOP/s\n")?;
+    writeln!(md, "### GEMM: x·Wᵀ (f32, W stored (out, in) as in every linear layer), GFLOP/s\n")?;
     let mut header = "| shape (m×k·k×n) | candle matmul |".to_string();
     for b in &backends {
         let mark = if b.same_as(chosen) { " **(used)**" } else { "" };
@@ -313,20 +326,22 @@ fn gemm_table(md: &mut String, iters: usize, device: &Device) -> Result<f64> {
     writeln!(md, "{header}\n|---|---|{}", "---|".repeat(backends.len()))?;
     let mut best = vec![0f64; backends.len() + 1];
     for (m, k, n) in GEMM_SHAPES {
+        // x (m, k) · Wᵀ with W (n, k), the layout of every linear layer of the model.
         let a = random_normal(&[m, k], 1, device)?;
-        let b = random_normal(&[k, n], 2, device)?;
+        let w = random_normal(&[n, k], 2, device)?;
         let gflops = |s: f64| 2.0 * (m * k * n) as f64 / s / 1e9;
+        let w_t = w.t()?;
         let candle = gflops(time_it(iters, || {
-            a.matmul(&b)?;
+            a.matmul(&w_t)?;
             Ok(())
         })?);
         best[0] = best[0].max(candle);
         let mut row = format!("| {m}×{k}·{k}×{n} | {candle:.1} |");
-        let (av, bv) = (a.flatten_all()?.to_vec1::<f32>()?, b.flatten_all()?.to_vec1::<f32>()?);
+        let (av, wv) = (a.flatten_all()?.to_vec1::<f32>()?, w.flatten_all()?.to_vec1::<f32>()?);
         let mut out = vec![0f32; m * n];
         for (i, backend) in backends.iter().enumerate() {
             let rate = gflops(time_it(iters, || {
-                backend.sgemm((m, n, k), &mut out, false, Operand::rows(&av, k), Operand::rows(&bv, n));
+                backend.sgemm((m, n, k), &mut out, false, Operand::rows(&av, k), Operand::transposed(&wv, k));
                 Ok(())
             })?);
             best[i + 1] = best[i + 1].max(rate);

@@ -161,7 +161,18 @@ enum Command {
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// mimalloc v3's `mi_option_purge_delay` (include/mimalloc.h of the bundled source).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
 fn main() -> ExitCode {
+    // mimalloc hands freed memory back to the kernel after 10 ms, and the next step faults it
+    // in again as zeroed pages (the training step's backward allocates and frees its gradients
+    // every step: measured 1.95 → 1.77 s at batch 8). Keep it unless told otherwise; the
+    // resident size stays at the working set's peak, which every step reaches anyway.
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: sets one mimalloc option, before any other thread exists.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    }
     // candle's CPU barrier pool spins 25 000 times before parking a worker, which on a 2-core
     // machine takes a core from the GEMM and kernel threads. Park sooner unless told otherwise.
     if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {

@@ -2,9 +2,9 @@
 //! the autograd graph instead of five (reshape, transpose, matmul, broadcast, add), and no
 //! input gradient when the input needs none (frozen-encoder features).
 
-use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use super::matmul::{sgemm, Operand};
 use super::{f32_data, f32_result, unpack};
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 /// `x` (rows, in) · `weight`ᵀ (in, out) [+ `bias` (out)] → (rows, out).
 pub fn linear_2d(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
@@ -41,7 +41,13 @@ fn forward(
         None => (vec![0f32; rows * out_dim], false),
     };
     // y [+]= x · Wᵀ, reading W (out, in) as its transpose (in, out).
-    sgemm((rows, out_dim, in_dim), &mut y, accumulate, Operand::rows(x, in_dim), Operand::transposed(w, in_dim));
+    sgemm(
+        (rows, out_dim, in_dim),
+        &mut y,
+        accumulate,
+        Operand::rows(x, in_dim),
+        Operand::transposed(w, in_dim),
+    );
     f32_result(y, (rows, out_dim))
 }
 

@@ -87,6 +87,140 @@ pub(crate) fn unpack(packed: &Tensor, shapes: &[&Shape]) -> Result<Vec<Tensor>> 
     Ok(out)
 }
 
+/// Rows of a tensor whose last axis is contiguous and whose leading axes merge into one:
+/// (rows, width, offset of the first row, stride between rows).
+fn row_view(l: &Layout) -> Option<(usize, usize, usize, usize)> {
+    let (dims, strides) = (l.dims(), l.stride());
+    let rank = dims.len();
+    let width = *dims.last()?;
+    if strides[rank - 1] != 1 && width > 1 {
+        return None;
+    }
+    let (mut rows, mut row_stride) = (1usize, 0usize);
+    for i in (0..rank - 1).rev() {
+        if dims[i] == 1 {
+            continue;
+        }
+        if rows > 1 && strides[i] != row_stride * rows {
+            return None;
+        }
+        if rows == 1 {
+            row_stride = strides[i];
+        }
+        rows *= dims[i];
+    }
+    Some((rows, width, l.start_offset(), row_stride))
+}
+
+/// `[p₀ | p₁ | …]` along the last axis, row by row on rayon's threads. Each part is (data,
+/// layout) of an f32 tensor with the same leading dimensions; `None` when a layout is not a
+/// [`row_view`].
+fn concat_rows(parts: &[(&[f32], &Layout)]) -> Option<(Vec<f32>, Vec<usize>)> {
+    use rayon::prelude::*;
+    let views: Vec<_> = parts.iter().map(|(_, l)| row_view(l)).collect::<Option<_>>()?;
+    let rows = views[0].0;
+    if views.iter().any(|v| v.0 != rows) {
+        return None;
+    }
+    let total: usize = views.iter().map(|v| v.1).sum();
+    let mut out = vec![0f32; rows * total];
+    if total > 0 {
+        out.par_chunks_mut(total).with_min_len(16).enumerate().for_each(|(r, dst)| {
+            let mut at = 0;
+            for ((data, _), &(_, width, offset, stride)) in parts.iter().zip(&views) {
+                dst[at..at + width].copy_from_slice(&data[offset + r * stride..][..width]);
+                at += width;
+            }
+        });
+    }
+    let mut dims = parts[0].1.dims().to_vec();
+    *dims.last_mut()? = total;
+    Some((out, dims))
+}
+
+/// `[a | b | c]` along the last axis, differentiable; one copy, row by row (candle's `cat` of
+/// views along an inner axis copies element by element on one thread, and `contiguous` after
+/// it copies again).
+pub fn cat_last3(a: &Tensor, b: &Tensor, c: &Tensor) -> Result<Tensor> {
+    if a.device().is_cpu() && [a, b, c].iter().all(|t| t.dtype() == candle_core::DType::F32) {
+        // A part that is not rows of a contiguous last axis (candle's `cat` along an inner
+        // axis returns a transposed view) is copied first.
+        let rows = |t: &Tensor| if row_view(t.layout()).is_some() { Ok(t.clone()) } else { t.contiguous() };
+        rows(a)?.apply_op3(&rows(b)?, &rows(c)?, CatLast)
+    } else {
+        Tensor::cat(&[a, b, c], a.rank() - 1)
+    }
+}
+
+/// [`cat_last3`] of any number of parts, without a gradient.
+pub fn cat_last_no_grad(parts: &[&Tensor]) -> Result<Tensor> {
+    let guards: Vec<_> = parts.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(parts.len());
+    for (storage, layout) in guards.iter() {
+        match &**storage {
+            candle_core::Storage::Cpu(CpuStorage::F32(v)) => slices.push((v.as_slice(), *layout)),
+            _ => return Tensor::cat(parts, parts[0].rank() - 1)?.detach().contiguous(),
+        }
+    }
+    match concat_rows(&slices) {
+        Some((out, dims)) => Tensor::from_vec(out, dims, parts[0].device()),
+        None => Tensor::cat(parts, parts[0].rank() - 1)?.detach().contiguous(),
+    }
+}
+
+struct CatLast;
+
+impl candle_core::CustomOp3 for CatLast {
+    fn name(&self) -> &'static str {
+        "cat_last"
+    }
+
+    fn cpu_fwd(
+        &self,
+        a_s: &CpuStorage,
+        a_l: &Layout,
+        b_s: &CpuStorage,
+        b_l: &Layout,
+        c_s: &CpuStorage,
+        c_l: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) = (a_s, b_s, c_s) else {
+            bail!("cat_last: expects f32 tensors");
+        };
+        let lead = |l: &Layout| l.dims()[..l.dims().len() - 1].to_vec();
+        if lead(a_l) != lead(b_l) || lead(a_l) != lead(c_l) {
+            bail!(
+                "cat_last: shapes {:?}, {:?}, {:?} differ before the last axis",
+                a_l.dims(),
+                b_l.dims(),
+                c_l.dims()
+            );
+        }
+        match concat_rows(&[(a, a_l), (b, b_l), (c, c_l)]) {
+            Some((out, dims)) => f32_result(out, dims),
+            None => bail!("cat_last: operands are not rows of a contiguous last axis"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _c: &Tensor,
+        _out: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let axis = grad.rank() - 1;
+        let (wa, wb) = (a.dim(axis)?, b.dim(axis)?);
+        let wc = grad.dim(axis)? - wa - wb;
+        Ok((
+            Some(grad.narrow(axis, 0, wa)?),
+            Some(grad.narrow(axis, wa, wb)?),
+            Some(grad.narrow(axis, wa + wb, wc)?),
+        ))
+    }
+}
+
 /// A raw pointer that rayon tasks may share to write disjoint parts of one buffer.
 #[derive(Clone, Copy)]
 pub(crate) struct SharedMut(pub *mut f32);
@@ -164,6 +298,36 @@ pub fn log_sigmoid(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cat_last_matches_cat_in_value_and_gradient() -> Result<()> {
+        use crate::ops::testing::{assert_close, grads_of};
+        use candle_core::{Device, Var};
+        let dev = Device::Cpu;
+        // Views of one wider tensor (as in_proj's halves are) and a contiguous one.
+        let wide = Var::from_tensor(&Tensor::randn(0f32, 1., (2, 7, 10), &dev)?)?;
+        let (a, c) = (wide.narrow(2, 0, 4)?, wide.narrow(2, 4, 6)?);
+        let b = Var::from_tensor(&Tensor::randn(0f32, 1., (2, 7, 3), &dev)?)?;
+        let ours = cat_last3(&a, &b, &c)?;
+        // A transposed view (what candle's `cat` along an inner axis returns) is accepted.
+        let t = Tensor::cat(&[&a, &a], 1)?;
+        assert_close(&cat_last3(&t, &t, &t)?, &Tensor::cat(&[&t, &t, &t], 2)?, 0.0)?;
+        let candle = Tensor::cat(&[&a, b.as_tensor(), &c], 2)?;
+        assert_close(&ours, &candle, 0.0)?;
+        let coeff = Tensor::randn(0f32, 1., (2, 7, 13), &dev)?;
+        let g_ours = grads_of(&(ours * &coeff)?.sum_all()?, &[&wide, &b])?;
+        let g_candle = grads_of(&(candle * &coeff)?.sum_all()?, &[&wide, &b])?;
+        for (o, c) in g_ours.iter().zip(&g_candle) {
+            assert_close(o, c, 0.0)?;
+        }
+        let no_grad = cat_last_no_grad(&[&a, b.as_tensor(), &c, &a])?;
+        assert_close(&no_grad, &Tensor::cat(&[&a, b.as_tensor(), &c, &a], 2)?, 0.0)?;
+        // Leading dimensions that differ are refused.
+        assert!(cat_last3(&a, &b.narrow(1, 0, 5)?, &c).is_err());
+        // A view whose rows do not merge (a transposed batch) falls back to candle's copy.
+        let t = Tensor::randn(0f32, 1., (7, 2, 4), &dev)?.transpose(0, 1)?;
+        assert_close(&cat_last_no_grad(&[&t, &t])?, &Tensor::cat(&[&t, &t], 2)?, 0.0)
+    }
 
     #[test]
     fn fast_exp_matches_std() {

@@ -26,8 +26,7 @@ pub fn selective_scan(
     c: &Tensor,
 ) -> Result<Tensor> {
     if u.device().is_cpu() && u.dtype() == candle_core::DType::F32 {
-        // (cat along an inner axis of non-contiguous parts returns a strided view)
-        let inputs = Tensor::cat(&[u, dt, z], 2)?.contiguous()?;
+        let inputs = super::cat_last3(u, dt, z)?;
         let ad = Tensor::cat(&[a, &d_skip.unsqueeze(1)?], 1)?.contiguous()?;
         let bc = Tensor::cat(&[b, c], 2)?.contiguous()?;
         inputs.apply_op3(&ad, &bc, SelectiveScan)
@@ -552,8 +551,7 @@ impl CustomOp3 for SelectiveScan {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         // The backward reads [u | dt | z | grad_y] packed along the last dimension (B, L, 4D).
-        let packed =
-            Tensor::cat(&[inputs, grad], 2)?.contiguous()?.apply_op3_no_bwd(ad, bc, &SelectiveScanBwd)?;
+        let packed = super::cat_last_no_grad(&[inputs, grad])?.apply_op3_no_bwd(ad, bc, &SelectiveScanBwd)?;
         let parts = unpack(&packed, &[inputs.shape(), ad.shape(), bc.shape()])?;
         Ok((Some(parts[0].clone()), Some(parts[1].clone()), Some(parts[2].clone())))
     }
