@@ -143,18 +143,30 @@ impl Checkpoint {
         if !weights_path.is_file() {
             return Err(ModelError::Checkpoint(format!("{} not found", weights_path.display())));
         }
-        let raw = candle_core::safetensors::load(&weights_path, device).map_err(|e| {
+        let unreadable = |e: candle_core::Error| {
             ModelError::Checkpoint(format!(
                 "{}: not a readable safetensors file: {e}",
                 weights_path.display()
             ))
-        })?;
+        };
+        // Mapped, not read: each tensor is copied once from the page cache (reading the file
+        // first doubled the memory touched, and the kernel zeroes every fresh page).
+        // SAFETY: checkpoints are written to a temporary file and renamed into place, so a
+        // mapped file is never changed under us by this program; the header is validated by
+        // safetensors before any tensor is read.
+        let mapped =
+            unsafe { candle_core::safetensors::MmapedSafetensors::new(&weights_path) }.map_err(unreadable)?;
+        let raw = mapped
+            .tensors()
+            .into_iter()
+            .map(|(name, _)| Ok((name.clone(), mapped.load(&name, device).map_err(unreadable)?)))
+            .collect::<Result<HashMap<_, _>>>()?;
+        drop(mapped);
         validate(&config, &raw, &weights_path)?;
         let mut weights = HashMap::with_capacity(raw.len());
         for (name, t) in raw {
             let t = t.to_dtype(DType::F32)?;
-            let finite = t.flatten_all()?.to_vec1::<f32>()?.iter().all(|v| v.is_finite());
-            if !finite {
+            if !all_finite(&t)? {
                 return Err(ModelError::Checkpoint(format!(
                     "{}: tensor `{name}` holds NaN or infinite values",
                     weights_path.display()
@@ -168,6 +180,20 @@ impl Checkpoint {
     /// The policy with these weights (constants: no autograd graph).
     pub fn policy(&self, device: &Device) -> Result<GaussVla> {
         policy_from_weights(&self.config, &self.weights, device)
+    }
+}
+
+/// Whether every value of an f32 tensor is finite, read in place on the CPU.
+fn all_finite(t: &Tensor) -> Result<bool> {
+    let (storage, layout) = t.storage_and_layout();
+    match (&*storage, layout.contiguous_offsets()) {
+        (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)), Some((start, end))) => {
+            Ok(v[start..end].iter().all(|x| x.is_finite()))
+        }
+        _ => {
+            drop(storage);
+            Ok(t.flatten_all()?.to_vec1::<f32>()?.iter().all(|v| v.is_finite()))
+        }
     }
 }
 
