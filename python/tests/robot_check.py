@@ -11,6 +11,7 @@ import _thread
 import argparse
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -160,7 +161,9 @@ def main() -> None:
     check("at most 2048" in (worker.last_error or ""), worker.last_error)
     out["errors"] = s
 
-    # 6. Ctrl-C: the loop stops holding the arm.
+    # 6. Ctrl-C: the loop stops holding the arm. Python keeps SIGINT ignored when its parent
+    # ignored it (a shell does so for background jobs), and interrupt_main then does nothing.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     robot, worker, loop = setup(args.port, args.api_key, "async", 2)
     threading.Timer(1.0, _thread.interrupt_main).start()
     s = loop.run(duration_s=10.0)

@@ -110,14 +110,14 @@ impl Backend {
         let mut libraries: Vec<Blas> =
             LIBRARIES.iter().filter_map(|(name, files)| load_named(name, files).ok()).collect();
         let request = std::env::var("GAUSSVLA_GEMM").unwrap_or_default();
-        if request.contains('/') || request.contains(".so") || request.contains(".dylib") {
+        if is_path(request.trim()) {
             libraries.extend(load_path(request.trim()).ok());
         }
         // A library already loaded under another name is the same library.
         let mut all = vec![Backend::Rust];
-        for blas in libraries {
-            if !all.iter().any(|b| matches!(b, Backend::Blas(x) if x.sgemm as usize == blas.sgemm as usize)) {
-                all.push(Backend::Blas(blas));
+        for backend in libraries.into_iter().map(Backend::Blas) {
+            if !all.iter().any(|b| b.same_as(&backend)) {
+                all.push(backend);
             }
         }
         all
@@ -137,7 +137,10 @@ fn chosen() -> &'static Chosen {
         let request = std::env::var("GAUSSVLA_GEMM").unwrap_or_default();
         match choose(request.trim()) {
             Ok(backend) => Chosen { backend, note: None },
-            Err(e) => Chosen { backend: Backend::Rust, note: Some(e) },
+            Err(e) => {
+                eprintln!("warning: {e}; the matrix products use the gemm crate");
+                Chosen { backend: Backend::Rust, note: Some(e) }
+            }
         }
     })
 }
@@ -155,14 +158,17 @@ fn choose(request: &str) -> std::result::Result<Backend, String> {
         "rust" | "gemm" => Ok(Backend::Rust),
         name => match LIBRARIES.iter().find(|(n, _)| *n == name) {
             Some((name, files)) => load_named(name, files).map(Backend::Blas),
-            None if name.contains('/') || name.contains(".so") || name.contains(".dylib") => {
-                load_path(name).map(Backend::Blas)
-            }
+            None if is_path(name) => load_path(name).map(Backend::Blas),
             None => Err(format!(
                 "GAUSSVLA_GEMM={name:?} is not one of auto, rust, mkl, openblas, blis or a library path"
             )),
         },
     }
+}
+
+/// Whether a `GAUSSVLA_GEMM` value names a library file rather than a backend.
+fn is_path(request: &str) -> bool {
+    request.contains('/') || request.contains(".so") || request.contains(".dylib")
 }
 
 fn load_named(name: &str, files: &[&str]) -> std::result::Result<Blas, String> {
