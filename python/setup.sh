@@ -7,6 +7,8 @@
 #                              openpi-client) in .venv-robot: requirements-robot.txt (docs/robot.md)
 #   ./setup.sh --fixtures      the encoder-fixture generator's pinned closure (torch, transformers)
 #                              in fixtures/.venv, installed with --no-deps (fixtures/README.md)
+#   ./setup.sh --bench         the PyTorch eager peer's pinned closure (torch 2.10, numpy,
+#                              safetensors) in bench/.venv (bench/README.md)
 #
 # Idempotent: a stamp file in .venv records the hash of each requirements file installed, and
 # an unchanged one is skipped. PYTHON selects the interpreter (default python3; 3.10-3.12, as
@@ -38,8 +40,13 @@ case "${1:-}" in
     pip_flags=(--no-deps)
     check='import torch, transformers, tokenizers, safetensors, PIL, numpy; torch.ones(2) @ torch.ones(2); print("setup.sh: torch", torch.__version__, "transformers", transformers.__version__, "import and run on CPU")'
     ;;
-  -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
-  *) echo "setup.sh: unknown option '$1' (use --client-only, --robot, --fixtures or nothing)" >&2; exit 2 ;;
+  --bench)
+    requirements=bench/requirements.txt
+    venv=bench/.venv
+    check='import torch, numpy, safetensors; torch.ones(2) @ torch.ones(2); print("setup.sh: torch", torch.__version__, "imports and runs on CPU")'
+    ;;
+  -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
+  *) echo "setup.sh: unknown option '$1' (use --client-only, --robot, --fixtures, --bench or nothing)" >&2; exit 2 ;;
 esac
 
 python=${PYTHON:-python3}

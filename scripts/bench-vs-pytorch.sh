@@ -8,7 +8,7 @@
 #
 # ROUNDS (default 5): whole-process runs per program (median reported); ITERS (default 7):
 # repetitions inside `gaussvla bench` / `peer.py bench`; GAUSSVLA_GEMM chooses our GEMM as
-# everywhere. Needs the release build and python/bench's venv (python/bench/setup.sh).
+# everywhere. Needs the release build and python/bench's venv (python/setup.sh --bench).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 REPORT=${1:-runs/bench-vs-pytorch.md}
@@ -19,7 +19,7 @@ PY=python/bench/.venv/bin/python
 THREADS=$(nproc)
 
 [ -x "$BIN" ] || { echo "bench-vs-pytorch: $BIN not found; cargo build --release -p gaussvla-cli" >&2; exit 1; }
-[ -x "$PY" ] || { echo "bench-vs-pytorch: $PY not found; run python/bench/setup.sh" >&2; exit 1; }
+[ -x "$PY" ] || { echo "bench-vs-pytorch: $PY not found; run python/setup.sh --bench" >&2; exit 1; }
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 mkdir -p "$(dirname "$REPORT")"
