@@ -321,7 +321,7 @@ fn gemm_table(md: &mut String, iters: usize, device: &Device) -> Result<f64> {
     let mut header = "| shape (m×k·k×n) | candle matmul |".to_string();
     for b in &backends {
         let mark = if b.same_as(chosen) { " **(used)**" } else { "" };
-        write!(header, " {}{mark} |", short_name(&b.description()))?;
+        write!(header, " {}{mark} |", b.name())?;
     }
     writeln!(md, "{header}\n|---|---|{}", "---|".repeat(backends.len()))?;
     let mut best = vec![0f64; backends.len() + 1];
@@ -355,29 +355,16 @@ fn gemm_table(md: &mut String, iters: usize, device: &Device) -> Result<f64> {
     }
     writeln!(md, "{row}\n")?;
     for b in &backends {
-        writeln!(md, "- {}: {}", short_name(&b.description()), b.description())?;
+        writeln!(md, "- {}: {}", b.name(), b.description())?;
     }
     let used = backends.iter().position(|b| b.same_as(chosen)).map_or(best[0], |i| best[i + 1]);
     writeln!(
         md,
         "\nThe model's products use **{}** (`GAUSSVLA_GEMM` chooses); its best rate, \
          **{used:.1} GFLOP/s**, is the reference of the rates below.\n",
-        short_name(&chosen.description())
+        chosen.name()
     )?;
     Ok(used)
-}
-
-/// "OpenBLAS 0.3.21 DYNAMIC_ARCH … (libopenblas.so.0)" → "OpenBLAS 0.3.21".
-fn short_name(description: &str) -> String {
-    let words: Vec<&str> = description.split_whitespace().collect();
-    match words.as_slice() {
-        ["gemm", "crate", version, ..] => format!("gemm crate {version}"),
-        ["Intel(R)", "oneAPI", "Math", "Kernel", "Library", "Version", version, ..] => {
-            format!("MKL {version}")
-        }
-        [name, version, ..] => format!("{name} {version}"),
-        _ => description.to_string(),
-    }
 }
 
 fn dur_ms(d: Duration) -> f64 {

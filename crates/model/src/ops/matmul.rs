@@ -20,7 +20,7 @@ use std::sync::OnceLock;
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
-use super::{f32_result, SharedMut};
+use super::{f32_result, merge_axes, SharedMut};
 
 /// `cblas_sgemm(layout, trans_a, trans_b, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc)`.
 type CblasSgemm = unsafe extern "C" fn(
@@ -63,6 +63,8 @@ const LIBRARIES: [(&str, &[&str]); 3] = [
 /// A loaded BLAS: its `cblas_sgemm` and a description for reports.
 pub struct Blas {
     sgemm: CblasSgemm,
+    /// e.g. "OpenBLAS 0.3.21".
+    name: String,
     description: String,
     // Keeps the library mapped for as long as `sgemm` may be called.
     _library: libloading::Library,
@@ -81,6 +83,14 @@ impl Backend {
             (Backend::Rust, Backend::Rust) => true,
             (Backend::Blas(a), Backend::Blas(b)) => a.sgemm as usize == b.sgemm as usize,
             _ => false,
+        }
+    }
+
+    /// e.g. "OpenBLAS 0.3.21" or "gemm crate 0.19".
+    pub fn name(&self) -> String {
+        match self {
+            Backend::Rust => "gemm crate 0.19".to_string(),
+            Backend::Blas(b) => b.name.clone(),
         }
     }
 
@@ -208,6 +218,7 @@ fn load_path(path: &str) -> std::result::Result<Blas, String> {
         let sgemm: CblasSgemm = *library
             .get::<CblasSgemm>(b"cblas_sgemm\0")
             .map_err(|e| format!("{path}: no cblas_sgemm ({e})"))?;
+        let mut name = path.rsplit('/').next().unwrap_or(path).to_string();
         let mut description = path.to_string();
         if let Ok(set_layer) =
             library.get::<unsafe extern "C" fn(c_int) -> c_int>(b"MKL_Set_Threading_Layer\0")
@@ -218,7 +229,10 @@ fn load_path(path: &str) -> std::result::Result<Blas, String> {
             {
                 let mut buf = [0 as c_char; 256];
                 version(buf.as_mut_ptr(), buf.len() as c_int);
-                description = format!("{} ({path})", CStr::from_ptr(buf.as_ptr()).to_string_lossy().trim());
+                let version = CStr::from_ptr(buf.as_ptr()).to_string_lossy().trim().to_string();
+                let number = version.split_whitespace().skip_while(|w| *w != "Version").nth(1);
+                name = format!("MKL {}", number.unwrap_or("?"));
+                description = format!("{version} ({path})");
             }
         }
         if let Ok(set) = library.get::<unsafe extern "C" fn(c_int)>(b"openblas_set_num_threads\0") {
@@ -226,8 +240,9 @@ fn load_path(path: &str) -> std::result::Result<Blas, String> {
             if let Ok(config) =
                 library.get::<unsafe extern "C" fn() -> *const c_char>(b"openblas_get_config\0")
             {
-                let config = CStr::from_ptr(config()).to_string_lossy().into_owned();
-                description = format!("{} ({path})", config.trim());
+                let config = CStr::from_ptr(config()).to_string_lossy().trim().to_string();
+                name = config.split_whitespace().take(2).collect::<Vec<_>>().join(" ");
+                description = format!("{config} ({path})");
             }
         }
         if let Ok(set) = library.get::<unsafe extern "C" fn(i64)>(b"bli_thread_set_num_threads\0") {
@@ -246,10 +261,11 @@ fn load_path(path: &str) -> std::result::Result<Blas, String> {
                     })
                     .unwrap_or_default();
                 let version = CStr::from_ptr(version()).to_string_lossy().into_owned();
+                name = format!("BLIS {version}");
                 description = format!("BLIS {version} {arch} ({path})");
             }
         }
-        Ok(Blas { sgemm, description, _library: library })
+        Ok(Blas { sgemm, name, description, _library: library })
     }
 }
 
@@ -350,24 +366,22 @@ impl BlasOperand {
 }
 
 fn blas_operand(op: Operand, rows: usize, cols: usize) -> Option<BlasOperand> {
-    let (rs, cs) = op.strides;
+    let (trans, ld) = blas_form(op.strides, rows, cols)?;
+    Some(BlasOperand { ptr: op.data.as_ptr(), trans, ld })
+}
+
+/// How a BLAS reads a (rows × cols) matrix of these strides: (transposed, leading dimension),
+/// when it is row-major or transposed and its sizes fit a C int.
+fn blas_form((rs, cs): (usize, usize), rows: usize, cols: usize) -> Option<(bool, usize)> {
     let fits = |v: usize| v <= c_int::MAX as usize;
-    if !(fits(rows) && fits(cols)) {
-        return None;
-    }
-    if cs == 1 || cols == 1 {
-        let ld = if rows == 1 { cols } else { rs.max(cols) };
-        (rs >= cols || rows == 1)
-            .then_some(BlasOperand { ptr: op.data.as_ptr(), trans: false, ld })
-            .filter(|o| fits(o.ld))
-    } else if rs == 1 || rows == 1 {
-        let ld = if cols == 1 { rows } else { cs.max(rows) };
-        (cs >= rows || cols == 1)
-            .then_some(BlasOperand { ptr: op.data.as_ptr(), trans: true, ld })
-            .filter(|o| fits(o.ld))
+    let form = if (cs == 1 || cols == 1) && (rs >= cols || rows == 1) {
+        (false, if rows == 1 { cols } else { rs.max(cols) })
+    } else if (rs == 1 || rows == 1) && (cs >= rows || cols == 1) {
+        (true, if cols == 1 { rows } else { cs.max(rows) })
     } else {
-        None
-    }
+        return None;
+    };
+    (fits(rows) && fits(cols) && fits(form.1)).then_some(form)
 }
 
 /// Products smaller than this many multiply-adds run on one thread.
@@ -495,21 +509,7 @@ fn batched(l: &Layout) -> Option<Batched> {
         return None;
     }
     let (rows, cols) = (dims[rank - 2], dims[rank - 1]);
-    let mut count = 1;
-    let mut batch_stride = 0;
-    // From the innermost batch axis outwards, each axis must step over the ones inside it.
-    for i in (0..rank - 2).rev() {
-        if dims[i] == 1 {
-            continue;
-        }
-        if count > 1 && strides[i] != batch_stride * count {
-            return None;
-        }
-        if count == 1 {
-            batch_stride = strides[i];
-        }
-        count *= dims[i];
-    }
+    let (count, batch_stride) = merge_axes(&dims[..rank - 2], &strides[..rank - 2])?;
     Some(Batched {
         count,
         batch_stride,
@@ -537,16 +537,11 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     }
     let fits = |t: &Tensor| {
         let l = t.layout();
-        batched(l).is_some_and(|v| blas_operand_strides(v.strides, v.rows, v.cols))
+        batched(l).is_some_and(|v| blas_form(v.strides, v.rows, v.cols).is_some())
     };
     let a = if fits(a) { a.clone() } else { a.contiguous()? };
     let b = if fits(b) { b.clone() } else { b.contiguous()? };
     a.apply_op2(&b, MatMul)
-}
-
-/// Whether a matrix of these strides is row-major or transposed (what a BLAS can read).
-fn blas_operand_strides((rs, cs): (usize, usize), rows: usize, cols: usize) -> bool {
-    (cs == 1 && (rs >= cols || rows == 1)) || (rs == 1 && (cs >= rows || cols == 1))
 }
 
 struct MatMul;

@@ -96,20 +96,27 @@ fn row_view(l: &Layout) -> Option<(usize, usize, usize, usize)> {
     if strides[rank - 1] != 1 && width > 1 {
         return None;
     }
-    let (mut rows, mut row_stride) = (1usize, 0usize);
-    for i in (0..rank - 1).rev() {
-        if dims[i] == 1 {
+    let (rows, row_stride) = merge_axes(&dims[..rank - 1], &strides[..rank - 1])?;
+    Some((rows, width, l.start_offset(), row_stride))
+}
+
+/// Axes (`dims`, `strides`) as one: (element count, stride), when each axis steps over the
+/// ones inside it (axes of size 1 are skipped).
+pub(crate) fn merge_axes(dims: &[usize], strides: &[usize]) -> Option<(usize, usize)> {
+    let (mut count, mut stride) = (1usize, 0usize);
+    for (&dim, &step) in dims.iter().zip(strides).rev() {
+        if dim == 1 {
             continue;
         }
-        if rows > 1 && strides[i] != row_stride * rows {
+        if count > 1 && step != stride * count {
             return None;
         }
-        if rows == 1 {
-            row_stride = strides[i];
+        if count == 1 {
+            stride = step;
         }
-        rows *= dims[i];
+        count *= dim;
     }
-    Some((rows, width, l.start_offset(), row_stride))
+    Some((count, stride))
 }
 
 /// `[p₀ | p₁ | …]` along the last axis, row by row on rayon's threads. Each part is (data,
@@ -155,16 +162,19 @@ pub fn cat_last3(a: &Tensor, b: &Tensor, c: &Tensor) -> Result<Tensor> {
 /// [`cat_last3`] of any number of parts, without a gradient.
 pub fn cat_last_no_grad(parts: &[&Tensor]) -> Result<Tensor> {
     let guards: Vec<_> = parts.iter().map(|t| t.storage_and_layout()).collect();
-    let mut slices = Vec::with_capacity(parts.len());
-    for (storage, layout) in guards.iter() {
-        match &**storage {
-            candle_core::Storage::Cpu(CpuStorage::F32(v)) => slices.push((v.as_slice(), *layout)),
-            _ => return Tensor::cat(parts, parts[0].rank() - 1)?.detach().contiguous(),
-        }
-    }
-    match concat_rows(&slices) {
+    let slices: Option<Vec<_>> = guards
+        .iter()
+        .map(|(storage, layout)| match &**storage {
+            candle_core::Storage::Cpu(CpuStorage::F32(v)) => Some((v.as_slice(), *layout)),
+            _ => None,
+        })
+        .collect();
+    match slices.and_then(|slices| concat_rows(&slices)) {
         Some((out, dims)) => Tensor::from_vec(out, dims, parts[0].device()),
-        None => Tensor::cat(parts, parts[0].rank() - 1)?.detach().contiguous(),
+        None => {
+            drop(guards);
+            Tensor::cat(parts, parts[0].rank() - 1)?.detach().contiguous()
+        }
     }
 }
 
