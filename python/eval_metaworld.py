@@ -20,7 +20,14 @@ Writes DIR/results.json (per task, per difficulty group and overall: episodes, s
 95% Wilson interval; settings; server metadata; timing), DIR/results.md (a table) and GIFs of
 the first --videos episodes of each task (cameras side by side, the frames the policy saw)
 under DIR/videos/. Results are rewritten after every task, so a stopped run keeps its finished
-tasks.
+tasks; `--resume` then evaluates only the tasks DIR/results.json does not hold complete (when
+its settings are the same), and the latency figures cover the requests of the last process. When the run is complete and its tasks cover all four difficulty groups (e.g. --tasks
+all), it also writes DIR/mt50.png, the groups' success rates with 95% Wilson intervals next to
+the paper's Table 2, and DIR/mt50.md, the same numbers as a table (plot_mt50.py, which also
+compares several runs' results.json).
+
+The dataset's `observation.environment_state` (object and goal positions) is not sent: the
+observation is exactly what `MetaWorldTask.observation` builds.
 
 Example:
     python eval_metaworld.py --port 8000 --tasks reach-v3,button-press-v3 --episodes-per-task 10 \\
@@ -49,6 +56,7 @@ from gaussvla_sim.metaworld_env import (
 from gaussvla_sim.observation import image_key
 from gaussvla_sim.stats import wilson_interval
 from gaussvla_sim.tasks import GROUPS, TASKS
+from plot_mt50 import covers_all_groups, draw_chart, markdown_table, run_row
 
 # GIF frames shorter than this are merged (viewers slow down frames under 20 ms).
 MIN_GIF_FRAME_MS = 40
@@ -65,6 +73,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--replan-every", type=int, default=4, help="actions executed per request (default 4)")
     p.add_argument("--out", type=Path, required=True, help="output directory (created; results are overwritten)")
     p.add_argument("--videos", type=int, default=2, help="GIFs of the first N episodes of each task (default 2)")
+    p.add_argument("--resume", action="store_true", help="keep the complete tasks of DIR/results.json if its settings match")
     args = parse_episode_arguments(p, argv)
     if args.replan_every < 1 or args.videos < 0:
         p.error("need --replan-every >= 1 and --videos >= 0")
@@ -200,9 +209,54 @@ def write_results(out: Path, args: argparse.Namespace, metadata: dict, episodes:
     return results
 
 
+def write_chart(out: Path, results: dict, label: str) -> Path | None:
+    """DIR/mt50.png and DIR/mt50.md (plot_mt50.py) of a complete run that covers all four
+    difficulty groups; None (nothing written) otherwise, or if drawing fails (a warning)."""
+    if not results["complete"] or not covers_all_groups(results):
+        return None
+    try:
+        row = run_row(results)
+        path = draw_chart([(label, row)], out / "mt50.png")
+        (out / "mt50.md").write_text(markdown_table([(label, row)]) + "\n")
+        return path
+    except Exception as e:  # the results are written; a chart problem must not fail the run
+        print(f"warning: could not draw {out / 'mt50.png'}: {e}", file=sys.stderr)
+        return None
+
+
+# Settings that do not change what an episode does: a resumed run may differ in them.
+RESUME_IGNORES = {"host", "port", "wait_s", "videos", "resume", "out"}
+
+
+def resumable_episodes(args: argparse.Namespace) -> list[dict]:
+    """The episodes of DIR/results.json's complete tasks, when its settings equal these (else
+    none, with a note on why)."""
+    path = args.out / "results.json"
+    if not (args.resume and path.is_file()):
+        return []
+    try:
+        old = json.loads(path.read_text())
+        settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+        differ = sorted(k for k in set(settings) | set(old["settings"])
+                        if k not in RESUME_IGNORES and settings.get(k) != old["settings"].get(k))
+        episodes = old["episodes"]
+    except (ValueError, KeyError, TypeError) as e:
+        print(f"--resume: {path} is not a results file of this script ({e}); evaluating from the start", flush=True)
+        return []
+    if differ:
+        print(f"--resume: {path} has other settings ({', '.join(differ)}); evaluating from the start", flush=True)
+        return []
+    complete = {t for t in args.tasks if sum(e["task"] == t for e in episodes) == args.episodes_per_task}
+    kept = [e for e in episodes if e["task"] in complete]
+    print(f"--resume: keeping {len(complete)} complete tasks ({len(kept)} episodes) of {path}", flush=True)
+    return kept
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    kept = resumable_episodes(args)
+    done_tasks = {e["task"] for e in kept}
     client = None
     if args.policy == "server":
         client = connect(args.host, args.port, args.wait_s)
@@ -211,8 +265,11 @@ def main(argv: list[str] | None = None) -> int:
     else:
         metadata = {"policy": "scripted expert (metaworld.policies)"}
     started = time.perf_counter()
-    episodes, latencies, server_ms = [], [], []
+    episodes, latencies, server_ms = list(kept), [], []
+    results = None
     for task in args.tasks:
+        if task in done_tasks:
+            continue
         with MetaWorldTask(task, args.cameras, args.image_size) as sim:
             plan = make_planner(client, sim)
             for k in range(args.episodes_per_task):
@@ -230,8 +287,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{task:<30} ep {k:>3} seed {seed:>5}  {'success' if ep['success'] else 'FAIL   '}  "
                       f"{ep['steps']:>3} steps  {len(ep['latencies']):>3} requests ({lat:.1f} ms)  "
                       f"{time.perf_counter() - t0:5.1f} s", flush=True)
-        done = args.tasks.index(task) + 1 == len(args.tasks)
+        done = set(args.tasks) <= {e["task"] for e in episodes}
         results = write_results(args.out, args, metadata, episodes, latencies, server_ms, started, complete=done)
+    if results is None:  # every task was resumed
+        results = write_results(args.out, args, metadata, episodes, latencies, server_ms, started, complete=True)
+    chart = write_chart(args.out, results, "scripted expert" if args.policy == "expert" else "ours")
     if client is not None:
         close(client)
     print()
@@ -239,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
     t = results["timing"]
     print(f"wall {t['wall_s']:.1f} s, {t['requests']} requests, mean latency {t['mean_latency_ms']:.1f} ms "
           f"(p95 {t['p95_latency_ms']:.1f} ms); results in {args.out}")
+    if chart is not None:
+        print(f"\n{(args.out / 'mt50.md').read_text()}\nchart: {chart}")
     return 0
 
 

@@ -5,14 +5,19 @@ with RGB and depth from static cameras, for training gaussvla.
 Each frame stores, per camera, `observation.images.{cam}` (PNG, upright) and
 `observation.images.{cam}_depth` (16-bit PNG, millimetres, clipped to MAX_DEPTH_M), plus
 `observation.state` (hand xyz, gripper opening) and `action` (the expert's action, clipped to
-[-1, 1]). With --action-noise the executed action gets Gaussian noise but the stored action is
-the expert's (DART-style labels). An episode ends `--after-success` steps after the first
+[-1, 1]). For analysis it also stores `observation.environment_state` (9 floats: object-1 xyz,
+object-2 xyz, zeros in one-object tasks, and goal xyz, from Meta-World's observation vector),
+which the evaluation client does not send to the policy. With --action-noise the executed
+action gets Gaussian noise but the stored action is the expert's (DART-style labels). An episode ends `--after-success` steps after the first
 success, or after --max-steps. Episode k of every task uses seed `--seed + k` (failed attempts
-with --only-successful move on to the next seed); keep these apart from the evaluation seeds.
+with --only-successful move on to the next seed, up to --max-attempts-per-episode × episodes
+attempts per task, default 3); keep these apart from the evaluation seeds.
 
 Beside LeRobot's metadata it writes meta/gaussvla_cameras.json (camera names, feature keys,
-fovy, intrinsics, image size, MAX_DEPTH_M) and meta/gaussvla_generation.json (settings, every
-episode's task, seed, success and length, timings).
+fovy, intrinsics, image size, MAX_DEPTH_M) and meta/gaussvla_generation.json (settings; per task
+the attempts, i.e. seeds tried, the expert's successes, success rate and mean steps to its
+first success, episodes kept, seeds used and whether it gave up; every episode's task, seed, success and length; timings). The
+per-task expert success is printed at the end too.
 
 Example:
     python generate_metaworld.py --tasks reach-v3,button-press-v3 --episodes-per-task 10 \\
@@ -33,12 +38,15 @@ from gaussvla_sim.cli import add_episode_arguments, parse_episode_arguments
 from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, image_feature, vector_feature
 from gaussvla_sim.metaworld_env import (
     ACTION_NAMES,
+    ENVIRONMENT_STATE_NAMES,
     FPS,
     STATE_NAMES,
     MetaWorldTask,
+    environment_state,
 )
 from gaussvla_sim.observation import (
     DEPTH_SCALE,
+    ENVIRONMENT_STATE_KEY,
     MAX_DEPTH_M,
     STATE_KEY,
     depth_key,
@@ -46,7 +54,7 @@ from gaussvla_sim.observation import (
     image_key,
 )
 
-# Attempts per requested episode before --only-successful gives up on a task.
+# Default attempts per requested episode before --only-successful gives up on a task.
 MAX_ATTEMPTS_PER_EPISODE = 3
 
 
@@ -57,24 +65,30 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--after-success", type=int, default=10, help="steps recorded after the first success (default 10)")
     p.add_argument("--action-noise", type=float, default=0.0, help="std of Gaussian noise added to the executed action (default 0)")
     p.add_argument("--only-successful", action="store_true", help="keep only episodes in which the expert succeeds")
+    p.add_argument("--max-attempts-per-episode", type=int, default=MAX_ATTEMPTS_PER_EPISODE,
+                   help="with --only-successful, give up on a task after this many attempts (seeds) per requested "
+                        f"episode (default {MAX_ATTEMPTS_PER_EPISODE})")
     p.add_argument("--file-size-mb", type=float, default=100.0, help="start a new data file beyond this size (default 100, as LeRobot)")
     args = parse_episode_arguments(p, argv)
     if args.action_noise < 0 or args.after_success < 0:
         p.error("need --action-noise >= 0 and --after-success >= 0")
+    if args.max_attempts_per_episode < 1:
+        p.error("need --max-attempts-per-episode >= 1")
     return args
 
 
 def record_episode(sim: MetaWorldTask, seed: int, args: argparse.Namespace) -> dict:
     """Runs the expert for one episode from `seed`; returns its frames (encoded images, states,
-    actions), success and the time spent encoding PNGs."""
+    environment states, actions), success and the time spent encoding PNGs."""
     rng = np.random.default_rng(seed)
     obs = sim.reset(seed)
     images: dict[str, list[bytes]] = defaultdict(list)
-    states, actions = [], []
+    states, env_states, actions = [], [], []
     first_success = None
     encode_s = 0.0
     for step in range(args.max_steps):
         observation = sim.observation(obs)
+        env_states.append(environment_state(obs))
         action = sim.expert_action(obs)
         start = time.perf_counter()
         for cam in sim.cameras:
@@ -92,6 +106,7 @@ def record_episode(sim: MetaWorldTask, seed: int, args: argparse.Namespace) -> d
     return {
         "images": dict(images),
         "state": np.stack(states),
+        "environment_state": np.stack(env_states),
         "action": np.stack(actions),
         "success": first_success is not None,
         "first_success_step": first_success,
@@ -102,7 +117,8 @@ def record_episode(sim: MetaWorldTask, seed: int, args: argparse.Namespace) -> d
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     size = args.image_size
-    features = {"action": vector_feature(ACTION_NAMES), STATE_KEY: vector_feature(STATE_NAMES)}
+    features = {"action": vector_feature(ACTION_NAMES), STATE_KEY: vector_feature(STATE_NAMES),
+                ENVIRONMENT_STATE_KEY: vector_feature(ENVIRONMENT_STATE_NAMES)}
     for cam in args.cameras:
         features[image_key(cam)] = image_feature(size, size, 3)
         features[depth_key(cam)] = image_feature(size, size, 1, depth_scale=DEPTH_SCALE)
@@ -122,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
             with MetaWorldTask(task, args.cameras, size) as sim:
                 cameras = cameras or sim.camera_info
                 kept = attempts = successes = 0
-                while kept < args.episodes_per_task and attempts < MAX_ATTEMPTS_PER_EPISODE * args.episodes_per_task:
+                max_attempts = args.max_attempts_per_episode * args.episodes_per_task
+                while kept < args.episodes_per_task and attempts < max_attempts:
                     seed = args.seed + attempts
                     t0 = time.perf_counter()
                     ep = record_episode(sim, seed, args)
@@ -132,9 +149,9 @@ def main(argv: list[str] | None = None) -> int:
                     steps = len(ep["action"])
                     index = None
                     if keep:
-                        index = writer.add_episode(
-                            sim.instruction, {"action": ep["action"], STATE_KEY: ep["state"]}, ep["images"]
-                        )
+                        vectors = {"action": ep["action"], STATE_KEY: ep["state"],
+                                   ENVIRONMENT_STATE_KEY: ep["environment_state"]}
+                        index = writer.add_episode(sim.instruction, vectors, ep["images"])
                         kept += 1
                     encode_s += ep["encode_s"]
                     episodes.append({"task": task, "seed": seed, "success": ep["success"], "steps": steps,
@@ -142,13 +159,23 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"{task:<30} seed {seed:>5}  {'success' if ep['success'] else 'FAIL   '}  "
                           f"{steps:>3} steps  {time.perf_counter() - t0:5.1f} s"
                           f"{'' if keep else '  (dropped)'}", flush=True)
+                firsts = [e["first_success_step"] for e in episodes if e["task"] == task and e["success"]]
                 render_s += sim.render_seconds
                 render_calls += sim.render_calls
                 per_task[task] = {"attempts": attempts, "successes": successes, "kept": kept,
-                                  "expert_success_rate": successes / attempts}
+                                  "expert_success_rate": successes / attempts,
+                                  "mean_first_success_step": float(np.mean(firsts)) if firsts else None,
+                                  "seeds": [args.seed, args.seed + attempts - 1],
+                                  "gave_up": kept < args.episodes_per_task}
                 if kept < args.episodes_per_task:
-                    print(f"warning: {task}: only {kept} successful episodes in {attempts} attempts", file=sys.stderr)
+                    print(f"warning: {task}: only {kept} successful episodes in {attempts} attempts "
+                          f"(--max-attempts-per-episode {args.max_attempts_per_episode})", file=sys.stderr)
         wall = time.perf_counter() - started
+        if not writer.episodes:
+            writer.abort()
+            print(f"error: no episodes kept (the expert succeeded in none of {len(episodes)} attempts); "
+                  f"nothing written", file=sys.stderr)
+            return 1
         frames = writer.total_frames
         recorded = sum(e["steps"] for e in episodes)  # including dropped episodes
         timing = {"wall_s": wall, "frames_kept": frames, "frames_recorded": recorded,
@@ -173,9 +200,10 @@ def main(argv: list[str] | None = None) -> int:
     size_mb = sum(f.stat().st_size for f in root.rglob("*") if f.is_file()) / 1e6
     print(f"\nwrote {root}: {len(writer.episodes)} episodes, {frames} frames, {len(writer.tasks)} task texts, "
           f"{size_mb:.1f} MB")
-    print("expert success (attempts):")
+    print("expert success (successes/attempts; attempts = seeds tried):")
     for task, s in per_task.items():
-        print(f"  {task:<30} {s['successes']}/{s['attempts']} ({100 * s['expert_success_rate']:.0f}%), kept {s['kept']}")
+        print(f"  {task:<30} {s['successes']}/{s['attempts']} ({100 * s['expert_success_rate']:.0f}%), kept {s['kept']}, "
+              f"seeds {s['seeds'][0]}..{s['seeds'][1]}{'  GAVE UP' if s['gave_up'] else ''}")
     print(f"time {wall:.1f} s: {1e3 * timing['s_per_recorded_frame']:.1f} ms per recorded frame in all, "
           f"render {timing['render_ms_per_camera_frame']:.1f} ms per camera-frame (RGB+depth), "
           f"PNG {timing['png_encode_ms_per_frame']:.1f} ms per frame")

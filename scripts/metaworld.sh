@@ -11,11 +11,16 @@
 #
 #   scripts/metaworld.sh                          # defaults below, about an hour on 2 cores
 #   VARIANT=flat2d scripts/metaworld.sh           # the same data, another ablation
+#   PROPRIO=1 scripts/metaworld.sh                # the robot state (hand xyz, gripper) as a token
 #
-# Settings (environment): TASKS, EPISODES (demos per task), EVAL_EPISODES (per task), STEPS
-# (training steps), VARIANT (gst | flat2d | nodacot), OUT (runs/metaworld), PORT (8765),
-# MAX_STEPS (per evaluation episode), REPLAN (actions executed per request), GAUSSVLA_BIN (a
-# built `gaussvla` to use instead of the release build).
+# Settings (environment): TASKS (names, groups easy/medium/hard/very_hard, or all), EPISODES
+# (demos per task), EVAL_EPISODES (per task), STEPS (training steps), VARIANT (gst | flat2d |
+# nodacot), PROPRIO (0 | 1: proprio_dim = 4 from observation.state; runs are named
+# VARIANT-proprio), SEED (training seed), OUT (runs/metaworld), PORT (8765), MAX_STEPS (per
+# evaluation episode), DEMO_MAX_STEPS (per demonstration; MAX_STEPS), REPLAN (actions executed
+# per request), TRAIN_CONFIG (the template, examples/train-metaworld.toml), GAUSSVLA_BIN (a
+# built `gaussvla` to use instead of the release build). scripts/metaworld-mt50.sh runs all 50
+# tasks with these.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -28,7 +33,10 @@ SEED=${SEED:-0}
 OUT=${OUT:-runs/metaworld}
 PORT=${PORT:-8765}
 MAX_STEPS=${MAX_STEPS:-200}
+DEMO_MAX_STEPS=${DEMO_MAX_STEPS:-$MAX_STEPS}
 REPLAN=${REPLAN:-4}
+PROPRIO=${PROPRIO:-0}
+TRAIN_CONFIG=${TRAIN_CONFIG:-examples/train-metaworld.toml}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 
 case "$VARIANT" in
@@ -36,6 +44,12 @@ case "$VARIANT" in
   flat2d) variant_set='visual_tokens = "flat2d"' ;;
   nodacot) variant_set='dacot = "off"' ;;
   *) echo "metaworld.sh: VARIANT must be gst, flat2d or nodacot, not '$VARIANT'" >&2; exit 2 ;;
+esac
+case "$PROPRIO" in
+  0) state_set='' ;;
+  1) variant_set="$variant_set"$'\n''proprio_dim = 4      # hand xyz + gripper opening'
+     state_set='state = "observation.state"' ;;
+  *) echo "metaworld.sh: PROPRIO must be 0 or 1, not '$PROPRIO'" >&2; exit 2 ;;
 esac
 
 start=$(date +%s)
@@ -59,22 +73,24 @@ if [[ -f $DATA/meta/info.json ]]; then
   echo "$DATA exists; keeping it"
 else
   $PY python/generate_metaworld.py --tasks "$TASKS" --episodes-per-task "$EPISODES" --out "$DATA" \
-    --max-steps "$MAX_STEPS" --only-successful
+    --max-steps "$DEMO_MAX_STEPS" --only-successful
 fi
 $BIN dataset check "$DATA" > "$OUT/dataset-check.txt"
 sed -n 1p "$OUT/dataset-check.txt"
 
 NAME=$VARIANT
-[[ $SEED == 0 ]] || NAME=$VARIANT-seed$SEED
+[[ $PROPRIO == 0 ]] || NAME=$NAME-proprio
+[[ $SEED == 0 ]] || NAME=$NAME-seed$SEED
 RUN=$OUT/$NAME
 CONFIG=$OUT/train-$NAME.toml
-stage "training ($VARIANT, seed $SEED, $STEPS steps) → $RUN"
+stage "training ($NAME, seed $SEED, $STEPS steps) → $RUN"
 mkdir -p "$OUT"
 sed -e "s|^root = .*|root = \"$(realpath "$DATA")\"|" \
     -e "s|^output_dir = .*|output_dir = \"$(realpath -m "$RUN")\"|" \
     -e "s|^steps = .*|steps = $STEPS|" \
     -e "s|^seed = .*|seed = $SEED|" \
-    -e "s|^# variant.*|$variant_set|" examples/train-metaworld.toml > "$CONFIG"
+    -e "s|^# variant.*|${variant_set//$'\n'/\\n}|" \
+    -e "s|^# state.*|$state_set|" "$TRAIN_CONFIG" > "$CONFIG"
 if [[ -f $RUN/latest && -f $RUN/checkpoints/$(cat "$RUN/latest" 2>/dev/null)/config.json ]] \
    && grep -q "step-$(printf %07d "$STEPS")" "$RUN/latest"; then
   echo "$RUN is trained to step $STEPS; keeping it"
@@ -87,10 +103,11 @@ fi
 EVAL=$RUN/eval
 stage "serving $RUN on 127.0.0.1:$PORT and evaluating $EVAL_EPISODES episodes per task → $EVAL"
 evaluated() {  # results of this checkpoint with these settings
-  [[ -f $EVAL/results.json && $RUN/latest -ot $EVAL/results.json ]] && $PY -c '
+  [[ -f $EVAL/results.json && $RUN/latest -ot $EVAL/results.json ]] && PYTHONPATH=python $PY -c '
 import json, sys
+from gaussvla_sim.tasks import resolve_tasks
 s = json.load(open(sys.argv[1]))["settings"]
-sys.exit(not (s["tasks"] == sys.argv[2].split(",") and s["episodes_per_task"] == int(sys.argv[3])
+sys.exit(not (s["tasks"] == resolve_tasks(sys.argv[2]) and s["episodes_per_task"] == int(sys.argv[3])
               and s["max_steps"] == int(sys.argv[4]) and s["replan_every"] == int(sys.argv[5])))' \
     "$EVAL/results.json" "$TASKS" "$EVAL_EPISODES" "$MAX_STEPS" "$REPLAN"
 }
@@ -100,8 +117,10 @@ else
   $BIN serve --checkpoint "$RUN" --host 127.0.0.1 --port "$PORT" --quiet > "$OUT/serve-$NAME.log" 2>&1 &
   server=$!
   trap 'kill -INT $server 2>/dev/null || true' EXIT
+  resume=()  # a stopped evaluation of this checkpoint keeps its finished tasks
+  [[ -f $EVAL/results.json && $RUN/latest -ot $EVAL/results.json ]] && resume=(--resume)
   $PY python/eval_metaworld.py --port "$PORT" --tasks "$TASKS" --episodes-per-task "$EVAL_EPISODES" \
-    --max-steps "$MAX_STEPS" --replan-every "$REPLAN" --out "$EVAL"
+    --max-steps "$MAX_STEPS" --replan-every "$REPLAN" --out "$EVAL" "${resume[@]}"
   kill -INT $server
   wait $server || true
   trap - EXIT

@@ -41,9 +41,12 @@ VARIANTS = [
     ("tiny confidence_bias=off", "tiny", ["confidence_bias=off"], "f32"),
     ("tiny cot_supervision=off", "tiny", ["cot_supervision=off"], "f32"),
     ("tiny bf16 weights", "tiny", [], "bf16"),
+    ("tiny proprio_dim=4", "tiny", ["proprio_dim=4"], "f32"),
+    ("tiny proprio_dim=3 flat2d dacot=off", "tiny", ["proprio_dim=3", "visual_tokens=flat2d", "dacot=off"], "f32"),
     ("paper", "paper", [], "f32"),
     ("paper flat2d", "paper", ["visual_tokens=flat2d"], "f32"),
     ("paper dacot=off", "paper", ["dacot=off"], "f32"),
+    ("paper proprio_dim=4", "paper", ["proprio_dim=4"], "f32"),
 ]
 
 

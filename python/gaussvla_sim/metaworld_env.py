@@ -7,6 +7,8 @@ policies in closed loop.
 - Rendering uses MuJoCo's fast settings (no shadows, no reflections, no multisampling) and one
   render pass per camera for both RGB and depth. Images are turned upright (the corner cameras
   render upside-down); depth is planar, in metres, clipped as `observation.clip_depth` says.
+- `environment_state(obs)`: the objects' and the goal's positions of the 39-D observation vector
+  (layout at OBS_DIM), which the generator stores as `observation.environment_state`.
 - Camera `corner2` is moved to (0.75, 0.075, 0.7), as LeRobot's Meta-World environment does
   (the scene's `corner4` camera is the same pose).
 
@@ -54,6 +56,32 @@ STATE_DIM = 4
 ACTION_DIM = 4
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
 ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper"]
+
+# Meta-World v3's 39-D observation vector (`SawyerXYZEnv._get_obs` of metaworld 3.1.1): the
+# current frame's 18 values [hand xyz (0:3), gripper opening (3), object-1 xyz (4:7), object-1
+# quaternion (7:11), object-2 xyz (11:14), object-2 quaternion (14:18)], the previous frame's
+# same 18 values (18:36), then the goal xyz (36:39). Tasks with one object have zeros in 11:18
+# (Meta-World pads to two objects); the quaternion order differs between tasks (MuJoCo's
+# w-first `xquat` in some, scipy's w-last `as_quat` in others), so it is not stored. The goal is
+# zero when the environment is partially observable (MetaWorldTask is goal-observable).
+OBS_DIM = 39
+OBS_OBJECT1_POS = slice(4, 7)
+OBS_OBJECT2_POS = slice(11, 14)
+OBS_GOAL_POS = slice(36, 39)
+# `observation.environment_state`: the objects' and the goal's positions, for analysis (the
+# policy does not get them).
+ENVIRONMENT_STATE_NAMES = ["obj1_x", "obj1_y", "obj1_z", "obj2_x", "obj2_y", "obj2_z", "goal_x", "goal_y", "goal_z"]
+ENVIRONMENT_STATE_DIM = len(ENVIRONMENT_STATE_NAMES)
+
+
+def environment_state(obs: np.ndarray) -> np.ndarray:
+    """`observation.environment_state` of a 39-D observation vector: object-1 xyz, object-2 xyz
+    (zeros in one-object tasks) and goal xyz, float32 (9,)."""
+    obs = np.asarray(obs)
+    if obs.shape != (OBS_DIM,):
+        raise ValueError(f"expected a {OBS_DIM}-D Meta-World observation, got shape {obs.shape}")
+    return np.concatenate([obs[OBS_OBJECT1_POS], obs[OBS_OBJECT2_POS], obs[OBS_GOAL_POS]]).astype(np.float32)
+
 
 # Cameras that can be used, and whether MuJoCo renders them upside-down (checked by eye on
 # saved frames; `gripperPOV` is left out as its orientation was not checked).
@@ -208,7 +236,8 @@ class MetaWorldTask:
             for c, i in zip(self.cameras, self._camera_ids)
         ]
         self.expert = metaworld.policies.ENV_POLICY_MAP[task]()
-        self.renderer = RgbdRenderer(model, image_size, image_size)
+        # Without cameras (expert surveys) no OpenGL context is made.
+        self.renderer = RgbdRenderer(model, image_size, image_size) if self.cameras else None
         self.render_seconds = 0.0
         self.render_calls = 0
 
@@ -229,8 +258,10 @@ class MetaWorldTask:
         return obs, bool(info["success"])
 
     def expert_action(self, obs: np.ndarray) -> np.ndarray:
-        """The scripted expert's action for an observation vector, float32, clipped to [-1, 1]."""
-        return np.clip(self.expert.get_action(obs), -1.0, 1.0).astype(np.float32)
+        """The scripted expert's action for an observation vector, float32, clipped to [-1, 1].
+        The expert gets a copy: some experts (door-open, door-close) shift the object position
+        of the vector they are given in place."""
+        return np.clip(self.expert.get_action(np.array(obs, dtype=np.float64)), -1.0, 1.0).astype(np.float32)
 
     def render(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """RGB (uint8 HxWx3) and depth (metres, clipped) of every camera, upright."""
@@ -248,12 +279,14 @@ class MetaWorldTask:
     def observation(self, obs: np.ndarray) -> dict:
         """The policy's observation of the current state (`obs`: its 39-D observation vector):
         every camera's RGB and depth, the state obs[:4] (hand xyz, gripper opening) and the
-        task's instruction as the prompt."""
+        task's instruction as the prompt. Not the environment state (`environment_state`),
+        which the dataset stores for analysis only."""
         rgb, depth = self.render()
         return build_observation(rgb, depth, np.asarray(obs[:STATE_DIM]), self.instruction)
 
     def close(self) -> None:
-        self.renderer.close()
+        if self.renderer is not None:
+            self.renderer.close()
         self.env.close()
 
     def __enter__(self) -> "MetaWorldTask":

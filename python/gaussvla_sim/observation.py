@@ -12,6 +12,8 @@ Conventions (the Rust side reads the same):
   stores depth as 16-bit PNG in millimetres (depth_scale 0.001), so a policy gets exactly the
   same values in training and in closed-loop evaluation.
 - State: float32 (d_s,); the prompt is the task's instruction text.
+- The dataset also stores `observation.environment_state` (ENVIRONMENT_STATE_KEY: object and goal
+  positions) for analysis; `build_observation` does not include it, so no policy gets it.
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ DEPTH_SCALE = 0.001
 
 STATE_KEY = "observation.state"
 PROMPT_KEY = "prompt"
+# The simulator's object and goal positions (names: metaworld_env.ENVIRONMENT_STATE_NAMES):
+# stored in the dataset for analysis, never part of the policy's observation.
+ENVIRONMENT_STATE_KEY = "observation.environment_state"
 
 
 def image_key(camera: str) -> str:

@@ -37,6 +37,7 @@ class ObservationTest(unittest.TestCase):
                                        "observation.state", "prompt"])
         self.assertEqual(obs["observation.images.a_depth"].dtype, np.float32)
         self.assertEqual(obs["observation.state"].dtype, np.float32)
+        self.assertNotIn(O.ENVIRONMENT_STATE_KEY, obs)  # analysis only: never sent to a policy
 
 
 class TaskTableTest(unittest.TestCase):
@@ -115,6 +116,40 @@ class MetaWorldTest(unittest.TestCase):
         np.testing.assert_array_equal(rgb, ref_rgb)
         np.testing.assert_array_equal(O.clip_depth(depth), O.clip_depth(ref_depth))
 
+    def test_environment_state_is_the_objects_and_goal_positions(self):
+        """Object 1 and 2 are the bodies Meta-World observes (hammer and nail in hammer-v3; the
+        puck and zeros in pick-place-v3), the goal is the goal site; the policy's observation
+        does not include them."""
+        from gaussvla_sim.metaworld_env import ENVIRONMENT_STATE_NAMES, MetaWorldTask, environment_state
+
+        self.assertEqual(len(ENVIRONMENT_STATE_NAMES), 9)
+        self.assertEqual(ENVIRONMENT_STATE_NAMES[::3], ["obj1_x", "obj2_x", "goal_x"])
+        for task, obj1, obj2 in (("hammer-v3", "hammer", "nail_link"), ("pick-place-v3", "obj", None)):
+            with MetaWorldTask(task, ["corner2"], image_size=16) as sim:
+                obs = sim.reset(3)
+                for _ in range(30):
+                    obs, _ = sim.step(sim.expert_action(obs))
+                state = environment_state(obs)
+                data = sim.env.data
+                self.assertEqual((state.dtype, state.shape), (np.dtype(np.float32), (9,)))
+                np.testing.assert_allclose(state[0:3], data.body(obj1).xpos, atol=1e-6)
+                np.testing.assert_allclose(state[3:6], data.body(obj2).xpos if obj2 else np.zeros(3), atol=1e-6)
+                np.testing.assert_allclose(state[6:9], data.site("goal").xpos, atol=1e-6)
+                np.testing.assert_allclose(state[6:9], sim.env._target_pos, atol=1e-6)
+                self.assertNotIn(O.ENVIRONMENT_STATE_KEY, sim.observation(obs))
+
+    def test_expert_gets_a_copy_of_the_observation(self):
+        """door-open's expert shifts the door position in the vector it is given."""
+        from gaussvla_sim.metaworld_env import MetaWorldTask
+
+        with MetaWorldTask("door-open-v3", cameras=()) as sim:
+            obs = sim.reset(0)
+            before = obs.copy()
+            sim.expert_action(obs)
+            np.testing.assert_array_equal(obs, before)
+            sim.expert.get_action(obs)
+            self.assertNotEqual(obs[4], before[4])
+
     def test_generated_dataset_round_trips(self):
         import pyarrow.parquet as pq
         from PIL import Image
@@ -135,6 +170,25 @@ class MetaWorldTest(unittest.TestCase):
             self.assertLessEqual(depth.max(), 1000 * O.MAX_DEPTH_M)
             stats = json.loads((out / "meta/stats.json").read_text())
             self.assertEqual(stats["action"]["count"], [table.num_rows])
+            # The environment state: 9 named floats per frame, equal to a replay of the episode.
+            from gaussvla_sim.metaworld_env import ENVIRONMENT_STATE_NAMES, MetaWorldTask, environment_state
+
+            feature = info["features"][O.ENVIRONMENT_STATE_KEY]
+            self.assertEqual((feature["dtype"], feature["shape"], feature["names"]),
+                             ("float32", [9], ENVIRONMENT_STATE_NAMES))
+            self.assertEqual(stats[O.ENVIRONMENT_STATE_KEY]["count"], [table.num_rows])
+            stored = np.array(table[O.ENVIRONMENT_STATE_KEY].to_pylist(), dtype=np.float32)
+            states = np.array(table[O.STATE_KEY].to_pylist(), dtype=np.float32)
+            replay, replay_states = [], []
+            with MetaWorldTask("reach-v3", cameras=()) as sim:
+                obs = sim.reset(0)
+                for _ in range(table.num_rows):
+                    replay.append(environment_state(obs))
+                    replay_states.append(obs[:4])
+                    obs, _ = sim.step(sim.expert_action(obs))
+            np.testing.assert_array_equal(stored, np.stack(replay))
+            np.testing.assert_allclose(states, np.stack(replay_states), rtol=0, atol=1e-7)
+            self.assertTrue(np.all(stored[:, 3:6] == 0))  # reach-v3 has one object
             cameras = json.loads((out / "meta/gaussvla_cameras.json").read_text())["cameras"]
             self.assertEqual([c["fovy_deg"] for c in cameras], [60.0, 45.0])
             if GAUSSVLA.exists():
@@ -149,6 +203,122 @@ class MetaWorldTest(unittest.TestCase):
         with MetaWorldTask("reach-v3") as sim:
             ep = eval_metaworld.run_episode(sim, eval_metaworld.make_planner(None, sim), 1000, args, record=False)
         self.assertTrue(ep["success"])
+
+    def test_attempt_limit_and_expert_success_are_recorded(self):
+        """Within 45 steps reach-v3's expert fails from seeds 0 and 1 (first successes at steps
+        46 and 51) and coffee-button-v3's succeeds from seed 0 (step 41): with 2 attempts per
+        episode the generator gives up on reach-v3 after seeds 0 and 1."""
+        import generate_metaworld
+
+        self.assertEqual(generate_metaworld.parse_args(["--tasks", "reach-v3", "--out", "x"]).max_attempts_per_episode, 3)
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "ds"
+            code = generate_metaworld.main(["--tasks", "reach-v3,coffee-button-v3", "--episodes-per-task", "1",
+                                            "--only-successful", "--max-attempts-per-episode", "2", "--max-steps", "45",
+                                            "--after-success", "0", "--cameras", "corner2", "--image-size", "16",
+                                            "--out", str(out)])
+            self.assertEqual(code, 0)
+            generation = json.loads((out / "meta/gaussvla_generation.json").read_text())
+            self.assertEqual(generation["settings"]["max_attempts_per_episode"], 2)
+            reach, coffee = generation["per_task"]["reach-v3"], generation["per_task"]["coffee-button-v3"]
+            self.assertEqual((reach["attempts"], reach["successes"], reach["kept"], reach["seeds"], reach["gave_up"]),
+                             (2, 0, 0, [0, 1], True))
+            self.assertEqual(reach["expert_success_rate"], 0.0)
+            self.assertEqual((coffee["attempts"], coffee["successes"], coffee["kept"], coffee["gave_up"]),
+                             (1, 1, 1, False))
+            self.assertEqual((coffee["expert_success_rate"], coffee["mean_first_success_step"]), (1.0, 41.0))
+            self.assertEqual(json.loads((out / "meta/info.json").read_text())["total_episodes"], 1)
+
+    def test_expert_survey(self):
+        import contextlib
+
+        import expert_success
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "experts.json"
+            with contextlib.redirect_stdout(io.StringIO()) as stdout, contextlib.redirect_stderr(io.StringIO()):
+                expert_success.main(["--tasks", "reach-v3", "--seeds", "2", "--max-steps", "45", "--extend-to", "60",
+                                     "--json", str(path)])
+            task = json.loads(path.read_text())["per_task"]["reach-v3"]
+        self.assertEqual(task["first_success_step"], [46, 51])
+        self.assertEqual((task["within_45"]["successes"], task["within_45"]["mean_steps_to_success"]), (0, None))
+        self.assertEqual((task["within_60"]["successes"], task["within_60"]["mean_steps_to_success"]), (2, 48.5))
+        self.assertIn("| reach-v3 | easy | 0/2 | — | 2/2 | 48 |", stdout.getvalue())
+
+    def test_evaluation_draws_the_chart_when_all_groups_are_covered(self):
+        import eval_metaworld
+
+        results = synthetic_results({"easy": 0.9, "medium": 0.5, "hard": 0.4, "very_hard": 0.3})
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp)
+            self.assertIsNone(eval_metaworld.write_chart(out, {**results, "complete": False}, "ours"))
+            partial = {**results, "per_group": {g: r for g, r in results["per_group"].items() if g != "hard"}}
+            self.assertIsNone(eval_metaworld.write_chart(out, partial, "ours"))
+            self.assertFalse((out / "mt50.png").exists())
+            self.assertEqual(eval_metaworld.write_chart(out, results, "ours"), out / "mt50.png")
+            self.assertGreater((out / "mt50.png").stat().st_size, 1000)
+            self.assertIn("| ours | 90.0 [", (out / "mt50.md").read_text())
+
+
+def synthetic_results(rates: dict[str, float], episodes: int = 10) -> dict:
+    """An eval_metaworld results.json of all tasks of the given groups, `episodes` each, with
+    round(rate × episodes) successes per task."""
+    from gaussvla_sim.stats import wilson_interval
+
+    def entry(successes: int, n: int, **extra) -> dict:
+        return {**extra, "episodes": n, "successes": successes, "rate": successes / n,
+                "ci95": list(wilson_interval(successes, n))}
+
+    per_task = {t: entry(round(rates[info.group] * episodes), episodes, group=info.group)
+                for t, info in sorted(TASKS.items()) if info.group in rates}
+    per_group = {g: entry(sum(e["successes"] for e in per_task.values() if e["group"] == g),
+                          sum(e["episodes"] for e in per_task.values() if e["group"] == g),
+                          tasks=len(tasks_of_group(g)))
+                 for g in GROUPS if g in rates}
+    overall = entry(sum(e["successes"] for e in per_task.values()), sum(e["episodes"] for e in per_task.values()),
+                    tasks=len(per_task))
+    return {"complete": True, "per_task": per_task, "per_group": per_group, "overall": overall}
+
+
+class ChartTest(unittest.TestCase):
+    def test_chart_and_table_of_a_results_file(self):
+        import contextlib
+
+        import plot_mt50
+        from PIL import Image
+
+        from gaussvla_sim.stats import wilson_interval
+
+        with tempfile.TemporaryDirectory() as tmp:
+            full, partial = Path(tmp) / "full.json", Path(tmp) / "partial.json"
+            full.write_text(json.dumps(synthetic_results({"easy": 0.9, "medium": 0.5, "hard": 0.4, "very_hard": 0.3})))
+            partial.write_text(json.dumps(synthetic_results({"easy": 1.0, "medium": 0.2})))
+            png, md = Path(tmp) / "chart/mt50.png", Path(tmp) / "mt50.md"
+            with contextlib.redirect_stdout(io.StringIO()):
+                code = plot_mt50.main([f"ours={full}", f"part={partial}", "--out", str(png), "--size", "900x500",
+                                       "--md", str(md)])
+            self.assertEqual(code, 0)
+            with Image.open(png) as image:
+                self.assertEqual((image.format, image.size), ("PNG", (900, 500)))
+                pixels = np.asarray(image.convert("RGB")).reshape(-1, 3)
+            colour = tuple(int(plot_mt50.RUN_COLOURS[0][i:i + 2], 16) for i in (1, 3, 5))
+            self.assertGreater(int(np.all(pixels == colour, axis=1).sum()), 1000)  # the run's bars
+            rows = md.read_text().splitlines()
+
+        def cell(s: int, n: int) -> str:
+            lo, hi = wilson_interval(s, n)
+            return f"{100 * s / n:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] ({s}/{n})"
+
+        groups = [cell(252, 280), cell(55, 110), cell(24, 60), cell(15, 50)]
+        bounds = [wilson_interval(s, n) for s, n in ((252, 280), (55, 110), (24, 60), (15, 50))]
+        average = f"52.5 [{25 * sum(b[0] for b in bounds):.1f}, {25 * sum(b[1] for b in bounds):.1f}]"
+        self.assertEqual(rows[2], f"| ours | {' | '.join(groups)} | {average} | {cell(346, 500)} |")
+        self.assertEqual(rows[3], f"| part | {cell(280, 280)} | {cell(22, 110)} | — | — | — | {cell(302, 390)} |")
+        self.assertEqual(rows[4], "| GaussVLA (paper) | 92.7 | 47.9 | 37.3 | 41.6 | 54.9 | — |")
+        self.assertEqual(rows[7], "| TinyVLA (paper) | 77.6 | 21.5 | 11.4 | 15.8 | 31.6 | — |")
+        # The paper's average is the mean of its four group rates (not weighted by tasks).
+        for paper in plot_mt50.PAPER_TABLE2.values():
+            self.assertLessEqual(abs(np.mean([paper[g] for g in GROUPS]) - paper["average"]), 0.05 + 1e-9)
 
 
 class IntervalTest(unittest.TestCase):

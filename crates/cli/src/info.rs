@@ -33,15 +33,17 @@ pub fn report(cfg: &GaussVlaConfig, weights: Option<&HashMap<String, Tensor>>) -
     let mut out = String::new();
     writeln!(
         out,
-        "configuration: visual_tokens={} dacot={} cot_supervision={} confidence_bias={}",
+        "configuration: visual_tokens={} dacot={} cot_supervision={} confidence_bias={} proprio_dim={}",
         cfg.visual_tokens.name(),
         on_off(cfg.dacot.is_on()),
         on_off(cfg.cot_supervision.is_on()),
-        on_off(cfg.confidence_bias.is_on())
+        on_off(cfg.confidence_bias.is_on()),
+        cfg.proprio_dim
     )?;
+    let state = if cfg.has_proprio() { " + 1 robot-state" } else { "" };
     writeln!(
         out,
-        "sequence length: {} (2 + {} visual + {} reasoning + {} action tokens)",
+        "sequence length: {} (2{state} + {} visual + {} reasoning + {} action tokens)",
         cfg.seq_len(),
         cfg.num_visual_tokens(),
         cfg.num_reasoning_tokens(),

@@ -316,6 +316,7 @@ fn synthetic_inputs(
         ("noise", noise),
     ]
     .into_iter()
+    .chain(inputs.proprio.map(|p| ("proprio", p)))
     .map(|(k, v)| (k.to_string(), v))
     .collect())
 }

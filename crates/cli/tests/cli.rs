@@ -203,6 +203,14 @@ fn info_of_the_paper_preset_reports_size_and_flops() {
         ok(&gaussvla(&["info", "--preset", "paper", "--set", "visual_tokens=flat2d", "--set", "dacot=off"]));
     assert!(flat.contains("sequence length: 524"), "{flat}");
     assert!(flat.contains("flat ") && !flat.contains("dacot "), "{flat}");
+    let state = ok(&gaussvla(&["info", "--preset", "paper", "--set", "proprio_dim=4"]));
+    assert!(
+        state.contains("proprio_dim=4")
+            && state.contains(
+                "sequence length: 273 (2 + 1 robot-state + 256 visual + 4 reasoning + 10 action tokens)"
+            ),
+        "{state}"
+    );
 }
 
 #[test]

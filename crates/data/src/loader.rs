@@ -32,6 +32,7 @@ impl Batch {
             depth: cat(|s| &s.depth),
             intrinsics: cat(|s| &s.intrinsics),
             language: cat(|s| &s.language),
+            proprio: cat(|s| &s.proprio),
             actions: cat(|s| &s.actions),
             action_mask: cat(|s| &s.action_mask),
         };

@@ -1,7 +1,8 @@
 //! Training samples from a LeRobot dataset under a data config: for frame t, the T_o
 //! observation frames of every model camera (pixels for a trainable patch encoder, or
 //! precomputed semantic features), depth at the patch centres, K of the encoder's image, the
-//! instruction embedding, and the normalised action chunk with its pad mask.
+//! instruction embedding, the normalised robot state of the last observation frame (when the
+//! data config names one) and the normalised action chunk with its pad mask.
 //!
 //! Everything that can be checked without decoding every image is checked when the source is
 //! built — features, widths, image sizes (from the image headers), intrinsics, normalisation —
@@ -32,9 +33,13 @@ pub struct DataSpec {
     /// The action feature.
     #[serde(default = "default_action")]
     pub action: String,
-    /// Normalisation of the actions.
+    /// Normalisation of the actions (and of the robot state).
     #[serde(default = "default_norm")]
     pub normalization: NormMode,
+    /// The robot-state feature (e.g. `observation.state`) the model reads as its proprioception
+    /// token (model `proprio_dim` > 0); none by default.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<String>,
     /// The model's cameras, in order.
     pub cameras: Vec<CameraSpec>,
     /// Fraction of the episodes held out for validation (at least one episode when > 0).
@@ -73,6 +78,8 @@ pub struct SampleShape {
     pub action_dim: usize,
     /// Whether the model reads depth (every variant but `flat2d`).
     pub needs_depth: bool,
+    /// Width of the robot state the model reads (0: none).
+    pub proprio_dim: usize,
 }
 
 impl SampleShape {
@@ -130,6 +137,8 @@ pub struct Sample {
     pub intrinsics: Vec<f32>,
     /// d_l.
     pub language: Vec<f32>,
+    /// proprio_dim, normalised: the robot state of the last observation frame (empty without).
+    pub proprio: Vec<f32>,
     /// H · d_a, normalised.
     pub actions: Vec<f32>,
     /// H: 1 real, 0 padding.
@@ -142,10 +151,12 @@ pub struct SampleSource {
     pub shape: SampleShape,
     pub plan: ChunkPlan,
     pub semantic: SemanticKind,
-    /// The action normalisation, to save beside checkpoints.
+    /// The action (and state) normalisation, to save beside checkpoints.
     pub normalization: Normalization,
     cameras: Vec<CameraData>,
     actions: Vec<f32>,
+    /// The normalised robot state of every frame (proprio_dim each; empty without).
+    states: Vec<f32>,
     task_of_frame: Vec<usize>,
     /// The instruction of each task.
     pub task_texts: Vec<String>,
@@ -193,11 +204,31 @@ impl SampleSource {
                 ),
             });
         }
-        let mut actions = dataset.read_feature(&spec.action)?;
-        let stats = action_stats(&dataset, &spec.action, &actions)?;
         let mut normalization = Normalization::new();
-        normalization.insert(&spec.action, spec.normalization, stats)?;
-        normalization.normalizer(&spec.action)?.normalize(&mut actions);
+        let actions = read_normalized(&dataset, &spec.action, spec.normalization, &mut normalization)?;
+        let states = match (&spec.state, shape.proprio_dim) {
+            (None, 0) => Vec::new(),
+            (Some(state), dim) => {
+                let width = dataset.feature(state)?.width();
+                if width != dim {
+                    return Err(DataError::Stats {
+                        file: info_path.display().to_string(),
+                        message: format!(
+                            "data.state: feature `{state}` has {width} dimensions but the model has \
+                             proprio_dim = {dim}{}",
+                            if dim == 0 { " (set proprio_dim to read the robot state)" } else { "" }
+                        ),
+                    });
+                }
+                read_normalized(&dataset, state, spec.normalization, &mut normalization)?
+            }
+            (None, dim) => {
+                return Err(config_err(format!(
+                    "the model reads a robot state (proprio_dim = {dim}) but the data config names none: \
+                     set data.state (e.g. \"observation.state\")"
+                )))
+            }
+        };
 
         let lazy = dataset.data_bytes() > spec.image_memory_mb.saturating_mul(1 << 20);
         let mut cameras = Vec::with_capacity(spec.cameras.len());
@@ -223,6 +254,7 @@ impl SampleSource {
             normalization,
             cameras,
             actions,
+            states,
             task_of_frame,
             task_texts,
             task_embeddings,
@@ -380,12 +412,47 @@ impl SampleSource {
             .collect();
         let language = self.task_embeddings[self.task_of_frame[t]].clone();
         let (actions, action_mask) = self.plan.action_chunk(&self.actions, s.action_dim, &episode, t);
-        Ok(Sample { semantic, depth, intrinsics, language, actions, action_mask })
+        let proprio = match window.observation_frames.last() {
+            Some(&last) if s.proprio_dim > 0 => {
+                self.states[last * s.proprio_dim..(last + 1) * s.proprio_dim].to_vec()
+            }
+            _ => Vec::new(),
+        };
+        Ok(Sample { semantic, depth, intrinsics, language, proprio, actions, action_mask })
     }
 }
 
-/// Statistics of the actions: the dataset's `meta/stats.json` when it has them, else one pass.
-fn action_stats(dataset: &LeRobotDataset, feature: &str, actions: &[f32]) -> Result<FeatureStats> {
+/// A vector feature of every frame, normalised per dimension with `mode`; its statistics are
+/// added to `normalization` (saved beside checkpoints). Non-finite values are refused, naming
+/// the episode, frame and dimension.
+fn read_normalized(
+    dataset: &LeRobotDataset,
+    feature: &str,
+    mode: NormMode,
+    normalization: &mut Normalization,
+) -> Result<Vec<f32>> {
+    let mut values = dataset.read_feature(feature)?;
+    let dim = dataset.feature(feature)?.width().max(1);
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        let frame = i / dim;
+        let episode = dataset.episodes.episode_of(frame).map_or(0, |e| e.index);
+        return Err(DataError::Stats {
+            file: dataset.root.display().to_string(),
+            message: format!(
+                "episode {episode}, frame {frame}, field `{feature}`: element {} is {} (values must be finite)",
+                i % dim,
+                values[i]
+            ),
+        });
+    }
+    let stats = feature_stats(dataset, feature, &values)?;
+    normalization.insert(feature, mode, stats)?;
+    normalization.normalizer(feature)?.normalize(&mut values);
+    Ok(values)
+}
+
+/// Statistics of a feature: the dataset's `meta/stats.json` when it has them, else one pass.
+fn feature_stats(dataset: &LeRobotDataset, feature: &str, actions: &[f32]) -> Result<FeatureStats> {
     let path = dataset.root.join("meta/stats.json");
     if path.is_file() {
         let text = std::fs::read_to_string(&path)

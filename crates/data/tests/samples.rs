@@ -28,6 +28,7 @@ fn shape() -> SampleShape {
         horizon: 4,
         action_dim: 3,
         needs_depth: true,
+        proprio_dim: 0,
     }
 }
 
@@ -42,6 +43,7 @@ fn spec(root: PathBuf) -> DataSpec {
         root,
         action: "action".into(),
         normalization: NormMode::MeanStd,
+        state: None,
         cameras: vec![camera(0, Flip::None), camera(1, Flip::Rotate180)],
         val_fraction: 0.25,
         image_memory_mb: 4096,
@@ -157,6 +159,58 @@ fn the_loader_yields_the_batches_of_the_order_in_sequence() {
         assert_eq!(batch, expected);
         assert_eq!(batch.size, 3);
     }
+}
+
+#[test]
+fn the_robot_state_is_that_of_the_last_observation_frame_normalised_like_the_actions() {
+    let root = generated("state", "v3.0", 56);
+    let with_state = DataSpec { state: Some("observation.state".into()), ..spec(root.clone()) };
+    let shape = SampleShape { proprio_dim: 2, ..shape() };
+    let source = SampleSource::open(&with_state, shape).unwrap();
+    let raw = source.dataset.read_feature("observation.state").unwrap();
+    let normalizer = source.normalization.normalizer("observation.state").unwrap();
+    assert_eq!(normalizer.dim(), 2);
+    // Mean/std statistics over the stored states: normalised, they have mean 0 and std 1.
+    let mut all = raw.clone();
+    normalizer.normalize(&mut all);
+    for d in 0..2 {
+        let column: Vec<f64> = all.iter().skip(d).step_by(2).map(|v| *v as f64).collect();
+        let mean = column.iter().sum::<f64>() / column.len() as f64;
+        let var = column.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / column.len() as f64;
+        assert!(
+            mean.abs() < 1e-4 && (var.sqrt() - 1.0).abs() < 1e-2,
+            "dim {d}: mean {mean}, std {}",
+            var.sqrt()
+        );
+    }
+    let episode = source.episodes()[1];
+    for t in [episode.from, episode.from + 3, episode.to - 1] {
+        let sample = source.sample(t).unwrap();
+        // T_o = 2: the window ends at frame t, whose state the token reads.
+        assert_eq!(sample.proprio, all[2 * t..2 * t + 2].to_vec(), "frame {t}");
+    }
+    // Without a state, samples carry none.
+    let plain = SampleSource::open(&spec(root.clone()), SampleShape { proprio_dim: 0, ..shape }).unwrap();
+    assert!(plain.sample(episode.from).unwrap().proprio.is_empty());
+    assert!(plain.normalization.normalizer("observation.state").is_err());
+
+    // Mismatches are named.
+    let e =
+        SampleSource::open(&with_state, SampleShape { proprio_dim: 3, ..shape }).err().unwrap().to_string();
+    assert!(
+        e.contains(
+            "data.state: feature `observation.state` has 2 dimensions but the model has proprio_dim = 3"
+        ),
+        "{e}"
+    );
+    let e =
+        SampleSource::open(&with_state, SampleShape { proprio_dim: 0, ..shape }).err().unwrap().to_string();
+    assert!(e.contains("set proprio_dim"), "{e}");
+    let e = SampleSource::open(&spec(root.clone()), shape).err().unwrap().to_string();
+    assert!(e.contains("proprio_dim = 2") && e.contains("set data.state"), "{e}");
+    let missing = DataSpec { state: Some("observation.joints".into()), ..spec(root) };
+    let e = SampleSource::open(&missing, shape).err().unwrap().to_string();
+    assert!(e.contains("no feature `observation.joints`"), "{e}");
 }
 
 #[test]

@@ -117,6 +117,7 @@ fn observation_specs() -> Vec<ObservationSpec> {
         horizon: 4,
         action_dim: 3,
         needs_depth: true,
+        proprio_dim: 0,
     };
     let camera = |image: &str, depth: &str| CameraSpec {
         image: image.into(),

@@ -101,6 +101,8 @@ pub struct GaussVlaConfig {
     pub dacot: Switch,
     pub cot_supervision: Switch,
     pub confidence_bias: Switch,
+    /// Width of the robot-state vector read as one extra backbone token; 0 (the paper) for none.
+    pub proprio_dim: usize,
 }
 
 impl Default for GaussVlaConfig {
@@ -143,6 +145,7 @@ impl GaussVlaConfig {
             dacot: Switch::ON,
             cot_supervision: Switch::ON,
             confidence_bias: Switch::ON,
+            proprio_dim: 0,
         }
     }
 
@@ -326,6 +329,7 @@ impl GaussVlaConfig {
             ("d_state", self.d_state),
             ("dt_rank", self.dt_rank),
             ("action_dim", self.action_dim),
+            ("proprio_dim", self.proprio_dim),
         ];
         for (limit, fields) in [(MAX_COUNT, &counts[..]), (MAX_WIDTH, &widths[..])] {
             if let Some((name, v)) = fields.iter().find(|(_, v)| *v > limit) {
@@ -398,9 +402,19 @@ impl GaussVlaConfig {
         }
     }
 
-    /// Backbone sequence length: 2 + visual + N_r + H.
+    /// Robot-state tokens in the sequence: 1 with `proprio_dim` > 0, else 0.
+    pub fn num_proprio_tokens(&self) -> usize {
+        usize::from(self.has_proprio())
+    }
+
+    /// Whether the policy reads the robot state (`proprio_dim` > 0).
+    pub fn has_proprio(&self) -> bool {
+        self.proprio_dim > 0
+    }
+
+    /// Backbone sequence length: 2 + proprio + visual + N_r + H.
     pub fn seq_len(&self) -> usize {
-        2 + self.num_visual_tokens() + self.num_reasoning_tokens() + self.horizon
+        2 + self.num_proprio_tokens() + self.num_visual_tokens() + self.num_reasoning_tokens() + self.horizon
     }
 
     /// Whether the Gaussian tokenizer (and so `gst.mu`, `gst.alpha`, L_GST) exists.

@@ -89,7 +89,16 @@ impl<'a> InputReader<'a> {
         let depth = self.tensor("depth", &[b, t, m, p])?;
         let intrinsics = self.shared_or_batched("intrinsics", b, &[m, 3, 3])?;
         let language = self.shared_or_batched("language", b, &[cfg.d_lang])?;
-        Ok((PolicyInputs { semantic, depth, intrinsics, language }, b))
+        let proprio = if cfg.has_proprio() {
+            Some(self.tensor("proprio", &[b, cfg.proprio_dim])?)
+        } else if self.tensors.contains_key("proprio") {
+            return Err(self.fail(
+                "tensor `proprio` given, but the model has proprio_dim = 0 (it reads no robot state)".into(),
+            ));
+        } else {
+            None
+        };
+        Ok((PolicyInputs { semantic, depth, intrinsics, language, proprio }, b))
     }
 
     fn shared_or_batched(&self, name: &str, b: usize, item: &[usize]) -> Result<Tensor> {

@@ -27,6 +27,9 @@ pub struct PolicyInputs {
     pub intrinsics: Tensor,
     /// (B, d_l) instruction embedding.
     pub language: Tensor,
+    /// (B, proprio_dim) normalised robot state of the last observation frame; present exactly
+    /// when the model has `proprio_dim` > 0.
+    pub proprio: Option<Tensor>,
 }
 
 #[derive(Debug, Clone)]
@@ -43,7 +46,7 @@ pub struct ObservationCache {
     /// μ, α and L_GST (the `gst` variant only).
     pub gst: Option<GstOutput>,
     dacot: Option<DaCotContext>,
-    /// `[e_lang ; Z_obs] + pos`: rows 1 … 1 + N_vis of the backbone input.
+    /// `[e_lang ; e_prop ; Z_obs] + pos`: rows 1 … of the backbone input before R̄.
     observation_tokens: Tensor,
     first_layer_rows: PrecomputedRows,
 }
@@ -142,8 +145,9 @@ impl GaussVla {
         let dacot = timed(Component::DaCot, || {
             self.dacot.as_ref().map(|d| d.prepare(&visual_tokens, &inputs.language)).transpose()
         })?;
-        let observation_tokens =
-            timed(Component::Embed, || self.embed.observation_tokens(&inputs.language, &visual_tokens))?;
+        let observation_tokens = timed(Component::Embed, || {
+            self.embed.observation_tokens(&inputs.language, inputs.proprio.as_ref(), &visual_tokens)
+        })?;
         let first_layer_rows =
             timed(Component::Mamba, || self.backbone.precompute_rows(&observation_tokens, 1))?;
         Ok(ObservationCache { visual_tokens, gst, dacot, observation_tokens, first_layer_rows })
@@ -156,7 +160,7 @@ impl GaussVla {
             (Some(d), Some(ctx)) => d.forward(ctx, tau).map(Some),
             _ => Ok(None),
         })?;
-        // Eq. 17: Y_τ = f_mamba(e_τ ⊕ e_lang ⊕ Z̄_obs ⊕ R̄_τ ⊕ Z̄_act)
+        // Eq. 17: Y_τ = f_mamba(e_τ ⊕ e_lang ⊕ Z̄_obs ⊕ R̄_τ ⊕ Z̄_act) (e_prop after e_lang)
         let (reasoning, sequence) = timed(Component::Embed, || -> Result<_> {
             let reasoning =
                 dacot_tokens.as_ref().map(|r| self.embed.reasoning_tokens(r)).transpose()?.flatten();

@@ -1,5 +1,6 @@
 //! Synthetic policy inputs of the right shapes (benchmarks, tests, smoke runs): Gaussian patch
-//! features, depths in [0.3, 2.0] m, a pinhole camera with a 90° field of view, Gaussian text.
+//! features, depths in [0.3, 2.0] m, a pinhole camera with a 90° field of view, Gaussian text
+//! and (with `proprio_dim` > 0) a Gaussian robot state.
 
 use candle_core::{Device, Result, Tensor};
 use rand::rngs::StdRng;
@@ -34,7 +35,13 @@ pub fn random_inputs(cfg: &GaussVlaConfig, batch: usize, seed: u64, device: &Dev
     let k_flat: Vec<f32> = (0..batch * m).flat_map(|_| k.iter().flatten().copied()).collect();
     let intrinsics = Tensor::from_vec(k_flat, (batch, m, 3, 3), device)?;
     let language = Tensor::from_vec(normal(batch * cfg.d_lang, &mut rng), (batch, cfg.d_lang), device)?;
-    Ok(PolicyInputs { semantic, depth, intrinsics, language })
+    let proprio = cfg
+        .has_proprio()
+        .then(|| {
+            Tensor::from_vec(normal(batch * cfg.proprio_dim, &mut rng), (batch, cfg.proprio_dim), device)
+        })
+        .transpose()?;
+    Ok(PolicyInputs { semantic, depth, intrinsics, language, proprio })
 }
 
 /// Random N(0, 1) tensor of a shape, reproducible from `seed`.

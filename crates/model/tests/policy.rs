@@ -22,7 +22,7 @@ fn forward_inputs(cfg: &GaussVlaConfig, b: usize) -> Result<HashMap<String, Tens
     let noise = random_normal(&[b, cfg.horizon, cfg.action_dim], 3, &dev)?;
     let tau = Tensor::from_vec((0..b).map(|i| 0.2 + 0.6 * i as f32 / b as f32).collect(), b, &dev)?;
     let z_tau = flow::interpolate(&actions, &noise, &tau)?;
-    Ok(HashMap::from([
+    let mut named = HashMap::from([
         ("semantic".to_string(), inp.semantic),
         ("depth".to_string(), inp.depth),
         ("intrinsics".to_string(), inp.intrinsics),
@@ -31,7 +31,11 @@ fn forward_inputs(cfg: &GaussVlaConfig, b: usize) -> Result<HashMap<String, Tens
         ("z_tau".to_string(), z_tau),
         ("actions".to_string(), actions),
         ("noise".to_string(), noise),
-    ]))
+    ]);
+    if let Some(state) = inp.proprio {
+        named.insert("proprio".to_string(), state);
+    }
+    Ok(named)
 }
 
 fn variants() -> Vec<GaussVlaConfig> {
@@ -41,6 +45,12 @@ fn variants() -> Vec<GaussVlaConfig> {
             out.push(GaussVlaConfig { visual_tokens: visual, dacot, ..GaussVlaConfig::tiny() });
         }
     }
+    out.push(GaussVlaConfig { proprio_dim: 4, ..GaussVlaConfig::tiny() });
+    out.push(GaussVlaConfig {
+        proprio_dim: 3,
+        visual_tokens: VisualTokens::Flat2d,
+        ..GaussVlaConfig::tiny()
+    });
     out
 }
 
@@ -130,6 +140,73 @@ fn the_sequence_length_follows_the_variant() {
     let flat = GaussVlaConfig { visual_tokens: VisualTokens::Flat2d, dacot: Switch::OFF, ..tiny };
     assert_eq!(flat.seq_len(), 2 + 2 * 16 + 4);
     assert_eq!(GaussVlaConfig::paper().seq_len(), 272);
+    let proprio = GaussVlaConfig { proprio_dim: 4, ..GaussVlaConfig::paper() };
+    assert_eq!(proprio.seq_len(), 273);
+}
+
+#[test]
+fn the_robot_state_token_is_read_and_changes_only_the_backbone() -> Result<()> {
+    let cfg = GaussVlaConfig { proprio_dim: 4, ..GaussVlaConfig::tiny() };
+    let weights = initial_weights(&cfg, 11, &Device::Cpu)?;
+    assert_eq!(weights["embed.proprio_proj.weight"].dims(), &[cfg.d_model, 4]);
+    assert_eq!(weights["embed.proprio_proj.bias"].dims(), &[cfg.d_model]);
+    assert_eq!(weights["embed.pos"].dims(), &[cfg.seq_len(), cfg.d_model]);
+    let without = initial_weights(&GaussVlaConfig::tiny(), 11, &Device::Cpu)?;
+    assert!(!without.keys().any(|k| k.contains("proprio")));
+    assert_eq!(weights.len(), without.len() + 2);
+
+    let m = model(&cfg, 11)?;
+    let dev = Device::Cpu;
+    let mut inputs = random_inputs(&cfg, 2, 3, &dev)?;
+    let z = random_normal(&[2, cfg.horizon, cfg.action_dim], 4, &dev)?;
+    let tau = Tensor::new(&[0.4f32, 0.8], &dev)?;
+    let first_obs = m.observe(&inputs)?;
+    let first = m.velocity(&first_obs, &z, &tau)?;
+    // Another state of the second sample only.
+    let state = inputs.proprio.clone().unwrap();
+    let moved = Tensor::cat(&[state.narrow(0, 0, 1)?, (state.narrow(0, 1, 1)? + 1.0)?], 0)?;
+    inputs.proprio = Some(moved);
+    let second_obs = m.observe(&inputs)?;
+    let second = m.velocity(&second_obs, &z, &tau)?;
+    let max_diff =
+        |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>() };
+    // The visual tokens and DA-CoT do not read the state; the velocity does, per sample.
+    assert_eq!(max_diff(&first_obs.visual_tokens, &second_obs.visual_tokens)?, 0.0);
+    let dacot = |o: &gaussvla_model::policy::VelocityOutput| o.dacot_tokens.clone().unwrap();
+    assert_eq!(max_diff(&dacot(&first), &dacot(&second))?, 0.0);
+    let v = |o: &gaussvla_model::policy::VelocityOutput, i| o.velocity.narrow(0, i, 1);
+    assert_eq!(max_diff(&v(&first, 0)?, &v(&second, 0)?)?, 0.0);
+    assert!(max_diff(&v(&first, 1)?, &v(&second, 1)?)? > 1e-4, "the state had no effect");
+    Ok(())
+}
+
+#[test]
+fn the_robot_state_input_is_checked_by_name_and_shape() -> Result<()> {
+    let cfg = GaussVlaConfig { proprio_dim: 4, ..GaussVlaConfig::tiny() };
+    let m = model(&cfg, 12)?;
+    let mut tensors = forward_inputs(&cfg, 2)?;
+    let err = |t: &HashMap<String, Tensor>, m: &GaussVla| {
+        run_forward(m, &InputReader::new(Path::new("in.safetensors"), t)).unwrap_err().to_string()
+    };
+    tensors.insert("proprio".into(), random_normal(&[2, 3], 1, &Device::Cpu)?);
+    let e = err(&tensors, &m);
+    assert!(e.contains("in.safetensors") && e.contains("`proprio`") && e.contains("[2, 4]"), "{e}");
+    tensors.remove("proprio");
+    let e = err(&tensors, &m);
+    assert!(e.contains("missing tensor `proprio`"), "{e}");
+    tensors
+        .insert("proprio".into(), Tensor::new(&[[0f32, 1., f32::NAN, 2.], [0., 0., 0., 0.]], &Device::Cpu)?);
+    assert!(err(&tensors, &m).contains("non-finite"));
+    // A state sent to a model without the token is refused, not silently ignored.
+    let plain = model(&GaussVlaConfig::tiny(), 12)?;
+    let mut tensors = forward_inputs(&GaussVlaConfig::tiny(), 2)?;
+    tensors.insert("proprio".into(), random_normal(&[2, 4], 1, &Device::Cpu)?);
+    assert!(err(&tensors, &plain).contains("proprio_dim = 0"));
+    // And the policy itself refuses a missing state.
+    let mut inputs = random_inputs(&cfg, 1, 1, &Device::Cpu)?;
+    inputs.proprio = None;
+    assert!(m.observe(&inputs).unwrap_err().to_string().contains("`proprio` is missing"));
+    Ok(())
 }
 
 #[test]

@@ -4,8 +4,9 @@
 //! precomputed semantic features or per-frame intrinsics where the config reads them, and the
 //! instruction under `prompt`. Every frame goes through the same preparation as in training
 //! (`gaussvla_data::camera`): flip, resize to S × S, depth at the patch centres, K through the
-//! flip and resize. Other keys (e.g. `observation.state`, which the model does not read) are
-//! ignored.
+//! flip and resize. A model with `proprio_dim` > 0 also reads the robot state under the data
+//! config's `state` key (e.g. `observation.state`, float, (proprio_dim)), normalised as in
+//! training. Other keys (the state, for a model that does not read it) are ignored.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -36,6 +37,8 @@ pub const PROMPT_CACHE_BYTES: usize = 8 << 20;
 pub const MAX_DEPTH_M: f32 = 1000.0;
 /// Largest magnitude of a precomputed semantic feature.
 pub const MAX_FEATURE_ABS: f32 = 1e6;
+/// Largest magnitude of a robot-state value (joint angles, positions in metres, grippers).
+pub const MAX_STATE_ABS: f32 = 1e6;
 
 /// One time step of all M cameras, prepared for the model.
 #[derive(Debug, Clone, PartialEq)]
@@ -54,6 +57,15 @@ pub struct PreparedObservation {
     pub intrinsics: Vec<f32>,
     /// d_l.
     pub language: Arc<Vec<f32>>,
+    /// proprio_dim, normalised (models that read the robot state).
+    pub proprio: Option<Vec<f32>>,
+}
+
+/// The robot-state key a model reads, and the normalisation of training.
+#[derive(Debug, Clone)]
+pub struct StateInput {
+    pub key: String,
+    pub normalizer: gaussvla_data::Normalizer,
 }
 
 /// One key of a request: numpy dtype (or `str`), shape (−1 where any size goes) and meaning.
@@ -94,6 +106,8 @@ pub struct ObservationSpec {
     /// The frozen encoders that turn each request's images and prompt into features, when the
     /// checkpoint was trained on them.
     pub encoders: Option<Arc<FrozenEncoders>>,
+    /// The robot state, for a model with `proprio_dim` > 0 (set by [`Self::with_state`]).
+    pub state: Option<StateInput>,
     prompts: Mutex<PromptCache>,
 }
 
@@ -161,7 +175,38 @@ impl ObservationSpec {
         if let Some(p) = &default_prompt {
             check_prompt(p).map_err(|e| format!("the default prompt: {e}"))?;
         }
-        Ok(Self { cameras, shape, semantic, default_prompt, encoders, prompts: Mutex::default() })
+        Ok(Self {
+            cameras,
+            shape,
+            semantic,
+            default_prompt,
+            encoders,
+            state: None,
+            prompts: Mutex::default(),
+        })
+    }
+
+    /// The spec with the robot-state key of a model that reads one (`shape.proprio_dim` > 0);
+    /// `normalizer` is training's for that feature.
+    pub fn with_state(mut self, state: Option<StateInput>) -> Result<Self, String> {
+        match (&state, self.shape.proprio_dim) {
+            (None, 0) => {}
+            (Some(s), dim) if s.normalizer.dim() == dim && dim > 0 => {}
+            (Some(s), dim) => {
+                return Err(format!(
+                    "the state `{}` is normalised over {} dimensions, the model's proprio_dim is {dim}",
+                    s.key,
+                    s.normalizer.dim()
+                ))
+            }
+            (None, dim) => {
+                return Err(format!(
+                    "the model reads a robot state (proprio_dim = {dim}) but data.state is not set"
+                ))
+            }
+        }
+        self.state = state;
+        Ok(self)
     }
 
     /// The keys a request carries, each with its dtype and shape (for the metadata frame).
@@ -192,6 +237,15 @@ impl ObservationSpec {
             if let Some(k) = &cam.intrinsics_feature {
                 keys.push(key(k, "<f4", &[3, 3], "intrinsics K in pixels of the sent image".into()));
             }
+        }
+        if let Some(state) = &self.state {
+            let dim = self.shape.proprio_dim as i64;
+            keys.push(key(
+                &state.key,
+                "<f4",
+                &[dim],
+                "robot state (proprio_dim), in the dataset's units".into(),
+            ));
         }
         keys.push(ObservationKey {
             required: self.default_prompt.is_none(),
@@ -332,7 +386,24 @@ impl ObservationSpec {
             let features = enc.encode_frame(&raw_images, &sensor).map_err(|e| e.to_string())?;
             frame = PreparedFrame { semantic: features.semantic, depth: features.depth };
         }
-        Ok(PreparedObservation { frame, intrinsics, language })
+        let proprio = match &self.state {
+            Some(state) => {
+                let key = state.key.as_str();
+                let a = array(key)?;
+                let dim = self.shape.proprio_dim;
+                if !a.dtype.is_float() || !(a.shape == [dim] || a.shape == [1, dim]) {
+                    return Err(format!(
+                        "`{key}`: expected the robot state as <f4 [{dim}], got {}",
+                        describe(a.dtype, &a.shape)
+                    ));
+                }
+                let mut values = bounded(key, a.to_f32(), MAX_STATE_ABS)?;
+                state.normalizer.normalize(&mut values);
+                Some(values)
+            }
+            None => None,
+        };
+        Ok(PreparedObservation { frame, intrinsics, language, proprio })
     }
 
     fn missing(&self, key: &str) -> String {
@@ -519,6 +590,11 @@ impl ObservationSpec {
                 let values: Vec<f32> = k.iter().flatten().map(|v| *v as f32).collect();
                 entries.push((Value::from(key.as_str()), NdArray::from_f32(&[3, 3], &values).to_value()));
             }
+        }
+        if let Some(state) = &self.state {
+            let values: Vec<f32> = (0..self.shape.proprio_dim).map(|_| byte() as f32 / 255.0 - 0.5).collect();
+            let array = NdArray::from_f32(&[values.len()], &values);
+            entries.push((Value::from(state.key.as_str()), array.to_value()));
         }
         entries.push((Value::from(PROMPT_KEY), Value::from(prompt)));
         Value::Map(entries)

@@ -21,7 +21,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rmpv::Value;
 
-use crate::observation::{ObservationSpec, PreparedFrame};
+use crate::observation::{ObservationSpec, PreparedFrame, StateInput};
 
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
@@ -39,6 +39,8 @@ pub struct InferInput {
     pub frames: Vec<Arc<PreparedFrame>>,
     pub intrinsics: Vec<f32>,
     pub language: Arc<Vec<f32>>,
+    /// The normalised robot state of the newest frame (models with `proprio_dim` > 0).
+    pub proprio: Option<Vec<f32>>,
 }
 
 pub struct ServedPolicy {
@@ -130,13 +132,25 @@ impl ServedPolicy {
                 dir.display()
             )));
         }
+        let norm_path = dir.join(NORMALIZATION_FILE);
+        let normalization = Normalization::load(&norm_path)
+            .map_err(|e| ServeError(format!("{}: {e}", norm_path.display())))?;
+        let state = match &train.data.state {
+            Some(key) => Some(StateInput {
+                key: key.clone(),
+                normalizer: normalization
+                    .normalizer(key)
+                    .map_err(|e| ServeError(format!("{}: {e}", norm_path.display())))?,
+            }),
+            None => None,
+        };
         let observation =
             ObservationSpec::new(train.data.cameras.clone(), shape, semantic, default_prompt, frozen)
+                .and_then(|spec| spec.with_state(state))
                 .map(Arc::new)
                 .map_err(|e| ServeError(format!("{}: {e}", train_path.display())))?;
-        let norm_path = dir.join(NORMALIZATION_FILE);
-        let normalizer = Normalization::load(&norm_path)
-            .and_then(|n| n.normalizer(&train.data.action))
+        let normalizer = normalization
+            .normalizer(&train.data.action)
             .map_err(|e| ServeError(format!("{}: {e}", norm_path.display())))?;
         if normalizer.dim() != config.action_dim {
             return Err(ServeError(format!(
@@ -169,6 +183,7 @@ impl ServedPolicy {
         let mut depth = Vec::with_capacity(b * t * m * p);
         let mut intrinsics = Vec::with_capacity(b * m * 9);
         let mut language = Vec::with_capacity(b * cfg.d_lang);
+        let mut proprio = Vec::with_capacity(b * cfg.proprio_dim);
         for input in batch {
             if input.frames.len() != t {
                 return Err(ServeError(format!(
@@ -182,6 +197,16 @@ impl ServedPolicy {
             }
             intrinsics.extend_from_slice(&input.intrinsics);
             language.extend_from_slice(&input.language);
+            match &input.proprio {
+                Some(state) if state.len() == cfg.proprio_dim => proprio.extend_from_slice(state),
+                None if cfg.proprio_dim == 0 => {}
+                _ => {
+                    return Err(ServeError(format!(
+                        "an input's robot state does not have the model's {} dimensions",
+                        cfg.proprio_dim
+                    )))
+                }
+            }
         }
         let dev = &self.device;
         let semantic = match &self.encoder {
@@ -196,6 +221,10 @@ impl ServedPolicy {
             depth: Tensor::from_vec(depth, (b, t, m, p), dev)?,
             intrinsics: Tensor::from_vec(intrinsics, (b, m, 3, 3), dev)?,
             language: Tensor::from_vec(language, (b, cfg.d_lang), dev)?,
+            proprio: cfg
+                .has_proprio()
+                .then(|| Tensor::from_vec(proprio, (b, cfg.proprio_dim), dev))
+                .transpose()?,
         };
         let noise = gaussvla_model::synthetic::random_normal(
             &[b, cfg.horizon, cfg.action_dim],

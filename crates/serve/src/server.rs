@@ -562,6 +562,7 @@ async fn session(mut ws: Ws, shared: &Shared, mut stop: watch::Receiver<bool>) -
             frames: history.iter().cloned().collect(),
             intrinsics: observation.intrinsics,
             language: observation.language,
+            proprio: observation.proprio,
         };
         let (reply, answer) = oneshot::channel();
         if shared.jobs.send(Job { input, reply }).await.is_err() {

@@ -108,6 +108,7 @@ fn the_server_runs_the_frozen_encoders_as_training_did() {
         frames: vec![std::sync::Arc::new(prepared.frame.clone())],
         intrinsics: prepared.intrinsics.clone(),
         language: prepared.language.clone(),
+        proprio: prepared.proprio.clone(),
     };
     assert_eq!(policy.infer(&[&input]).unwrap()[0].len(), model_cfg.horizon * model_cfg.action_dim);
     let handle = start(

@@ -35,12 +35,12 @@ const SEED: u64 = 11;
 /// A run directory of the tiny model trained 40 steps on generated data (built once).
 fn trained_run() -> &'static (PathBuf, TrainConfig) {
     static RUN: OnceLock<(PathBuf, TrainConfig)> = OnceLock::new();
-    RUN.get_or_init(|| train_run("default", ""))
+    RUN.get_or_init(|| train_run("default", "", ""))
 }
 
-/// Trains the example config, shortened, with `model_set` lines in `[model.set]`, under a
-/// fresh directory named by `tag`.
-fn train_run(tag: &str, model_set: &str) -> (PathBuf, TrainConfig) {
+/// Trains the example config, shortened, with `model_set` lines in `[model.set]` and
+/// `data_set` lines in `[data]`, under a fresh directory named by `tag`.
+fn train_run(tag: &str, model_set: &str, data_set: &str) -> (PathBuf, TrainConfig) {
     let dir = std::env::temp_dir().join(format!("gaussvla-serve-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -50,7 +50,7 @@ fn train_run(tag: &str, model_set: &str) -> (PathBuf, TrainConfig) {
     let text =
         std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/train-generated.toml"))
             .unwrap()
-            .replace("[data]", &format!("[model.set]\n{model_set}\n\n[data]"))
+            .replace("[data]", &format!("[model.set]\n{model_set}\n\n[data]\n{data_set}"))
             .replace("../runs/demo-data", "dataset")
             .replace("../runs/demo", "run")
             .replace("steps = 300", "steps = 40")
@@ -63,7 +63,11 @@ fn train_run(tag: &str, model_set: &str) -> (PathBuf, TrainConfig) {
 }
 
 fn server(config: ServerConfig) -> ServerHandle {
-    let policy = ServedPolicy::load(&trained_run().0, SEED, None).unwrap();
+    server_of(&trained_run().0, config)
+}
+
+fn server_of(run_dir: &Path, config: ServerConfig) -> ServerHandle {
+    let policy = ServedPolicy::load(run_dir, SEED, None).unwrap();
     start(policy, "127.0.0.1:0".parse().unwrap(), ServerConfig { log_connections: false, ..config }).unwrap()
 }
 
@@ -135,15 +139,68 @@ async fn ask_error(ws: &mut Client, request: Vec<u8>, expected: &str) {
     }
 }
 
+/// A request with the robot state of frame `t` added under `observation.state`, as stored.
+fn with_state(request: Value, root: &Path, t: usize) -> Value {
+    let ds = gaussvla_data::LeRobotDataset::open(root).unwrap();
+    let width = ds.feature(STATE).unwrap().width();
+    let state = &ds.read_feature(STATE).unwrap()[t * width..(t + 1) * width];
+    let Value::Map(mut entries) = request else { unreachable!() };
+    entries.push((Value::from(STATE), NdArray::from_f32(&[width], state).to_value()));
+    Value::Map(entries)
+}
+
+const STATE: &str = "observation.state";
+
 #[test]
 fn replies_are_training_preprocessing_then_sampling() {
     let (run_dir, cfg) = trained_run();
+    served_actions_equal_the_training_pipeline(run_dir, cfg, 7);
+}
+
+#[test]
+fn a_model_with_proprioception_reads_the_state_the_request_carries() {
+    let (run_dir, cfg) = train_run("proprio", "proprio_dim = 2", "state = \"observation.state\"");
+    served_actions_equal_the_training_pipeline(&run_dir, &cfg, 5);
+    // The state is listed in the metadata, required, and checked.
+    let policy = ServedPolicy::load(&run_dir, SEED, None).unwrap();
+    let keys = policy.observation.expected_keys();
+    assert!(keys.iter().any(|k| k.key == STATE && k.shape == [2] && k.required), "{keys:?}");
+    let handle = server_of(&run_dir, ServerConfig::default());
+    let root = cfg.data.root.clone();
+    let request = |state: Option<Value>| {
+        let Value::Map(mut entries) = dataset_request(&root, 3, generate::TASK) else { unreachable!() };
+        entries.extend(state.map(|s| (Value::from(STATE), s)));
+        packed(&Value::Map(entries))
+    };
+    runtime().block_on(async {
+        let mut ws = connect(&handle).await;
+        ask_error(&mut ws, request(None), "the request has no `observation.state`").await;
+        let wide = NdArray::from_f32(&[3], &[0.1, 0.2, 0.3]).to_value();
+        ask_error(&mut ws, request(Some(wide)), "`observation.state`: expected the robot state as <f4 [2]")
+            .await;
+        let nan = NdArray::from_f32(&[2], &[0.1, f32::NAN]).to_value();
+        ask_error(&mut ws, request(Some(nan)), "`observation.state`: element 1 is NaN").await;
+        let text = Value::from("0.1, 0.2");
+        ask_error(&mut ws, request(Some(text)), "`observation.state`: expected a numpy array").await;
+        // … and the connection still serves a good request.
+        let good = NdArray::from_f32(&[2], &[0.4, 0.6]).to_value();
+        assert!(matches!(ask(&mut ws, request(Some(good))).await, Message::Binary(_)));
+    });
+    handle.shutdown().unwrap();
+}
+
+/// The server's reply to frame `t` of the run's dataset equals the frame through the training
+/// pipeline, sampled with the server's first noise and un-normalised.
+fn served_actions_equal_the_training_pipeline(run_dir: &Path, cfg: &TrainConfig, t: usize) {
     let root = &cfg.data.root;
-    let t = 7;
-    let handle = server(ServerConfig::default());
+    let handle = server_of(run_dir, ServerConfig::default());
+    let mut request = dataset_request(root, t, generate::TASK);
+    if cfg.data.state.is_some() {
+        request = with_state(request, root, t);
+    }
     let reply = runtime().block_on(async {
         let mut ws = connect(&handle).await;
-        ask(&mut ws, packed(&dataset_request(root, t, generate::TASK))).await
+        ask(&mut ws, packed(&request)).await
     });
     let Message::Binary(reply) = reply else { panic!("expected actions, got {reply:?}") };
     let served = actions_of(&reply);
@@ -165,6 +222,9 @@ fn replies_are_training_preprocessing_then_sampling() {
         depth: Tensor::from_vec(sample.depth, (1, 1, m, p), &device).unwrap(),
         intrinsics: Tensor::from_vec(sample.intrinsics, (1, m, 3, 3), &device).unwrap(),
         language: Tensor::from_vec(sample.language, (1, model_cfg.d_lang), &device).unwrap(),
+        proprio: model_cfg
+            .has_proprio()
+            .then(|| Tensor::from_vec(sample.proprio.clone(), (1, model_cfg.proprio_dim), &device).unwrap()),
     };
     let shape_a = [1, model_cfg.horizon, model_cfg.action_dim];
     let noise_seed: u64 = StdRng::seed_from_u64(SEED).random();
@@ -468,6 +528,7 @@ fn openpi_client_from_pypi_drives_the_server() {
         frames: vec![std::sync::Arc::new(prepared.frame)],
         intrinsics: prepared.intrinsics,
         language: prepared.language,
+        proprio: prepared.proprio,
     };
     let expected = policy.infer(&[&input]).unwrap().remove(0);
     assert_eq!(served.len(), expected.len());
@@ -478,7 +539,7 @@ fn openpi_client_from_pypi_drives_the_server() {
 
 #[test]
 fn each_connection_keeps_its_last_t_obs_frames() {
-    let (run_dir, cfg) = train_run("tobs2", "t_obs = 2");
+    let (run_dir, cfg) = train_run("tobs2", "t_obs = 2", "");
     let policy = ServedPolicy::load(&run_dir, SEED, None).unwrap();
     assert_eq!(policy.config.t_obs, 2);
     let handle = start(
@@ -508,6 +569,7 @@ fn each_connection_keeps_its_last_t_obs_frames() {
             frames: window.iter().map(|&i| frame(i)).collect(),
             intrinsics: prepared[window[1]].intrinsics.clone(),
             language: prepared[window[1]].language.clone(),
+            proprio: prepared[window[1]].proprio.clone(),
         };
         let expected = policy.infer(&[&input]).unwrap().remove(0);
         for (a, b) in served[k].iter().zip(&expected) {

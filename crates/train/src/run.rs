@@ -101,6 +101,7 @@ pub fn sample_shape(cfg: &GaussVlaConfig) -> SampleShape {
         horizon: cfg.horizon,
         action_dim: cfg.action_dim,
         needs_depth: cfg.visual_tokens != VisualTokens::Flat2d,
+        proprio_dim: cfg.proprio_dim,
     }
 }
 
@@ -163,6 +164,9 @@ pub fn to_train_batch(
         depth: Tensor::from_slice(&s.depth, (b, t, m, p), device)?,
         intrinsics: Tensor::from_slice(&s.intrinsics, (b, m, 3, 3), device)?,
         language: Tensor::from_slice(&s.language, (b, shape.d_lang), device)?,
+        proprio: (shape.proprio_dim > 0)
+            .then(|| Tensor::from_slice(&s.proprio, (b, shape.proprio_dim), device))
+            .transpose()?,
         actions: Tensor::from_slice(&s.actions, (b, shape.horizon, shape.action_dim), device)?,
         action_mask: Some(Tensor::from_slice(&s.action_mask, (b, shape.horizon), device)?),
     })

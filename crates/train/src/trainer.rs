@@ -39,6 +39,8 @@ pub struct TrainBatch {
     pub intrinsics: Tensor,
     /// (B, d_l).
     pub language: Tensor,
+    /// (B, proprio_dim), normalised (models with `proprio_dim` > 0).
+    pub proprio: Option<Tensor>,
     /// (B, H, d_a), normalised.
     pub actions: Tensor,
     /// (B, H): 1 for real steps, 0 for padding past an episode's end.
@@ -48,8 +50,16 @@ pub struct TrainBatch {
 impl TrainBatch {
     /// A batch of policy inputs (semantic features) and actions.
     pub fn from_inputs(inputs: PolicyInputs, actions: Tensor, action_mask: Option<Tensor>) -> Self {
-        let PolicyInputs { semantic, depth, intrinsics, language } = inputs;
-        Self { semantic: Semantic::Features(semantic), depth, intrinsics, language, actions, action_mask }
+        let PolicyInputs { semantic, depth, intrinsics, language, proprio } = inputs;
+        Self {
+            semantic: Semantic::Features(semantic),
+            depth,
+            intrinsics,
+            language,
+            proprio,
+            actions,
+            action_mask,
+        }
     }
 }
 
@@ -259,6 +269,7 @@ impl Trainer {
             depth: batch.depth.clone(),
             intrinsics: batch.intrinsics.clone(),
             language: batch.language.clone(),
+            proprio: batch.proprio.clone(),
         })
     }
 
@@ -356,6 +367,7 @@ fn detached(inputs: &PolicyInputs) -> Result<PolicyInputs> {
         depth: inputs.depth.detach(),
         intrinsics: inputs.intrinsics.detach(),
         language: inputs.language.detach(),
+        proprio: inputs.proprio.as_ref().map(Tensor::detach),
     })
 }
 
