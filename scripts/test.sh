@@ -4,8 +4,9 @@
 #   - the Rust tests (cargo test --workspace --locked), and the model's again on the pure-Rust
 #     GEMM (GAUSSVLA_GEMM=rust) when a system BLAS made the first run use it;
 #   - the Python tests (simulator, dataset writer, evaluation loop), none skipped;
-#   - a closed-loop smoke run of the main job (scripts/metaworld.sh on one task with a tiny
-#     budget): demos → dataset check → training → serve → evaluation → results table.
+#   - a closed-loop smoke run of the MT50 job (scripts/metaworld-mt50.sh through
+#     scripts/metaworld.sh, one task of each difficulty group, proprioception on, a tiny
+#     budget): demos → dataset check → training → serve → evaluation → group table and chart.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl}
@@ -31,11 +32,21 @@ if grep -q "skipped" <<< "$out"; then
   exit 1
 fi
 
-echo "== closed-loop smoke run (scripts/metaworld.sh: reach-v3, 3 demos, 30 steps, 2 episodes)"
+echo "== closed-loop smoke run (scripts/metaworld-mt50.sh: one task per difficulty group, proprioception,"
+echo "   2 demos, 30 steps, 1 episode each)"
 smoke=$(mktemp -d)
 trap 'rm -rf "$smoke"' EXIT
-GAUSSVLA_BIN=target/debug/gaussvla TASKS=reach-v3 EPISODES=3 EVAL_EPISODES=2 STEPS=30 MAX_STEPS=60 \
-  OUT="$smoke" PORT=18765 scripts/metaworld.sh
-python3 -c "import json, sys; r = json.load(open(sys.argv[1])); assert r['overall']['episodes'] == 2, r['overall']" \
-  "$smoke/gst/eval/results.json"
+GAUSSVLA_BIN=target/debug/gaussvla TASKS=reach-v3,coffee-push-v3,pick-place-v3,stick-push-v3 EPISODES=2 \
+  EVAL_EPISODES=1 STEPS=30 MAX_STEPS=40 DEMO_MAX_STEPS=150 OUT="$smoke" PORT=18765 RUNS=gst-proprio \
+  scripts/metaworld-mt50.sh
+python3 - "$smoke" <<'PY'
+import json, os, sys
+out = sys.argv[1]
+r = json.load(open(f"{out}/gst-proprio/eval/results.json"))
+assert r["overall"]["episodes"] == 4 and sorted(r["per_group"]) == ["easy", "hard", "medium", "very_hard"], r["overall"]
+meta = r["server_metadata"]
+assert meta["proprio_dim"] == 4 and meta["observation_keys"]["observation.state"]["shape"] == [4], meta
+for f in ("gst-proprio/eval/mt50.png", "mt50.png", "mt50.md"):
+    assert os.path.getsize(f"{out}/{f}") > 0, f
+PY
 echo "test.sh: all tests passed"

@@ -256,6 +256,7 @@ impl ServedPolicy {
             (Value::from("t_obs"), Value::from(cfg.t_obs as u64)),
             (Value::from("image_size"), Value::from(cfg.image_size as u64)),
             (Value::from("visual_tokens"), Value::from(cfg.visual_tokens.name())),
+            (Value::from("proprio_dim"), Value::from(cfg.proprio_dim as u64)),
             (Value::from("euler_steps"), Value::from(cfg.euler_steps as u64)),
             (Value::from("max_message_bytes"), Value::from(max_message_bytes as u64)),
         ])
