@@ -125,6 +125,30 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Linear probes of the simulator state from a trained run's representations (flat 2D
+    /// patch features, pooled GST tokens, DA-CoT tokens) and the correlation of the learned
+    /// opacity α with a depth-uncertainty proxy (the paper's supplementary tables).
+    Probe {
+        /// A checkpoint directory, or a run directory (its `latest` checkpoint).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// The dataset to probe (default: the run's `data.root`).
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+        /// Frames probed at most (every k-th frame of every episode).
+        #[arg(long, default_value_t = 5000)]
+        frames: usize,
+        /// Seed of the episode split (80% fit, 20% held out).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// A target `label=FEATURE[a:b]` or `label=|FEATURE[a:b]-FEATURE[c:d]|` (repeatable;
+        /// default: Meta-World's end-effector, object, gripper-object distance and goal).
+        #[arg(long = "target")]
+        targets: Vec<String>,
+        /// Output directory for probe.md and probe.json (default: CHECKPOINT/probe).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Parameters per module, sequence length and FLOPs of a checkpoint or preset.
     Info {
         #[arg(long, conflicts_with = "preset")]
@@ -228,6 +252,29 @@ fn run(cli: Cli) -> Result<()> {
             let tensors = synthetic_inputs(&cfg, batch, seed, &device)?;
             checkpoint::save_tensors(&out, &tensors)?;
             println!("wrote {} (synthetic inputs, batch {batch})", out.display());
+        }
+        Command::Probe { checkpoint, dataset, frames, seed, targets, out } => {
+            use gaussvla_train::probe::{probe, ProbeOptions, ProbeTarget};
+            let targets = if targets.is_empty() {
+                ProbeTarget::metaworld()
+            } else {
+                targets
+                    .iter()
+                    .map(|t| ProbeTarget::parse(t))
+                    .collect::<Result<_, _>>()
+                    .map_err(anyhow::Error::msg)?
+            };
+            anyhow::ensure!(frames >= 10, "--frames must be at least 10");
+            let dir = gaussvla_serve::runtime::resolve_checkpoint(&checkpoint)?;
+            let report = probe(&dir, &ProbeOptions { dataset, frames, seed, targets })?;
+            let out = out.unwrap_or_else(|| checkpoint.join("probe"));
+            std::fs::create_dir_all(&out).map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
+            let markdown = report.markdown();
+            checkpoint::write_text_atomic(&out.join("probe.md"), &markdown)?;
+            let json = serde_json::to_string_pretty(&report)?;
+            checkpoint::write_text_atomic(&out.join("probe.json"), &(json + "\n"))?;
+            print!("{markdown}");
+            println!("\nwrote {}/probe.md and probe.json", out.display());
         }
         Command::Bench(args) => bench::run(args, &device)?,
         Command::Serve(args) => serve::serve(args)?,

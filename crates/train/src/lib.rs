@@ -6,6 +6,7 @@ pub mod config;
 pub mod ema;
 pub mod features;
 pub mod plot;
+pub mod probe;
 pub mod run;
 pub mod schedule;
 pub mod trainer;

@@ -63,6 +63,28 @@ impl TrainBatch {
     }
 }
 
+impl TrainBatch {
+    /// The policy inputs of the batch: pixels go through `encoder` (the run's patch encoder).
+    pub fn policy_inputs(&self, encoder: Option<&PatchEncoder>) -> Result<PolicyInputs> {
+        let semantic = match &self.semantic {
+            Semantic::Features(f) => f.clone(),
+            Semantic::Pixels(px) => {
+                let encoder = encoder.ok_or_else(|| {
+                    candle_core::Error::Msg("a batch of pixels needs a patch encoder".into())
+                })?;
+                encoder.encode_observations(px)?
+            }
+        };
+        Ok(PolicyInputs {
+            semantic,
+            depth: self.depth.clone(),
+            intrinsics: self.intrinsics.clone(),
+            language: self.language.clone(),
+            proprio: self.proprio.clone(),
+        })
+    }
+}
+
 /// Validation metrics of one batch.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ValStats {
@@ -255,22 +277,7 @@ impl Trainer {
 
     /// The policy inputs of a batch: pixels go through the patch encoder.
     pub fn policy_inputs(&self, batch: &TrainBatch) -> Result<PolicyInputs> {
-        let semantic = match &batch.semantic {
-            Semantic::Features(f) => f.clone(),
-            Semantic::Pixels(px) => {
-                let encoder = self.encoder.as_ref().ok_or_else(|| {
-                    candle_core::Error::Msg("a batch of pixels needs a trainer with a patch encoder".into())
-                })?;
-                encoder.encode_observations(px)?
-            }
-        };
-        Ok(PolicyInputs {
-            semantic,
-            depth: batch.depth.clone(),
-            intrinsics: batch.intrinsics.clone(),
-            language: batch.language.clone(),
-            proprio: batch.proprio.clone(),
-        })
+        batch.policy_inputs(self.encoder.as_ref())
     }
 
     /// The total loss of a batch, with τ and ε drawn from `rng`.

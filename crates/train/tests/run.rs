@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use gaussvla_data::generate::{self, GenerateSpec};
 use gaussvla_train::config::TrainConfig;
+use gaussvla_train::probe::{probe, ProbeOptions, ProbeTarget};
 use gaussvla_train::run::{run, RunOptions, LATEST_FILE, METRICS_FILE, PLOT_FILE};
 
 fn fresh(tag: &str) -> PathBuf {
@@ -94,6 +95,52 @@ fn the_tiny_model_learns_to_read_the_images() {
     // A finished run is not silently overwritten.
     let e = run(&cfg, &RunOptions { quiet: true, ..Default::default() }).unwrap_err().to_string();
     assert!(e.contains("holds an earlier run; pass --resume"), "{e}");
+
+    // The probes of the trained run: the square's position (the state) from each stage.
+    let ckpt = out.join("checkpoints/step-0000400");
+    let targets = vec![
+        ProbeTarget::parse("square=observation.state[0:2]").unwrap(),
+        ProbeTarget::parse("from origin=|observation.state[0:2]-observation.state[0:2]|").unwrap(),
+    ];
+    let opts = ProbeOptions { dataset: None, frames: 300, seed: 1, targets };
+    let report = probe(&ckpt, &opts).unwrap();
+    let names: Vec<&str> = report.representations.iter().map(|r| r.name.as_str()).collect();
+    assert_eq!(names, ["flat 2D patch features", "pooled GST tokens", "DA-CoT tokens R_τ"]);
+    assert_eq!(report.scores.len(), 6);
+    let probed = report.frames_fit + report.frames_test;
+    assert!((150..=300).contains(&probed), "{probed} frames probed");
+    for s in &report.scores {
+        match s.target.as_str() {
+            // A constant target (a distance of a point to itself) has no variance to explain.
+            "from origin" => assert!(s.r2.is_nan(), "{s:?}"),
+            _ => assert!(s.r2.is_finite() && s.r2 <= 1.0, "{s:?}"),
+        }
+    }
+    // The GST's tokens carry the square's 3D position: a linear read-out explains most of it.
+    let gst = report
+        .scores
+        .iter()
+        .find(|s| s.target == "square" && s.representation == "pooled GST tokens")
+        .unwrap();
+    eprintln!("{}", report.markdown());
+    assert!(gst.r2 > 0.5, "{gst:?}");
+    let patches = probed * 2 * 16;
+    assert!(
+        report.opacity.iter().all(|c| c.patches == patches && c.pearson.abs() <= 1.0),
+        "{:?}",
+        report.opacity
+    );
+    // Bad targets are named before anything runs.
+    let bad = ProbeOptions {
+        targets: vec![ProbeTarget::parse("x=observation.state[0:5]").unwrap()],
+        ..opts.clone()
+    };
+    let e = probe(&ckpt, &bad).unwrap_err().to_string();
+    assert!(e.contains("feature `observation.state` has 2 values, the range 0:5 does not fit"), "{e}");
+    let bad =
+        ProbeOptions { targets: vec![ProbeTarget::parse("x=observation.joints[0:1]").unwrap()], ..opts };
+    let e = probe(&ckpt, &bad).unwrap_err().to_string();
+    assert!(e.contains("no feature `observation.joints`"), "{e}");
 }
 
 #[test]
