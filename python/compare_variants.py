@@ -6,6 +6,8 @@ first with a 95% interval (Newcombe's method from the two Wilson intervals; it c
 as independent, so it covers evaluation noise, not the spread between training seeds, which
 the per-seed rates show). Reads RUNS/NAME/eval/results.json as python/eval_metaworld.py writes
 it, NAME being the variant for seed 0 and VARIANT-seedS otherwise (as scripts/metaworld.sh).
+With `--by group` the rows are the difficulty groups (MT50: easy, medium, hard, very_hard),
+each with its difference from the first variant.
 
 Example:
     python compare_variants.py --runs ../runs/metaworld --variants gst,flat2d,nodacot --seeds 0,1
@@ -44,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", required=True, help="comma-separated variant names; the first is the reference")
     p.add_argument("--seeds", default="0", help="comma-separated training seeds to pool (default 0)")
     p.add_argument("--out", type=Path, help="also write the table here (markdown)")
+    p.add_argument("--by", choices=["task", "group"], default="task", help="rows per task (default) or per difficulty group")
     args = p.parse_args(argv)
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -63,12 +66,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"compare_variants: variant {v} was evaluated on other tasks", file=sys.stderr)
             return 1
 
-    def pooled(v: str, task: str | None = None) -> tuple[int, int]:
-        parts = [r["overall"] if task is None else r["per_task"][task] for r in results[v]]
+    table = "per_task" if args.by == "task" else "per_group"
+    rows = tasks if args.by == "task" else list(results[variants[0]][0]["per_group"])
+
+    def pooled(v: str, row: str | None = None) -> tuple[int, int]:
+        parts = [r["overall"] if row is None else r[table][row] for r in results[v]]
         return sum(p["successes"] for p in parts), sum(p["episodes"] for p in parts)
 
-    lines = ["| task | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
-    for t in tasks:
+    lines = [f"| {args.by} | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
+    for t in rows:
         lines.append(f"| {t} | " + " | ".join(cell(*pooled(v, t)) for v in variants) + " |")
     lines.append("| **all** | " + " | ".join(f"**{cell(*pooled(v))}**" for v in variants) + " |")
     if len(seeds) > 1:
@@ -80,6 +86,10 @@ def main(argv: list[str] | None = None) -> int:
     for v in variants[1:]:
         d, lo, hi = newcombe_difference(*pooled(ref), *pooled(v))
         lines.append(f"- {v} − {ref}: {d:+.1%} (95% interval {lo:+.1%} to {hi:+.1%}, Newcombe)")
+        if args.by == "group":
+            for g in rows:
+                d, lo, hi = newcombe_difference(*pooled(ref, g), *pooled(v, g))
+                lines.append(f"  - {g}: {d:+.1%} ({lo:+.1%} to {hi:+.1%})")
     text = "\n".join(lines) + "\n"
     print(text, end="")
     if args.out:

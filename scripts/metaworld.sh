@@ -18,7 +18,8 @@
 # nodacot), PROPRIO (0 | 1: proprio_dim = 4 from observation.state; runs are named
 # VARIANT-proprio), SEED (training seed), OUT (runs/metaworld), PORT (8765), MAX_STEPS (per
 # evaluation episode), DEMO_MAX_STEPS (per demonstration; MAX_STEPS), REPLAN (actions executed
-# per request), TRAIN_CONFIG (the template, examples/train-metaworld.toml), GAUSSVLA_BIN (a
+# per request), TRAIN_CONFIG (the template, examples/train-metaworld.toml), MODEL_SET (more
+# `[model.set]` fields, `;`-separated, e.g. "d_model = 64; mamba_layers = 4"), GAUSSVLA_BIN (a
 # built `gaussvla` to use instead of the release build). scripts/metaworld-mt50.sh runs all 50
 # tasks with these.
 set -euo pipefail
@@ -51,6 +52,7 @@ case "$PROPRIO" in
      state_set='state = "observation.state"' ;;
   *) echo "metaworld.sh: PROPRIO must be 0 or 1, not '$PROPRIO'" >&2; exit 2 ;;
 esac
+[[ -z ${MODEL_SET:-} ]] || variant_set="$variant_set"$'\n'"${MODEL_SET//;/$'\n'}"
 
 start=$(date +%s)
 stage() { echo; echo "== [$(( $(date +%s) - start )) s] $*"; }

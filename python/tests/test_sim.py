@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import io
+import contextlib
 import json
 import subprocess
 import sys
@@ -319,6 +320,55 @@ class ChartTest(unittest.TestCase):
         # The paper's average is the mean of its four group rates (not weighted by tasks).
         for paper in plot_mt50.PAPER_TABLE2.values():
             self.assertLessEqual(abs(np.mean([paper[g] for g in GROUPS]) - paper["average"]), 0.05 + 1e-9)
+
+
+class CompareTest(unittest.TestCase):
+    def test_group_rows_and_their_differences(self):
+        import contextlib
+
+        import compare_variants
+
+        with tempfile.TemporaryDirectory() as tmp:
+            for name, rates in [("a", {"easy": 0.5, "medium": 0.5, "hard": 0.5, "very_hard": 0.5}),
+                                ("b", {"easy": 1.0, "medium": 0.5, "hard": 0.0, "very_hard": 0.5})]:
+                (Path(tmp) / name / "eval").mkdir(parents=True)
+                (Path(tmp) / name / "eval" / "results.json").write_text(json.dumps(synthetic_results(rates)))
+            out = Path(tmp) / "cmp.md"
+            with contextlib.redirect_stdout(io.StringIO()):
+                code = compare_variants.main(["--runs", tmp, "--variants", "a,b", "--by", "group", "--out", str(out)])
+            self.assertEqual(code, 0)
+            text = out.read_text()
+            self.assertIn("| group | a | b |", text)
+            self.assertIn("| easy | 140/280 (50%", text)
+            self.assertIn("| hard | 30/60 (50%, 38%–62%) | 0/60 (0%, 0%–6%) |", text)
+            self.assertIn("  - easy: +50.0%", text)
+            self.assertIn("  - hard: -50.0%", text)
+            self.assertIn("  - medium: +0.0%", text)
+
+
+class ResumeTest(unittest.TestCase):
+    def test_resume_keeps_complete_tasks_with_the_same_settings_only(self):
+        import eval_metaworld
+
+        with tempfile.TemporaryDirectory() as tmp:
+            argv = ["--policy", "expert", "--tasks", "reach-v3,push-v3", "--episodes-per-task", "2", "--out", tmp]
+            args = eval_metaworld.parse_args(argv + ["--resume"])
+            episodes = [{"task": "reach-v3", "episode": k, "seed": 1000 + k, "success": True, "steps": 40,
+                         "wall_s": 0.1} for k in range(2)] + [
+                {"task": "push-v3", "episode": 0, "seed": 1000, "success": False, "steps": 200, "wall_s": 0.1}]
+            settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+            (Path(tmp) / "results.json").write_text(json.dumps({"settings": settings, "episodes": episodes}))
+            with contextlib.redirect_stdout(io.StringIO()):
+                kept = eval_metaworld.resumable_episodes(args)
+                # push-v3 has one of its two episodes: it is evaluated again.
+                self.assertEqual([e["task"] for e in kept], ["reach-v3", "reach-v3"])
+                other = eval_metaworld.parse_args(argv + ["--resume", "--max-steps", "100"])
+                self.assertEqual(eval_metaworld.resumable_episodes(other), [])
+                # The port, videos and output directory may differ.
+                moved = eval_metaworld.parse_args(argv + ["--resume", "--port", "9999", "--videos", "0"])
+                self.assertEqual(len(eval_metaworld.resumable_episodes(moved)), 2)
+                fresh = eval_metaworld.parse_args(argv)
+                self.assertEqual(eval_metaworld.resumable_episodes(fresh), [])
 
 
 class IntervalTest(unittest.TestCase):
