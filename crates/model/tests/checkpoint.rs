@@ -25,6 +25,16 @@ fn err_of(dir: &Path) -> String {
 fn save_then_load_gives_bit_identical_outputs() -> anyhow_free::R {
     let dir = tempdir("roundtrip");
     let cfg = GaussVlaConfig::tiny();
+    // With the robot-state token too: config, tensor and outputs round-trip.
+    let proprio = GaussVlaConfig { proprio_dim: 4, ..cfg.clone() };
+    let weights = initial_weights(&proprio, 3, &Device::Cpu)?;
+    let before = outputs(&checkpoint::policy_from_weights(&proprio, &weights, &Device::Cpu)?, &proprio)?;
+    checkpoint::save(&dir, &proprio, &weights, DType::F32)?;
+    let loaded = Checkpoint::load(&dir, &Device::Cpu)?;
+    assert_eq!(loaded.config, proprio);
+    assert!(loaded.weights.contains_key("embed.proprio_proj.weight"));
+    assert_eq!(before, outputs(&loaded.policy(&Device::Cpu)?, &proprio)?);
+
     let weights = initial_weights(&cfg, 3, &Device::Cpu)?;
     let before = outputs(&checkpoint::policy_from_weights(&cfg, &weights, &Device::Cpu)?, &cfg)?;
     checkpoint::save(&dir, &cfg, &weights, DType::F32)?;
@@ -93,6 +103,12 @@ fn a_checkpoint_of_another_variant_is_rejected_by_name() -> anyhow_free::R {
     let msg = err_of(&dir);
     assert!(msg.contains("missing tensor `flat.proj.weight`"), "{msg}");
     assert!(msg.contains("unexpected tensor `gst.param_head.fc1.weight`"), "{msg}");
+    // A config that reads the robot state, over weights without its token.
+    let proprio = GaussVlaConfig { proprio_dim: 4, ..GaussVlaConfig::tiny() };
+    checkpoint::save(&dir, &proprio, &weights, DType::F32)?;
+    let msg = err_of(&dir);
+    assert!(msg.contains("missing tensor `embed.proprio_proj.weight` (expected shape [32, 4])"), "{msg}");
+    assert!(msg.contains("tensor `embed.pos` has shape [24, 32], expected [25, 32]"), "{msg}");
     Ok(())
 }
 
@@ -165,6 +181,13 @@ fn config_json_missing_fields_take_paper_defaults() {
     assert_eq!(cfg.gst_queries, 16);
     let err = cfg.set("gst_querys=16").unwrap_err().to_string();
     assert!(err.contains("unknown field `gst_querys`"), "{err}");
+    // proprio_dim: 0 by default (configs written before it load unchanged), bounded, typed.
+    assert_eq!(GaussVlaConfig::from_json_str("{}").unwrap().proprio_dim, 0);
+    assert_eq!(GaussVlaConfig::from_json_str(r#"{"proprio_dim": 7}"#).unwrap().seq_len(), 273);
+    let err = GaussVlaConfig::from_json_str(r#"{"proprio_dim": 1000000}"#).unwrap_err().to_string();
+    assert!(err.contains("`proprio_dim` is 1000000; at most 65536"), "{err}");
+    let err = GaussVlaConfig::from_json_str(r#"{"proprio_dim": -1}"#).unwrap_err().to_string();
+    assert!(err.contains("field `proprio_dim` = -1"), "{err}");
 }
 
 fn tempdir(tag: &str) -> std::path::PathBuf {
