@@ -30,9 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
+from gaussvla_sim.cli import check_steps_and_tasks
 from gaussvla_sim.metaworld_env import MAX_PATH_LENGTH, MetaWorldTask
 from gaussvla_sim.stats import wilson_interval
-from gaussvla_sim.tasks import GROUPS, TASKS, resolve_tasks
+from gaussvla_sim.tasks import GROUPS, TASKS
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -46,16 +47,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--jobs", type=int, default=1, help="tasks run in parallel processes (default 1)")
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
     args = p.parse_args(argv)
-    if not 1 <= args.max_steps <= MAX_PATH_LENGTH:
-        p.error(f"--max-steps must be in 1..{MAX_PATH_LENGTH}")
+    check_steps_and_tasks(p, args)
     if args.extend_to is not None and not args.max_steps < args.extend_to <= MAX_PATH_LENGTH:
         p.error(f"--extend-to must be in {args.max_steps + 1}..{MAX_PATH_LENGTH}")
     if args.seeds < 1 or args.jobs < 1:
         p.error("need --seeds >= 1 and --jobs >= 1")
-    try:
-        args.tasks = resolve_tasks(args.tasks)
-    except ValueError as e:
-        p.error(str(e))
     return args
 
 

@@ -19,16 +19,22 @@ def add_episode_arguments(p: argparse.ArgumentParser, default_seed: int) -> None
     p.add_argument("--cameras", default=",".join(DEFAULT_CAMERAS), help=f"comma-separated cameras (default {','.join(DEFAULT_CAMERAS)})")
 
 
-def parse_episode_arguments(p: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
-    """Parses, checks the shared options, resolves task groups and splits the camera list."""
-    args = p.parse_args(argv)
+def check_steps_and_tasks(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """--max-steps within Meta-World's episode limit; --tasks (names, groups, all) resolved to
+    task names in place. Errors go through `p.error`."""
     if not 1 <= args.max_steps <= MAX_PATH_LENGTH:
         p.error(f"--max-steps must be in 1..{MAX_PATH_LENGTH}")
-    if args.episodes_per_task < 1 or args.image_size < 8:
-        p.error("need --episodes-per-task >= 1 and --image-size >= 8")
     try:
         args.tasks = resolve_tasks(args.tasks)
     except ValueError as e:
         p.error(str(e))
+
+
+def parse_episode_arguments(p: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parses, checks the shared options, resolves task groups and splits the camera list."""
+    args = p.parse_args(argv)
+    if args.episodes_per_task < 1 or args.image_size < 8:
+        p.error("need --episodes-per-task >= 1 and --image-size >= 8")
+    check_steps_and_tasks(p, args)
     args.cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
     return args
