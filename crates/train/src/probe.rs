@@ -434,6 +434,7 @@ pub struct Ridge {
 
 impl Ridge {
     /// Fits rows `rows` (indices into `x`, `y`) with penalty λ = `factor` · n.
+    #[allow(clippy::needless_range_loop)] // the triangle of XᵀX, indexed as written
     pub fn fit<'a>(
         rows: &[usize],
         x: &dyn Fn(usize) -> &'a [f64],
@@ -531,6 +532,7 @@ impl Ridge {
 }
 
 /// Solves A·X = B for a symmetric positive definite A by Cholesky; None if A is not.
+#[allow(clippy::needless_range_loop)] // triangular factor and substitutions, indexed as written
 fn solve_spd(mut a: Vec<Vec<f64>>, b: Vec<Vec<f64>>) -> Option<Vec<Vec<f64>>> {
     let d = a.len();
     for j in 0..d {
