@@ -237,7 +237,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError
     except ValueError:
         p.error("--size must be WIDTHxHEIGHT, both at least 200")
-    runs = load_runs(args.runs)
+    try:
+        runs = load_runs(args.runs)
+    except (OSError, ValueError, KeyError) as e:
+        p.error(f"cannot read a results file ({type(e).__name__}: {e}); give label=path of an eval_metaworld.py results.json")
     draw_chart(runs, args.out, size)
     table = markdown_table(runs)
     if args.md:

@@ -12,7 +12,11 @@
 #
 #   scripts/metaworld-mt50.sh                              # the main run: gst with proprioception
 #   RUNS=gst-proprio,gst,flat2d-proprio scripts/metaworld-mt50.sh   # with the ablations
+#   MODEL_SET= OUT=runs/mt50-tiny scripts/metaworld-mt50.sh         # the `tiny` dimensions
 #
+# The model: the `tiny` preset of examples/train-metaworld-mt50.toml widened by MODEL_SET (default
+# below: d = 64, 4 Mamba layers, 16 GST queries per camera; 0.38 M policy parameters), which scored
+# higher than `tiny` within the time budget (docs/experiments/metaworld-mt50.md).
 # RUNS: comma-separated VARIANT[-proprio] names (VARIANT: gst | flat2d | nodacot). Other settings
 # as scripts/metaworld.sh (SEED, STEPS, EPISODES, EVAL_EPISODES, MAX_STEPS, DEMO_MAX_STEPS,
 # TASKS, OUT, TRAIN_CONFIG, GAUSSVLA_BIN); the defaults below.
@@ -29,6 +33,7 @@ export DEMO_MAX_STEPS=${DEMO_MAX_STEPS:-300}
 export OUT=${OUT:-runs/mt50}
 export TRAIN_CONFIG=${TRAIN_CONFIG:-examples/train-metaworld-mt50.toml}
 RUNS=${RUNS:-gst-proprio}
+export MODEL_SET=${MODEL_SET-"d_model = 64; d_gst = 64; d_cot = 64; d_inner = 128; dt_rank = 4; d_sem = 64; mamba_layers = 4; gst_queries = 16"}
 SEED=${SEED:-0}
 
 start=$(date +%s)
