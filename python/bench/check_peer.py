@@ -47,6 +47,9 @@ VARIANTS = [
     ("paper flat2d", "paper", ["visual_tokens=flat2d"], "f32"),
     ("paper dacot=off", "paper", ["dacot=off"], "f32"),
     ("paper proprio_dim=4", "paper", ["proprio_dim=4"], "f32"),
+    ("tiny gst_frame=world", "tiny", ["gst_frame=world"], "f32"),
+    ("tiny gst_frame=world proprio_dim=3 dacot=off", "tiny", ["gst_frame=world", "proprio_dim=3", "dacot=off"], "f32"),
+    ("paper gst_frame=world", "paper", ["gst_frame=world"], "f32"),
 ]
 
 

@@ -33,12 +33,13 @@ pub fn report(cfg: &GaussVlaConfig, weights: Option<&HashMap<String, Tensor>>) -
     let mut out = String::new();
     writeln!(
         out,
-        "configuration: visual_tokens={} dacot={} cot_supervision={} confidence_bias={} proprio_dim={}",
+        "configuration: visual_tokens={} dacot={} cot_supervision={} confidence_bias={} proprio_dim={} gst_frame={}",
         cfg.visual_tokens.name(),
         on_off(cfg.dacot.is_on()),
         on_off(cfg.cot_supervision.is_on()),
         on_off(cfg.confidence_bias.is_on()),
-        cfg.proprio_dim
+        cfg.proprio_dim,
+        cfg.gst_frame.name()
     )?;
     let state = if cfg.has_proprio() { " + 1 robot-state" } else { "" };
     writeln!(

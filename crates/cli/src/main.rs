@@ -364,6 +364,7 @@ fn synthetic_inputs(
     ]
     .into_iter()
     .chain(inputs.proprio.map(|p| ("proprio", p)))
+    .chain(inputs.extrinsics.map(|e| ("extrinsics", e)))
     .map(|(k, v)| (k.to_string(), v))
     .collect())
 }

@@ -37,6 +37,25 @@ impl VisualTokens {
     }
 }
 
+/// The frame of the Gaussian means' Fourier features (MODEL.md §3, §7).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GstFrame {
+    /// Each camera's own frame (the paper).
+    Camera,
+    /// A frame shared by all cameras, from their camera-to-world extrinsics.
+    World,
+}
+
+impl GstFrame {
+    pub fn name(self) -> &'static str {
+        match self {
+            GstFrame::Camera => "camera",
+            GstFrame::World => "world",
+        }
+    }
+}
+
 /// An on/off switch. Written as `"on"` / `"off"`; `true` / `false` are accepted on reading.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Switch(pub bool);
@@ -103,6 +122,8 @@ pub struct GaussVlaConfig {
     pub confidence_bias: Switch,
     /// Width of the robot-state vector read as one extra backbone token; 0 (the paper) for none.
     pub proprio_dim: usize,
+    /// The frame of the means' Fourier features: `camera` (the paper) or `world`.
+    pub gst_frame: GstFrame,
 }
 
 impl Default for GaussVlaConfig {
@@ -146,6 +167,7 @@ impl GaussVlaConfig {
             cot_supervision: Switch::ON,
             confidence_bias: Switch::ON,
             proprio_dim: 0,
+            gst_frame: GstFrame::Camera,
         }
     }
 
@@ -415,6 +437,11 @@ impl GaussVlaConfig {
     /// Backbone sequence length: 2 + proprio + visual + N_r + H.
     pub fn seq_len(&self) -> usize {
         2 + self.num_proprio_tokens() + self.num_visual_tokens() + self.num_reasoning_tokens() + self.horizon
+    }
+
+    /// Whether the policy reads camera extrinsics: world-frame Gaussians (the `gst` variant).
+    pub fn needs_extrinsics(&self) -> bool {
+        self.has_gst() && self.gst_frame == GstFrame::World
     }
 
     /// Whether the Gaussian tokenizer (and so `gst.mu`, `gst.alpha`, L_GST) exists.

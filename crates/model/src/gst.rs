@@ -36,6 +36,8 @@ pub struct GaussianSpatialTokenizer {
     fourier_bands: usize,
     workspace_radius: f64,
     confidence_bias: bool,
+    /// Fourier features of world-frame means (`gst_frame = world`).
+    world_frame: bool,
 }
 
 impl GaussianSpatialTokenizer {
@@ -55,11 +57,19 @@ impl GaussianSpatialTokenizer {
             fourier_bands: cfg.fourier_bands,
             workspace_radius: cfg.workspace_radius,
             confidence_bias: cfg.confidence_bias.is_on(),
+            world_frame: cfg.gst_frame == crate::config::GstFrame::World,
         })
     }
 
-    /// `semantic` (B, T, M, P, d_s), `depth` (B, T, M, P), `rays` = K⁻¹·u_r (B, M, P, 3).
-    pub fn forward(&self, semantic: &Tensor, depth: &Tensor, rays: &Tensor) -> Result<GstOutput> {
+    /// `semantic` (B, T, M, P, d_s), `depth` (B, T, M, P), `rays` = K⁻¹·u_r (B, M, P, 3), and
+    /// with `gst_frame = world` the camera-to-world `extrinsics` (B, M, 4, 4).
+    pub fn forward(
+        &self,
+        semantic: &Tensor,
+        depth: &Tensor,
+        rays: &Tensor,
+        extrinsics: Option<&Tensor>,
+    ) -> Result<GstOutput> {
         let (b, t, m, p, _) = semantic.dims5()?;
         // Eq. 3: d̃ = λ_d·d + β_d
         let depth_corr = depth.broadcast_mul(&self.depth_scale)?.broadcast_add(&self.depth_shift)?;
@@ -75,7 +85,21 @@ impl GaussianSpatialTokenizer {
         let mu = (centres + (delta_mu.tanh()? * self.workspace_radius)?)?;
         // Eq. 8 (σ = exp(η)) enters the tokens through η itself.
         // Eq. 10: g = [f ⊕ γ(μ) ⊕ η]; G̃ = G·W_in
-        let geo = Tensor::cat(&[semantic, &self.fourier_encoding(&mu)?, &eta], 4)?;
+        let mu_features = match (self.world_frame, extrinsics) {
+            // MODEL.md §3, world frame: μʷ = R_m·μ + t_m before the Fourier features.
+            (true, Some(ext)) => {
+                let rotation = ext.narrow(2, 0, 3)?.narrow(3, 0, 3)?.unsqueeze(1)?.unsqueeze(3)?; // (B,1,M,1,3,3)
+                let translation =
+                    ext.narrow(2, 0, 3)?.narrow(3, 3, 1)?.squeeze(3)?.unsqueeze(1)?.unsqueeze(3)?;
+                mu.unsqueeze(4)?.broadcast_mul(&rotation)?.sum(5)?.broadcast_add(&translation)?
+            }
+            (false, None) => mu.clone(),
+            (true, None) => candle_core::bail!("gst_frame = world: the camera `extrinsics` are missing"),
+            (false, Some(_)) => {
+                candle_core::bail!("`extrinsics` given, but the model has gst_frame = camera")
+            }
+        };
+        let geo = Tensor::cat(&[semantic, &self.fourier_encoding(&mu_features)?, &eta], 4)?;
         let images = b * t * m;
         let geo = self.in_proj.forward(&geo.reshape((images, p, ()))?)?;
         // Eq. 11: Ẑ = softmax(LN₁(Q)W_Q (G̃W_K)ᵀ/√d + 1·log αᵀ) G̃W_V
@@ -228,7 +252,7 @@ mod tests {
             GaussianSpatialTokenizer::new(&cfg, VarBuilder::from_tensors(w, DType::F32, &dev).pp("gst"))?;
         let inputs = crate::synthetic::random_inputs(&cfg, 1, 3, &dev)?;
         let rays = patch_rays(&inputs.intrinsics, cfg.patch_grid(), cfg.patch_size)?;
-        let out = gst.forward(&inputs.semantic, &inputs.depth, &rays)?;
+        let out = gst.forward(&inputs.semantic, &inputs.depth, &rays, None)?;
         let expected = ((inputs.depth * 2.0)? + 0.1)?.unsqueeze(4)?.broadcast_mul(&rays.unsqueeze(1)?)?;
         let diff = (&out.mu - expected)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
         assert!(diff < 1e-6, "{diff}");

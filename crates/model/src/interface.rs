@@ -98,7 +98,20 @@ impl<'a> InputReader<'a> {
         } else {
             None
         };
-        Ok((PolicyInputs { semantic, depth, intrinsics, language, proprio }, b))
+        let extrinsics = if cfg.needs_extrinsics() {
+            let e = self.shared_or_batched("extrinsics", b, &[m, 4, 4])?;
+            check_extrinsics(&e).map_err(|m| self.fail(format!("tensor `extrinsics`: {m}")))?;
+            Some(e)
+        } else if self.tensors.contains_key("extrinsics") {
+            return Err(self.fail(
+                "tensor `extrinsics` given, but the model does not read camera poses (gst_frame = world with \
+                 visual_tokens = gst)"
+                    .into(),
+            ));
+        } else {
+            None
+        };
+        Ok((PolicyInputs { semantic, depth, intrinsics, language, proprio, extrinsics }, b))
     }
 
     fn shared_or_batched(&self, name: &str, b: usize, item: &[usize]) -> Result<Tensor> {
@@ -115,6 +128,39 @@ impl<'a> InputReader<'a> {
             _ => self.tensor(name, &batched),
         }
     }
+}
+
+/// Camera-to-world poses (B, M, 4, 4): last row (0, 0, 0, 1) and a proper rotation (RᵀR = I
+/// and det R = 1, within 1e-3). Errors name the batch element and camera.
+pub fn check_extrinsics(extrinsics: &Tensor) -> std::result::Result<(), String> {
+    let (_, m, _, _) = extrinsics.dims4().map_err(|e| e.to_string())?;
+    let values = extrinsics.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|e| e.to_string())?;
+    for (i, pose) in values.chunks(16).enumerate() {
+        let at = |r: usize, c: usize| pose[4 * r + c] as f64;
+        let problem = if pose.iter().any(|v| !v.is_finite()) {
+            Some("holds a non-finite value".to_string())
+        } else if (0..4).any(|c| (at(3, c) - if c == 3 { 1.0 } else { 0.0 }).abs() > 1e-6) {
+            Some("its last row must be (0, 0, 0, 1)".to_string())
+        } else {
+            let mut worst: f64 = 0.0;
+            for a in 0..3 {
+                for b in 0..3 {
+                    let dot: f64 = (0..3).map(|r| at(r, a) * at(r, b)).sum();
+                    worst = worst.max((dot - if a == b { 1.0 } else { 0.0 }).abs());
+                }
+            }
+            let det = at(0, 0) * (at(1, 1) * at(2, 2) - at(1, 2) * at(2, 1))
+                - at(0, 1) * (at(1, 0) * at(2, 2) - at(1, 2) * at(2, 0))
+                + at(0, 2) * (at(1, 0) * at(2, 1) - at(1, 1) * at(2, 0));
+            (worst > 1e-3 || (det - 1.0).abs() > 1e-3).then(|| {
+                format!("its rotation is not proper (max |RᵀR − I| = {worst:.2e}, det R = {det:.4})")
+            })
+        };
+        if let Some(p) = problem {
+            return Err(format!("the pose of batch {} camera {} {p}", i / m, i % m));
+        }
+    }
+    Ok(())
 }
 
 fn dims_list(d: &[usize]) -> String {

@@ -8,7 +8,7 @@ pub mod config;
 pub mod error;
 pub mod ops;
 
-pub use config::{GaussVlaConfig, Switch, VisualTokens};
+pub use config::{GaussVlaConfig, GstFrame, Switch, VisualTokens};
 pub use error::{ModelError, Result};
 
 pub mod dacot;

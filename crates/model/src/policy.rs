@@ -30,6 +30,9 @@ pub struct PolicyInputs {
     /// (B, proprio_dim) normalised robot state of the last observation frame; present exactly
     /// when the model has `proprio_dim` > 0.
     pub proprio: Option<Tensor>,
+    /// (B, M, 4, 4) camera-to-world poses in metres; present exactly when the model has
+    /// world-frame Gaussians (`gst_frame = world`, the `gst` variant).
+    pub extrinsics: Option<Tensor>,
 }
 
 #[derive(Debug, Clone)]
@@ -134,7 +137,7 @@ impl GaussVla {
             VisualTokenizer::Gst(gst) => {
                 let out = timed(Component::Gst, || {
                     let rays = patch_rays(&inputs.intrinsics, self.cfg.patch_grid(), self.cfg.patch_size)?;
-                    gst.forward(&inputs.semantic, &inputs.depth, &rays)
+                    gst.forward(&inputs.semantic, &inputs.depth, &rays, inputs.extrinsics.as_ref())
                 })?;
                 (out.tokens.clone(), Some(out))
             }

@@ -41,7 +41,23 @@ pub fn random_inputs(cfg: &GaussVlaConfig, batch: usize, seed: u64, device: &Dev
             Tensor::from_vec(normal(batch * cfg.proprio_dim, &mut rng), (batch, cfg.proprio_dim), device)
         })
         .transpose()?;
-    Ok(PolicyInputs { semantic, depth, intrinsics, language, proprio })
+    // Camera-to-world poses: a rotation about z by a random angle, then one about x, and a
+    // translation within a metre (proper rotations, as a calibrated rig gives).
+    let extrinsics = if cfg.needs_extrinsics() {
+        let mut poses = Vec::with_capacity(batch * m * 16);
+        for _ in 0..batch * m {
+            let (a, b): (f32, f32) = (rng.random_range(-3.1..3.1), rng.random_range(-1.5..1.5));
+            let (ca, sa, cb, sb) = (a.cos(), a.sin(), b.cos(), b.sin());
+            let t: Vec<f32> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
+            // R = Rz(a)·Rx(b)
+            poses.extend([ca, -sa * cb, sa * sb, t[0], sa, ca * cb, -ca * sb, t[1], 0.0, sb, cb, t[2]]);
+            poses.extend([0.0, 0.0, 0.0, 1.0]);
+        }
+        Some(Tensor::from_vec(poses, (batch, m, 4, 4), device)?)
+    } else {
+        None
+    };
+    Ok(PolicyInputs { semantic, depth, intrinsics, language, proprio, extrinsics })
 }
 
 /// Random N(0, 1) tensor of a shape, reproducible from `seed`.

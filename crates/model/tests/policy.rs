@@ -8,7 +8,9 @@ use candle_core::{Device, Result, Tensor};
 use gaussvla_model::init::initial_weights;
 use gaussvla_model::interface::{run_forward, run_sample, InputReader};
 use gaussvla_model::synthetic::{random_inputs, random_normal};
-use gaussvla_model::{checkpoint, flow, GaussVla, GaussVlaConfig, Switch, VisualTokens};
+use gaussvla_model::{
+    checkpoint, flow, GaussVla, GaussVlaConfig, GstFrame, PolicyInputs, Switch, VisualTokens,
+};
 
 fn model(cfg: &GaussVlaConfig, seed: u64) -> Result<GaussVla> {
     let w = initial_weights(cfg, seed, &Device::Cpu)?;
@@ -35,6 +37,9 @@ fn forward_inputs(cfg: &GaussVlaConfig, b: usize) -> Result<HashMap<String, Tens
     if let Some(state) = inp.proprio {
         named.insert("proprio".to_string(), state);
     }
+    if let Some(poses) = inp.extrinsics {
+        named.insert("extrinsics".to_string(), poses);
+    }
     Ok(named)
 }
 
@@ -46,6 +51,7 @@ fn variants() -> Vec<GaussVlaConfig> {
         }
     }
     out.push(GaussVlaConfig { proprio_dim: 4, ..GaussVlaConfig::tiny() });
+    out.push(GaussVlaConfig { gst_frame: GstFrame::World, ..GaussVlaConfig::tiny() });
     out.push(GaussVlaConfig {
         proprio_dim: 3,
         visual_tokens: VisualTokens::Flat2d,
@@ -177,6 +183,49 @@ fn the_robot_state_token_is_read_and_changes_only_the_backbone() -> Result<()> {
     let v = |o: &gaussvla_model::policy::VelocityOutput, i| o.velocity.narrow(0, i, 1);
     assert_eq!(max_diff(&v(&first, 0)?, &v(&second, 0)?)?, 0.0);
     assert!(max_diff(&v(&first, 1)?, &v(&second, 1)?)? > 1e-4, "the state had no effect");
+    Ok(())
+}
+
+#[test]
+fn world_frame_gaussians_read_the_poses_in_their_fourier_features_only() -> Result<()> {
+    let camera = GaussVlaConfig::tiny();
+    let world = GaussVlaConfig { gst_frame: GstFrame::World, ..camera.clone() };
+    let weights = initial_weights(&camera, 13, &Device::Cpu)?;
+    let m_cam = checkpoint::policy_from_weights(&camera, &weights, &Device::Cpu).unwrap();
+    let m_world = checkpoint::policy_from_weights(&world, &weights, &Device::Cpu).unwrap();
+    let dev = Device::Cpu;
+    let mut inputs = random_inputs(&world, 2, 5, &dev)?;
+    let max_diff =
+        |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>() };
+    // Identity poses: the world frame is every camera's frame, so the tokens are the paper's.
+    let posed = m_world.observe(&inputs)?;
+    let identity = Tensor::eye(4, candle_core::DType::F32, &dev)?.broadcast_as((2, 2, 4, 4))?.contiguous()?;
+    let plain = m_cam.observe(&PolicyInputs { extrinsics: None, ..inputs.clone() })?;
+    inputs.extrinsics = Some(identity);
+    let same = m_world.observe(&inputs)?;
+    assert!(max_diff(&same.visual_tokens, &plain.visual_tokens)? < 1e-6);
+    // Real poses change the tokens but not μ, α or L_GST (which stay in the camera frame).
+    assert!(max_diff(&posed.visual_tokens, &plain.visual_tokens)? > 1e-3);
+    let (g_posed, g_plain) = (posed.gst.unwrap(), plain.gst.unwrap());
+    assert_eq!(max_diff(&g_posed.mu, &g_plain.mu)?, 0.0);
+    assert_eq!(max_diff(&g_posed.loss, &g_plain.loss)?, 0.0);
+    // Poses are required exactly for world-frame GST models, and checked.
+    let mut tensors = forward_inputs(&world, 2)?;
+    let err = |t: &HashMap<String, Tensor>, m: &GaussVla| {
+        run_forward(m, &InputReader::new(Path::new("in.safetensors"), t)).unwrap_err().to_string()
+    };
+    let scaled = (tensors["extrinsics"].clone() * 2.0)?;
+    tensors.insert("extrinsics".into(), scaled);
+    let e = err(&tensors, &m_world);
+    assert!(e.contains("tensor `extrinsics`") && e.contains("batch 0 camera 0"), "{e}");
+    tensors.remove("extrinsics");
+    assert!(err(&tensors, &m_world).contains("missing tensor `extrinsics`"));
+    let mut plain_inputs = forward_inputs(&camera, 2)?;
+    plain_inputs.insert(
+        "extrinsics".into(),
+        Tensor::eye(4, candle_core::DType::F32, &dev)?.broadcast_as((2, 2, 4, 4))?.contiguous()?,
+    );
+    assert!(err(&plain_inputs, &m_cam).contains("does not read camera poses"));
     Ok(())
 }
 

@@ -101,6 +101,12 @@ impl ServedPolicy {
         let device = Device::Cpu;
         let ckpt = Checkpoint::load(&dir, &device).map_err(|e| ServeError(e.to_string()))?;
         let config = ckpt.config.clone();
+        if config.needs_extrinsics() {
+            return Err(ServeError(format!(
+                "{}: gst_frame = world needs each camera's pose, which the server cannot take yet",
+                dir.display()
+            )));
+        }
         let model = ckpt.policy(&device).map_err(|e| ServeError(e.to_string()))?;
         let train_path = dir.join(CONFIG_COPY);
         if !train_path.is_file() {
@@ -225,6 +231,7 @@ impl ServedPolicy {
                 .has_proprio()
                 .then(|| Tensor::from_vec(proprio, (b, cfg.proprio_dim), dev))
                 .transpose()?,
+            extrinsics: None,
         };
         let noise = gaussvla_model::synthetic::random_normal(
             &[b, cfg.horizon, cfg.action_dim],

@@ -225,6 +225,7 @@ fn served_actions_equal_the_training_pipeline(run_dir: &Path, cfg: &TrainConfig,
         proprio: model_cfg
             .has_proprio()
             .then(|| Tensor::from_vec(sample.proprio.clone(), (1, model_cfg.proprio_dim), &device).unwrap()),
+        extrinsics: None,
     };
     let shape_a = [1, model_cfg.horizon, model_cfg.action_dim];
     let noise_seed: u64 = StdRng::seed_from_u64(SEED).random();

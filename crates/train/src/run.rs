@@ -112,6 +112,13 @@ pub fn open_source(
     model_cfg: &GaussVlaConfig,
     opts: &RunOptions,
 ) -> RunResult<SampleSource> {
+    if model_cfg.needs_extrinsics() {
+        return Err(RunError(
+            "gst_frame = world needs each camera's pose, which the data config cannot give yet; train with \
+             gst_frame = camera"
+                .into(),
+        ));
+    }
     let mut shape = sample_shape(model_cfg);
     let Some(spec) = &cfg.encoders else {
         return Ok(SampleSource::open(&cfg.data, shape)?);
@@ -167,6 +174,7 @@ pub fn to_train_batch(
         proprio: (shape.proprio_dim > 0)
             .then(|| Tensor::from_slice(&s.proprio, (b, shape.proprio_dim), device))
             .transpose()?,
+        extrinsics: None,
         actions: Tensor::from_slice(&s.actions, (b, shape.horizon, shape.action_dim), device)?,
         action_mask: Some(Tensor::from_slice(&s.action_mask, (b, shape.horizon), device)?),
     })

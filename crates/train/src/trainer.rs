@@ -41,6 +41,8 @@ pub struct TrainBatch {
     pub language: Tensor,
     /// (B, proprio_dim), normalised (models with `proprio_dim` > 0).
     pub proprio: Option<Tensor>,
+    /// (B, M, 4, 4) camera-to-world poses (models with `gst_frame = world`).
+    pub extrinsics: Option<Tensor>,
     /// (B, H, d_a), normalised.
     pub actions: Tensor,
     /// (B, H): 1 for real steps, 0 for padding past an episode's end.
@@ -50,13 +52,14 @@ pub struct TrainBatch {
 impl TrainBatch {
     /// A batch of policy inputs (semantic features) and actions.
     pub fn from_inputs(inputs: PolicyInputs, actions: Tensor, action_mask: Option<Tensor>) -> Self {
-        let PolicyInputs { semantic, depth, intrinsics, language, proprio } = inputs;
+        let PolicyInputs { semantic, depth, intrinsics, language, proprio, extrinsics } = inputs;
         Self {
             semantic: Semantic::Features(semantic),
             depth,
             intrinsics,
             language,
             proprio,
+            extrinsics,
             actions,
             action_mask,
         }
@@ -81,6 +84,7 @@ impl TrainBatch {
             intrinsics: self.intrinsics.clone(),
             language: self.language.clone(),
             proprio: self.proprio.clone(),
+            extrinsics: self.extrinsics.clone(),
         })
     }
 }
@@ -375,6 +379,7 @@ fn detached(inputs: &PolicyInputs) -> Result<PolicyInputs> {
         intrinsics: inputs.intrinsics.detach(),
         language: inputs.language.detach(),
         proprio: inputs.proprio.as_ref().map(Tensor::detach),
+        extrinsics: inputs.extrinsics.as_ref().map(Tensor::detach),
     })
 }
 

@@ -74,6 +74,7 @@ fn every_parameter_gets_a_finite_nonzero_gradient_in_every_variant() -> Result<(
     check_gradients(&GaussVlaConfig { cot_supervision: Switch::OFF, ..tiny.clone() })?;
     check_gradients(&GaussVlaConfig { confidence_bias: Switch::OFF, ..tiny.clone() })?;
     check_gradients(&GaussVlaConfig { proprio_dim: 4, ..tiny.clone() })?;
+    check_gradients(&GaussVlaConfig { gst_frame: gaussvla_model::GstFrame::World, ..tiny.clone() })?;
     check_gradients(&GaussVlaConfig { proprio_dim: 2, visual_tokens: VisualTokens::Flat2d, ..tiny.clone() })?;
     check_gradients(&GaussVlaConfig { t_obs: 2, num_cameras: 1, ..tiny })
 }
