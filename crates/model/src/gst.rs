@@ -143,6 +143,12 @@ pub fn patch_centres(grid: usize, patch_size: usize) -> Vec<[f64; 3]> {
     (0..grid * grid).map(|r| [((r % grid) as f64 + 0.5) * s, ((r / grid) as f64 + 0.5) * s, 1.0]).collect()
 }
 
+/// Determinant of a row-major 3×3 matrix.
+pub fn det_3x3(k: &[f64; 9]) -> f64 {
+    let [a, b, c, d, e, f, g, h, i] = *k;
+    a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+}
+
 /// Inverse of a 3×3 matrix, or `None` when it is singular or not finite.
 pub fn invert_3x3(k: &[f64; 9]) -> Option<[f64; 9]> {
     let [a, b, c, d, e, f, g, h, i] = *k;

@@ -149,9 +149,7 @@ pub fn check_extrinsics(extrinsics: &Tensor) -> std::result::Result<(), String> 
                     worst = worst.max((dot - if a == b { 1.0 } else { 0.0 }).abs());
                 }
             }
-            let det = at(0, 0) * (at(1, 1) * at(2, 2) - at(1, 2) * at(2, 1))
-                - at(0, 1) * (at(1, 0) * at(2, 2) - at(1, 2) * at(2, 0))
-                + at(0, 2) * (at(1, 0) * at(2, 1) - at(1, 1) * at(2, 0));
+            let det = crate::gst::det_3x3(&std::array::from_fn(|k| at(k / 3, k % 3)));
             (worst > 1e-3 || (det - 1.0).abs() > 1e-3).then(|| {
                 format!("its rotation is not proper (max |RᵀR − I| = {worst:.2e}, det R = {det:.4})")
             })

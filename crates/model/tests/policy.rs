@@ -43,6 +43,16 @@ fn forward_inputs(cfg: &GaussVlaConfig, b: usize) -> Result<HashMap<String, Tens
     Ok(named)
 }
 
+/// max |a − b| over every element.
+fn max_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
+    (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()
+}
+
+/// The error `forward` gives on these input tensors.
+fn forward_error(tensors: &HashMap<String, Tensor>, model: &GaussVla) -> String {
+    run_forward(model, &InputReader::new(Path::new("in.safetensors"), tensors)).unwrap_err().to_string()
+}
+
 fn variants() -> Vec<GaussVlaConfig> {
     let mut out = Vec::new();
     for visual in [VisualTokens::Gst, VisualTokens::Flat2d, VisualTokens::Flat2dDepth] {
@@ -174,8 +184,6 @@ fn the_robot_state_token_is_read_and_changes_only_the_backbone() -> Result<()> {
     inputs.proprio = Some(moved);
     let second_obs = m.observe(&inputs)?;
     let second = m.velocity(&second_obs, &z, &tau)?;
-    let max_diff =
-        |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>() };
     // The visual tokens and DA-CoT do not read the state; the velocity does, per sample.
     assert_eq!(max_diff(&first_obs.visual_tokens, &second_obs.visual_tokens)?, 0.0);
     let dacot = |o: &gaussvla_model::policy::VelocityOutput| o.dacot_tokens.clone().unwrap();
@@ -195,8 +203,6 @@ fn world_frame_gaussians_read_the_poses_in_their_fourier_features_only() -> Resu
     let m_world = checkpoint::policy_from_weights(&world, &weights, &Device::Cpu).unwrap();
     let dev = Device::Cpu;
     let mut inputs = random_inputs(&world, 2, 5, &dev)?;
-    let max_diff =
-        |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>() };
     // Identity poses: the world frame is every camera's frame, so the tokens are the paper's.
     let posed = m_world.observe(&inputs)?;
     let identity = Tensor::eye(4, candle_core::DType::F32, &dev)?.broadcast_as((2, 2, 4, 4))?.contiguous()?;
@@ -211,21 +217,18 @@ fn world_frame_gaussians_read_the_poses_in_their_fourier_features_only() -> Resu
     assert_eq!(max_diff(&g_posed.loss, &g_plain.loss)?, 0.0);
     // Poses are required exactly for world-frame GST models, and checked.
     let mut tensors = forward_inputs(&world, 2)?;
-    let err = |t: &HashMap<String, Tensor>, m: &GaussVla| {
-        run_forward(m, &InputReader::new(Path::new("in.safetensors"), t)).unwrap_err().to_string()
-    };
     let scaled = (tensors["extrinsics"].clone() * 2.0)?;
     tensors.insert("extrinsics".into(), scaled);
-    let e = err(&tensors, &m_world);
+    let e = forward_error(&tensors, &m_world);
     assert!(e.contains("tensor `extrinsics`") && e.contains("batch 0 camera 0"), "{e}");
     tensors.remove("extrinsics");
-    assert!(err(&tensors, &m_world).contains("missing tensor `extrinsics`"));
+    assert!(forward_error(&tensors, &m_world).contains("missing tensor `extrinsics`"));
     let mut plain_inputs = forward_inputs(&camera, 2)?;
     plain_inputs.insert(
         "extrinsics".into(),
         Tensor::eye(4, candle_core::DType::F32, &dev)?.broadcast_as((2, 2, 4, 4))?.contiguous()?,
     );
-    assert!(err(&plain_inputs, &m_cam).contains("does not read camera poses"));
+    assert!(forward_error(&plain_inputs, &m_cam).contains("does not read camera poses"));
     Ok(())
 }
 
@@ -234,23 +237,20 @@ fn the_robot_state_input_is_checked_by_name_and_shape() -> Result<()> {
     let cfg = GaussVlaConfig { proprio_dim: 4, ..GaussVlaConfig::tiny() };
     let m = model(&cfg, 12)?;
     let mut tensors = forward_inputs(&cfg, 2)?;
-    let err = |t: &HashMap<String, Tensor>, m: &GaussVla| {
-        run_forward(m, &InputReader::new(Path::new("in.safetensors"), t)).unwrap_err().to_string()
-    };
     tensors.insert("proprio".into(), random_normal(&[2, 3], 1, &Device::Cpu)?);
-    let e = err(&tensors, &m);
+    let e = forward_error(&tensors, &m);
     assert!(e.contains("in.safetensors") && e.contains("`proprio`") && e.contains("[2, 4]"), "{e}");
     tensors.remove("proprio");
-    let e = err(&tensors, &m);
+    let e = forward_error(&tensors, &m);
     assert!(e.contains("missing tensor `proprio`"), "{e}");
     tensors
         .insert("proprio".into(), Tensor::new(&[[0f32, 1., f32::NAN, 2.], [0., 0., 0., 0.]], &Device::Cpu)?);
-    assert!(err(&tensors, &m).contains("non-finite"));
+    assert!(forward_error(&tensors, &m).contains("non-finite"));
     // A state sent to a model without the token is refused, not silently ignored.
     let plain = model(&GaussVlaConfig::tiny(), 12)?;
     let mut tensors = forward_inputs(&GaussVlaConfig::tiny(), 2)?;
     tensors.insert("proprio".into(), random_normal(&[2, 4], 1, &Device::Cpu)?);
-    assert!(err(&tensors, &plain).contains("proprio_dim = 0"));
+    assert!(forward_error(&tensors, &plain).contains("proprio_dim = 0"));
     // And the policy itself refuses a missing state.
     let mut inputs = random_inputs(&cfg, 1, 1, &Device::Cpu)?;
     inputs.proprio = None;
