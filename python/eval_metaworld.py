@@ -7,13 +7,19 @@ function, `MetaWorldTask.observation`):
     observation.images.{cam}        uint8 (H, W, 3), upright
     observation.images.{cam}_depth  float32 (H, W), metres, clipped to MAX_DEPTH_M, whole mm
     observation.state               float32 (4,): hand xyz, gripper opening
+    observation.extrinsics.{cam}    float32 (4, 4): camera-to-world pose, metres (x right, y down,
+                                    z ahead); read by models with world-frame Gaussians
     prompt                          the task's instruction
 and expects `{"actions": float32 (H, 4), ...}` (un-normalised). It executes the first
 --replan-every actions (clipped to [-1, 1]) and asks again; an episode succeeds if
 info["success"] is set at any step (it stops there) and fails after --max-steps.
 
 Episode k of every task starts from seed `--seed + k` (default 1000: apart from the generator's
-seeds 0, 1, ...). `--policy expert` runs the scripted expert through the same loop instead of
+seeds 0, 1, ...). With --moved-cameras (the moved-camera test) every episode moves each camera
+by a random offset uniform in ±--camera-shift-m per axis (default 0.05 m) and a rotation about a
+random axis by up to --camera-shift-deg (default 10°), drawn from the episode's seed, and the
+pose sent is the moved one; DIR/camera-move.png shows the cameras of the first episode at their
+training poses (top row) and moved (bottom row). `--policy expert` runs the scripted expert through the same loop instead of
 a server (one action per request), to check the pipeline without a model.
 
 Writes DIR/results.json (per task, per difficulty group and overall: episodes, successes, rate,
@@ -46,7 +52,7 @@ from typing import Callable
 import numpy as np
 from PIL import Image
 
-from gaussvla_sim.cli import add_episode_arguments, parse_episode_arguments
+from gaussvla_sim.cli import add_camera_move_arguments, add_episode_arguments, camera_moves, parse_episode_arguments
 from gaussvla_sim.client import action_chunk, close, connect, jsonable, server_infer_ms
 from gaussvla_sim.metaworld_env import (
     ACTION_DIM,
@@ -74,7 +80,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, required=True, help="output directory (created; results are overwritten)")
     p.add_argument("--videos", type=int, default=2, help="GIFs of the first N episodes of each task (default 2)")
     p.add_argument("--resume", action="store_true", help="keep the complete tasks of DIR/results.json if its settings match")
+    add_camera_move_arguments(p, "the moved-camera test")
     args = parse_episode_arguments(p, argv)
+    args.moves = camera_moves(p, args)
     if args.replan_every < 1 or args.videos < 0:
         p.error("need --replan-every >= 1 and --videos >= 0")
     return args
@@ -102,7 +110,7 @@ def run_episode(sim: MetaWorldTask, plan: Callable[[dict, np.ndarray], dict], se
                 args: argparse.Namespace, record: bool) -> dict:
     """One closed-loop episode; `plan(observation, obs_vector)` returns the reply with the
     action chunk. Returns success, steps, request latencies and (with `record`) GIF frames."""
-    obs = sim.reset(seed)
+    obs = sim.reset(seed, args.moves)
     steps, success = 0, False
     latencies, server_ms, frames = [], [], []
     while steps < args.max_steps and not success:
@@ -125,6 +133,20 @@ def run_episode(sim: MetaWorldTask, plan: Callable[[dict, np.ndarray], dict], se
     if record:
         frames.append((side_by_side(sim.observation(obs), sim.cameras), 1))
     return {"success": success, "steps": steps, "latencies": latencies, "server_ms": server_ms, "frames": frames}
+
+
+def write_move_image(path: Path, sim: MetaWorldTask, seed: int, moves) -> Path:
+    """The cameras of episode `seed` at their training poses (top row) and moved (bottom row),
+    each image scaled ×GIF_SCALE, as one PNG."""
+    rows = []
+    for m in (None, moves):
+        sim.reset(seed, m)
+        rgb, _ = sim.render()
+        rows.append(np.concatenate([rgb[c] for c in sim.cameras], axis=1))
+    pair = np.concatenate(rows, axis=0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(pair).resize((pair.shape[1] * GIF_SCALE, pair.shape[0] * GIF_SCALE), Image.NEAREST).save(path)
+    return path
 
 
 def write_gif(path: Path, frames: list[tuple[np.ndarray, int]]) -> None:
@@ -174,7 +196,7 @@ def write_results(out: Path, args: argparse.Namespace, metadata: dict, episodes:
     lat_ms = np.asarray(latencies) * 1e3
     results = {
         "complete": complete,
-        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        "settings": settings_of(args),
         "server_metadata": metadata,
         "per_task": per_task,
         "per_group": per_group,
@@ -199,7 +221,7 @@ def write_results(out: Path, args: argparse.Namespace, metadata: dict, episodes:
     lines = [f"# Meta-World evaluation ({'complete' if complete else 'partial'})", "",
              f"policy {args.policy}, {args.episodes_per_task} episodes per task, seeds from {args.seed}, "
              f"max {args.max_steps} steps, replan every {args.replan_every}, cameras {','.join(args.cameras)} "
-             f"at {args.image_size}², mean request latency "
+             f"at {args.image_size}²{moved_note(args)}, mean request latency "
              f"{results['timing']['mean_latency_ms'] or 0:.1f} ms", "",
              "| task | group | successes/episodes | rate | 95% CI |", "|---|---|---|---|---|"]
     lines += [row(t, r["group"], r) for t, r in per_task.items()]
@@ -207,6 +229,12 @@ def write_results(out: Path, args: argparse.Namespace, metadata: dict, episodes:
     lines.append(row("**overall**", "all", overall))
     (out / "results.md").write_text("\n".join(lines) + "\n")
     return results
+
+
+def moved_note(args: argparse.Namespace) -> str:
+    if args.moves is None:
+        return " at their training poses"
+    return f" moved (±{100 * args.moves.translation_m:g} cm, up to {args.moves.rotation_deg:g}°)"
 
 
 def write_chart(out: Path, results: dict, label: str) -> Path | None:
@@ -224,6 +252,11 @@ def write_chart(out: Path, results: dict, label: str) -> Path | None:
         return None
 
 
+def settings_of(args: argparse.Namespace) -> dict:
+    """The command-line settings as JSON values (the camera moves are in their own options)."""
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "moves"}
+
+
 # Settings that do not change what an episode does: a resumed run may differ in them.
 RESUME_IGNORES = {"host", "port", "wait_s", "videos", "resume", "out"}
 
@@ -236,7 +269,7 @@ def resumable_episodes(args: argparse.Namespace) -> list[dict]:
         return []
     try:
         old = json.loads(path.read_text())
-        settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+        settings = settings_of(args)
         differ = sorted(k for k in set(settings) | set(old["settings"])
                         if k not in RESUME_IGNORES and settings.get(k) != old["settings"].get(k))
         episodes = old["episodes"]
@@ -271,6 +304,8 @@ def main(argv: list[str] | None = None) -> int:
         if task in done_tasks:
             continue
         with MetaWorldTask(task, args.cameras, args.image_size) as sim:
+            if args.moves is not None and not (args.out / "camera-move.png").exists():
+                print(f"camera moves: {write_move_image(args.out / 'camera-move.png', sim, args.seed, args.moves)}")
             plan = make_planner(client, sim)
             for k in range(args.episodes_per_task):
                 seed = args.seed + k

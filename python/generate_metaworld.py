@@ -7,7 +7,13 @@ Each frame stores, per camera, `observation.images.{cam}` (PNG, upright) and
 `observation.state` (hand xyz, gripper opening) and `action` (the expert's action, clipped to
 [-1, 1]). For analysis it also stores `observation.environment_state` (9 floats: object-1 xyz,
 object-2 xyz, zeros in one-object tasks, and goal xyz, from Meta-World's observation vector),
-which the evaluation client does not send to the policy. With --action-noise the executed
+which the evaluation client does not send to the policy, and each camera's pose per frame,
+`observation.extrinsics.{cam}` (16 floats: the 4x4 camera-to-world matrix row-major, metres, in
+the pinhole axes of the upright image: x right, y down, z ahead), which models with world-frame
+Gaussians read (data config `pose_feature`). With --moved-cameras every episode moves each
+camera at random (an offset within ±--camera-shift-m per axis and a rotation by up to
+--camera-shift-deg about a random axis, drawn from the episode's seed): demonstrations for
+training under camera moves. With --action-noise the executed
 action gets Gaussian noise but the stored action is the expert's (DART-style labels). An episode ends `--after-success` steps after the first
 success, or after --max-steps. Episode k of every task uses seed `--seed + k` (failed attempts
 with --only-successful move on to the next seed, up to --max-attempts-per-episode × episodes
@@ -34,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gaussvla_sim.cli import add_episode_arguments, parse_episode_arguments
+from gaussvla_sim.cli import add_camera_move_arguments, add_episode_arguments, camera_moves, parse_episode_arguments
 from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, image_feature, vector_feature
 from gaussvla_sim.metaworld_env import (
     ACTION_NAMES,
@@ -52,7 +58,11 @@ from gaussvla_sim.observation import (
     depth_key,
     depth_to_millimetres,
     image_key,
+    pose_key,
 )
+
+# Names of the 16 values of a pose feature: the 4x4 matrix, row-major.
+POSE_NAMES = [f"m{r}{c}" for r in range(4) for c in range(4)]
 
 # Default attempts per requested episode before --only-successful gives up on a task.
 MAX_ATTEMPTS_PER_EPISODE = 3
@@ -69,7 +79,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="with --only-successful, give up on a task after this many attempts (seeds) per requested "
                         f"episode (default {MAX_ATTEMPTS_PER_EPISODE})")
     p.add_argument("--file-size-mb", type=float, default=100.0, help="start a new data file beyond this size (default 100, as LeRobot)")
+    add_camera_move_arguments(p, "augment the demonstrations")
     args = parse_episode_arguments(p, argv)
+    args.moves = camera_moves(p, args)
     if args.action_noise < 0 or args.after_success < 0:
         p.error("need --action-noise >= 0 and --after-success >= 0")
     if args.max_attempts_per_episode < 1:
@@ -81,8 +93,9 @@ def record_episode(sim: MetaWorldTask, seed: int, args: argparse.Namespace) -> d
     """Runs the expert for one episode from `seed`; returns its frames (encoded images, states,
     environment states, actions), success and the time spent encoding PNGs."""
     rng = np.random.default_rng(seed)
-    obs = sim.reset(seed)
+    obs = sim.reset(seed, args.moves)
     images: dict[str, list[bytes]] = defaultdict(list)
+    poses: dict[str, list[np.ndarray]] = defaultdict(list)
     states, env_states, actions = [], [], []
     first_success = None
     encode_s = 0.0
@@ -94,6 +107,7 @@ def record_episode(sim: MetaWorldTask, seed: int, args: argparse.Namespace) -> d
         for cam in sim.cameras:
             images[image_key(cam)].append(encode_png(observation[image_key(cam)]))
             images[depth_key(cam)].append(encode_png(depth_to_millimetres(observation[depth_key(cam)])))
+            poses[pose_key(cam)].append(observation[pose_key(cam)].reshape(16))
         encode_s += time.perf_counter() - start
         states.append(observation[STATE_KEY])
         actions.append(action)
@@ -105,6 +119,7 @@ def record_episode(sim: MetaWorldTask, seed: int, args: argparse.Namespace) -> d
             break
     return {
         "images": dict(images),
+        "poses": {k: np.stack(v) for k, v in poses.items()},
         "state": np.stack(states),
         "environment_state": np.stack(env_states),
         "action": np.stack(actions),
@@ -122,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     for cam in args.cameras:
         features[image_key(cam)] = image_feature(size, size, 3)
         features[depth_key(cam)] = image_feature(size, size, 1, depth_scale=DEPTH_SCALE)
+        features[pose_key(cam)] = vector_feature(POSE_NAMES)
     try:
         writer = LeRobotWriter(args.out, FPS, features, robot_type="sawyer", file_size_mb=args.file_size_mb)
     except FileExistsError as e:
@@ -136,7 +152,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for task in args.tasks:
             with MetaWorldTask(task, args.cameras, size) as sim:
-                cameras = cameras or sim.camera_info
+                if cameras is None:
+                    cameras = sim.camera_info
+                    sim.reset(args.seed)
+                    home_poses = sim.camera_poses()
                 kept = attempts = successes = 0
                 max_attempts = args.max_attempts_per_episode * args.episodes_per_task
                 while kept < args.episodes_per_task and attempts < max_attempts:
@@ -150,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
                     index = None
                     if keep:
                         vectors = {"action": ep["action"], STATE_KEY: ep["state"],
-                                   ENVIRONMENT_STATE_KEY: ep["environment_state"]}
+                                   ENVIRONMENT_STATE_KEY: ep["environment_state"], **ep["poses"]}
                         index = writer.add_episode(sim.instruction, vectors, ep["images"])
                         kept += 1
                     encode_s += ep["encode_s"]
@@ -185,13 +204,18 @@ def main(argv: list[str] | None = None) -> int:
         camera_meta = {
             "cameras": [
                 {"name": c.name, "image": image_key(c.name), "depth": depth_key(c.name), "fovy_deg": c.fovy_deg,
-                 "intrinsics": c.intrinsics(), "height": c.height, "width": c.width, "upright": True}
+                 "intrinsics": c.intrinsics(), "height": c.height, "width": c.width, "upright": True,
+                 "pose_feature": pose_key(c.name), "home_pose": home_poses[c.name].tolist()}
                 for c in cameras
             ],
+            "pose": {"convention": "camera-to-world, metres, pinhole axes of the upright image (x right, y down, z ahead)",
+                     "moved_cameras": None if args.moves is None else
+                     {"translation_m": args.moves.translation_m, "rotation_deg": args.moves.rotation_deg}},
             "depth": {"unit": "millimetres (uint16 PNG)", "depth_scale": DEPTH_SCALE, "max_depth_m": MAX_DEPTH_M,
                       "note": "planar depth; background and anything beyond max_depth_m read max_depth_m"},
         }
-        generation = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "moves"}
+        generation = {"settings": settings,
                       "per_task": per_task, "episodes": episodes, "timing": timing}
         root = writer.finish({"gaussvla_cameras.json": camera_meta, "gaussvla_generation.json": generation})
     except BaseException:

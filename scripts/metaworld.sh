@@ -12,6 +12,7 @@
 #   scripts/metaworld.sh                          # defaults below, about an hour on 2 cores
 #   VARIANT=flat2d scripts/metaworld.sh           # the same data, another ablation
 #   PROPRIO=1 scripts/metaworld.sh                # the robot state (hand xyz, gripper) as a token
+#   FRAME=world EVAL_MOVES=1 scripts/metaworld.sh # world-frame Gaussians, evaluated with moved cameras
 #
 # Settings (environment): TASKS (names, groups easy/medium/hard/very_hard, or all), EPISODES
 # (demos per task), EVAL_EPISODES (per task), STEPS (training steps), VARIANT (gst | flat2d |
@@ -20,8 +21,12 @@
 # evaluation episode), DEMO_MAX_STEPS (per demonstration; MAX_STEPS), REPLAN (actions executed
 # per request), TRAIN_CONFIG (the template, examples/train-metaworld.toml), MODEL_SET (more
 # `[model.set]` fields, `;`-separated, e.g. "d_model = 64; mamba_layers = 4"), GAUSSVLA_BIN (a
-# built `gaussvla` to use instead of the release build). scripts/metaworld-mt50.sh runs all 50
-# tasks with these.
+# built `gaussvla` to use instead of the release build), FRAME (camera | world: gst_frame, the
+# Gaussians' frame; world runs are named VARIANT-world), DATA (the demonstrations' directory,
+# OUT/data), DEMO_MOVES (0 | 1: demonstrations with randomly moved cameras, the generator's
+# --moved-cameras), EVAL_MOVES (0 | 1: evaluation with moved cameras, ±5 cm and up to 10°, into
+# RUN/eval-moved). scripts/metaworld-mt50.sh runs all 50 tasks with these, and
+# scripts/camera-shift.sh the moved-camera experiment.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -37,6 +42,9 @@ MAX_STEPS=${MAX_STEPS:-200}
 DEMO_MAX_STEPS=${DEMO_MAX_STEPS:-$MAX_STEPS}
 REPLAN=${REPLAN:-4}
 PROPRIO=${PROPRIO:-0}
+FRAME=${FRAME:-camera}
+DEMO_MOVES=${DEMO_MOVES:-0}
+EVAL_MOVES=${EVAL_MOVES:-0}
 TRAIN_CONFIG=${TRAIN_CONFIG:-examples/train-metaworld.toml}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 
@@ -52,6 +60,17 @@ case "$PROPRIO" in
      state_set='state = "observation.state"' ;;
   *) echo "metaworld.sh: PROPRIO must be 0 or 1, not '$PROPRIO'" >&2; exit 2 ;;
 esac
+case "$FRAME" in
+  camera) ;;
+  world) variant_set="$variant_set"$'\n''gst_frame = "world"  # Fourier features of the means in the world frame' ;;
+  *) echo "metaworld.sh: FRAME must be camera or world, not '$FRAME'" >&2; exit 2 ;;
+esac
+demo_args=()
+case "$DEMO_MOVES" in 0) ;; 1) demo_args=(--moved-cameras) ;;
+  *) echo "metaworld.sh: DEMO_MOVES must be 0 or 1, not '$DEMO_MOVES'" >&2; exit 2 ;; esac
+eval_args=()
+case "$EVAL_MOVES" in 0) ;; 1) eval_args=(--moved-cameras) ;;
+  *) echo "metaworld.sh: EVAL_MOVES must be 0 or 1, not '$EVAL_MOVES'" >&2; exit 2 ;; esac
 [[ -z ${MODEL_SET:-} ]] || variant_set="$variant_set"$'\n'"${MODEL_SET//;/$'\n'}"
 
 start=$(date +%s)
@@ -69,19 +88,20 @@ else
   BIN=target/release/gaussvla
 fi
 
-DATA=$OUT/data
+DATA=${DATA:-$OUT/data}
 stage "demonstrations: $TASKS, $EPISODES each → $DATA"
 if [[ -f $DATA/meta/info.json ]]; then
   echo "$DATA exists; keeping it"
 else
   $PY python/generate_metaworld.py --tasks "$TASKS" --episodes-per-task "$EPISODES" --out "$DATA" \
-    --max-steps "$DEMO_MAX_STEPS" --only-successful
+    --max-steps "$DEMO_MAX_STEPS" --only-successful "${demo_args[@]}"
 fi
 $BIN dataset check "$DATA" > "$OUT/dataset-check.txt"
 sed -n 1p "$OUT/dataset-check.txt"
 
 NAME=$VARIANT
 [[ $PROPRIO == 0 ]] || NAME=$NAME-proprio
+[[ $FRAME == camera ]] || NAME=$NAME-world
 [[ $SEED == 0 ]] || NAME=$NAME-seed$SEED
 RUN=$OUT/$NAME
 CONFIG=$OUT/train-$NAME.toml
@@ -103,6 +123,7 @@ else
 fi
 
 EVAL=$RUN/eval
+[[ $EVAL_MOVES == 0 ]] || EVAL=$RUN/eval-moved
 stage "serving $RUN on 127.0.0.1:$PORT and evaluating $EVAL_EPISODES episodes per task → $EVAL"
 evaluated() {  # results of this checkpoint with these settings
   [[ -f $EVAL/results.json && $RUN/latest -ot $EVAL/results.json ]] && PYTHONPATH=python $PY -c '
@@ -110,8 +131,9 @@ import json, sys
 from gaussvla_sim.tasks import resolve_tasks
 s = json.load(open(sys.argv[1]))["settings"]
 sys.exit(not (s["tasks"] == resolve_tasks(sys.argv[2]) and s["episodes_per_task"] == int(sys.argv[3])
-              and s["max_steps"] == int(sys.argv[4]) and s["replan_every"] == int(sys.argv[5])))' \
-    "$EVAL/results.json" "$TASKS" "$EVAL_EPISODES" "$MAX_STEPS" "$REPLAN"
+              and s["max_steps"] == int(sys.argv[4]) and s["replan_every"] == int(sys.argv[5])
+              and s.get("moved_cameras", False) == (sys.argv[6] == "1")))' \
+    "$EVAL/results.json" "$TASKS" "$EVAL_EPISODES" "$MAX_STEPS" "$REPLAN" "$EVAL_MOVES"
 }
 if evaluated; then
   echo "$EVAL holds the evaluation of this checkpoint; keeping it (delete it to evaluate again)"
@@ -122,7 +144,7 @@ else
   resume=()  # a stopped evaluation of this checkpoint keeps its finished tasks
   [[ -f $EVAL/results.json && $RUN/latest -ot $EVAL/results.json ]] && resume=(--resume)
   $PY python/eval_metaworld.py --port "$PORT" --tasks "$TASKS" --episodes-per-task "$EVAL_EPISODES" \
-    --max-steps "$MAX_STEPS" --replan-every "$REPLAN" --out "$EVAL" "${resume[@]}"
+    --max-steps "$MAX_STEPS" --replan-every "$REPLAN" --out "$EVAL" "${resume[@]}" "${eval_args[@]}"
   kill -INT $server
   wait $server || true
   trap - EXIT

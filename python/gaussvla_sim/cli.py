@@ -19,6 +19,27 @@ def add_episode_arguments(p: argparse.ArgumentParser, default_seed: int) -> None
     p.add_argument("--cameras", default=",".join(DEFAULT_CAMERAS), help=f"comma-separated cameras (default {','.join(DEFAULT_CAMERAS)})")
 
 
+def add_camera_move_arguments(p: argparse.ArgumentParser, what: str) -> None:
+    """--moved-cameras and the size of the moves (metaworld_env.CameraMoves)."""
+    p.add_argument("--moved-cameras", action="store_true",
+                   help=f"{what}: move every camera by a random offset and rotation, seeded per episode")
+    p.add_argument("--camera-shift-m", type=float, default=0.05,
+                   help="with --moved-cameras, offsets uniform in ±this many metres per axis (default 0.05)")
+    p.add_argument("--camera-shift-deg", type=float, default=10.0,
+                   help="with --moved-cameras, rotations about a random axis by up to this many degrees (default 10)")
+
+
+def camera_moves(p: argparse.ArgumentParser, args: argparse.Namespace):
+    """The CameraMoves of --moved-cameras (None without), checked through `p.error`."""
+    from .metaworld_env import CameraMoves
+
+    if not args.moved_cameras:
+        return None
+    if not (0 <= args.camera_shift_m <= 0.5 and 0 <= args.camera_shift_deg <= 90):
+        p.error("need 0 <= --camera-shift-m <= 0.5 and 0 <= --camera-shift-deg <= 90")
+    return CameraMoves(args.camera_shift_m, args.camera_shift_deg)
+
+
 def check_steps_and_tasks(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """--max-steps within Meta-World's episode limit; --tasks (names, groups, all) resolved to
     task names in place. Errors go through `p.error`."""

@@ -11,6 +11,11 @@ policies in closed loop.
   (layout at OBS_DIM), which the generator stores as `observation.environment_state`.
 - Camera `corner2` is moved to (0.75, 0.075, 0.7), as LeRobot's Meta-World environment does
   (the scene's `corner4` camera is the same pose).
+- `camera_poses()`: each camera's camera-to-world pose (4x4, metres) in the pinhole axes of its
+  upright image (x right, y down, z ahead), which K and the stored depth use.
+- `CameraMoves`: random per-episode camera moves (an offset uniform in ±d per axis and a
+  rotation about a random axis by up to θ, about the camera's centre), for the moved-camera
+  evaluation and for augmenting demonstrations; `reset(seed, moves)` applies them.
 
 MUJOCO_GL defaults to `egl` (CPU rendering through Mesa's EGL works without a display) and
 LP_NUM_THREADS to 0; import this module before mujoco, so that they apply.
@@ -94,6 +99,42 @@ CAMERA_UPSIDE_DOWN = {
     "behindGripper": False,
 }
 CORNER2_POS = (0.75, 0.075, 0.7)
+# The upright image's pinhole axes (x right, y down, z ahead) in MuJoCo's camera axes (x right,
+# y up, looking along -z): diag(1, -1, -1); a camera rendered upside-down is turned by 180°
+# about its optical axis as well, diag(-1, 1, -1).
+MUJOCO_TO_PINHOLE = {False: np.diag([1.0, -1.0, -1.0]), True: np.diag([-1.0, 1.0, -1.0])}
+# Stream of the per-episode camera-move generator (apart from the episode's own seed use).
+CAMERA_MOVE_STREAM = 0xCA3E
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The Hamilton product a·b of two (w, x, y, z) quaternions (MuJoCo's order)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+
+
+@dataclass(frozen=True)
+class CameraMoves:
+    """Random camera moves: per camera an offset uniform in ±`translation_m` per world axis and a
+    rotation about a uniformly random axis by an angle uniform in [0, `rotation_deg`], about the
+    camera's centre; drawn per episode from the episode's seed."""
+
+    translation_m: float = 0.05
+    rotation_deg: float = 10.0
+
+    def draw(self, seed: int, cameras: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per camera (offset (3,), rotation quaternion (w, x, y, z)) for episode `seed`."""
+        rng = np.random.default_rng([CAMERA_MOVE_STREAM, seed])
+        moves = {}
+        for cam in cameras:
+            offset = rng.uniform(-self.translation_m, self.translation_m, 3)
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            angle = math.radians(rng.uniform(0.0, self.rotation_deg))
+            moves[cam] = (offset, np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis]))
+        return moves
 
 
 @dataclass(frozen=True)
@@ -231,6 +272,12 @@ class MetaWorldTask:
         corner2 = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "corner2")
         model.cam_pos[corner2] = CORNER2_POS
         self._camera_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cameras]
+        for cam, i in zip(self.cameras, self._camera_ids):
+            # Moves are applied in the world frame: the camera must hang from the world body
+            # and keep the orientation it is given.
+            if model.cam_bodyid[i] != 0 or model.cam_mode[i] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
+                raise ValueError(f"camera `{cam}` is not a fixed camera of the world body")
+        self._home = {i: (model.cam_pos[i].copy(), model.cam_quat[i].copy()) for i in self._camera_ids}
         self.camera_info = [
             CameraInfo(c, float(model.cam_fovy[i]), image_size, image_size)
             for c, i in zip(self.cameras, self._camera_ids)
@@ -241,11 +288,19 @@ class MetaWorldTask:
         self.render_seconds = 0.0
         self.render_calls = 0
 
-    def reset(self, seed: int) -> np.ndarray:
-        """Starts an episode whose object and goal positions are drawn from `seed`; returns the
-        39-D observation vector."""
+    def reset(self, seed: int, moves: CameraMoves | None = None) -> np.ndarray:
+        """Starts an episode whose object and goal positions are drawn from `seed`, with every
+        camera at its home pose or, with `moves`, moved as drawn for `seed`; returns the 39-D
+        observation vector."""
         self.env.seed(seed)
         obs, _ = self.env.reset()
+        drawn = moves.draw(seed, self.cameras) if moves is not None else {}
+        model = self.env.model
+        for cam, i in zip(self.cameras, self._camera_ids):
+            pos, quat = self._home[i]
+            offset, rotation = drawn.get(cam, (np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])))
+            model.cam_pos[i] = pos + offset
+            model.cam_quat[i] = quat_multiply(rotation, quat)
         # Meta-World moves the goal marker (a site) after its last forward pass: recompute the
         # positions so that the first frame shows this episode's goal, not the previous one's.
         mujoco.mj_forward(self.env.model, self.env.data)
@@ -263,6 +318,18 @@ class MetaWorldTask:
         of the vector they are given in place."""
         return np.clip(self.expert.get_action(np.array(obs, dtype=np.float64)), -1.0, 1.0).astype(np.float32)
 
+    def camera_poses(self) -> dict[str, np.ndarray]:
+        """Each camera's camera-to-world pose (float64 4x4, metres) in the pinhole axes of its
+        upright image (x right, y down, z ahead): a point p_c seen by the camera is at
+        R·p_c + t in the world."""
+        data, poses = self.env.data, {}
+        for cam, i in zip(self.cameras, self._camera_ids):
+            pose = np.eye(4)
+            pose[:3, :3] = data.cam_xmat[i].reshape(3, 3) @ MUJOCO_TO_PINHOLE[CAMERA_UPSIDE_DOWN[cam]]
+            pose[:3, 3] = data.cam_xpos[i]
+            poses[cam] = pose
+        return poses
+
     def render(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """RGB (uint8 HxWx3) and depth (metres, clipped) of every camera, upright."""
         start = time.perf_counter()
@@ -278,11 +345,11 @@ class MetaWorldTask:
 
     def observation(self, obs: np.ndarray) -> dict:
         """The policy's observation of the current state (`obs`: its 39-D observation vector):
-        every camera's RGB and depth, the state obs[:4] (hand xyz, gripper opening) and the
+        every camera's RGB, depth and pose, the state obs[:4] (hand xyz, gripper opening) and the
         task's instruction as the prompt. Not the environment state (`environment_state`),
         which the dataset stores for analysis only."""
         rgb, depth = self.render()
-        return build_observation(rgb, depth, np.asarray(obs[:STATE_DIM]), self.instruction)
+        return build_observation(rgb, depth, np.asarray(obs[:STATE_DIM]), self.instruction, self.camera_poses())
 
     def close(self) -> None:
         if self.renderer is not None:

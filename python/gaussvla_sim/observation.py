@@ -12,6 +12,9 @@ Conventions (the Rust side reads the same):
   stores depth as 16-bit PNG in millimetres (depth_scale 0.001), so a policy gets exactly the
   same values in training and in closed-loop evaluation.
 - State: float32 (d_s,); the prompt is the task's instruction text.
+- Camera pose: float32 (4, 4) under `pose_key(camera)`, camera-to-world in metres, of the camera
+  that took the upright image, in the pinhole (OpenCV) axes that its K uses: x right, y down,
+  z ahead. Models with world-frame Gaussians read it; others ignore it.
 - The dataset also stores `observation.environment_state` (ENVIRONMENT_STATE_KEY: object and goal
   positions) for analysis; `build_observation` does not include it, so no policy gets it.
 """
@@ -45,6 +48,11 @@ def depth_key(camera: str) -> str:
     return f"observation.images.{camera}_depth"
 
 
+def pose_key(camera: str) -> str:
+    """Feature name of a camera's pose (camera-to-world, 16 values row-major in the dataset)."""
+    return f"observation.extrinsics.{camera}"
+
+
 def clip_depth(depth: np.ndarray) -> np.ndarray:
     """Planar depth in metres → float32 in [0, MAX_DEPTH_M], rounded to whole millimetres."""
     clipped = np.clip(np.asarray(depth, dtype=np.float64), 0.0, MAX_DEPTH_M)
@@ -61,9 +69,11 @@ def build_observation(
     depth: Mapping[str, np.ndarray],
     state: np.ndarray,
     prompt: str,
+    poses: Mapping[str, np.ndarray] | None = None,
 ) -> dict:
     """The observation dict for cameras `rgb` (uint8 HxWx3, upright) and `depth` (metres, from
-    `clip_depth`), keyed by camera name, plus the state vector and the prompt."""
+    `clip_depth`), keyed by camera name, plus the state vector, the prompt and (when given) each
+    camera's pose (4x4 camera-to-world)."""
     obs: dict = {}
     for camera, image in rgb.items():
         image = np.ascontiguousarray(image, dtype=np.uint8)
@@ -75,6 +85,11 @@ def build_observation(
         if d.ndim != 2:
             raise ValueError(f"camera {camera}: depth must be HxW, got {d.shape}")
         obs[depth_key(camera)] = d
+    for camera, pose in (poses or {}).items():
+        pose = np.ascontiguousarray(pose, dtype=np.float32)
+        if pose.shape != (4, 4):
+            raise ValueError(f"camera {camera}: pose must be 4x4, got {pose.shape}")
+        obs[pose_key(camera)] = pose
     obs[STATE_KEY] = np.ascontiguousarray(state, dtype=np.float32)
     obs[PROMPT_KEY] = str(prompt)
     return obs

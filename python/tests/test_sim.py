@@ -96,6 +96,44 @@ class MetaWorldTest(unittest.TestCase):
                     depth = observation[O.depth_key(info.name)][int(v), int(u)]
                     self.assertLess(abs(depth - -p[2]), 0.04, f"{info.name}, {name}: {depth} vs {-p[2]}")
 
+    def test_camera_poses_project_the_scene_at_home_and_moved(self):
+        """World points projected through each camera's pose and K land on pixels whose stored
+        depth is theirs, at the home poses and with moved cameras; moves are seeded per episode,
+        within their bounds, and a reset without moves brings every camera home."""
+        from gaussvla_sim.metaworld_env import CameraMoves, MetaWorldTask
+
+        def check(sim, obs, label):
+            observation = sim.observation(obs)
+            for info in sim.camera_info:
+                pose = observation[O.pose_key(info.name)].astype(np.float64)
+                self.assertLess(np.abs(pose[:3, :3].T @ pose[:3, :3] - np.eye(3)).max(), 1e-5)
+                self.assertAlmostEqual(np.linalg.det(pose[:3, :3]), 1.0, places=5)
+                points = {"goal": obs[36:39]} if info.name == "topview" else {"goal": obs[36:39], "puck": obs[4:7]}
+                for name, point in points.items():
+                    p = pose[:3, :3].T @ (point - pose[:3, 3])  # pinhole axes: z ahead
+                    u, v, w = np.asarray(info.intrinsics()) @ p
+                    self.assertGreater(p[2], 0.1, f"{label} {info.name} {name}")
+                    depth = observation[O.depth_key(info.name)][int(v / w), int(u / w)]
+                    self.assertLess(abs(depth - p[2]), 0.04, f"{label} {info.name}, {name}: {depth} vs {p[2]}")
+            return {c: observation[O.pose_key(c)] for c in sim.cameras}
+
+        moves = CameraMoves(0.05, 10.0)
+        with MetaWorldTask("pick-place-v3", ["corner2", "corner", "topview"], image_size=64) as sim:
+            home = check(sim, sim.reset(3), "home")
+            moved = check(sim, sim.reset(3, moves), "moved")
+            again = check(sim, sim.reset(3, moves), "moved again")
+            other = check(sim, sim.reset(4, moves), "other seed")
+            back = check(sim, sim.reset(3), "home again")
+        for cam in home:
+            np.testing.assert_array_equal(moved[cam], again[cam])
+            np.testing.assert_array_equal(home[cam], back[cam])
+            self.assertFalse(np.array_equal(moved[cam], other[cam]))
+            shift = moved[cam][:3, 3] - home[cam][:3, 3]
+            self.assertTrue(0 < np.abs(shift).max() <= 0.05 + 1e-6, shift)
+            turn = moved[cam][:3, :3] @ home[cam][:3, :3].T
+            angle = np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1)))
+            self.assertTrue(0 < angle <= 10 + 1e-3, angle)
+
     def test_one_pass_depth_equals_mujoco_renderer(self):
         import mujoco
 

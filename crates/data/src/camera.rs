@@ -1,8 +1,9 @@
 //! Cameras of the data config: which dataset image feature feeds each of the model's M cameras,
-//! the flip that brings the stored image upright, the pinhole intrinsics and the depth source,
-//! and the per-frame preprocessing — decode, flip, resize to the encoder's square image, sample
+//! the flip that brings the stored image upright, the pinhole intrinsics, the camera's pose (for
+//! world-frame Gaussians) and the depth source, and the per-frame preprocessing — decode, flip, resize to the encoder's square image, sample
 //! depth at the patch centres (paper Eq. 2) — with K carried through each step.
 
+pub use gaussvla_model::interface::pose_problem;
 use image::{imageops, DynamicImage, ImageBuffer, Luma, RgbImage};
 use serde::{Deserialize, Serialize};
 
@@ -21,6 +22,16 @@ pub enum Flip {
 }
 
 impl Flip {
+    /// The name the data config uses.
+    pub fn name(self) -> &'static str {
+        match self {
+            Flip::None => "none",
+            Flip::Horizontal => "horizontal",
+            Flip::Vertical => "vertical",
+            Flip::Rotate180 => "rotate180",
+        }
+    }
+
     fn mirrors(self) -> (bool, bool) {
         match self {
             Flip::None => (false, false),
@@ -108,6 +119,24 @@ pub struct CameraSpec {
     /// … or a per-frame numeric feature holding K (9 values, row-major, stored-image pixels).
     #[serde(default)]
     pub intrinsics_feature: Option<String>,
+    /// The camera's fixed pose: camera-to-world (4 × 4, metres) in the pinhole axes K uses
+    /// (x right, y down, z ahead) of the stored image; flips and resizes leave it as it is …
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose: Option<Mat4>,
+    /// … or a per-frame numeric feature holding it (16 values, row-major). Models with
+    /// `gst_frame = world` read one of the two; others ignore them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose_feature: Option<String>,
+}
+
+pub type Mat4 = [[f64; 4]; 4];
+
+/// Where a camera's pose comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PoseSource {
+    /// 16 values, row-major, checked.
+    Fixed([f32; 16]),
+    Feature(String),
 }
 
 fn default_depth_scale() -> f64 {
@@ -134,7 +163,36 @@ impl CameraSpec {
             fovy_deg: Some(fovy_deg),
             intrinsics: None,
             intrinsics_feature: None,
+            pose: None,
+            pose_feature: None,
         }
+    }
+
+    /// The pose source given, if any (a fixed pose checked by [`pose_problem`]); `what` names
+    /// the camera in errors.
+    pub fn pose_source(&self, what: &str) -> Result<Option<PoseSource>, String> {
+        match (&self.pose, &self.pose_feature) {
+            (Some(pose), None) => {
+                let values: [f32; 16] = std::array::from_fn(|k| pose[k / 4][k % 4] as f32);
+                match pose_problem(&values) {
+                    Some(p) => Err(format!("{what}: `pose` {p}")),
+                    None => Ok(Some(PoseSource::Fixed(values))),
+                }
+            }
+            (None, Some(f)) => Ok(Some(PoseSource::Feature(f.clone()))),
+            (None, None) => Ok(None),
+            (Some(_), Some(_)) => Err(format!("{what}: give only one of `pose` and `pose_feature`")),
+        }
+    }
+
+    /// The pose source of a camera of a model that reads poses (`gst_frame = world`).
+    pub fn required_pose_source(&self, what: &str) -> Result<PoseSource, String> {
+        self.pose_source(what)?.ok_or_else(|| {
+            format!(
+                "{what}: the model reads camera poses (gst_frame = world): give `pose` (4 × 4 \
+                 camera-to-world, metres) or `pose_feature` (a per-frame feature of 16 values)"
+            )
+        })
     }
 
     /// K in pixels of the encoder's `size` × `size` image, from K of the stored
@@ -155,6 +213,39 @@ impl CameraSpec {
             )),
             _ => Err(format!("{what}: give only one of `fovy_deg`, `intrinsics` and `intrinsics_feature`")),
         }
+    }
+}
+
+/// Each camera's stored image size in training, saved beside checkpoints ([`CAMERAS_FILE`]) so
+/// that a server can tell its clients the size K (from `fovy_deg`) refers to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainedCameras {
+    pub cameras: Vec<TrainedCamera>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainedCamera {
+    /// The image feature.
+    pub image: String,
+    pub width: usize,
+    pub height: usize,
+}
+
+pub const CAMERAS_FILE: &str = "cameras.json";
+
+impl TrainedCameras {
+    /// Writes `path` atomically.
+    pub fn save(&self, path: &std::path::Path) -> crate::error::Result<()> {
+        let text = serde_json::to_string_pretty(self).expect("cameras serialise") + "\n";
+        crate::files::write_atomic(path, text.as_bytes())
+    }
+
+    /// Reads `path`; errors name it.
+    pub fn load(path: &std::path::Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))
     }
 }
 

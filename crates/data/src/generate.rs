@@ -3,7 +3,9 @@
 //! `side` stored upside-down as simulators render it) with planar depth in millimetres. The
 //! square drifts sideways at a speed set by its colour, and the action of frame t is the
 //! square's image position at t and its colour — all visible in one frame, so a policy that
-//! looks can predict the chunk and one that predicts the mean cannot.
+//! looks can predict the chunk and one that predicts the mean cannot. Each camera's pose is stored
+//! per frame (`observation.extrinsics.{top,side}`, camera-to-world, row-major); it turns about
+//! the vertical by a few degrees from one episode to the next.
 
 use std::fs::File;
 use std::path::Path;
@@ -190,6 +192,8 @@ struct EpisodeFrames {
     depth: [Vec<Vec<u8>>; 2],
     actions: Vec<Vec<f32>>,
     state: Vec<Vec<f32>>,
+    /// Each camera's camera-to-world pose per frame (16 values).
+    poses: [Vec<Vec<f32>>; 2],
     /// Precomputed features of the upright view (both cameras see it).
     semantic: Vec<Vec<f32>>,
 }
@@ -214,6 +218,32 @@ fn patch_features(img: &RgbImage, patch: usize, dim: usize) -> Vec<f32> {
 
 /// The precomputed semantic features of a generated dataset (with `semantic`).
 pub const SEMANTICS: [&str; 2] = ["observation.semantic.top", "observation.semantic.side"];
+
+/// The per-frame camera-pose features of a generated dataset.
+pub const POSES: [&str; 2] = ["observation.extrinsics.top", "observation.extrinsics.side"];
+
+/// Camera `camera`'s camera-to-world pose (row-major 4 × 4) in episode `episode`: the top camera
+/// looks straight down from 1.2 m, the side camera from the side, each turned about the
+/// world's vertical by 3° per episode.
+pub fn camera_pose(camera: usize, episode: usize) -> [f32; 16] {
+    let yaw = (3.0 * episode as f64).to_radians();
+    let (c, s) = (yaw.cos(), yaw.sin());
+    // Optical axis down (top) or towards −x and down (side), both proper rotations.
+    let (base, t): ([[f64; 3]; 3], [f64; 3]) = match camera {
+        0 => ([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]], [0.0, 0.0, TABLE_DEPTH]),
+        _ => ([[0.0, 0.6, -0.8], [1.0, 0.0, 0.0], [0.0, -0.8, -0.6]], [0.9, 0.1, 0.7]),
+    };
+    let yaw_m = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
+    let mut pose = [0f32; 16];
+    for r in 0..3 {
+        for col in 0..3 {
+            pose[4 * r + col] = (0..3).map(|k| yaw_m[r][k] * base[k][col]).sum::<f64>() as f32;
+        }
+        pose[4 * r + 3] = (0..3).map(|k| yaw_m[r][k] * t[k]).sum::<f64>() as f32;
+    }
+    pose[15] = 1.0;
+    pose
+}
 
 /// The image features of a generated dataset.
 pub const CAMERAS: [&str; 2] = ["observation.images.top", "observation.images.side"];
@@ -272,6 +302,9 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         features[*c] = image_feature(false);
         features[d] = image_feature(true);
     }
+    for p in POSES {
+        features[p] = serde_json::json!({"dtype": "float32", "shape": [16], "names": null});
+    }
     if let Some((patch, dim)) = spec.semantic {
         if patch == 0 || !s.is_multiple_of(patch) || dim == 0 {
             return Err(DataError::Config(format!(
@@ -313,6 +346,9 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
                 let upright = patch_features(&sq.render(f, s, false, false).0, patch, dim);
                 ep.semantic.push(upright);
             }
+            for (c, poses) in ep.poses.iter_mut().enumerate() {
+                poses.push(camera_pose(c, index).to_vec());
+            }
             ep.actions.push(sq.action(f));
             ep.state.push(sq.action(f)[..2].to_vec());
         }
@@ -333,6 +369,8 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         let mut columns = vec![
             ("action", float_list(&rows(|e| &e.actions), ACTION_DIM)),
             ("observation.state", float_list(&rows(|e| &e.state), 2)),
+            (POSES[0], float_list(&rows(|e| &e.poses[0]), 16)),
+            (POSES[1], float_list(&rows(|e| &e.poses[1]), 16)),
             (DEPTHS[0], images(|e| &e.depth[0])),
             (DEPTHS[1], images(|e| &e.depth[1])),
             (

@@ -33,6 +33,7 @@ impl Batch {
             intrinsics: cat(|s| &s.intrinsics),
             language: cat(|s| &s.language),
             proprio: cat(|s| &s.proprio),
+            extrinsics: cat(|s| &s.extrinsics),
             actions: cat(|s| &s.actions),
             action_mask: cat(|s| &s.action_mask),
         };

@@ -2,7 +2,8 @@
 //! observation frames of every model camera (pixels for a trainable patch encoder, or
 //! precomputed semantic features), depth at the patch centres, K of the encoder's image, the
 //! instruction embedding, the normalised robot state of the last observation frame (when the
-//! data config names one) and the normalised action chunk with its pad mask.
+//! data config names one), each camera's pose at the last observation frame (for a model with
+//! world-frame Gaussians) and the normalised action chunk with its pad mask.
 //!
 //! Everything that can be checked without decoding every image is checked when the source is
 //! built — features, widths, image sizes (from the image headers), intrinsics, normalisation —
@@ -14,8 +15,8 @@ use image::{ImageBuffer, Luma};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{
-    decode_depth, decode_rgb, intrinsics_from_fovy, prepare_rgb, sample_patch_depth, CameraSpec,
-    IntrinsicsSource, Mat3,
+    decode_depth, decode_rgb, intrinsics_from_fovy, pose_problem, prepare_rgb, sample_patch_depth,
+    CameraSpec, IntrinsicsSource, Mat3, PoseSource, TrainedCamera, TrainedCameras,
 };
 use crate::chunks::{ChunkPlan, Episode};
 use crate::error::{DataError, Result};
@@ -80,6 +81,8 @@ pub struct SampleShape {
     pub needs_depth: bool,
     /// Width of the robot state the model reads (0: none).
     pub proprio_dim: usize,
+    /// Whether the model reads each camera's pose (`gst_frame = world`).
+    pub needs_extrinsics: bool,
 }
 
 impl SampleShape {
@@ -124,6 +127,11 @@ struct CameraData {
     depth: Option<ImageStore>,
     /// K in pixels of the encoder's image: one for all frames, or one per frame.
     intrinsics: Vec<Mat3>,
+    /// Camera-to-world poses (16 values each): one for all frames, one per frame, or none when
+    /// the model does not read them.
+    poses: Vec<[f32; 16]>,
+    /// Width and height of the stored images.
+    stored_size: (usize, usize),
 }
 
 /// One sample's arrays, row-major.
@@ -139,6 +147,9 @@ pub struct Sample {
     pub language: Vec<f32>,
     /// proprio_dim, normalised: the robot state of the last observation frame (empty without).
     pub proprio: Vec<f32>,
+    /// M · 16: each camera's camera-to-world pose at the last observation frame (empty when the
+    /// model does not read poses).
+    pub extrinsics: Vec<f32>,
     /// H · d_a, normalised.
     pub actions: Vec<f32>,
     /// H: 1 real, 0 padding.
@@ -347,6 +358,20 @@ impl SampleSource {
         }
     }
 
+    /// Each camera's stored image size, as training saw it.
+    pub fn trained_cameras(&self) -> TrainedCameras {
+        let cameras = self
+            .cameras
+            .iter()
+            .map(|c| TrainedCamera {
+                image: c.spec.image.clone(),
+                width: c.stored_size.0,
+                height: c.stored_size.1,
+            })
+            .collect();
+        TrainedCameras { cameras }
+    }
+
     pub fn episodes(&self) -> &[Episode] {
         self.dataset.episodes.episodes()
     }
@@ -412,13 +437,22 @@ impl SampleSource {
             .collect();
         let language = self.task_embeddings[self.task_of_frame[t]].clone();
         let (actions, action_mask) = self.plan.action_chunk(&self.actions, s.action_dim, &episode, t);
-        let proprio = match window.observation_frames.last() {
-            Some(&last) if s.proprio_dim > 0 => {
-                self.states[last * s.proprio_dim..(last + 1) * s.proprio_dim].to_vec()
-            }
-            _ => Vec::new(),
+        let last = window.observation_frames.last().copied().unwrap_or(t);
+        let proprio = match s.proprio_dim {
+            0 => Vec::new(),
+            dim => self.states[last * dim..(last + 1) * dim].to_vec(),
         };
-        Ok(Sample { semantic, depth, intrinsics, language, proprio, actions, action_mask })
+        let extrinsics = self
+            .cameras
+            .iter()
+            .flat_map(|c| match c.poses.len() {
+                0 => &[][..],
+                1 => &c.poses[0][..],
+                _ => &c.poses[last][..],
+            })
+            .copied()
+            .collect();
+        Ok(Sample { semantic, depth, intrinsics, language, proprio, extrinsics, actions, action_mask })
     }
 }
 
@@ -549,14 +583,46 @@ fn load_camera(
         }
     };
     for (i, k) in intrinsics.iter().enumerate() {
-        let det = k[0][0] * (k[1][1] * k[2][2] - k[1][2] * k[2][1])
-            - k[0][1] * (k[1][0] * k[2][2] - k[1][2] * k[2][0])
-            + k[0][2] * (k[1][0] * k[2][1] - k[1][1] * k[2][0]);
+        let det = gaussvla_model::gst::det_3x3(&std::array::from_fn(|j| k[j / 3][j % 3]));
         if !det.is_finite() || det.abs() < 1e-9 {
             return Err(config_err(format!("{what}: intrinsics of frame {i} are singular: {k:?}")));
         }
     }
-    Ok(CameraData { spec: cam.clone(), stream, depth, intrinsics })
+    // Poses are checked whenever given; they are kept only for a model that reads them.
+    let source = match shape.needs_extrinsics {
+        true => Some(cam.required_pose_source(&what).map_err(config_err)?),
+        false => cam.pose_source(&what).map_err(config_err)?,
+    };
+    let poses = match source {
+        // A camera-frame model reads no poses: the dataset need not have the feature.
+        _ if !shape.needs_extrinsics => Vec::new(),
+        None => Vec::new(),
+        Some(PoseSource::Fixed(pose)) => vec![pose],
+        Some(PoseSource::Feature(name)) => {
+            let f = dataset.feature(&name)?;
+            if f.width() != 16 {
+                return Err(stats_err(format!(
+                    "{what}: pose feature `{name}` has shape {:?}, expected [16] (a 4 × 4 camera-to-world \
+                     matrix, row-major)",
+                    f.shape
+                )));
+            }
+            let values = dataset.read_feature(&name)?;
+            let poses: Vec<[f32; 16]> =
+                values.chunks_exact(16).map(|p| std::array::from_fn(|k| p[k])).collect();
+            if let Some((frame, problem)) =
+                poses.iter().enumerate().find_map(|(i, p)| pose_problem(p).map(|m| (i, m)))
+            {
+                let episode = dataset.episodes.episode_of(frame).map_or(0, |e| e.index);
+                return Err(DataError::Stats {
+                    file: dataset.root.display().to_string(),
+                    message: format!("episode {episode}, frame {frame}, field `{name}`: the pose {problem}"),
+                });
+            }
+            poses
+        }
+    };
+    Ok(CameraData { spec: cam.clone(), stream, depth, intrinsics, poses, stored_size: (width, height) })
 }
 
 /// Decodes the frame at `timestamp` (within its episode) of an episode's video segment.

@@ -6,7 +6,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use gaussvla_data::camera::{CameraSpec, Flip};
-use gaussvla_data::generate::{self, GenerateSpec, CAMERAS, DEPTHS, FOVY_DEG, SQUARE_DEPTH, TABLE_DEPTH};
+use gaussvla_data::generate::{
+    self, GenerateSpec, CAMERAS, DEPTHS, FOVY_DEG, POSES, SQUARE_DEPTH, TABLE_DEPTH,
+};
 use gaussvla_data::loader::{build_batch, BatchOrder, Loader};
 use gaussvla_data::source::{frames_of, split_episodes, DataSpec, SampleShape, SampleSource, SemanticKind};
 use gaussvla_data::NormMode;
@@ -29,6 +31,7 @@ fn shape() -> SampleShape {
         action_dim: 3,
         needs_depth: true,
         proprio_dim: 0,
+        needs_extrinsics: false,
     }
 }
 
@@ -268,6 +271,16 @@ fn undecodable_image_bytes_are_named() {
     let mut images = ds.read_image_bytes(CAMERAS[0]).unwrap();
     let bad = ds.episodes.episodes()[1].from;
     images[bad] = b"\x89PNG but not really".to_vec();
+    replace_column(&root, CAMERAS[0], generate::image_column(&images));
+    let e = SampleSource::open(&spec(root), SampleShape { t_obs: 1, ..shape() }).err().unwrap().to_string();
+    assert!(
+        e.contains(&format!("episode 1, frame {bad}, field `observation.images.top`: not a decodable image")),
+        "{e}"
+    );
+}
+
+/// Rewrites the v3.0 data file of `root` with column `name` replaced by `column`.
+fn replace_column(root: &std::path::Path, name: &str, column: arrow_array::ArrayRef) {
     let file = root.join("data/chunk-000/file-000.parquet");
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
         std::fs::File::open(&file).unwrap(),
@@ -281,15 +294,84 @@ fn undecodable_image_bytes_are_named() {
         .fields()
         .iter()
         .zip(batch.columns())
-        .map(|(f, c)| {
-            let c = if f.name() == CAMERAS[0] { generate::image_column(&images) } else { c.clone() };
-            (f.name().as_str(), c)
-        })
+        .map(|(f, c)| (f.name().as_str(), if f.name() == name { column.clone() } else { c.clone() }))
         .collect();
     generate::write_parquet(&file, columns).unwrap();
-    let e = SampleSource::open(&spec(root), SampleShape { t_obs: 1, ..shape() }).err().unwrap().to_string();
+}
+
+#[test]
+fn camera_poses_come_from_the_data_config_and_are_checked() {
+    let root = generated("poses", "v3.0", 56);
+    let world = SampleShape { needs_extrinsics: true, ..shape() };
+    let with_features = |root: &PathBuf| {
+        let mut s = spec(root.clone());
+        for (cam, key) in s.cameras.iter_mut().zip(POSES) {
+            cam.pose_feature = Some(key.into());
+        }
+        s
+    };
+    // Per-frame poses: each sample carries every camera's pose at its last observation frame,
+    // through the flip of the side camera unchanged (the flip is in K).
+    let source = SampleSource::open(&with_features(&root), world).unwrap();
+    for episode in source.episodes().to_vec() {
+        let sample = source.sample(episode.from + 1).unwrap();
+        let expected: Vec<f32> =
+            (0..2).flat_map(|c| generate::camera_pose(c, episode.index as usize)).collect();
+        assert_eq!(sample.extrinsics, expected, "episode {}", episode.index);
+    }
+    let batch = build_batch(&source, 0, &[0, 9]).unwrap();
+    assert_eq!(batch.samples.extrinsics.len(), 2 * 2 * 16);
+    // A camera-frame model reads no poses, even where the config gives them.
+    let camera_frame = SampleSource::open(&with_features(&root), shape()).unwrap();
+    assert!(camera_frame.sample(3).unwrap().extrinsics.is_empty());
+    // A fixed pose serves every frame.
+    let fixed = generate::camera_pose(0, 0);
+    let mut s = spec(root.clone());
+    for cam in &mut s.cameras {
+        cam.pose = Some(std::array::from_fn(|r| std::array::from_fn(|c| fixed[4 * r + c] as f64)));
+    }
+    let sample = SampleSource::open(&s, world).unwrap().sample(7).unwrap();
+    assert_eq!(sample.extrinsics, [fixed, fixed].concat());
+
+    // Errors name the camera, field, and for the dataset the episode and frame.
+    let e = SampleSource::open(&spec(root.clone()), world).err().unwrap().to_string();
+    assert!(e.contains("data.cameras[0]") && e.contains("gst_frame = world") && e.contains("`pose`"), "{e}");
+    let mut both = with_features(&root);
+    both.cameras[1].pose = Some(std::array::from_fn(|r| std::array::from_fn(|c| (r == c) as u8 as f64)));
+    let e = SampleSource::open(&both, shape()).err().unwrap().to_string();
+    assert!(e.contains("data.cameras[1]") && e.contains("only one of `pose` and `pose_feature`"), "{e}");
+    let mut scaled = spec(root.clone());
+    scaled.cameras[0].pose = Some(std::array::from_fn(|r| {
+        std::array::from_fn(|c| if r == c { [2.0, 2.0, 2.0, 1.0][r] } else { 0.0 })
+    }));
+    let e = SampleSource::open(&scaled, shape()).err().unwrap().to_string();
+    assert!(e.contains("data.cameras[0]") && e.contains("`pose` has a rotation that is not proper"), "{e}");
+    let mut millimetres = spec(root.clone());
+    let mut far = fixed;
+    far[3] = 1200.0;
+    millimetres.cameras[0].pose =
+        Some(std::array::from_fn(|r| std::array::from_fn(|c| far[4 * r + c] as f64)));
+    let e = SampleSource::open(&millimetres, world).err().unwrap().to_string();
+    assert!(e.contains("translation of 1200 m") && e.contains("metres"), "{e}");
+    let mut narrow = with_features(&root);
+    narrow.cameras[0].pose_feature = Some("observation.state".into());
+    let e = SampleSource::open(&narrow, world).err().unwrap().to_string();
+    assert!(e.contains("pose feature `observation.state` has shape [2], expected [16]"), "{e}");
+    // A pose in the dataset that is not a rotation (a mirror).
+    let ds = gaussvla_data::LeRobotDataset::open(&root).unwrap();
+    let mut poses = ds.read_feature(POSES[1]).unwrap();
+    let bad = ds.episodes.episodes()[2].from + 1;
+    for k in 0..3 {
+        poses[16 * bad + 4 * k] *= -1.0;
+    }
+    let rows: Vec<Vec<f32>> = poses.chunks(16).map(<[f32]>::to_vec).collect();
+    replace_column(&root, POSES[1], generate::float_list(&rows, 16));
+    let e = SampleSource::open(&with_features(&root), world).err().unwrap().to_string();
     assert!(
-        e.contains(&format!("episode 1, frame {bad}, field `observation.images.top`: not a decodable image")),
+        e.contains(&format!(
+            "episode 2, frame {bad}, field `{}`: the pose has a rotation that is not proper",
+            POSES[1]
+        )) && e.contains("det R = -1"),
         "{e}"
     );
 }

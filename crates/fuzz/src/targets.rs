@@ -118,6 +118,7 @@ fn observation_specs() -> Vec<ObservationSpec> {
         action_dim: 3,
         needs_depth: true,
         proprio_dim: 0,
+        needs_extrinsics: false,
     };
     let camera = |image: &str, depth: &str| CameraSpec {
         image: image.into(),
@@ -128,6 +129,8 @@ fn observation_specs() -> Vec<ObservationSpec> {
         fovy_deg: Some(60.0),
         intrinsics: None,
         intrinsics_feature: None,
+        pose: None,
+        pose_feature: None,
     };
     let pixels = vec![
         camera("top", "top_depth"),

@@ -130,36 +130,56 @@ impl<'a> InputReader<'a> {
     }
 }
 
-/// Camera-to-world poses (B, M, 4, 4): last row (0, 0, 0, 1) and a proper rotation (RᵀR = I
-/// and det R = 1, within 1e-3). Errors name the batch element and camera.
+/// Camera-to-world poses (B, M, 4, 4), each checked by [`pose_problem`]. Errors name the batch
+/// element and camera.
 pub fn check_extrinsics(extrinsics: &Tensor) -> std::result::Result<(), String> {
     let (_, m, _, _) = extrinsics.dims4().map_err(|e| e.to_string())?;
     let values = extrinsics.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|e| e.to_string())?;
     for (i, pose) in values.chunks(16).enumerate() {
-        let at = |r: usize, c: usize| pose[4 * r + c] as f64;
-        let problem = if pose.iter().any(|v| !v.is_finite()) {
-            Some("holds a non-finite value".to_string())
-        } else if (0..4).any(|c| (at(3, c) - if c == 3 { 1.0 } else { 0.0 }).abs() > 1e-6) {
-            Some("its last row must be (0, 0, 0, 1)".to_string())
-        } else {
-            let mut worst: f64 = 0.0;
-            for a in 0..3 {
-                for b in 0..3 {
-                    let dot: f64 = (0..3).map(|r| at(r, a) * at(r, b)).sum();
-                    worst = worst.max((dot - if a == b { 1.0 } else { 0.0 }).abs());
-                }
-            }
-            let det = crate::gst::det_3x3(&std::array::from_fn(|k| at(k / 3, k % 3)));
-            (worst > 1e-3 || (det - 1.0).abs() > 1e-3).then(|| {
-                format!("its rotation is not proper (max |RᵀR − I| = {worst:.2e}, det R = {det:.4})")
-            })
-        };
-        if let Some(p) = problem {
+        if let Some(p) = pose_problem(pose) {
             return Err(format!("the pose of batch {} camera {} {p}", i / m, i % m));
         }
     }
     Ok(())
 }
+
+/// What is wrong with a camera-to-world pose (16 values, the 4 × 4 matrix row-major, metres),
+/// if anything: a non-finite value, a last row other than (0, 0, 0, 1), a rotation that is not
+/// proper (RᵀR = I and det R = 1, within 1e-3), or a translation beyond [`MAX_POSE_TRANSLATION_M`]
+/// (a pose in millimetres).
+pub fn pose_problem(pose: &[f32]) -> Option<String> {
+    if pose.len() != 16 {
+        return Some(format!("has {} values, expected 16 (a 4 × 4 matrix)", pose.len()));
+    }
+    let at = |r: usize, c: usize| pose[4 * r + c] as f64;
+    if pose.iter().any(|v| !v.is_finite()) {
+        return Some("holds a non-finite value".to_string());
+    }
+    if (0..4).any(|c| (at(3, c) - if c == 3 { 1.0 } else { 0.0 }).abs() > 1e-6) {
+        return Some("has a last row other than (0, 0, 0, 1)".to_string());
+    }
+    let mut worst: f64 = 0.0;
+    for a in 0..3 {
+        for b in 0..3 {
+            let dot: f64 = (0..3).map(|r| at(r, a) * at(r, b)).sum();
+            worst = worst.max((dot - if a == b { 1.0 } else { 0.0 }).abs());
+        }
+    }
+    let det = crate::gst::det_3x3(&std::array::from_fn(|k| at(k / 3, k % 3)));
+    if worst > 1e-3 || (det - 1.0).abs() > 1e-3 {
+        return Some(format!(
+            "has a rotation that is not proper (max |RᵀR − I| = {worst:.2e}, det R = {det:.4})"
+        ));
+    }
+    let far = (0..3).map(|r| at(r, 3).abs()).fold(0.0, f64::max);
+    (far > MAX_POSE_TRANSLATION_M).then(|| {
+        format!("has a translation of {far} m, beyond {MAX_POSE_TRANSLATION_M} m (poses are in metres)")
+    })
+}
+
+/// Largest camera translation accepted, in metres: a robot's cameras are within metres of its
+/// world origin; beyond this a pose is in other units (millimetres) or corrupted.
+pub const MAX_POSE_TRANSLATION_M: f64 = 100.0;
 
 fn dims_list(d: &[usize]) -> String {
     d.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(", ")

@@ -6,13 +6,17 @@
 //! (`gaussvla_data::camera`): flip, resize to S × S, depth at the patch centres, K through the
 //! flip and resize. A model with `proprio_dim` > 0 also reads the robot state under the data
 //! config's `state` key (e.g. `observation.state`, float, (proprio_dim)), normalised as in
-//! training. Other keys (the state, for a model that does not read it) are ignored.
+//! training. A model with world-frame Gaussians (`gst_frame = world`) reads each camera's pose:
+//! the data config's fixed `pose`, or the request's array under its `pose_feature` key
+//! (camera-to-world, float (4, 4) or (16,), metres). Other keys (the state or poses, for a model
+//! that does not read them) are ignored.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 
 use gaussvla_data::camera::{
-    depth_map, intrinsics_from_fovy, prepare_rgb, sample_patch_depth, CameraSpec, IntrinsicsSource, Mat3,
+    depth_map, intrinsics_from_fovy, pose_problem, prepare_rgb, sample_patch_depth, CameraSpec,
+    IntrinsicsSource, Mat3, PoseSource, TrainedCameras,
 };
 use gaussvla_data::language::hashed_text_embedding;
 use gaussvla_data::source::{SampleShape, SemanticKind};
@@ -59,6 +63,8 @@ pub struct PreparedObservation {
     pub language: Arc<Vec<f32>>,
     /// proprio_dim, normalised (models that read the robot state).
     pub proprio: Option<Vec<f32>>,
+    /// M × 16, each camera's camera-to-world pose (models with `gst_frame = world`).
+    pub extrinsics: Option<Vec<f32>>,
 }
 
 /// The robot-state key a model reads, and the normalisation of training.
@@ -108,6 +114,10 @@ pub struct ObservationSpec {
     pub encoders: Option<Arc<FrozenEncoders>>,
     /// The robot state, for a model with `proprio_dim` > 0 (set by [`Self::with_state`]).
     pub state: Option<StateInput>,
+    /// Each camera's pose source, for a model that reads poses (else empty).
+    poses: Vec<PoseSource>,
+    /// Each camera's stored image size in training, when the checkpoint records it.
+    pub trained_sizes: Option<Vec<(usize, usize)>>,
     prompts: Mutex<PromptCache>,
 }
 
@@ -162,8 +172,14 @@ impl ObservationSpec {
             ));
         }
         let depth_model = encoders.as_ref().is_some_and(|e| e.depth.is_some());
+        let mut poses = Vec::new();
         for (m, cam) in cameras.iter().enumerate() {
-            cam.intrinsics_source(&format!("data.cameras[{m}]"))?;
+            let what = format!("data.cameras[{m}]");
+            cam.intrinsics_source(&what)?;
+            match shape.needs_extrinsics {
+                true => poses.push(cam.required_pose_source(&what)?),
+                false => drop(cam.pose_source(&what)?),
+            }
             if shape.needs_depth && cam.depth.is_none() && !depth_model {
                 return Err(format!(
                     "data.cameras[{m}] (`{}`) has no depth feature, and the model reads depth",
@@ -182,6 +198,8 @@ impl ObservationSpec {
             default_prompt,
             encoders,
             state: None,
+            poses,
+            trained_sizes: None,
             prompts: Mutex::default(),
         })
     }
@@ -207,6 +225,90 @@ impl ObservationSpec {
         }
         self.state = state;
         Ok(self)
+    }
+
+    /// The spec with each camera's stored image size in training (`cameras.json` of a
+    /// checkpoint), checked against the cameras.
+    pub fn with_trained_cameras(mut self, trained: TrainedCameras) -> Result<Self, String> {
+        let keys: Vec<&str> = trained.cameras.iter().map(|c| c.image.as_str()).collect();
+        let expected: Vec<&str> = self.cameras.iter().map(|c| c.image.as_str()).collect();
+        if keys != expected {
+            return Err(format!("it lists the cameras {keys:?}, the data config {expected:?}"));
+        }
+        if let Some(c) = trained.cameras.iter().find(|c| c.width == 0 || c.height == 0) {
+            return Err(format!("camera `{}` has a {}×{} image", c.image, c.width, c.height));
+        }
+        self.trained_sizes = Some(trained.cameras.iter().map(|c| (c.width, c.height)).collect());
+        Ok(self)
+    }
+
+    /// Each camera as trained, for a client to configure itself: its image key and stored
+    /// size, flip, intrinsics (K of the stored image, the field of view, or the key that
+    /// carries K), pose (fixed, or the key that carries it) and depth key with the dtypes and
+    /// units it accepts, and whether the model reads the depth and the pose.
+    pub fn camera_metadata(&self) -> Value {
+        let matrix = |rows: Vec<Vec<f64>>| {
+            Value::Array(
+                rows.into_iter().map(|r| Value::Array(r.into_iter().map(Value::F64).collect())).collect(),
+            )
+        };
+        let cameras = self.cameras.iter().enumerate().map(|(m, cam)| {
+            let mut entry = vec![
+                (Value::from("image"), Value::from(cam.image.as_str())),
+                (Value::from("flip"), Value::from(cam.flip.name())),
+            ];
+            let size = self.trained_sizes.as_ref().map(|s| s[m]);
+            if let Some((w, h)) = size {
+                entry.push((Value::from("width"), Value::from(w as u64)));
+                entry.push((Value::from("height"), Value::from(h as u64)));
+            }
+            match cam.intrinsics_source("camera") {
+                Ok(IntrinsicsSource::Fovy(f)) => {
+                    entry.push((Value::from("fovy_deg"), Value::F64(f)));
+                    if let Some((w, h)) = size {
+                        let k = intrinsics_from_fovy(f, w, h);
+                        entry.push((
+                            Value::from("intrinsics"),
+                            matrix(k.iter().map(|r| r.to_vec()).collect()),
+                        ));
+                    }
+                }
+                Ok(IntrinsicsSource::Fixed(k)) => {
+                    entry.push((Value::from("intrinsics"), matrix(k.iter().map(|r| r.to_vec()).collect())))
+                }
+                Ok(IntrinsicsSource::Feature(key)) => {
+                    entry.push((Value::from("intrinsics_key"), Value::from(key.as_str())))
+                }
+                Err(_) => {}
+            }
+            match cam.pose_source("camera") {
+                Ok(Some(PoseSource::Fixed(p))) => entry.push((
+                    Value::from("pose"),
+                    matrix(p.chunks(4).map(|r| r.iter().map(|v| *v as f64).collect()).collect()),
+                )),
+                Ok(Some(PoseSource::Feature(key))) => {
+                    entry.push((Value::from("pose_key"), Value::from(key.as_str())))
+                }
+                _ => {}
+            }
+            entry.push((Value::from("reads_pose"), Value::Boolean(!self.poses.is_empty())));
+            if let Some(d) = &cam.depth {
+                let units = format!("<f4: metres; |u1 or <u2: units of {} m", cam.depth_scale);
+                entry.push((Value::from("depth"), Value::from(d.as_str())));
+                entry.push((Value::from("depth_scale"), Value::F64(cam.depth_scale)));
+                entry.push((
+                    Value::from("depth_dtypes"),
+                    Value::Array(["<f4", "|u1", "<u2"].map(Value::from).to_vec()),
+                ));
+                entry.push((Value::from("depth_units"), Value::from(units)));
+            }
+            entry.push((Value::from("reads_depth"), Value::Boolean(self.shape.needs_depth)));
+            if let Some(f) = &cam.semantic {
+                entry.push((Value::from("semantic"), Value::from(f.as_str())));
+            }
+            Value::Map(entry)
+        });
+        Value::Array(cameras.collect())
     }
 
     /// The keys a request carries, each with its dtype and shape (for the metadata frame).
@@ -236,6 +338,12 @@ impl ObservationSpec {
             }
             if let Some(k) = &cam.intrinsics_feature {
                 keys.push(key(k, "<f4", &[3, 3], "intrinsics K in pixels of the sent image".into()));
+            }
+        }
+        for pose in &self.poses {
+            if let PoseSource::Feature(k) = pose {
+                let what = "camera-to-world pose, metres, pinhole axes (x right, y down, z ahead)";
+                keys.push(key(k, "<f4", &[4, 4], what.into()));
             }
         }
         if let Some(state) = &self.state {
@@ -403,7 +511,20 @@ impl ObservationSpec {
             }
             None => None,
         };
-        Ok(PreparedObservation { frame, intrinsics, language, proprio })
+        let extrinsics = match self.poses.is_empty() {
+            true => None,
+            false => {
+                let mut values = Vec::with_capacity(16 * self.poses.len());
+                for pose in &self.poses {
+                    match pose {
+                        PoseSource::Fixed(p) => values.extend_from_slice(p),
+                        PoseSource::Feature(key) => values.extend(camera_pose(key, &array(key)?)?),
+                    }
+                }
+                Some(values)
+            }
+        };
+        Ok(PreparedObservation { frame, intrinsics, language, proprio, extrinsics })
     }
 
     fn missing(&self, key: &str) -> String {
@@ -480,6 +601,21 @@ pub fn check_intrinsics(key: &str, k: &Mat3, width: usize, height: usize) -> Res
     match problem {
         Some(p) => Err(format!("`{key}`: not a camera's intrinsics for a {width}×{height} image: {p}")),
         None => Ok(()),
+    }
+}
+
+/// A camera-to-world pose: float (4, 4) or (16,), checked by [`pose_problem`].
+fn camera_pose(key: &str, a: &NdArray) -> Result<Vec<f32>, String> {
+    if !a.dtype.is_float() || !(a.shape == [4, 4] || a.shape == [16]) {
+        return Err(format!(
+            "`{key}`: expected a camera-to-world pose <f4 [4, 4], got {}",
+            describe(a.dtype, &a.shape)
+        ));
+    }
+    let pose = a.to_f32();
+    match pose_problem(&pose) {
+        Some(p) => Err(format!("`{key}`: the pose {p}")),
+        None => Ok(pose),
     }
 }
 

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
+use gaussvla_data::camera::{TrainedCameras, CAMERAS_FILE};
 use gaussvla_data::normalize::{Normalization, NORMALIZATION_FILE};
 use gaussvla_data::source::SemanticKind;
 use gaussvla_data::Normalizer;
@@ -21,7 +22,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rmpv::Value;
 
-use crate::observation::{ObservationSpec, PreparedFrame, StateInput};
+use crate::observation::{ObservationSpec, PreparedFrame, PreparedObservation, StateInput};
 
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
@@ -41,6 +42,16 @@ pub struct InferInput {
     pub language: Arc<Vec<f32>>,
     /// The normalised robot state of the newest frame (models with `proprio_dim` > 0).
     pub proprio: Option<Vec<f32>>,
+    /// M × 16 camera-to-world poses of the newest frame (models with `gst_frame = world`).
+    pub extrinsics: Option<Vec<f32>>,
+}
+
+impl InferInput {
+    /// The input of a window of `frames` (oldest first) whose newest request is `newest`.
+    pub fn of(frames: Vec<Arc<PreparedFrame>>, newest: PreparedObservation) -> Self {
+        let PreparedObservation { intrinsics, language, proprio, extrinsics, .. } = newest;
+        Self { frames, intrinsics, language, proprio, extrinsics }
+    }
 }
 
 pub struct ServedPolicy {
@@ -101,12 +112,6 @@ impl ServedPolicy {
         let device = Device::Cpu;
         let ckpt = Checkpoint::load(&dir, &device).map_err(|e| ServeError(e.to_string()))?;
         let config = ckpt.config.clone();
-        if config.needs_extrinsics() {
-            return Err(ServeError(format!(
-                "{}: gst_frame = world needs each camera's pose, which the server cannot take yet",
-                dir.display()
-            )));
-        }
         let model = ckpt.policy(&device).map_err(|e| ServeError(e.to_string()))?;
         let train_path = dir.join(CONFIG_COPY);
         if !train_path.is_file() {
@@ -153,8 +158,16 @@ impl ServedPolicy {
         let observation =
             ObservationSpec::new(train.data.cameras.clone(), shape, semantic, default_prompt, frozen)
                 .and_then(|spec| spec.with_state(state))
-                .map(Arc::new)
                 .map_err(|e| ServeError(format!("{}: {e}", train_path.display())))?;
+        // Checkpoints from before cameras.json was written describe no trained image size.
+        let cameras_path = dir.join(CAMERAS_FILE);
+        let observation = match cameras_path.is_file() {
+            true => TrainedCameras::load(&cameras_path)
+                .and_then(|trained| observation.with_trained_cameras(trained))
+                .map_err(|e| ServeError(format!("{}: {e}", cameras_path.display())))?,
+            false => observation,
+        };
+        let observation = Arc::new(observation);
         let normalizer = normalization
             .normalizer(&train.data.action)
             .map_err(|e| ServeError(format!("{}: {e}", norm_path.display())))?;
@@ -190,6 +203,7 @@ impl ServedPolicy {
         let mut intrinsics = Vec::with_capacity(b * m * 9);
         let mut language = Vec::with_capacity(b * cfg.d_lang);
         let mut proprio = Vec::with_capacity(b * cfg.proprio_dim);
+        let mut extrinsics = Vec::with_capacity(b * m * 16);
         for input in batch {
             if input.frames.len() != t {
                 return Err(ServeError(format!(
@@ -213,6 +227,15 @@ impl ServedPolicy {
                     )))
                 }
             }
+            match &input.extrinsics {
+                Some(poses) if poses.len() == m * 16 => extrinsics.extend_from_slice(poses),
+                None if !cfg.needs_extrinsics() => {}
+                _ => {
+                    return Err(ServeError(format!(
+                        "an input does not have the poses of the model's {m} cameras"
+                    )))
+                }
+            }
         }
         let dev = &self.device;
         let semantic = match &self.encoder {
@@ -231,7 +254,10 @@ impl ServedPolicy {
                 .has_proprio()
                 .then(|| Tensor::from_vec(proprio, (b, cfg.proprio_dim), dev))
                 .transpose()?,
-            extrinsics: None,
+            extrinsics: cfg
+                .needs_extrinsics()
+                .then(|| Tensor::from_vec(extrinsics, (b, m, 4, 4), dev))
+                .transpose()?,
         };
         let noise = gaussvla_model::synthetic::random_normal(
             &[b, cfg.horizon, cfg.action_dim],
@@ -257,6 +283,8 @@ impl ServedPolicy {
             (Value::from("version"), Value::from(env!("CARGO_PKG_VERSION"))),
             (Value::from("checkpoint"), Value::from(self.dir.display().to_string())),
             (Value::from("observation_keys"), Value::Map(keys)),
+            (Value::from("cameras"), self.observation.camera_metadata()),
+            (Value::from("gst_frame"), Value::from(cfg.gst_frame.name())),
             (Value::from("action_feature"), Value::from(self.action_feature.as_str())),
             (Value::from("action_horizon"), Value::from(cfg.horizon as u64)),
             (Value::from("action_dim"), Value::from(cfg.action_dim as u64)),

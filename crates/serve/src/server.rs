@@ -551,19 +551,14 @@ async fn session(mut ws: Ws, shared: &Shared, mut stop: watch::Receiver<bool>) -
                 continue;
             }
         };
-        let frame = Arc::new(observation.frame);
+        let frame = Arc::new(observation.frame.clone());
         if history.is_empty() {
             history.extend(std::iter::repeat_n(frame, shared.t_obs));
         } else {
             history.pop_front();
             history.push_back(frame);
         }
-        let input = InferInput {
-            frames: history.iter().cloned().collect(),
-            intrinsics: observation.intrinsics,
-            language: observation.language,
-            proprio: observation.proprio,
-        };
+        let input = InferInput::of(history.iter().cloned().collect(), observation);
         let (reply, answer) = oneshot::channel();
         if shared.jobs.send(Job { input, reply }).await.is_err() {
             close(&mut ws, CloseCode::Away, "server shutting down").await;

@@ -104,12 +104,10 @@ fn the_server_runs_the_frozen_encoders_as_training_did() {
     assert_eq!(prepared.intrinsics, sample.intrinsics);
 
     // One request through the websocket server.
-    let input = gaussvla_serve::runtime::InferInput {
-        frames: vec![std::sync::Arc::new(prepared.frame.clone())],
-        intrinsics: prepared.intrinsics.clone(),
-        language: prepared.language.clone(),
-        proprio: prepared.proprio.clone(),
-    };
+    let input = gaussvla_serve::runtime::InferInput::of(
+        vec![std::sync::Arc::new(prepared.frame.clone())],
+        prepared.clone(),
+    );
     assert_eq!(policy.infer(&[&input]).unwrap()[0].len(), model_cfg.horizon * model_cfg.action_dim);
     let handle = start(
         policy,

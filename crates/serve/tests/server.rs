@@ -41,6 +41,16 @@ fn trained_run() -> &'static (PathBuf, TrainConfig) {
 /// Trains the example config, shortened, with `model_set` lines in `[model.set]` and
 /// `data_set` lines in `[data]`, under a fresh directory named by `tag`.
 fn train_run(tag: &str, model_set: &str, data_set: &str) -> (PathBuf, TrainConfig) {
+    train_run_with(tag, model_set, data_set, |text| text)
+}
+
+/// [`train_run`] with the config text edited by `edit` before it is read.
+fn train_run_with(
+    tag: &str,
+    model_set: &str,
+    data_set: &str,
+    edit: impl Fn(String) -> String,
+) -> (PathBuf, TrainConfig) {
     let dir = std::env::temp_dir().join(format!("gaussvla-serve-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -57,7 +67,7 @@ fn train_run(tag: &str, model_set: &str, data_set: &str) -> (PathBuf, TrainConfi
             .replace("batch_size = 32", "batch_size = 8")
             .replace("val_every = 100", "val_every = 40")
             .replace("checkpoint_every = 100", "checkpoint_every = 40");
-    let cfg = TrainConfig::from_toml(&text, "train.toml", &dir).unwrap();
+    let cfg = TrainConfig::from_toml(&edit(text), "train.toml", &dir).unwrap();
     run(&cfg, &RunOptions { quiet: true, ..Default::default() }).unwrap();
     (dir.join("run"), cfg)
 }
@@ -151,6 +161,119 @@ fn with_state(request: Value, root: &Path, t: usize) -> Value {
 
 const STATE: &str = "observation.state";
 
+/// `request` with every camera's pose of frame `t` (4 × 4) under its pose feature.
+fn with_poses(request: Value, root: &Path, t: usize) -> Value {
+    let ds = gaussvla_data::LeRobotDataset::open(root).unwrap();
+    let Value::Map(mut entries) = request else { unreachable!() };
+    for key in generate::POSES {
+        let pose = &ds.read_feature(key).unwrap()[16 * t..16 * (t + 1)];
+        entries.push((Value::from(key), NdArray::from_f32(&[4, 4], pose).to_value()));
+    }
+    Value::Map(entries)
+}
+
+/// The example config's cameras reading their per-frame pose features.
+fn with_pose_features(text: String) -> String {
+    text.replace(
+        "image = \"observation.images.top\"",
+        &format!("image = \"observation.images.top\"\npose_feature = \"{}\"", generate::POSES[0]),
+    )
+    .replace(
+        "image = \"observation.images.side\"",
+        &format!("image = \"observation.images.side\"\npose_feature = \"{}\"", generate::POSES[1]),
+    )
+}
+
+#[test]
+fn a_world_frame_model_reads_the_poses_the_request_carries() {
+    let (run_dir, cfg) = train_run_with("world", "gst_frame = \"world\"", "", with_pose_features);
+    served_actions_equal_the_training_pipeline(&run_dir, &cfg, 4);
+    let policy = ServedPolicy::load(&run_dir, SEED, None).unwrap();
+    let keys = policy.observation.expected_keys();
+    for key in generate::POSES {
+        assert!(keys.iter().any(|k| k.key == key && k.shape == [4, 4] && k.required), "{keys:?}");
+    }
+    // The metadata describes each camera as trained.
+    let metadata = policy.metadata(1 << 20).to_string().replace(' ', "");
+    for part in [
+        "\"gst_frame\":\"world\"",
+        "\"pose_key\":\"observation.extrinsics.side\"",
+        "\"flip\":\"rotate180\"",
+        "\"width\":64",
+        "\"fovy_deg\":60",
+        "\"depth_scale\":0.001",
+        "\"reads_pose\":true",
+    ] {
+        assert!(metadata.contains(part), "{part} not in {metadata}");
+    }
+    let handle = server_of(&run_dir, ServerConfig::default());
+    let root = cfg.data.root.clone();
+    let side = generate::POSES[1];
+    let request = |pose: Option<Value>| {
+        let Value::Map(entries) = with_poses(dataset_request(&root, 3, generate::TASK), &root, 3) else {
+            unreachable!()
+        };
+        let mut entries: Vec<_> = entries.into_iter().filter(|(k, _)| k.as_str() != Some(side)).collect();
+        entries.extend(pose.map(|p| (Value::from(side), p)));
+        packed(&Value::Map(entries))
+    };
+    let pose = generate::camera_pose(1, 0);
+    let moved = {
+        let mut p = pose;
+        p[3] += 0.3;
+        p
+    };
+    let mut mirrored = pose;
+    for r in 0..3 {
+        mirrored[4 * r] *= -1.0;
+    }
+    runtime().block_on(async {
+        let mut ws = connect(&handle).await;
+        ask_error(&mut ws, request(None), &format!("the request has no `{side}`")).await;
+        let flat = NdArray::from_f32(&[3, 4], &pose[..12]).to_value();
+        ask_error(
+            &mut ws,
+            request(Some(flat)),
+            &format!("`{side}`: expected a camera-to-world pose <f4 [4, 4]"),
+        )
+        .await;
+        let bad = NdArray::from_f32(&[4, 4], &mirrored).to_value();
+        ask_error(
+            &mut ws,
+            request(Some(bad)),
+            &format!("`{side}`: the pose has a rotation that is not proper"),
+        )
+        .await;
+        let good = NdArray::from_f32(&[16], &pose).to_value();
+        assert!(matches!(ask(&mut ws, request(Some(good))).await, Message::Binary(_)));
+    });
+    handle.shutdown().unwrap();
+    // The pose changes the observation the model reads, and nothing else…
+    let prepare = |p: &[f32; 16]| {
+        let Value::Map(mut entries) = with_poses(dataset_request(&root, 3, generate::TASK), &root, 3) else {
+            unreachable!()
+        };
+        entries.retain(|(k, _)| k.as_str() != Some(side));
+        entries.push((Value::from(side), NdArray::from_f32(&[4, 4], p).to_value()));
+        policy.observation.prepare(&Value::Map(entries)).unwrap()
+    };
+    let (home, shifted) = (prepare(&pose), prepare(&moved));
+    assert_eq!(home.frame, shifted.frame);
+    assert_eq!(&home.extrinsics.as_ref().unwrap()[16..], &pose[..]);
+    assert_eq!(&shifted.extrinsics.as_ref().unwrap()[16..], &moved[..]);
+    // … and the actions, from the same noise.
+    let act = |o: &gaussvla_serve::observation::PreparedObservation| {
+        let input =
+            gaussvla_serve::runtime::InferInput::of(vec![std::sync::Arc::new(o.frame.clone())], o.clone());
+        ServedPolicy::load(&run_dir, SEED, None).unwrap().infer(&[&input]).unwrap().remove(0)
+    };
+    assert_eq!(act(&home), act(&prepare(&pose)));
+    assert_ne!(act(&home), act(&shifted));
+    // A camera-frame model of the same data config reads no poses.
+    let camera = ServedPolicy::load(&trained_run().0, SEED, None).unwrap();
+    assert!(camera.observation.expected_keys().iter().all(|k| !k.key.contains("extrinsics")));
+}
+
 #[test]
 fn replies_are_training_preprocessing_then_sampling() {
     let (run_dir, cfg) = trained_run();
@@ -198,6 +321,9 @@ fn served_actions_equal_the_training_pipeline(run_dir: &Path, cfg: &TrainConfig,
     if cfg.data.state.is_some() {
         request = with_state(request, root, t);
     }
+    if cfg.data.cameras.iter().any(|c| c.pose_feature.is_some()) {
+        request = with_poses(request, root, t);
+    }
     let reply = runtime().block_on(async {
         let mut ws = connect(&handle).await;
         ask(&mut ws, packed(&request)).await
@@ -225,7 +351,9 @@ fn served_actions_equal_the_training_pipeline(run_dir: &Path, cfg: &TrainConfig,
         proprio: model_cfg
             .has_proprio()
             .then(|| Tensor::from_vec(sample.proprio.clone(), (1, model_cfg.proprio_dim), &device).unwrap()),
-        extrinsics: None,
+        extrinsics: model_cfg
+            .needs_extrinsics()
+            .then(|| Tensor::from_vec(sample.extrinsics.clone(), (1, m, 4, 4), &device).unwrap()),
     };
     let shape_a = [1, model_cfg.horizon, model_cfg.action_dim];
     let noise_seed: u64 = StdRng::seed_from_u64(SEED).random();
@@ -525,12 +653,8 @@ fn openpi_client_from_pypi_drives_the_server() {
     let request = Value::Map(entries.into_iter().map(|(k, v)| (Value::from(k), v)).collect());
     let mut policy = ServedPolicy::load(run_dir, SEED, None).unwrap();
     let prepared = policy.observation.prepare(&request).unwrap();
-    let input = gaussvla_serve::runtime::InferInput {
-        frames: vec![std::sync::Arc::new(prepared.frame)],
-        intrinsics: prepared.intrinsics,
-        language: prepared.language,
-        proprio: prepared.proprio,
-    };
+    let input =
+        gaussvla_serve::runtime::InferInput::of(vec![std::sync::Arc::new(prepared.frame.clone())], prepared);
     let expected = policy.infer(&[&input]).unwrap().remove(0);
     assert_eq!(served.len(), expected.len());
     for (a, b) in served.iter().zip(&expected) {
@@ -566,12 +690,8 @@ fn each_connection_keeps_its_last_t_obs_frames() {
     let prepared: Vec<_> = requests.iter().map(|r| policy.observation.prepare(r).unwrap()).collect();
     let frame = |i: usize| std::sync::Arc::new(prepared[i].frame.clone());
     for (k, window) in [[0, 0], [0, 1]].iter().enumerate() {
-        let input = gaussvla_serve::runtime::InferInput {
-            frames: window.iter().map(|&i| frame(i)).collect(),
-            intrinsics: prepared[window[1]].intrinsics.clone(),
-            language: prepared[window[1]].language.clone(),
-            proprio: prepared[window[1]].proprio.clone(),
-        };
+        let frames = window.iter().map(|&i| frame(i)).collect();
+        let input = gaussvla_serve::runtime::InferInput::of(frames, prepared[window[1]].clone());
         let expected = policy.infer(&[&input]).unwrap().remove(0);
         for (a, b) in served[k].iter().zip(&expected) {
             assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "request {k}: {:?} vs {expected:?}", served[k]);

@@ -17,6 +17,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
+use gaussvla_data::camera::CAMERAS_FILE;
 use gaussvla_data::loader::{build_batch, Batch, BatchOrder, Loader};
 use gaussvla_data::normalize::NORMALIZATION_FILE;
 use gaussvla_data::source::{frames_of, split_episodes, SampleShape, SampleSource, SemanticKind};
@@ -102,6 +103,7 @@ pub fn sample_shape(cfg: &GaussVlaConfig) -> SampleShape {
         action_dim: cfg.action_dim,
         needs_depth: cfg.visual_tokens != VisualTokens::Flat2d,
         proprio_dim: cfg.proprio_dim,
+        needs_extrinsics: cfg.needs_extrinsics(),
     }
 }
 
@@ -112,13 +114,6 @@ pub fn open_source(
     model_cfg: &GaussVlaConfig,
     opts: &RunOptions,
 ) -> RunResult<SampleSource> {
-    if model_cfg.needs_extrinsics() {
-        return Err(RunError(
-            "gst_frame = world needs each camera's pose, which the data config cannot give yet; train with \
-             gst_frame = camera"
-                .into(),
-        ));
-    }
     let mut shape = sample_shape(model_cfg);
     let Some(spec) = &cfg.encoders else {
         return Ok(SampleSource::open(&cfg.data, shape)?);
@@ -174,7 +169,10 @@ pub fn to_train_batch(
         proprio: (shape.proprio_dim > 0)
             .then(|| Tensor::from_slice(&s.proprio, (b, shape.proprio_dim), device))
             .transpose()?,
-        extrinsics: None,
+        extrinsics: shape
+            .needs_extrinsics
+            .then(|| Tensor::from_slice(&s.extrinsics, (b, m, 4, 4), device))
+            .transpose()?,
         actions: Tensor::from_slice(&s.actions, (b, shape.horizon, shape.action_dim), device)?,
         action_mask: Some(Tensor::from_slice(&s.action_mask, (b, shape.horizon), device)?),
     })
@@ -522,6 +520,7 @@ fn save_checkpoint(
     std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
     trainer.save(&tmp)?;
     source.normalization.save(&tmp.join(NORMALIZATION_FILE))?;
+    source.trained_cameras().save(&tmp.join(CAMERAS_FILE))?;
     write_text_atomic(&tmp.join(CONFIG_COPY), config_text)?;
     sync_dir(&tmp).map_err(io_err(&tmp))?;
     failpoint::hit("checkpoint:before-rename");
