@@ -6,7 +6,9 @@
 #   - the Python tests (simulator, dataset writer, evaluation loop), none skipped;
 #   - a closed-loop smoke run of the MT50 job (scripts/metaworld-mt50.sh through
 #     scripts/metaworld.sh, one task of each difficulty group, proprioception on, a tiny
-#     budget): demos → dataset check → training → serve → evaluation → group table and chart.
+#     budget): demos → dataset check → training → serve → evaluation → group table and chart;
+#   - a smoke run of the moved-camera experiment (scripts/camera-shift.sh) with a world-frame
+#     model: poses recorded → trained → served → evaluated at home and with moved cameras.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl}
@@ -48,5 +50,26 @@ meta = r["server_metadata"]
 assert meta["proprio_dim"] == 4 and meta["observation_keys"]["observation.state"]["shape"] == [4], meta
 for f in ("gst-proprio/eval/mt50.png", "mt50.png", "mt50.md"):
     assert os.path.getsize(f"{out}/{f}") > 0, f
+PY
+
+echo "== moved-camera smoke run (scripts/camera-shift.sh: world-frame Gaussians, demos at home and with"
+echo "   moved cameras, each evaluated at the training poses and moved)"
+GAUSSVLA_BIN=target/debug/gaussvla TASKS=reach-v3 EPISODES=2 EVAL_EPISODES=1 STEPS=20 MAX_STEPS=30 \
+  DEMO_MAX_STEPS=100 OUT="$smoke/shift" PORT=18766 RUNS=gst-world AUG_RUNS=gst-world scripts/camera-shift.sh
+python3 - "$smoke/shift" <<'PY'
+import json, os, sys
+out = sys.argv[1]
+for data in ("home", "aug"):
+    moved = json.load(open(f"{out}/{data}/gst-world/eval-moved/results.json"))
+    assert moved["settings"]["moved_cameras"] and moved["overall"]["episodes"] == 1, moved["settings"]
+    meta = moved["server_metadata"]
+    assert meta["gst_frame"] == "world" and all(c["reads_pose"] for c in meta["cameras"]), meta
+    assert "observation.extrinsics.corner" in meta["observation_keys"], meta["observation_keys"]
+    assert not json.load(open(f"{out}/{data}/gst-world/eval/results.json"))["settings"]["moved_cameras"]
+    assert os.path.getsize(f"{out}/{data}/gst-world/eval-moved/camera-move.png") > 0
+info = json.load(open(f"{out}/aug/data/meta/gaussvla_cameras.json"))
+assert info["pose"]["moved_cameras"] == {"translation_m": 0.05, "rotation_deg": 10.0}, info["pose"]
+table = open(f"{out}/camera-shift.md").read()
+assert "| home:gst-world |" in table and "| aug:gst-world |" in table, table
 PY
 echo "test.sh: all tests passed"

@@ -234,6 +234,34 @@ class MetaWorldTest(unittest.TestCase):
                 check = subprocess.run([str(GAUSSVLA), "dataset", "check", str(out)], capture_output=True, text=True)
                 self.assertEqual(check.returncode, 0, check.stdout + check.stderr)
 
+    def test_generator_records_camera_poses_and_moves_cameras(self):
+        """Each frame stores every camera's pose; with --moved-cameras an episode's poses are
+        those its seed draws, the same for all its frames and other than the home poses."""
+        import pyarrow.parquet as pq
+
+        import generate_metaworld
+        from gaussvla_sim.metaworld_env import CameraMoves, MetaWorldTask
+
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "ds"
+            generate_metaworld.main(["--tasks", "reach-v3", "--episodes-per-task", "2", "--out", str(out),
+                                     "--image-size", "16", "--max-steps", "4", "--moved-cameras"])
+            info = json.loads((out / "meta/info.json").read_text())
+            self.assertEqual(info["features"][O.pose_key("corner")]["shape"], [16])
+            table = pq.read_table(out / "data/chunk-000/file-000.parquet")
+            episodes = np.array(table["episode_index"].to_pylist())
+            cameras = json.loads((out / "meta/gaussvla_cameras.json").read_text())
+            with MetaWorldTask("reach-v3", ["corner2", "corner"], image_size=16) as sim:
+                for cam in ("corner2", "corner"):
+                    stored = np.array(table[O.pose_key(cam)].to_pylist(), dtype=np.float32)
+                    home = [c for c in cameras["cameras"] if c["name"] == cam][0]["home_pose"]
+                    for episode, seed in ((0, 0), (1, 1)):
+                        rows = stored[episodes == episode]
+                        self.assertTrue(np.all(rows == rows[0]))
+                        sim.reset(seed, CameraMoves())
+                        np.testing.assert_allclose(rows[0].reshape(4, 4), sim.camera_poses()[cam], atol=1e-6)
+                        self.assertGreater(np.abs(rows[0].reshape(4, 4) - np.asarray(home)).max(), 1e-4)
+
     def test_expert_succeeds_through_the_evaluation_loop(self):
         import eval_metaworld
         from gaussvla_sim.metaworld_env import MetaWorldTask
@@ -384,6 +412,38 @@ class CompareTest(unittest.TestCase):
             self.assertIn("  - medium: +0.0%", text)
 
 
+class CameraShiftTableTest(unittest.TestCase):
+    def test_rates_changes_and_differences(self):
+        import camera_shift_table
+
+        with tempfile.TemporaryDirectory() as tmp:
+            runs = {"cam": (0.8, 0.2), "world": (0.8, 0.6), "half": (0.5, None)}
+            for name, (home, moved) in runs.items():
+                for sub, rate in (("eval", home), ("eval-moved", moved)):
+                    if rate is None:
+                        continue
+                    results = synthetic_results({"easy": rate})
+                    results["settings"] = {"camera_shift_m": 0.05, "camera_shift_deg": 10.0} if sub == "eval-moved" else {}
+                    (Path(tmp) / name / sub).mkdir(parents=True)
+                    (Path(tmp) / name / sub / "results.json").write_text(json.dumps(results))
+            out = Path(tmp) / "table.md"
+            with contextlib.redirect_stdout(io.StringIO()):
+                code = camera_shift_table.main([f"{n}={Path(tmp) / n}" for n in runs] + ["--out", str(out)])
+            self.assertEqual(code, 0)
+            text = out.read_text()
+            self.assertIn("| cam | 224/280 (80%, 75%–84%) | 56/280 (20%, 16%–25%) | -60.0 (", text)
+            self.assertIn("| half | 140/280 (50%, 44%–56%) | not evaluated | — |", text)
+            self.assertIn("- world − cam: +40.0 (", text)
+            self.assertIn("±5 cm per axis and turned about a random axis by up to 10°", text)
+            self.assertIn("| reach-v3 | 2/10 (20%", text)
+            # Moved evaluations with other moves are not compared.
+            results = json.loads((Path(tmp) / "world/eval-moved/results.json").read_text())
+            results["settings"]["camera_shift_m"] = 0.1
+            (Path(tmp) / "world/eval-moved/results.json").write_text(json.dumps(results))
+            with contextlib.redirect_stderr(io.StringIO()):
+                self.assertEqual(camera_shift_table.main([f"{n}={Path(tmp) / n}" for n in runs]), 1)
+
+
 class ResumeTest(unittest.TestCase):
     def test_resume_keeps_complete_tasks_with_the_same_settings_only(self):
         import eval_metaworld
@@ -394,7 +454,7 @@ class ResumeTest(unittest.TestCase):
             episodes = [{"task": "reach-v3", "episode": k, "seed": 1000 + k, "success": True, "steps": 40,
                          "wall_s": 0.1} for k in range(2)] + [
                 {"task": "push-v3", "episode": 0, "seed": 1000, "success": False, "steps": 200, "wall_s": 0.1}]
-            settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+            settings = eval_metaworld.settings_of(args)
             (Path(tmp) / "results.json").write_text(json.dumps({"settings": settings, "episodes": episodes}))
             with contextlib.redirect_stdout(io.StringIO()):
                 kept = eval_metaworld.resumable_episodes(args)
@@ -405,6 +465,9 @@ class ResumeTest(unittest.TestCase):
                 # The port, videos and output directory may differ.
                 moved = eval_metaworld.parse_args(argv + ["--resume", "--port", "9999", "--videos", "0"])
                 self.assertEqual(len(eval_metaworld.resumable_episodes(moved)), 2)
+                # Moved cameras are another evaluation.
+                cameras = eval_metaworld.parse_args(argv + ["--resume", "--moved-cameras"])
+                self.assertEqual(eval_metaworld.resumable_episodes(cameras), [])
                 fresh = eval_metaworld.parse_args(argv)
                 self.assertEqual(eval_metaworld.resumable_episodes(fresh), [])
 

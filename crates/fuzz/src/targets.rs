@@ -146,7 +146,22 @@ fn observation_specs() -> Vec<ObservationSpec> {
             ..camera(c, &format!("{c}_depth"))
         })
         .collect();
+    // World-frame Gaussians: one camera's pose from each request, the other's fixed.
+    let posed = vec![
+        CameraSpec { pose_feature: Some("top_pose".into()), ..pixels[0].clone() },
+        CameraSpec {
+            pose: Some([
+                [1.0, 0.0, 0.0, 0.5],
+                [0.0, -1.0, 0.0, 0.0],
+                [0.0, 0.0, -1.0, 1.0],
+                [0.0, 0.0, 0.0, 1.0],
+            ]),
+            ..pixels[1].clone()
+        },
+    ];
+    let world = SampleShape { needs_extrinsics: true, ..shape };
     vec![
+        ObservationSpec::new(posed, world, SemanticKind::Pixels, None, None).expect("a valid spec"),
         ObservationSpec::new(pixels, shape, SemanticKind::Pixels, None, None).expect("a valid spec"),
         ObservationSpec::new(features, shape, SemanticKind::Features, Some("default".into()), None)
             .expect("a valid spec"),

@@ -695,8 +695,8 @@ fn intrinsics_matrix(key: &str, a: &NdArray) -> Result<Mat3, String> {
 }
 
 impl ObservationSpec {
-    /// A valid request of this spec: random `size` × `size` images, depth 1 m (f32), features
-    /// or intrinsics where the config reads them, and `prompt`. For load tests and examples.
+    /// A valid request of this spec: random `size` × `size` images, depth 1 m (f32), features,
+    /// intrinsics or poses where the config reads them, and `prompt`. For load tests and examples.
     pub fn example_request(&self, size: usize, prompt: &str, seed: u64) -> Value {
         let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         let mut byte = move || {
@@ -725,6 +725,14 @@ impl ObservationSpec {
                 let k = intrinsics_from_fovy(60.0, size, size);
                 let values: Vec<f32> = k.iter().flatten().map(|v| *v as f32).collect();
                 entries.push((Value::from(key.as_str()), NdArray::from_f32(&[3, 3], &values).to_value()));
+            }
+        }
+        for pose in &self.poses {
+            if let PoseSource::Feature(key) = pose {
+                // A camera 1 m above the origin, looking down.
+                let values =
+                    [1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+                entries.push((Value::from(key.as_str()), NdArray::from_f32(&[4, 4], &values).to_value()));
             }
         }
         if let Some(state) = &self.state {
