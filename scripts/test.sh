@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
 # Every test of the project, as CI runs it:
+#   - scripts/check-docs.py: the repository names no path outside itself and no missing doc
+#     or section;
 #   - the Python venv (python/setup.sh), which the server test needs for openpi-client;
 #   - the Rust tests (cargo test --workspace --locked), and the model's again on the pure-Rust
 #     GEMM (GAUSSVLA_GEMM=rust) when a system BLAS made the first run use it;
@@ -12,6 +14,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl}
+
+echo "== scripts/check-docs.py (every doc and section named exists, nothing outside the repository)"
+python3 scripts/check-docs.py
 
 python/setup.sh
 

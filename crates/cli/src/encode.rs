@@ -1,5 +1,5 @@
 //! `gaussvla encode`: camera images and an instruction through the frozen encoders to the
-//! policy inputs of MODEL.md §2, as a safetensors file that `forward` and `sample` read.
+//! policy inputs of docs/model.md#inputs, as a safetensors file that `forward` and `sample` read.
 
 use std::collections::HashMap;
 use std::path::PathBuf;

@@ -53,7 +53,7 @@ struct IoArgs {
     /// Checkpoint directory (config.json + model.safetensors).
     #[arg(long)]
     checkpoint: PathBuf,
-    /// Input tensors (safetensors) with the names of MODEL.md §9.
+    /// Input tensors (safetensors) with the names of docs/model.md#deterministic-interface.
     #[arg(long)]
     inputs: PathBuf,
     /// Output tensors (safetensors), written atomically.
@@ -106,11 +106,11 @@ enum Command {
         dtype: SaveDtype,
     },
     /// Camera images and an instruction through the frozen encoders (SigLIP, Depth-Anything-V2
-    /// or a depth sensor, CLIP) to the policy inputs of MODEL.md §2.
+    /// or a depth sensor, CLIP) to the policy inputs of docs/model.md#inputs.
     Encode(encode::EncodeArgs),
-    /// One velocity evaluation with its losses on explicit inputs (MODEL.md §9).
+    /// One velocity evaluation with its losses on explicit inputs (docs/model.md#deterministic-interface).
     Forward(IoArgs),
-    /// Sample actions with the Euler sampler from explicit noise (MODEL.md §9).
+    /// Sample actions with the Euler sampler from explicit noise (docs/model.md#deterministic-interface).
     Sample(IoArgs),
     /// Write synthetic inputs of the right names and shapes for a checkpoint (for trying
     /// `forward` and `sample` before real encoders are wired in).
@@ -334,7 +334,7 @@ fn run_io(io: &IoArgs, device: &Device, sample: bool) -> Result<()> {
     Ok(())
 }
 
-/// Every input tensor of MODEL.md §9 for `forward` and `sample`, with synthetic values.
+/// Every input tensor of docs/model.md#deterministic-interface for `forward` and `sample`, with synthetic values.
 fn synthetic_inputs(
     cfg: &GaussVlaConfig,
     batch: usize,

@@ -488,3 +488,109 @@ fn encode_feeds_sample_and_missing_weights_say_how_to_fetch() {
     let err = without_depth("fovy=60");
     assert!(err.contains("no depth sensor and no depth encoder"), "{err}");
 }
+
+/// Fails when `message` says one thing twice in a row: a run of `: `-separated parts followed
+/// by the same run ("path: No such file (os error 2): No such file (os error 2)"), or a file
+/// path named twice.
+fn assert_never_repeats(message: &str) {
+    let parts: Vec<&str> = message.trim().trim_start_matches("error: ").split(": ").collect();
+    for len in 1..=parts.len() / 2 {
+        for at in 0..=parts.len() - 2 * len {
+            assert!(
+                parts[at..at + len] != parts[at + len..at + 2 * len],
+                "repeats {:?}: {message}",
+                &parts[at..at + len]
+            );
+        }
+    }
+    assert!(message.matches("(os error").count() <= 1, "the OS error twice: {message}");
+    for word in message.split([' ', '"', '`', '(', ')']) {
+        if word.contains('/') && word.len() > 3 {
+            let word = word.trim_end_matches([':', ',', '.']);
+            assert!(message.matches(word).count() == 1, "names {word} twice: {message}");
+        }
+    }
+}
+
+#[test]
+fn error_messages_never_repeat_their_own_text() {
+    let dir = workdir("errors");
+    let path = |name: &str| dir.join(name).to_str().unwrap().to_string();
+    std::fs::create_dir_all(dir.join("empty")).unwrap();
+    std::fs::create_dir_all(dir.join("bad-info/meta")).unwrap();
+    std::fs::write(dir.join("bad-info/meta/info.json"), "{bad").unwrap();
+    std::fs::create_dir_all(dir.join("bad-config")).unwrap();
+    std::fs::write(dir.join("bad-config/config.json"), "{bad").unwrap();
+    std::fs::write(dir.join("garbage.safetensors"), "garbage").unwrap();
+    std::fs::write(dir.join("bad.toml"), "x = [").unwrap();
+    std::fs::write(
+        dir.join("no-data.toml"),
+        "[model]\npreset = \"tiny\"\n[data]\nroot = \"nowhere\"\n[[data.cameras]]\nimage = \"a\"\nfovy_deg = 60\n\
+         [[data.cameras]]\nimage = \"b\"\nfovy_deg = 60\n[train]\noutput_dir = \"out\"\n",
+    )
+    .unwrap();
+    ok(&gaussvla(&["init", "--preset", "tiny", "--out", &path("ckpt")]));
+    std::fs::create_dir_all(dir.join("truncated")).unwrap();
+    std::fs::copy(dir.join("ckpt/config.json"), dir.join("truncated/config.json")).unwrap();
+    let weights = std::fs::read(dir.join("ckpt/model.safetensors")).unwrap();
+    std::fs::write(dir.join("truncated/model.safetensors"), &weights[..100]).unwrap();
+    ok(&gaussvla(&["dataset", "generate", &path("data")]));
+    std::fs::write(dir.join("data/data/chunk-000/file-000.parquet"), "garbage").unwrap();
+    let cases: Vec<Vec<String>> = vec![
+        vec!["dataset".into(), "check".into(), path("empty")],
+        vec!["dataset".into(), "check".into(), path("missing")],
+        vec!["dataset".into(), "check".into(), path("bad-info")],
+        vec!["dataset".into(), "check".into(), path("data")],
+        vec!["info".into(), "--checkpoint".into(), path("bad-config")],
+        vec!["info".into(), "--checkpoint".into(), path("missing")],
+        vec!["train".into(), "--config".into(), path("missing.toml")],
+        vec!["train".into(), "--config".into(), path("bad.toml")],
+        vec!["train".into(), "--config".into(), path("no-data.toml")],
+        vec![
+            "forward".into(),
+            "--checkpoint".into(),
+            path("truncated"),
+            "--inputs".into(),
+            path("x"),
+            "--out".into(),
+            path("o"),
+        ],
+        vec![
+            "forward".into(),
+            "--checkpoint".into(),
+            path("ckpt"),
+            "--inputs".into(),
+            path("garbage.safetensors"),
+            "--out".into(),
+            path("o"),
+        ],
+        vec![
+            "forward".into(),
+            "--checkpoint".into(),
+            path("ckpt"),
+            "--inputs".into(),
+            path("missing.safetensors"),
+            "--out".into(),
+            path("o"),
+        ],
+        vec![
+            "inputs".into(),
+            "--checkpoint".into(),
+            path("ckpt"),
+            "--out".into(),
+            path("no/such/dir/x.safetensors"),
+        ],
+        vec!["serve".into(), "--checkpoint".into(), path("ckpt")],
+        vec!["serve".into(), "--checkpoint".into(), path("missing")],
+        vec!["probe".into(), "--checkpoint".into(), path("missing")],
+    ];
+    for args in cases {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let message = fails(&gaussvla(&args));
+        assert!(message.starts_with("error: "), "{args:?}: {message}");
+        assert_never_repeats(&message);
+    }
+    // The checker itself catches what issue 17 saw.
+    let repeated = "error: d/meta/info.json: No such file or directory (os error 2): No such file or directory (os error 2)";
+    assert!(std::panic::catch_unwind(|| assert_never_repeats(repeated)).is_err());
+}

@@ -11,8 +11,8 @@ pub enum DataError {
     /// A data config that does not fit the dataset or the model.
     #[error("data config: {0}")]
     Config(String),
-    #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    #[error("{path}: {error}")]
+    Io { path: String, error: std::io::Error },
     #[cfg(feature = "video")]
     #[error(transparent)]
     Video(#[from] crate::video::VideoError),

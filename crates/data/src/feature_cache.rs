@@ -177,7 +177,7 @@ impl FeatureCache {
         }
         let lpath = dir.join(LANGUAGE_FILE);
         let bytes = std::fs::read(&lpath)
-            .map_err(|e| DataError::Io { path: lpath.display().to_string(), source: e })?;
+            .map_err(|e| DataError::Io { path: lpath.display().to_string(), error: e })?;
         let st = safetensors::SafeTensors::deserialize(&bytes)
             .map_err(|e| cache_err(&lpath, format!("not a safetensors file: {e}")))?;
         let t = st.tensor("language").map_err(|e| cache_err(&lpath, format!("tensor `language`: {e}")))?;

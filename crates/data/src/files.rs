@@ -9,7 +9,7 @@ use crate::error::{DataError, Result};
 /// then a rename (the directory's entry is flushed by whoever completes the directory: a
 /// checkpoint's writer, say).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let io = |e| DataError::Io { path: path.display().to_string(), source: e };
+    let io = |e| DataError::Io { path: path.display().to_string(), error: e };
     let dir = path.parent().unwrap_or_else(|| Path::new("."));
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));

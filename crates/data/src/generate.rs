@@ -71,7 +71,7 @@ pub const ACTION_DIM: usize = 3;
 pub const TASK: &str = "follow the square";
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> DataError + '_ {
-    move |e| DataError::Io { path: path.display().to_string(), source: e }
+    move |e| DataError::Io { path: path.display().to_string(), error: e }
 }
 
 fn other(path: &Path, e: impl std::fmt::Display) -> DataError {

@@ -108,7 +108,7 @@ fn err(file: &Path, message: impl Into<String>) -> DataError {
 
 fn read_json(path: &Path) -> Result<serde_json::Value> {
     let text = std::fs::read_to_string(path)
-        .map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+        .map_err(|e| DataError::Io { path: path.display().to_string(), error: e })?;
     serde_json::from_str(&text).map_err(|e| err(path, format!("not valid JSON: {e}")))
 }
 
@@ -214,7 +214,7 @@ fn check_dictionaries(path: &Path, columns: &[&str]) -> Result<()> {
     use parquet::basic::Type as Physical;
     use parquet::column::page::Page;
     use parquet::file::reader::{FileReader, SerializedFileReader};
-    let file = File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+    let file = File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), error: e })?;
     let reader = SerializedFileReader::new(file)
         .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
     let schema = reader.metadata().file_metadata().schema_descr_ptr();
@@ -267,7 +267,7 @@ fn read_batches(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>> {
 }
 
 fn read_batches_unguarded(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>> {
-    let file = File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+    let file = File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), error: e })?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
     let schema = builder.parquet_schema();
@@ -289,7 +289,7 @@ fn read_batches_unguarded(path: &Path, columns: &[&str]) -> Result<Vec<RecordBat
 fn read_tasks_v30(path: &Path) -> Result<Vec<String>> {
     let text_column = parquet_guard(path, || {
         let file =
-            File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+            File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), error: e })?;
         let builder = ParquetRecordBatchReaderBuilder::try_new(file)
             .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
         Ok(["task", "__index_level_0__"].into_iter().find(|c| builder.schema().index_of(c).is_ok()))
@@ -379,14 +379,14 @@ impl LeRobotDataset {
         let dir = root.join("meta/episodes");
         let mut files = Vec::new();
         for chunk in std::fs::read_dir(&dir)
-            .map_err(|e| DataError::Io { path: dir.display().to_string(), source: e })?
+            .map_err(|e| DataError::Io { path: dir.display().to_string(), error: e })?
         {
             let chunk =
-                chunk.map_err(|e| DataError::Io { path: dir.display().to_string(), source: e })?.path();
+                chunk.map_err(|e| DataError::Io { path: dir.display().to_string(), error: e })?.path();
             for f in std::fs::read_dir(&chunk)
-                .map_err(|e| DataError::Io { path: chunk.display().to_string(), source: e })?
+                .map_err(|e| DataError::Io { path: chunk.display().to_string(), error: e })?
             {
-                let f = f.map_err(|e| DataError::Io { path: chunk.display().to_string(), source: e })?.path();
+                let f = f.map_err(|e| DataError::Io { path: chunk.display().to_string(), error: e })?.path();
                 if f.extension().is_some_and(|e| e == "parquet") {
                     files.push(f);
                 }
@@ -442,7 +442,7 @@ impl LeRobotDataset {
     fn episodes_v21(root: &Path, info: &DatasetInfo) -> Result<(Vec<Episode>, Vec<PathBuf>, Vec<String>)> {
         let path = root.join("meta/episodes.jsonl");
         let text = std::fs::read_to_string(&path)
-            .map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+            .map_err(|e| DataError::Io { path: path.display().to_string(), error: e })?;
         let mut rows = Vec::new();
         for (line_no, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
             let v: serde_json::Value =
@@ -590,7 +590,7 @@ impl LeRobotDataset {
     fn read_image_unguarded(path: &Path, name: &str, at: RowLocation) -> Result<Vec<u8>> {
         use parquet::arrow::arrow_reader::{RowSelection, RowSelector};
         let file =
-            File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+            File::open(path).map_err(|e| DataError::Io { path: path.display().to_string(), error: e })?;
         let builder = ParquetRecordBatchReaderBuilder::try_new(file)
             .map_err(|e| err(path, format!("not a readable parquet file: {e}")))?;
         // The row group holding the row, and the index of its first row.

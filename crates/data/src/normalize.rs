@@ -382,7 +382,7 @@ impl Normalization {
     pub fn load(path: &Path) -> Result<Self> {
         let file = path.display().to_string();
         let text =
-            std::fs::read_to_string(path).map_err(|e| DataError::Io { path: file.clone(), source: e })?;
+            std::fs::read_to_string(path).map_err(|e| DataError::Io { path: file.clone(), error: e })?;
         let norm: Self = serde_json::from_str(&text).map_err(|e| stats_err(&file, e.to_string()))?;
         if norm.version != 1 {
             return Err(stats_err(&file, format!("unsupported version {} (expected 1)", norm.version)));

@@ -490,7 +490,7 @@ fn feature_stats(dataset: &LeRobotDataset, feature: &str, actions: &[f32]) -> Re
     let path = dataset.root.join("meta/stats.json");
     if path.is_file() {
         let text = std::fs::read_to_string(&path)
-            .map_err(|e| DataError::Io { path: path.display().to_string(), source: e })?;
+            .map_err(|e| DataError::Io { path: path.display().to_string(), error: e })?;
         let value: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| DataError::Stats { file: path.display().to_string(), message: e.to_string() })?;
         if value.get(feature).is_some() {

@@ -55,8 +55,8 @@ pub enum VideoError {
     InvalidInput { path: String, reason: String },
     #[error("{path}: encoding with {codec} failed: {reason}")]
     Encode { path: String, codec: String, reason: String },
-    #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    #[error("{path}: {error}")]
+    Io { path: String, error: std::io::Error },
 }
 
 fn nearest_text(nearest: &Option<f64>) -> String {
@@ -440,7 +440,7 @@ pub fn encode_video(
         VideoError::Encode { path: name.clone(), codec: codec.to_string(), reason: e.to_string() }
     });
     let result = result
-        .and_then(|()| std::fs::rename(&tmp, path).map_err(|source| VideoError::Io { path: name, source }));
+        .and_then(|()| std::fs::rename(&tmp, path).map_err(|error| VideoError::Io { path: name, error }));
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }

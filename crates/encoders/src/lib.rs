@@ -3,7 +3,7 @@
 //! stream (Eq. 2), CLIP's text tower for the instruction — each with the image processor or
 //! tokenizer it was trained with, reproduced exactly.
 //!
-//! The policy never sees these types: they produce the MODEL.md §2 inputs (`semantic`,
+//! The policy never sees these types: they produce the docs/model.md#inputs inputs (`semantic`,
 //! `depth`, `language`), which cached features and test fixtures provide just as well.
 
 pub mod depth;

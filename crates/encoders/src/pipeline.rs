@@ -1,5 +1,5 @@
 //! The three frozen encoders together, as the paper runs them: camera images and an instruction
-//! in, the policy's MODEL.md §2 inputs out (`semantic`, `depth`, `language`). Depth comes from
+//! in, the policy's docs/model.md#inputs inputs out (`semantic`, `depth`, `language`). Depth comes from
 //! Depth-Anything-V2 or, for cameras that have one, from a depth sensor.
 
 use candle_core::{DType, Device};

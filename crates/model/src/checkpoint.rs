@@ -1,4 +1,4 @@
-//! Checkpoints (MODEL.md §8): a directory with `model.safetensors` (f32 or bf16) and
+//! Checkpoints (docs/model.md#checkpoint-tensor-names): a directory with `model.safetensors` (f32 or bf16) and
 //! `config.json`, as in Hugging Face model repositories. Writes are atomic; loading names every
 //! missing, unexpected, mis-shaped or non-finite tensor.
 
@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::GaussVlaConfig;
-use crate::error::{ModelError, Result};
+use crate::error::{unreadable_safetensors, ModelError, Result};
 use crate::failpoint;
 use crate::init::parameter_specs;
 use crate::policy::GaussVla;
@@ -24,7 +24,7 @@ pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Res
     let dir = path.parent().unwrap_or_else(|| Path::new("."));
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    let io = |e| ModelError::Io { path: path.display().to_string(), source: e };
+    let io = |e| ModelError::Io { path: path.display().to_string(), error: e };
     let result = write(&tmp).and_then(|()| {
         if failpoint::triggered(&format!("write-partial:{name}")) {
             let len = std::fs::metadata(&tmp).map(|m| m.len()).unwrap_or(0);
@@ -52,7 +52,7 @@ pub fn sync_dir(dir: &Path) -> std::io::Result<()> {
 /// Writes text to `path` atomically.
 pub fn write_text_atomic(path: &Path, text: &str) -> Result<()> {
     write_atomic(path, |tmp| {
-        std::fs::write(tmp, text).map_err(|e| ModelError::Io { path: path.display().to_string(), source: e })
+        std::fs::write(tmp, text).map_err(|e| ModelError::Io { path: path.display().to_string(), error: e })
     })
 }
 
@@ -69,8 +69,7 @@ pub fn save(dir: &Path, cfg: &GaussVlaConfig, weights: &HashMap<String, Tensor>,
     if !matches!(dtype, DType::F32 | DType::BF16) {
         return Err(ModelError::Checkpoint(format!("cannot save as {dtype:?}: use f32 or bf16")));
     }
-    std::fs::create_dir_all(dir)
-        .map_err(|e| ModelError::Io { path: dir.display().to_string(), source: e })?;
+    std::fs::create_dir_all(dir).map_err(|e| ModelError::Io { path: dir.display().to_string(), error: e })?;
     let converted = weights
         .iter()
         .map(|(k, v)| Ok((k.clone(), v.to_dtype(dtype)?)))
@@ -143,12 +142,7 @@ impl Checkpoint {
         if !weights_path.is_file() {
             return Err(ModelError::Checkpoint(format!("{} not found", weights_path.display())));
         }
-        let unreadable = |e: candle_core::Error| {
-            ModelError::Checkpoint(format!(
-                "{}: not a readable safetensors file: {e}",
-                weights_path.display()
-            ))
-        };
+        let unreadable = |e| ModelError::Checkpoint(unreadable_safetensors(&weights_path, e));
         // Mapped, not read: each tensor is copied once from the page cache (reading the file
         // first doubled the memory touched, and the kernel zeroes every fresh page).
         // SAFETY: checkpoints are written to a temporary file and renamed into place, so a

@@ -1,4 +1,4 @@
-//! Model configuration (MODEL.md §1 and §7): the field names are the JSON names.
+//! Model configuration (docs/model.md#configuration and #variants): the field names are the JSON names.
 
 use serde::de::{self, Deserializer};
 use serde::{Deserialize, Serialize, Serializer};
@@ -12,7 +12,7 @@ pub const MAX_COUNT: usize = 1024;
 /// Largest width a config may set: feature and model dimensions, image and patch sides.
 pub const MAX_WIDTH: usize = 65536;
 
-/// Which visual tokens feed DA-CoT and the backbone (MODEL.md §7).
+/// Which visual tokens feed DA-CoT and the backbone (docs/model.md#variants).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum VisualTokens {
@@ -37,7 +37,7 @@ impl VisualTokens {
     }
 }
 
-/// The frame of the Gaussian means' Fourier features (MODEL.md §3, §7).
+/// The frame of the Gaussian means' Fourier features (docs/model.md#gaussian-spatial-tokenizer and #variants).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum GstFrame {
@@ -85,7 +85,7 @@ impl<'de> Deserialize<'de> for Switch {
     }
 }
 
-/// The GaussVLA configuration. Field names are exactly those of MODEL.md §1 and §7.
+/// The GaussVLA configuration. Field names are exactly those of docs/model.md#configuration and #variants.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct GaussVlaConfig {
@@ -115,7 +115,7 @@ pub struct GaussVlaConfig {
     pub action_dim: usize,
     pub euler_steps: usize,
     pub ffn_mult: usize,
-    // Ablation variants (MODEL.md §7).
+    // Ablation variants (docs/model.md#variants).
     pub visual_tokens: VisualTokens,
     pub dacot: Switch,
     pub cot_supervision: Switch,
@@ -133,7 +133,7 @@ impl Default for GaussVlaConfig {
 }
 
 impl GaussVlaConfig {
-    /// The paper's configuration (MODEL.md §1 defaults).
+    /// The paper's configuration (docs/model.md#configuration defaults).
     pub fn paper() -> Self {
         Self {
             t_obs: 1,

@@ -1,4 +1,4 @@
-//! Depth-Aware Chain-of-Thought (paper §3.4, MODEL.md §4): N_r learned reasoning queries attend
+//! Depth-Aware Chain-of-Thought (paper §3.4, docs/model.md#da-cot): N_r learned reasoning queries attend
 //! over the visual tokens, the language token and the flow-time token.
 
 use candle_core::{Module, Result, Tensor};

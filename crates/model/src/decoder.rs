@@ -1,4 +1,4 @@
-//! Action decoder (paper Eq. 18, MODEL.md §5): the action states cross-attend to the context
+//! Action decoder (paper Eq. 18, docs/model.md#backbone-decoder-and-heads): the action states cross-attend to the context
 //! states and the reasoning tokens; `X = LN₁(X + MHCA(X, Mem, Mem))`, `X = LN₂(X + FFN(X))`.
 
 use candle_core::{Module, Result, Tensor};

@@ -1,4 +1,4 @@
-//! Token embedding of the backbone input (paper §3.5, MODEL.md §5):
+//! Token embedding of the backbone input (paper §3.5, docs/model.md#backbone-decoder-and-heads):
 //! `S = [e_τ ; e_lang ; Z_obs ; R̄ ; Z_act] + pos`, with the robot-state token `e_prop` after
 //! `e_lang` when `proprio_dim` > 0.
 

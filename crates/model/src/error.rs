@@ -10,8 +10,8 @@ pub enum ModelError {
     Input(String),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
-    #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    #[error("{path}: {error}")]
+    Io { path: String, error: std::io::Error },
 }
 
 impl ModelError {
@@ -22,6 +22,16 @@ impl ModelError {
             other => other.to_string(),
         }
     }
+}
+
+/// A safetensors reader's error for a file the message names already: candle's own path
+/// wrapper (`path: "…" …`) is dropped, so that the path is not said twice.
+pub fn unreadable_safetensors(path: &std::path::Path, error: candle_core::Error) -> String {
+    let inner = match error {
+        candle_core::Error::WithPath { inner, .. } => *inner,
+        other => other,
+    };
+    format!("{}: not a readable safetensors file: {inner}", path.display())
 }
 
 pub type Result<T> = std::result::Result<T, ModelError>;

@@ -1,4 +1,4 @@
-//! Flat 2D patch tokens, the `flat2d` and `flat2d_depth` ablations (MODEL.md §7): every patch
+//! Flat 2D patch tokens, the `flat2d` and `flat2d_depth` ablations (docs/model.md#variants): every patch
 //! of every image, `flat.proj(f)` (or `flat.proj([f ⊕ d])`) plus one learned position per patch.
 
 use candle_core::{Module, Result, Tensor};

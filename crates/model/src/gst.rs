@@ -1,4 +1,4 @@
-//! Gaussian Spatial Tokenizer (paper §3.3, MODEL.md §3): lifts patch features and depth into
+//! Gaussian Spatial Tokenizer (paper §3.3, docs/model.md#gaussian-spatial-tokenizer): lifts patch features and depth into
 //! 3D Gaussian primitives and pools them with learned queries into N_g tokens per image.
 
 use candle_core::{Module, Result, Tensor};
@@ -81,12 +81,12 @@ impl GaussianSpatialTokenizer {
         let eta = params.narrow(4, 3, 3)?;
         let log_alpha = log_sigmoid(&params.narrow(4, 6, 1)?.squeeze(4)?)?;
         let alpha = log_alpha.exp()?; // α = sigmoid(a)
-                                      // Eq. 7: μ = c + ρ·tanh(Δμ)
+                                      // Eq. 6: μ = c + ρ·tanh(Δμ)
         let mu = (centres + (delta_mu.tanh()? * self.workspace_radius)?)?;
-        // Eq. 8 (σ = exp(η)) enters the tokens through η itself.
-        // Eq. 10: g = [f ⊕ γ(μ) ⊕ η]; G̃ = G·W_in
+        // Eq. 7 (σ = exp(η)) enters the tokens through η itself.
+        // Eq. 9: g = [f ⊕ γ(μ) ⊕ η]; G̃ = G·W_in
         let mu_features = match (self.world_frame, extrinsics) {
-            // MODEL.md §3, world frame: μʷ = R_m·μ + t_m before the Fourier features.
+            // docs/model.md#gaussian-spatial-tokenizer, world frame: μʷ = R_m·μ + t_m before the Fourier features.
             (true, Some(ext)) => {
                 let rotation = ext.narrow(2, 0, 3)?.narrow(3, 0, 3)?.unsqueeze(1)?.unsqueeze(3)?; // (B,1,M,1,3,3)
                 let translation =
@@ -102,7 +102,7 @@ impl GaussianSpatialTokenizer {
         let geo = Tensor::cat(&[semantic, &self.fourier_encoding(&mu_features)?, &eta], 4)?;
         let images = b * t * m;
         let geo = self.in_proj.forward(&geo.reshape((images, p, ()))?)?;
-        // Eq. 11: Ẑ = softmax(LN₁(Q)W_Q (G̃W_K)ᵀ/√d + 1·log αᵀ) G̃W_V
+        // Eq. 10: Ẑ = softmax(LN₁(Q)W_Q (G̃W_K)ᵀ/√d + 1·log αᵀ) G̃W_V
         let queries = self.attn.project_queries(&self.query_norm.forward(&self.queries)?.unsqueeze(0)?)?;
         let queries = queries.broadcast_as((images, queries.dim(1)?, queries.dim(2)?, queries.dim(3)?))?;
         let key_bias = if self.confidence_bias { Some(log_alpha.reshape((images, p))?) } else { None };
@@ -116,7 +116,7 @@ impl GaussianSpatialTokenizer {
         Ok(GstOutput { tokens, mu, alpha, loss })
     }
 
-    /// Eq. 9: γ(μ) = [sin(2⁰πμ), cos(2⁰πμ), …, sin(2^{L−1}πμ), cos(2^{L−1}πμ)] (… , 6L).
+    /// Eq. 8: γ(μ) = [sin(2⁰πμ), cos(2⁰πμ), …, sin(2^{L−1}πμ), cos(2^{L−1}πμ)] (… , 6L).
     fn fourier_encoding(&self, mu: &Tensor) -> Result<Tensor> {
         let bands = self.fourier_bands;
         let freqs: Vec<f32> =

@@ -1,4 +1,4 @@
-//! The deterministic interfaces of MODEL.md §9: policy inputs read from a safetensors file,
+//! The deterministic interfaces of docs/model.md#deterministic-interface: policy inputs read from a safetensors file,
 //! validated tensor by tensor, and the outputs of `forward` and `sample` as named tensors.
 
 use std::collections::HashMap;
@@ -17,7 +17,7 @@ pub fn read_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tens
         return Err(ModelError::Input(format!("{}: file not found", path.display())));
     }
     candle_core::safetensors::load(path, device)
-        .map_err(|e| ModelError::Input(format!("{}: not a readable safetensors file: {e}", path.display())))
+        .map_err(|e| ModelError::Input(crate::error::unreadable_safetensors(path, e)))
 }
 
 /// Reads and checks named input tensors.
@@ -80,7 +80,7 @@ impl<'a> InputReader<'a> {
         }
     }
 
-    /// The policy inputs of MODEL.md §2. `intrinsics` may be (M, 3, 3) (shared by the batch)
+    /// The policy inputs of docs/model.md#inputs. `intrinsics` may be (M, 3, 3) (shared by the batch)
     /// and `language` (d_l) when B = 1 or shared.
     pub fn policy_inputs(&self, cfg: &GaussVlaConfig) -> Result<(PolicyInputs, usize)> {
         let b = self.batch(cfg)?;
@@ -185,7 +185,7 @@ fn dims_list(d: &[usize]) -> String {
     d.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(", ")
 }
 
-/// `forward`: one velocity evaluation with its losses, as the named outputs of MODEL.md §9.
+/// `forward`: one velocity evaluation with its losses, as the named outputs of docs/model.md#deterministic-interface.
 pub fn run_forward(model: &GaussVla, reader: &InputReader) -> Result<HashMap<String, Tensor>> {
     let cfg = model.config();
     let (inputs, b) = reader.policy_inputs(cfg)?;

@@ -1,4 +1,4 @@
-//! The Mamba-1 backbone (MODEL.md §5): `x ← x + Mixer(RMSNorm(x))` per layer, then `norm_f`.
+//! The Mamba-1 backbone (docs/model.md#backbone-decoder-and-heads): `x ← x + Mixer(RMSNorm(x))` per layer, then `norm_f`.
 //! The mixer is `mamba_ssm`'s `Mamba` block with the selective scan as one fused op.
 
 use candle_core::{Module, Result, Tensor};

@@ -1,6 +1,6 @@
 //! Building blocks shared by the modules: linear layers, norms, FFN, attention, time embedding.
 //!
-//! Conventions of MODEL.md §1: LayerNorm eps 1e-5 with affine weight and bias, RMSNorm eps 1e-5
+//! Conventions of docs/model.md#configuration: LayerNorm eps 1e-5 with affine weight and bias, RMSNorm eps 1e-5
 //! (weight only), exact (erf) GELU, multi-head attention with separate biased q/k/v/out
 //! projections, `FFN(x) = Linear(d, 4d) → GELU → Linear(4d, d)`.
 
@@ -156,7 +156,7 @@ impl Module for Ffn {
     }
 }
 
-/// `sincos(τ)` of width w (MODEL.md §4): `f_k = exp(−ln(10000)·k/(w/2))`, `arg = 1000·τ·f_k`,
+/// `sincos(τ)` of width w (docs/model.md#da-cot): `f_k = exp(−ln(10000)·k/(w/2))`, `arg = 1000·τ·f_k`,
 /// `[sin(arg) ⊕ cos(arg)]`. `tau` is (B); the result is (B, w).
 pub fn sincos_embedding(tau: &Tensor, width: usize) -> Result<Tensor> {
     let half = width / 2;

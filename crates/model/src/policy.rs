@@ -16,7 +16,7 @@ use crate::mamba::{MambaBackbone, PrecomputedRows};
 use crate::nn::{linear, Linear};
 use crate::profile::{timed, Component};
 
-/// The policy's inputs (MODEL.md §2), batched.
+/// The policy's inputs (docs/model.md#inputs), batched.
 #[derive(Debug, Clone)]
 pub struct PolicyInputs {
     /// (B, T_o, M, P, d_s) patch features.
@@ -74,7 +74,7 @@ pub struct Losses {
 }
 
 impl Losses {
-    /// L = L_FM + λ_GST·L_GST + λ_CoT·L_CoT (Eq. 24 with the weights of Table 7).
+    /// L = L_FM + λ_GST·L_GST + λ_CoT·L_CoT (Eq. 25 with the weights of Table 7).
     pub fn total(&self, lambda_gst: f64, lambda_cot: f64) -> Result<Tensor> {
         let mut total = self.fm.clone();
         if let Some(g) = &self.gst {
@@ -185,7 +185,7 @@ impl GaussVla {
         let (velocity, cot_velocity) = timed(Component::Heads, || -> Result<_> {
             // Eq. 19: v_θ = f_vel(Ỹ_act)
             let velocity = self.velocity_head.forward(&decoded)?;
-            // Eq. 22: Û_CoT = f_CoT(Ỹ_act + 1_H·r̄_τᵀ)
+            // Eqs. 22–23: r̄_τ = mean_j r_τ,j; Û_CoT = f_CoT(Ỹ_act + 1_H·r̄_τᵀ)
             let cot_velocity = match (&self.cot_head, &reasoning) {
                 (Some(head), Some(r)) => Some(head.forward(&decoded.broadcast_add(&r.mean_keepdim(1)?)?)?),
                 _ => None,
@@ -204,7 +204,7 @@ impl GaussVla {
         target: &Tensor,
         action_mask: Option<&Tensor>,
     ) -> Result<Losses> {
-        // Eq. 20: L_FM = ‖v − U‖²  and  Eq. 23: L_CoT = ‖Û_CoT − U‖² / (H·d_a)
+        // Eq. 20: L_FM = ‖v − U‖²  and  Eq. 24: L_CoT = ‖Û_CoT − U‖² / (H·d_a)
         let fm = masked_mse(&out.velocity, target, action_mask)?;
         let cot = out.cot_velocity.as_ref().map(|c| masked_mse(c, target, action_mask)).transpose()?;
         let gst = obs.gst.as_ref().map(|g| g.loss.clone());

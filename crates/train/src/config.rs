@@ -30,7 +30,7 @@ pub struct ModelSection {
     /// `paper` or `tiny`.
     #[serde(default = "default_preset")]
     pub preset: String,
-    /// Fields of the model config (MODEL.md names) that differ from the preset.
+    /// Fields of the model config (docs/model.md#configuration names) that differ from the preset.
     #[serde(default)]
     pub set: toml::Table,
     /// Start from the weights (and config) of this checkpoint instead of a random init.
@@ -229,9 +229,9 @@ mod tests {
 
     #[test]
     fn defaults_are_the_papers_and_paths_are_relative_to_the_file() {
-        let cfg = TrainConfig::from_toml(MINIMAL, "train.toml", Path::new("/work/exp")).unwrap();
+        let cfg = TrainConfig::from_toml(MINIMAL, "train.toml", Path::new("/experiments/exp")).unwrap();
         assert_eq!((cfg.train.lr, cfg.train.weight_decay, cfg.train.batch_size), (2.5e-5, 1e-4, 256));
-        assert_eq!(cfg.data.root, PathBuf::from("/work/exp/data/demo"));
+        assert_eq!(cfg.data.root, PathBuf::from("/experiments/exp/data/demo"));
         assert_eq!(cfg.data.cameras[0].fovy_deg, Some(45.0));
         assert_eq!(cfg.model_config().unwrap(), GaussVlaConfig::tiny());
         // The resolved config round-trips through its TOML.

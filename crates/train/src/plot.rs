@@ -64,11 +64,11 @@ pub enum PlotError {
     #[error("{path}: cannot draw plot: {message}")]
     Render { path: PathBuf, message: String },
     /// PNG encoding failed.
-    #[error("{path}: cannot encode PNG: {source}")]
-    Encode { path: PathBuf, source: png::EncodingError },
+    #[error("{path}: cannot encode PNG: {error}")]
+    Encode { path: PathBuf, error: png::EncodingError },
     /// Writing the temporary file or renaming it over `path` failed.
-    #[error("{path}: cannot write plot: {source}")]
-    Io { path: PathBuf, source: io::Error },
+    #[error("{path}: cannot write plot: {error}")]
+    Io { path: PathBuf, error: io::Error },
 }
 
 /// Writes a line plot of `series` as a 900x540 PNG at `path`, atomically (`<path>.tmp`, then rename).
@@ -90,8 +90,8 @@ pub fn write_line_plot(
 ) -> Result<(), PlotError> {
     let rgb = render(title, x_label, y_label, series)
         .map_err(|e| PlotError::Render { path: path.to_path_buf(), message: e.to_string() })?;
-    let png = encode_png(&rgb).map_err(|source| PlotError::Encode { path: path.to_path_buf(), source })?;
-    write_atomically(path, &png).map_err(|source| PlotError::Io { path: path.to_path_buf(), source })
+    let png = encode_png(&rgb).map_err(|error| PlotError::Encode { path: path.to_path_buf(), error })?;
+    write_atomically(path, &png).map_err(|error| PlotError::Io { path: path.to_path_buf(), error })
 }
 
 type DrawResult<T> = Result<T, Box<dyn Error>>;

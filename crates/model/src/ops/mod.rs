@@ -1,7 +1,8 @@
 //! Fused CPU kernels with hand-written backward passes, as candle custom ops.
 //!
-//! candle's fused `layer_norm`, `rms_norm` and `softmax_last_dim` have no backward (their
-//! gradients are silently absent; see `shared/notes/candle-0.11.md`), and per-step loops under
+//! candle's fused `layer_norm`, `rms_norm` and `softmax_last_dim` have no backward (in candle
+//! 0.11 `backward()` succeeds and their gradients are silently absent;
+//! `crates/train/tests/training.rs` checks that every parameter gets one), and per-step loops under
 //! autograd are quadratic. Each op here has a CPU forward and backward and, on other devices,
 //! falls back to an equivalent composition of differentiable tensor ops.
 
