@@ -476,6 +476,27 @@ mod tests {
     }
 
     #[test]
+    fn flips_and_resizes_leave_the_pose_as_it_is() {
+        // A scene point seen by the stored camera lands, in the flipped and resized model
+        // image, where the model K puts it; back-projecting that pixel at its depth through the
+        // model K (as the GST does, Eq. 4) gives the same camera-frame point, so the stored
+        // camera's pose maps it to the same world point whatever the flip.
+        let k = intrinsics_from_fovy(50.0, 80, 60);
+        let p = [0.2, -0.1, 1.5];
+        for flip in [Flip::None, Flip::Horizontal, Flip::Vertical, Flip::Rotate180] {
+            let cam = CameraSpec { flip, ..CameraSpec::new("x", 50.0) };
+            let km = cam.model_intrinsics(&k, 80, 60, 32);
+            let (u, v) = project(&km, p);
+            let inv = gaussvla_model::gst::invert_3x3(&std::array::from_fn(|i| km[i / 3][i % 3])).unwrap();
+            let back: Vec<f64> =
+                (0..3).map(|r| p[2] * (inv[3 * r] * u + inv[3 * r + 1] * v + inv[3 * r + 2])).collect();
+            for (b, want) in back.iter().zip(p) {
+                assert!((b - want).abs() < 1e-9, "{flip:?}: {back:?} vs {p:?}");
+            }
+        }
+    }
+
+    #[test]
     fn fovy_gives_the_simulators_focal_length() {
         // Meta-World: f = 0.5·H / tan(fovy / 2).
         let k = intrinsics_from_fovy(90.0, 224, 224);

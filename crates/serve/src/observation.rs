@@ -748,6 +748,7 @@ impl ObservationSpec {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use gaussvla_data::camera::{Flip, Mat4};
 
     #[test]
     fn the_prompt_cache_stays_within_its_bytes() {
@@ -799,5 +800,94 @@ mod tests {
         // Wide and narrow lenses within range pass.
         assert!(check_intrinsics("k", &intrinsics_from_fovy(170.0, 640, 480), 640, 480).is_ok());
         assert!(check_intrinsics("k", &intrinsics_from_fovy(1.0, 640, 480), 640, 480).is_ok());
+    }
+
+    fn world_shape() -> SampleShape {
+        SampleShape {
+            t_obs: 1,
+            num_cameras: 2,
+            image_size: 16,
+            patch_size: 4,
+            d_sem: 8,
+            d_lang: 16,
+            horizon: 4,
+            action_dim: 3,
+            needs_depth: true,
+            proprio_dim: 0,
+            needs_extrinsics: true,
+        }
+    }
+
+    #[test]
+    fn poses_come_from_the_config_or_the_request_and_are_described() {
+        let fixed: Mat4 =
+            [[0.0, -1.0, 0.0, 0.3], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.5], [0.0, 0.0, 0.0, 1.0]];
+        let camera = |image: &str, fovy| CameraSpec {
+            depth: Some(format!("{image}_depth")),
+            depth_scale: 0.001,
+            ..CameraSpec::new(image, fovy)
+        };
+        let cameras = vec![
+            CameraSpec { pose: Some(fixed), flip: Flip::Rotate180, ..camera("a", 60.0) },
+            CameraSpec { pose_feature: Some("b_pose".into()), ..camera("b", 45.0) },
+        ];
+        let spec =
+            ObservationSpec::new(cameras.clone(), world_shape(), SemanticKind::Pixels, None, None).unwrap();
+        let request = spec.example_request(16, "go", 3);
+        let prepared = spec.prepare(&request).unwrap();
+        let poses = prepared.extrinsics.unwrap();
+        // Camera a: the config's fixed pose; camera b: the request's (example_request's).
+        let fixed_values: Vec<f32> = fixed.iter().flatten().map(|v| *v as f32).collect();
+        assert_eq!(&poses[..16], &fixed_values[..]);
+        let Value::Map(entries) = &request else { unreachable!() };
+        let sent = entries.iter().find(|(k, _)| k.as_str() == Some("b_pose")).unwrap();
+        assert_eq!(&poses[16..], &NdArray::from_value(&sent.1).unwrap().unwrap().to_f32()[..]);
+        assert!(spec.expected_keys().iter().any(|k| k.key == "b_pose" && k.shape == [4, 4]));
+        // Each camera described as trained.
+        let spec = spec.with_trained_cameras(TrainedCameras {
+            cameras: vec![
+                gaussvla_data::camera::TrainedCamera { image: "a".into(), width: 64, height: 48 },
+                gaussvla_data::camera::TrainedCamera { image: "b".into(), width: 32, height: 32 },
+            ],
+        });
+        let text = spec.unwrap().camera_metadata().to_string().replace(' ', "");
+        for part in [
+            "\"flip\":\"rotate180\"",
+            "\"width\":64",
+            "\"height\":48",
+            "\"pose\":[[0,-1,0,0.3",
+            "\"pose_key\":\"b_pose\"",
+            "\"depth\":\"a_depth\"",
+        ] {
+            assert!(text.contains(part), "{part} not in {text}");
+        }
+        // K of the trained 64 × 48 image from fovy 60°: f = 24 / tan 30°.
+        assert!(text.contains("\"intrinsics\":[[41.569219381653"), "{text}");
+        // A camera-frame model needs no pose, and a world-frame one without a pose is refused.
+        let plain = ObservationSpec::new(
+            vec![camera("a", 60.0), camera("b", 45.0)],
+            SampleShape { needs_extrinsics: false, ..world_shape() },
+            SemanticKind::Pixels,
+            None,
+            None,
+        )
+        .unwrap();
+        assert!(plain.prepare(&plain.example_request(16, "go", 1)).unwrap().extrinsics.is_none());
+        let e = ObservationSpec::new(
+            vec![camera("a", 60.0), camera("b", 45.0)],
+            world_shape(),
+            SemanticKind::Pixels,
+            None,
+            None,
+        )
+        .err()
+        .unwrap();
+        assert!(e.contains("data.cameras[0]") && e.contains("gst_frame = world"), "{e}");
+        // Trained sizes of other cameras are refused.
+        let mismatch = TrainedCameras {
+            cameras: vec![gaussvla_data::camera::TrainedCamera { image: "z".into(), width: 8, height: 8 }],
+        };
+        let spec = ObservationSpec::new(cameras, world_shape(), SemanticKind::Pixels, None, None).unwrap();
+        assert!(spec.with_trained_cameras(mismatch).err().unwrap().contains("lists the cameras"));
     }
 }
