@@ -4,7 +4,7 @@ use std::fmt::Write;
 use std::path::Path;
 
 use anyhow::Result;
-use gaussvla_data::{LeRobotDataset, StatsAccumulator, Version};
+use gaussvla_data::{LeRobotDataset, StatsAccumulator};
 
 /// Index columns every LeRobot frame carries; they are checked, not summarised.
 const INDEX_COLUMNS: [&str; 5] = ["timestamp", "frame_index", "episode_index", "index", "task_index"];
@@ -19,10 +19,7 @@ pub fn check(path: &Path) -> Result<String> {
     let ds = LeRobotDataset::open(path)?;
     let info = &ds.info;
     let mut out = String::new();
-    let version = match info.version {
-        Version::V30 => "v3.0",
-        Version::V21 => "v2.1",
-    };
+    let version = &info.codebase_version;
     writeln!(
         out,
         "LeRobot dataset {version} at {}: {} episodes, {} frames, {} fps, {} tasks",

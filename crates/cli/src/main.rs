@@ -78,7 +78,7 @@ enum DatasetCommand {
         frames: usize,
         #[arg(long, default_value_t = 56)]
         image_size: usize,
-        /// `v3.0` or `v2.1`.
+        /// `v3.0` or `v2.1` (the LIBERO layouts have their set's own).
         #[arg(long, default_value = "v3.0")]
         version: String,
         #[arg(long, default_value_t = 0)]
@@ -86,7 +86,19 @@ enum DatasetCommand {
         /// Store the RGB cameras as mp4 (AV1) instead of PNG.
         #[arg(long)]
         video: bool,
+        /// Feature names: ours (cameras with depth and poses), or the schema of a public LIBERO
+        /// set: `openpi-libero` (LeRobot v2.0: image, wrist_image, state, actions) or
+        /// `lerobot-libero` (v3.0: observation.images.image/image2, observation.state, action).
+        #[arg(long, value_enum, default_value_t = GenerateLayout::Ours)]
+        layout: GenerateLayout,
     },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum GenerateLayout {
+    Ours,
+    OpenpiLibero,
+    LerobotLibero,
 }
 
 #[derive(Subcommand)]
@@ -281,8 +293,15 @@ fn run(cli: Cli) -> Result<()> {
         Command::Loadtest(args) => serve::loadtest(args)?,
         Command::Dataset { command: DatasetCommand::Check { path } } => print!("{}", dataset::check(&path)?),
         Command::Dataset {
-            command: DatasetCommand::Generate { out, episodes, frames, image_size, version, seed, video },
+            command:
+                DatasetCommand::Generate { out, episodes, frames, image_size, version, seed, video, layout },
         } => {
+            use gaussvla_data::generate::Layout;
+            let layout = match layout {
+                GenerateLayout::Ours => Layout::Gaussvla,
+                GenerateLayout::OpenpiLibero => Layout::OpenpiLibero,
+                GenerateLayout::LerobotLibero => Layout::LerobotLibero,
+            };
             let spec = gaussvla_data::generate::GenerateSpec {
                 episodes,
                 frames,
@@ -293,9 +312,10 @@ fn run(cli: Cli) -> Result<()> {
                 video,
                 semantic: None,
                 tiff_depth: false,
+                layout,
             };
             gaussvla_data::generate::write_dataset(&out, &spec)?;
-            println!("wrote {} ({} episodes, {} format)", out.display(), spec.episodes, spec.version);
+            println!("wrote {} ({} episodes)", out.display(), spec.episodes);
         }
         Command::Train { config, resume, stop_after } => {
             let cfg = gaussvla_train::config::TrainConfig::load(&config)?;

@@ -44,6 +44,86 @@ pub struct GenerateSpec {
     /// Store depth as float32 TIFF in metres (LeRobot's depth images) instead of 16-bit PNG
     /// in millimetres.
     pub tiff_depth: bool,
+    /// Whose feature names the dataset uses (ours, or a public LIBERO set's schema).
+    pub layout: Layout,
+}
+
+/// Whose feature names, widths and format version a generated dataset has. The public LIBERO
+/// layouts have no depth and no camera poses; their extra state and action dimensions (beyond
+/// the square's x, y and colour) are smooth functions of the frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Layout {
+    /// Ours: `observation.images.{top,side}` with depth and poses, a 2-D state, a 3-D action;
+    /// the format version of `GenerateSpec::version`.
+    #[default]
+    Gaussvla,
+    /// openpi's LIBERO set (`physical-intelligence/libero`, LeRobot v2.0): `image`,
+    /// `wrist_image`, `state` (8), `actions` (7).
+    OpenpiLibero,
+    /// LeRobot's LIBERO set (v3.0): `observation.images.image`, `observation.images.image2`,
+    /// `observation.state` (8), `action` (7), each feature with its `fps`.
+    LerobotLibero,
+}
+
+impl Layout {
+    pub fn cameras(self) -> [&'static str; 2] {
+        match self {
+            Layout::Gaussvla => CAMERAS,
+            Layout::OpenpiLibero => ["image", "wrist_image"],
+            Layout::LerobotLibero => ["observation.images.image", "observation.images.image2"],
+        }
+    }
+
+    /// The state feature and its width.
+    pub fn state(self) -> (&'static str, usize) {
+        match self {
+            Layout::Gaussvla => ("observation.state", 2),
+            Layout::OpenpiLibero => ("state", 8),
+            Layout::LerobotLibero => ("observation.state", 8),
+        }
+    }
+
+    /// The action feature and its width.
+    pub fn action(self) -> (&'static str, usize) {
+        match self {
+            Layout::Gaussvla => ("action", ACTION_DIM),
+            Layout::OpenpiLibero => ("actions", 7),
+            Layout::LerobotLibero => ("action", 7),
+        }
+    }
+
+    fn is_ours(self) -> bool {
+        self == Layout::Gaussvla
+    }
+
+    /// The `codebase_version` written, and whether its files are laid out as v3.0's.
+    fn version(self, requested: &str) -> Result<(&str, bool)> {
+        match (self, requested) {
+            (Layout::OpenpiLibero, _) => Ok(("v2.0", false)),
+            (Layout::LerobotLibero, _) => Ok(("v3.0", true)),
+            (_, "v3.0") => Ok(("v3.0", true)),
+            (_, "v2.1") => Ok(("v2.1", false)),
+            (_, v) => Err(DataError::Config(format!("generate: version `{v}` (expected v3.0 or v2.1)"))),
+        }
+    }
+
+    fn task(self) -> &'static str {
+        match self {
+            Layout::Gaussvla => TASK,
+            _ => LIBERO_TASK,
+        }
+    }
+}
+
+/// The instruction of the LIBERO layouts' episodes (one of LIBERO-Spatial's).
+pub const LIBERO_TASK: &str =
+    "pick up the black bowl between the plate and the ramekin and place it on the plate";
+
+/// `width` values for frame `frame`: `head`, then smooth functions of the frame.
+fn padded(head: &[f32], width: usize, frame: usize) -> Vec<f32> {
+    let mut out = head.to_vec();
+    out.extend((head.len()..width).map(|k| (0.3 * frame as f32 + k as f32).sin()));
+    out
 }
 
 impl Default for GenerateSpec {
@@ -58,6 +138,7 @@ impl Default for GenerateSpec {
             video: false,
             semantic: None,
             tiff_depth: false,
+            layout: Layout::Gaussvla,
         }
     }
 }
@@ -259,11 +340,13 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
     if root.exists() && std::fs::read_dir(root).map_err(io(root))?.next().is_some() {
         return Err(DataError::Config(format!("{}: exists and is not empty", root.display())));
     }
-    let v30 = match spec.version.as_str() {
-        "v3.0" => true,
-        "v2.1" => false,
-        v => return Err(DataError::Config(format!("generate: version `{v}` (expected v3.0 or v2.1)"))),
-    };
+    let layout = spec.layout;
+    let (version, v30) = layout.version(&spec.version)?;
+    if !layout.is_ours() && (spec.video || spec.semantic.is_some() || spec.tiff_depth) {
+        return Err(DataError::Config("generate: the LIBERO layouts have PNG images only".into()));
+    }
+    let cameras = layout.cameras();
+    let ((state_key, state_dim), (action_key, action_dim)) = (layout.state(), layout.action());
     let mut rng = StdRng::seed_from_u64(spec.seed);
     let lengths: Vec<usize> = (0..spec.episodes)
         .map(|_| rng.random_range((spec.frames * 3).div_ceil(4).max(1)..=spec.frames))
@@ -286,24 +369,42 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
     let s = spec.image_size;
     let image_feature = |depth: bool| {
         let dtype = if spec.video && !depth { "video" } else { "image" };
-        serde_json::json!({"dtype": dtype, "shape": [s, s, if depth { 1 } else { 3 }],
-            "names": ["height", "width", "channel"], "info": {"is_depth_map": depth}})
+        let mut f = serde_json::json!({"dtype": dtype, "shape": [s, s, if depth { 1 } else { 3 }],
+            "names": ["height", "width", "channel"]});
+        if layout.is_ours() {
+            f["info"] = serde_json::json!({"is_depth_map": depth});
+        }
+        f
+    };
+    let vector = |width: usize, names: serde_json::Value| serde_json::json!({"dtype": "float32", "shape": [width], "names": names});
+    let (state_names, action_names) = match layout {
+        Layout::Gaussvla => (serde_json::json!(["x", "y"]), serde_json::json!(["x", "y", "colour"])),
+        _ => (serde_json::json!(["state"]), serde_json::json!(["actions"])),
     };
     let mut features = serde_json::json!({
-        "action": {"dtype": "float32", "shape": [ACTION_DIM], "names": ["x", "y", "colour"]},
-        "observation.state": {"dtype": "float32", "shape": [2], "names": ["x", "y"]},
         "timestamp": {"dtype": "float32", "shape": [1], "names": null},
         "frame_index": {"dtype": "int64", "shape": [1], "names": null},
         "episode_index": {"dtype": "int64", "shape": [1], "names": null},
         "index": {"dtype": "int64", "shape": [1], "names": null},
         "task_index": {"dtype": "int64", "shape": [1], "names": null},
     });
-    for (c, d) in CAMERAS.iter().zip(DEPTHS) {
-        features[*c] = image_feature(false);
-        features[d] = image_feature(true);
+    features[action_key] = vector(action_dim, action_names);
+    features[state_key] = vector(state_dim, state_names);
+    for c in cameras {
+        features[c] = image_feature(false);
     }
-    for p in POSES {
-        features[p] = serde_json::json!({"dtype": "float32", "shape": [16], "names": null});
+    if layout.is_ours() {
+        for d in DEPTHS {
+            features[d] = image_feature(true);
+        }
+        for p in POSES {
+            features[p] = vector(16, serde_json::Value::Null);
+        }
+    }
+    if layout == Layout::LerobotLibero {
+        for f in features.as_object_mut().expect("an object").values_mut() {
+            f["fps"] = serde_json::json!(spec.fps as f64);
+        }
     }
     if let Some((patch, dim)) = spec.semantic {
         if patch == 0 || !s.is_multiple_of(patch) || dim == 0 {
@@ -317,7 +418,8 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         }
     }
     let info = serde_json::json!({
-        "codebase_version": spec.version, "robot_type": "generated", "fps": spec.fps,
+        "codebase_version": version, "robot_type": if layout.is_ours() { "generated" } else { "panda" },
+        "fps": spec.fps,
         "total_frames": total, "total_episodes": spec.episodes, "total_tasks": 1, "chunks_size": 1000,
         "data_path": data_path, "features": features,
         "video_path": if v30 {
@@ -349,8 +451,8 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
             for (c, poses) in ep.poses.iter_mut().enumerate() {
                 poses.push(camera_pose(c, index).to_vec());
             }
-            ep.actions.push(sq.action(f));
-            ep.state.push(sq.action(f)[..2].to_vec());
+            ep.actions.push(padded(&sq.action(f), action_dim, f));
+            ep.state.push(padded(&sq.action(f)[..2], state_dim, f));
         }
         per_episode.push(ep);
         from += len;
@@ -367,12 +469,8 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         };
         let frame_index: Vec<i64> = eps.iter().flat_map(|e| 0..e.len as i64).collect();
         let mut columns = vec![
-            ("action", float_list(&rows(|e| &e.actions), ACTION_DIM)),
-            ("observation.state", float_list(&rows(|e| &e.state), 2)),
-            (POSES[0], float_list(&rows(|e| &e.poses[0]), 16)),
-            (POSES[1], float_list(&rows(|e| &e.poses[1]), 16)),
-            (DEPTHS[0], images(|e| &e.depth[0])),
-            (DEPTHS[1], images(|e| &e.depth[1])),
+            (action_key, float_list(&rows(|e| &e.actions), action_dim)),
+            (state_key, float_list(&rows(|e| &e.state), state_dim)),
             (
                 "timestamp",
                 Arc::new(Float32Array::from(
@@ -396,9 +494,15 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
                 columns.push((name, float_list(&rows(|e| &e.semantic), width)));
             }
         }
+        if layout.is_ours() {
+            columns.insert(2, (POSES[0], float_list(&rows(|e| &e.poses[0]), 16)));
+            columns.insert(3, (POSES[1], float_list(&rows(|e| &e.poses[1]), 16)));
+            columns.insert(4, (DEPTHS[0], images(|e| &e.depth[0])));
+            columns.insert(5, (DEPTHS[1], images(|e| &e.depth[1])));
+        }
         if !spec.video {
-            columns.insert(2, (CAMERAS[0], images(|e| &e.png[0])));
-            columns.insert(3, (CAMERAS[1], images(|e| &e.png[1])));
+            columns.insert(2, (cameras[0], images(|e| &e.png[0])));
+            columns.insert(3, (cameras[1], images(|e| &e.png[1])));
         }
         columns
     };
@@ -408,27 +512,23 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         let starts: ArrayRef = Arc::new(arrow_array::Float64Array::from(
             per_episode.iter().map(|e| e.from as f64 / spec.fps as f64).collect::<Vec<_>>(),
         ));
-        write_parquet(
-            &root.join("meta/episodes/chunk-000/file-000.parquet"),
-            vec![
-                ("episode_index", int_column((0..n as i64).collect())),
-                ("length", int_column(lengths.iter().map(|l| *l as i64).collect())),
-                ("dataset_from_index", int_column(per_episode.iter().map(|e| e.from as i64).collect())),
-                (
-                    "dataset_to_index",
-                    int_column(per_episode.iter().map(|e| (e.from + e.len) as i64).collect()),
-                ),
-                ("data/chunk_index", int_column(vec![0; n])),
-                ("data/file_index", int_column(vec![0; n])),
-                (VIDEO_CHUNK[0], int_column(vec![0; n])),
-                (VIDEO_FILE[0], int_column(vec![0; n])),
-                (VIDEO_FROM[0], starts.clone()),
-                (VIDEO_CHUNK[1], int_column(vec![0; n])),
-                (VIDEO_FILE[1], int_column(vec![0; n])),
-                (VIDEO_FROM[1], starts),
-            ],
-        )?;
-        let task: ArrayRef = Arc::new(StringArray::from(vec![TASK]));
+        let mut table = vec![
+            ("episode_index", int_column((0..n as i64).collect())),
+            ("length", int_column(lengths.iter().map(|l| *l as i64).collect())),
+            ("dataset_from_index", int_column(per_episode.iter().map(|e| e.from as i64).collect())),
+            ("dataset_to_index", int_column(per_episode.iter().map(|e| (e.from + e.len) as i64).collect())),
+            ("data/chunk_index", int_column(vec![0; n])),
+            ("data/file_index", int_column(vec![0; n])),
+        ];
+        if layout.is_ours() {
+            for c in 0..2 {
+                table.push((VIDEO_CHUNK[c], int_column(vec![0; n])));
+                table.push((VIDEO_FILE[c], int_column(vec![0; n])));
+                table.push((VIDEO_FROM[c], starts.clone()));
+            }
+        }
+        write_parquet(&root.join("meta/episodes/chunk-000/file-000.parquet"), table)?;
+        let task: ArrayRef = Arc::new(StringArray::from(vec![layout.task()]));
         write_parquet(
             &root.join("meta/tasks.parquet"),
             vec![("task_index", int_column(vec![0])), ("task", task)],
@@ -438,13 +538,16 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
         for e in per_episode.chunks(1) {
             let (idx, len) = (e[0].index, e[0].len);
             write_parquet(&root.join(format!("data/chunk-000/episode_{idx:06}.parquet")), columns(e))?;
-            episodes_jsonl +=
-                &format!("{{\"episode_index\": {idx}, \"tasks\": [\"{TASK}\"], \"length\": {len}}}\n");
+            episodes_jsonl += &format!(
+                "{{\"episode_index\": {idx}, \"tasks\": [\"{}\"], \"length\": {len}}}\n",
+                layout.task()
+            );
         }
         let p = root.join("meta/episodes.jsonl");
         std::fs::write(&p, episodes_jsonl).map_err(io(&p))?;
         let p = root.join("meta/tasks.jsonl");
-        std::fs::write(&p, format!("{{\"task_index\": 0, \"task\": \"{TASK}\"}}\n")).map_err(io(&p))?;
+        std::fs::write(&p, format!("{{\"task_index\": 0, \"task\": \"{}\"}}\n", layout.task()))
+            .map_err(io(&p))?;
     }
     Ok(())
 }

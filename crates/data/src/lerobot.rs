@@ -1,4 +1,4 @@
-//! LeRobot datasets (format v3.0 and v2.1) from a local directory: `meta/info.json`, the
+//! LeRobot datasets (format v3.0, and v2.1 or v2.0) from a local directory: `meta/info.json`, the
 //! episode index, tasks, and the numeric features of the data parquet files, validated before
 //! any training starts. Every error names the file, and where it applies the episode and the
 //! field. Image features are read as their encoded bytes; decoding happens in the loader.
@@ -81,6 +81,8 @@ pub struct VideoSegment {
 #[derive(Debug, Clone)]
 pub struct DatasetInfo {
     pub version: Version,
+    /// `codebase_version` as `info.json` gives it (`v2.0` reads as [`Version::V21`]).
+    pub codebase_version: String,
     pub fps: f64,
     pub total_frames: usize,
     pub total_episodes: usize,
@@ -139,13 +141,16 @@ impl DatasetInfo {
     pub fn read(root: &Path) -> Result<Self> {
         let path = root.join("meta/info.json");
         let v = read_json(&path)?;
+        let codebase_version = field(&v, "codebase_version", &path)?.as_str().unwrap_or_default().to_string();
         let version = match field(&v, "codebase_version", &path)?.as_str() {
             Some("v3.0") => Version::V30,
-            Some("v2.1") => Version::V21,
+            // v2.0 (openpi's LIBERO set) has v2.1's files; only its statistics differ (one
+            // `stats.json` instead of per-episode ones), and those are computed when absent.
+            Some("v2.1" | "v2.0") => Version::V21,
             other => {
                 return Err(err(
                     &path,
-                    format!("`codebase_version` {other:?} is not supported (v3.0 or v2.1)"),
+                    format!("`codebase_version` {other:?} is not supported (v3.0, v2.1 or v2.0)"),
                 ))
             }
         };
@@ -178,6 +183,7 @@ impl DatasetInfo {
         }
         Ok(Self {
             version,
+            codebase_version,
             fps,
             total_frames: usize_field(&v, "total_frames", &path)?,
             total_episodes: usize_field(&v, "total_episodes", &path)?,
