@@ -60,13 +60,9 @@ from gaussvla_sim.metaworld_env import (
     MetaWorldTask,
 )
 from gaussvla_sim.observation import image_key
-from gaussvla_sim.stats import wilson_interval
+from gaussvla_sim.stats import GIF_SCALE, rate_entry, write_gif
 from gaussvla_sim.tasks import GROUPS, TASKS
 from plot_mt50 import covers_all_groups, draw_chart, markdown_table, run_row
-
-# GIF frames shorter than this are merged (viewers slow down frames under 20 ms).
-MIN_GIF_FRAME_MS = 40
-GIF_SCALE = 2
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -86,12 +82,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.replan_every < 1 or args.videos < 0:
         p.error("need --replan-every >= 1 and --videos >= 0")
     return args
-
-
-def rate_entry(successes: int, episodes: int) -> dict:
-    lo, hi = wilson_interval(successes, episodes)
-    return {"episodes": episodes, "successes": successes, "rate": successes / episodes if episodes else 0.0,
-            "ci95": [lo, hi]}
 
 
 def make_planner(client, sim: MetaWorldTask) -> Callable[[dict, np.ndarray], dict]:
@@ -147,23 +137,6 @@ def write_move_image(path: Path, sim: MetaWorldTask, seed: int, moves) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(pair).resize((pair.shape[1] * GIF_SCALE, pair.shape[0] * GIF_SCALE), Image.NEAREST).save(path)
     return path
-
-
-def write_gif(path: Path, frames: list[tuple[np.ndarray, int]]) -> None:
-    """A GIF at real-time speed: each frame lasts its executed steps (the last one a second); a
-    frame shorter than MIN_GIF_FRAME_MS gives way to the next, which inherits its time."""
-    images, durations = [], []
-    for i, (image, steps) in enumerate(frames):
-        ms = 1000.0 if i == len(frames) - 1 else steps * 1000.0 / FPS
-        if durations and durations[-1] < MIN_GIF_FRAME_MS:
-            images[-1] = image
-            durations[-1] += ms
-        else:
-            images.append(image)
-            durations.append(ms)
-    pil = [Image.fromarray(i).resize((i.shape[1] * GIF_SCALE, i.shape[0] * GIF_SCALE), Image.NEAREST) for i in images]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    pil[0].save(path, save_all=True, append_images=pil[1:], duration=[round(d) for d in durations], loop=0)
 
 
 def summarise(episodes: list[dict], tasks: list[str]) -> tuple[dict, dict, dict]:
@@ -315,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
                 server_ms += ep["server_ms"]
                 if ep["frames"]:
                     write_gif(args.out / "videos" / f"{task}_ep{k:03d}_{'success' if ep['success'] else 'fail'}.gif",
-                              ep["frames"])
+                              ep["frames"], FPS)
                 episodes.append({"task": task, "episode": k, "seed": seed, "success": ep["success"],
                                  "steps": ep["steps"], "wall_s": time.perf_counter() - t0})
                 lat = 1e3 * np.mean(ep["latencies"])

@@ -9,6 +9,8 @@
 #                              in fixtures/.venv, installed with --no-deps (fixtures/README.md)
 #   ./setup.sh --bench         the PyTorch eager peer's pinned closure (torch 2.10, numpy,
 #                              safetensors) in bench/.venv (bench/README.md)
+#   ./setup.sh --libero        LIBERO and LIBERO-PRO (scene assets included), robosuite, MuJoCo
+#                              3.3.0 and openpi-client in .venv-libero: requirements-libero.txt
 #
 # Idempotent: a stamp file in .venv records the hash of each requirements file installed, and
 # an unchanged one is skipped. PYTHON selects the interpreter (default python3; 3.10-3.12, as
@@ -45,8 +47,14 @@ case "${1:-}" in
     venv=bench/.venv
     check='import torch, numpy, safetensors; torch.ones(2) @ torch.ones(2); print("setup.sh: torch", torch.__version__, "imports and runs on CPU")'
     ;;
+  --libero)
+    # LIBERO and LIBERO-PRO with their assets, for eval_libero.py (requirements-libero.txt).
+    requirements=requirements-libero.txt
+    venv=.venv-libero
+    check='import os; os.environ.setdefault("MUJOCO_GL", "egl"); import libero.libero.benchmark as b, openpi_client; assert "libero_spatial" in b.get_benchmark_dict(); print("setup.sh: LIBERO imports, its suites are registered")'
+    ;;
   -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
-  *) echo "setup.sh: unknown option '$1' (use --client-only, --robot, --fixtures, --bench or nothing)" >&2; exit 2 ;;
+  *) echo "setup.sh: unknown option '$1' (use --client-only, --robot, --fixtures, --bench, --libero or nothing)" >&2; exit 2 ;;
 esac
 
 python=${PYTHON:-python3}

@@ -9,6 +9,8 @@
 #   - a closed-loop smoke run of the MT50 job (scripts/metaworld-mt50.sh through
 #     scripts/metaworld.sh, one task of each difficulty group, proprioception on, a tiny
 #     budget): demos → dataset check → training → serve → evaluation → group table and chart;
+#   - a smoke run of the LIBERO evaluator (python/eval_libero.py, its own venv) against a tiny
+#     model trained on a generated set of openpi's LIBERO schema;
 #   - a smoke run of the moved-camera experiment (scripts/camera-shift.sh) with a world-frame
 #     model: poses recorded → trained → served → evaluated at home and with moved cameras.
 set -euo pipefail
@@ -76,5 +78,48 @@ info = json.load(open(f"{out}/aug/data/meta/gaussvla_cameras.json"))
 assert info["pose"]["moved_cameras"] == {"translation_m": 0.05, "rotation_deg": 10.0}, info["pose"]
 table = open(f"{out}/camera-shift.md").read()
 assert "| home:gst-world |" in table and "| aug:gst-world |" in table, table
+PY
+
+echo "== LIBERO smoke run (python/eval_libero.py against a tiny model trained on a set of openpi's"
+echo "   LIBERO schema: one task, one episode, 10 steps)"
+python/setup.sh --libero
+libero=$smoke/libero
+target/debug/gaussvla dataset generate "$libero/data" --layout openpi-libero --image-size 64 --episodes 4 --frames 6
+cat > "$libero/train.toml" <<'TOML'
+[model]
+preset = "tiny"
+[model.set]
+image_size = 64
+patch_size = 16
+action_dim = 7
+visual_tokens = "flat2d"
+[data]
+root = "data"
+action = "actions"
+[[data.cameras]]
+image = "image"
+fovy_deg = 45
+[[data.cameras]]
+image = "wrist_image"
+fovy_deg = 75
+[train]
+output_dir = "run"
+steps = 10
+batch_size = 4
+val_every = 10
+checkpoint_every = 10
+TOML
+target/debug/gaussvla train --config "$libero/train.toml" > "$libero/train.log"
+target/debug/gaussvla serve --checkpoint "$libero/run" --port 18767 --quiet > "$libero/serve.log" 2>&1 &
+libero_server=$!
+(cd python && .venv-libero/bin/python eval_libero.py --port 18767 --suite libero_spatial --tasks 0 \
+  --episodes-per-task 1 --max-steps 10 --videos 1 --out "$libero/eval")
+kill -INT $libero_server; wait $libero_server || true
+python3 - "$libero/eval" <<'PY'
+import json, os, sys
+r = json.load(open(f"{sys.argv[1]}/results.json"))
+assert r["complete"] and r["overall"]["episodes"] == 1 and r["episodes"][0]["steps"] == 10, r["overall"]
+assert r["server_metadata"]["action_dim"] == 7 and len(r["server_metadata"]["cameras"]) == 2
+assert any(f.endswith(".gif") for f in os.listdir(f"{sys.argv[1]}/videos"))
 PY
 echo "test.sh: all tests passed"

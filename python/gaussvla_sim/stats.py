@@ -1,4 +1,4 @@
-"""Confidence intervals of success rates."""
+"""Success rates with confidence intervals, and rollout GIFs: what the evaluators report."""
 
 from __future__ import annotations
 
@@ -14,3 +14,39 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def rate_entry(successes: int, episodes: int) -> dict:
+    """`{episodes, successes, rate, ci95}` of a success count (95% Wilson interval)."""
+    lo, hi = wilson_interval(successes, episodes)
+    return {"episodes": episodes, "successes": successes, "rate": successes / episodes if episodes else 0.0,
+            "ci95": [lo, hi]}
+
+
+# GIF frames shorter than this are merged (viewers slow down frames under 20 ms).
+MIN_GIF_FRAME_MS = 40
+GIF_SCALE = 2
+
+
+def write_gif(path, frames, fps: float) -> None:
+    """A GIF at real-time speed of `frames` [(HxWx3 uint8 image, control steps it lasted)] at
+    `fps` control steps per second; the last frame lasts a second, and a frame shorter than
+    MIN_GIF_FRAME_MS gives way to the next, which inherits its time. Pillow is imported here,
+    so that the client-only install needs it only for GIFs."""
+    from pathlib import Path
+
+    from PIL import Image
+
+    images, durations = [], []
+    for i, (image, steps) in enumerate(frames):
+        ms = 1000.0 if i == len(frames) - 1 else steps * 1000.0 / fps
+        if durations and durations[-1] < MIN_GIF_FRAME_MS:
+            images[-1] = image
+            durations[-1] += ms
+        else:
+            images.append(image)
+            durations.append(ms)
+    pil = [Image.fromarray(i).resize((i.shape[1] * GIF_SCALE, i.shape[0] * GIF_SCALE), Image.NEAREST) for i in images]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pil[0].save(path, save_all=True, append_images=pil[1:], duration=[round(d) for d in durations], loop=0)
