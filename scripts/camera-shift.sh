@@ -17,8 +17,11 @@
 #   scripts/camera-shift.sh                          # everything, about 2 h on 2 cores
 #   RUNS=gst,gst-world AUG_RUNS= scripts/camera-shift.sh
 #
-# RUNS, AUG_RUNS: comma-separated VARIANT[-world] names (VARIANT: gst | flat2d). Other
-# settings as scripts/metaworld.sh (TASKS, EPISODES, EVAL_EPISODES, STEPS, SEED, …).
+# RUNS, AUG_RUNS: comma-separated VARIANT[-world] names (VARIANT: gst | flat2d); empty runs
+# none. Other settings as scripts/metaworld.sh (TASKS, EPISODES, EVAL_EPISODES, STEPS, SEED,
+# PORT, DATA: one demonstration directory for both passes instead of OUT/home/data and
+# OUT/aug/data, …). The longer-budget pair of the doc:
+#   OUT=runs/camera-shift-9k DATA=$PWD/runs/camera-shift/aug/data RUNS= STEPS=9000 scripts/camera-shift.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -27,8 +30,8 @@ export EPISODES=${EPISODES:-20}
 export EVAL_EPISODES=${EVAL_EPISODES:-40}
 export STEPS=${STEPS:-3000}
 OUT=${OUT:-runs/camera-shift}
-RUNS=${RUNS:-gst,gst-world,flat2d}
-AUG_RUNS=${AUG_RUNS:-gst-world,gst}
+RUNS=${RUNS-gst,gst-world,flat2d}
+AUG_RUNS=${AUG_RUNS-gst-world,gst}
 
 start=$(date +%s)
 evaluations=()

@@ -96,6 +96,7 @@ else
   $PY python/generate_metaworld.py --tasks "$TASKS" --episodes-per-task "$EPISODES" --out "$DATA" \
     --max-steps "$DEMO_MAX_STEPS" --only-successful "${demo_args[@]}"
 fi
+mkdir -p "$OUT"
 $BIN dataset check "$DATA" > "$OUT/dataset-check.txt"
 sed -n 1p "$OUT/dataset-check.txt"
 

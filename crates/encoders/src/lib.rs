@@ -1,4 +1,4 @@
-//! The frozen encoders of GaussVLA (paper §3.1), loaded from real Hugging Face checkpoints:
+//! The frozen encoders of GaussVLA (paper §3.2, dual-stream visual encoding), loaded from real Hugging Face checkpoints:
 //! SigLIP's vision tower for the semantic stream (Eq. 1), Depth-Anything-V2 for the geometric
 //! stream (Eq. 2), CLIP's text tower for the instruction — each with the image processor or
 //! tokenizer it was trained with, reproduced exactly.

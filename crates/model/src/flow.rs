@@ -1,4 +1,4 @@
-//! Flow matching (paper §3.2 and Eq. 19–25, docs/model.md#flow-matching): τ sampling, interpolation, target
+//! Flow matching (paper §3.1 and §3.6, Eqs. 19–25, docs/model.md#flow-matching): τ sampling, interpolation, target
 //! velocity, auxiliary-loss warm-up, and the Euler sampler.
 
 use candle_core::{Device, Result, Tensor};
