@@ -6,8 +6,12 @@ Needs python/.venv-libero (setup.sh --libero).
   named after the base suite (`libero_spatial_object`, …).
 - `LiberoTask(suite, task_id)`: one task's offscreen environment at `image_size`², its fixed
   initial states (openpi's protocol: episode k starts from initial state k), the no-op settle
-  steps, and the observation: both cameras upright (LIBERO renders them upside-down, and the
-  public datasets store them turned by 180°), depth in metres (from the z-buffer, planar, turned
+  steps, and the observation: both cameras "upright" as openpi and the public datasets store
+  them, turned by 180°. robosuite's buffers run bottom to top, so the turn leaves the columns
+  mirrored: the stored image is the camera's true view mirrored left-right (measured: objects'
+  positions projected through MuJoCo's camera pose land on pixels whose depth is theirs only
+  after mirroring the columns back). A pinhole model with a proper camera pose holds for
+  `image[:, ::-1]`, not for the stored image; depth in metres (from the z-buffer, planar, turned
   the same way, clipped to MAX_DEPTH_M), the 8-D state openpi's sets store (end-effector
   position, axis-angle orientation, the two gripper fingers' positions) and the task's
   instruction.

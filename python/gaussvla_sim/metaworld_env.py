@@ -45,7 +45,7 @@ import metaworld.policies  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .observation import build_observation, clip_depth  # noqa: E402
+from .observation import build_observation, camera_pose, clip_depth  # noqa: E402
 from .tasks import TASKS  # noqa: E402
 
 # The experts warn that their gains may exceed the action range; actions are clipped anyway.
@@ -99,10 +99,6 @@ CAMERA_UPSIDE_DOWN = {
     "behindGripper": False,
 }
 CORNER2_POS = (0.75, 0.075, 0.7)
-# The upright image's pinhole axes (x right, y down, z ahead) in MuJoCo's camera axes (x right,
-# y up, looking along -z): diag(1, -1, -1); a camera rendered upside-down is turned by 180°
-# about its optical axis as well, diag(-1, 1, -1).
-MUJOCO_TO_PINHOLE = {False: np.diag([1.0, -1.0, -1.0]), True: np.diag([-1.0, 1.0, -1.0])}
 # Stream of the per-episode camera-move generator (apart from the episode's own seed use).
 CAMERA_MOVE_STREAM = 0xCA3E
 
@@ -322,13 +318,9 @@ class MetaWorldTask:
         """Each camera's camera-to-world pose (float64 4x4, metres) in the pinhole axes of its
         upright image (x right, y down, z ahead): a point p_c seen by the camera is at
         R·p_c + t in the world."""
-        data, poses = self.env.data, {}
-        for cam, i in zip(self.cameras, self._camera_ids):
-            pose = np.eye(4)
-            pose[:3, :3] = data.cam_xmat[i].reshape(3, 3) @ MUJOCO_TO_PINHOLE[CAMERA_UPSIDE_DOWN[cam]]
-            pose[:3, 3] = data.cam_xpos[i]
-            poses[cam] = pose
-        return poses
+        data = self.env.data
+        return {cam: camera_pose(data.cam_xpos[i], data.cam_xmat[i], CAMERA_UPSIDE_DOWN[cam])
+                for cam, i in zip(self.cameras, self._camera_ids)}
 
     def render(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """RGB (uint8 HxWx3) and depth (metres, clipped) of every camera, upright."""

@@ -48,6 +48,18 @@ def depth_key(camera: str) -> str:
     return f"observation.images.{camera}_depth"
 
 
+def camera_pose(position: np.ndarray, xmat: np.ndarray, upside_down: bool) -> np.ndarray:
+    """The camera-to-world pose (float64 4x4) in the pinhole axes of the stored upright image
+    (x right, y down, z ahead) of a MuJoCo camera at `position` with orientation `xmat` (its
+    `cam_xmat`, 9 values). MuJoCo's camera looks along -z with y up: diag(1, -1, -1); a camera
+    rendered upside-down and stored turned by 180° about its optical axis: diag(-1, 1, -1)."""
+    pose = np.eye(4)
+    flip = np.diag([-1.0, 1.0, -1.0]) if upside_down else np.diag([1.0, -1.0, -1.0])
+    pose[:3, :3] = np.asarray(xmat, dtype=np.float64).reshape(3, 3) @ flip
+    pose[:3, 3] = position
+    return pose
+
+
 def pose_key(camera: str) -> str:
     """Feature name of a camera's pose (camera-to-world, 16 values row-major in the dataset)."""
     return f"observation.extrinsics.{camera}"
