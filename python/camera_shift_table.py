@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from compare_variants import cell, newcombe_difference
+from gaussvla_sim.stats import write_text_atomic
 
 
 def load(run: Path, name: str) -> dict | None:
@@ -84,9 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(lines) + "\n"
     print(text, end="")
     if args.out:
-        tmp = args.out.with_name(f".{args.out.name}.tmp")
-        tmp.write_text(text)
-        tmp.replace(args.out)
+        write_text_atomic(args.out, text)
     return 0
 
 

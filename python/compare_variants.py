@@ -21,7 +21,7 @@ import math
 import sys
 from pathlib import Path
 
-from gaussvla_sim.stats import wilson_interval
+from gaussvla_sim.stats import wilson_interval, write_text_atomic
 
 
 def newcombe_difference(s1: int, n1: int, s2: int, n2: int, z: float = 1.96) -> tuple[float, float, float]:
@@ -93,9 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(lines) + "\n"
     print(text, end="")
     if args.out:
-        tmp = args.out.with_name(f".{args.out.name}.tmp")
-        tmp.write_text(text)
-        tmp.replace(args.out)
+        write_text_atomic(args.out, text)
     return 0
 
 

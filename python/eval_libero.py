@@ -44,11 +44,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gaussvla_sim.client import action_chunk, close, connect, jsonable, server_infer_ms
+from gaussvla_sim.client import close, closed_loop, connect, jsonable
 from gaussvla_sim.libero_env import ACTION_DIM, CAMERAS, FPS, PERTURBATIONS, STATE_DIM, SUITES, LiberoTask
 from gaussvla_sim.libero_env import libero_state, suite_name, suite_tasks
 from gaussvla_sim.observation import PROMPT_KEY
-from gaussvla_sim.stats import rate_entry, write_gif
+from gaussvla_sim.stats import rate_entry, write_gif, write_text_atomic
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -124,27 +124,14 @@ class RequestLayout:
 
 def run_episode(sim: LiberoTask, client, layout: RequestLayout, episode: int, args: argparse.Namespace,
                 record: bool) -> dict:
-    obs = sim.reset(episode)
-    steps, success = 0, False
-    latencies, server_ms, frames = [], [], []
-    while steps < args.max_steps and not success:
-        request = layout.request(sim, obs, sim.info.instruction)
-        start = time.perf_counter()
-        reply = client.infer(request)
-        latencies.append(time.perf_counter() - start)
-        if (ms := server_infer_ms(reply)) is not None:
-            server_ms.append(ms)
-        executed = 0
-        for action in action_chunk(reply, ACTION_DIM)[: args.replan_every]:
-            obs, success = sim.step(action)
-            steps += 1
-            executed += 1
-            if success or steps >= args.max_steps:
-                break
-        if record:
-            rgb, _ = sim.cameras(obs)
-            frames.append((np.concatenate([rgb[c] for c in CAMERAS], axis=1), executed))
-    return {"success": success, "steps": steps, "latencies": latencies, "server_ms": server_ms, "frames": frames}
+    def frame_of(_, obs: dict) -> np.ndarray:
+        rgb, _ = sim.cameras(obs)
+        return np.concatenate([rgb[c] for c in CAMERAS], axis=1)
+
+    _, result = closed_loop(sim.reset(episode), lambda obs: layout.request(sim, obs, sim.info.instruction),
+                            lambda request, _: client.infer(request), sim.step, ACTION_DIM, args.max_steps,
+                            args.replan_every, frame_of if record else None)
+    return result
 
 
 def write_results(args: argparse.Namespace, metadata: dict, tasks: dict, episodes: list[dict],
@@ -173,9 +160,7 @@ def write_results(args: argparse.Namespace, metadata: dict, tasks: dict, episode
         "episodes": episodes,
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    tmp = args.out / ".results.json.tmp"
-    tmp.write_text(json.dumps(results, indent=2) + "\n")
-    tmp.replace(args.out / "results.json")
+    write_text_atomic(args.out / "results.json", json.dumps(results, indent=2) + "\n")
 
     def row(name: str, r: dict) -> str:
         lo, hi = r["ci95"]
@@ -189,9 +174,7 @@ def write_results(args: argparse.Namespace, metadata: dict, tasks: dict, episode
     lines.append(row("**overall**", overall))
     if "normalised_to" in overall and overall["normalised_to"]["normalised_rate"] is not None:
         lines += ["", f"Normalised to {args.baseline}: {overall['normalised_to']['normalised_rate']:.2f}"]
-    tmp = args.out / ".results.md.tmp"
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(args.out / "results.md")
+    write_text_atomic(args.out / "results.md", "\n".join(lines) + "\n")
     return results
 
 

@@ -53,7 +53,7 @@ import numpy as np
 from PIL import Image
 
 from gaussvla_sim.cli import add_camera_move_arguments, add_episode_arguments, camera_moves, parse_episode_arguments
-from gaussvla_sim.client import action_chunk, close, connect, jsonable, server_infer_ms
+from gaussvla_sim.client import close, closed_loop, connect, jsonable
 from gaussvla_sim.metaworld_env import (
     ACTION_DIM,
     FPS,
@@ -100,29 +100,12 @@ def run_episode(sim: MetaWorldTask, plan: Callable[[dict, np.ndarray], dict], se
                 args: argparse.Namespace, record: bool) -> dict:
     """One closed-loop episode; `plan(observation, obs_vector)` returns the reply with the
     action chunk. Returns success, steps, request latencies and (with `record`) GIF frames."""
-    obs = sim.reset(seed, args.moves)
-    steps, success = 0, False
-    latencies, server_ms, frames = [], [], []
-    while steps < args.max_steps and not success:
-        observation = sim.observation(obs)
-        start = time.perf_counter()
-        response = plan(observation, obs)
-        latencies.append(time.perf_counter() - start)
-        infer_ms = server_infer_ms(response)
-        if infer_ms is not None:
-            server_ms.append(infer_ms)
-        executed = 0
-        for action in action_chunk(response, ACTION_DIM)[: args.replan_every]:
-            obs, success = sim.step(action)
-            steps += 1
-            executed += 1
-            if success or steps >= args.max_steps:
-                break
-        if record:
-            frames.append((side_by_side(observation, sim.cameras), executed))
+    frame_of = (lambda observation, _: side_by_side(observation, sim.cameras)) if record else None
+    obs, episode = closed_loop(sim.reset(seed, args.moves), sim.observation, plan, sim.step, ACTION_DIM,
+                               args.max_steps, args.replan_every, frame_of)
     if record:
-        frames.append((side_by_side(sim.observation(obs), sim.cameras), 1))
-    return {"success": success, "steps": steps, "latencies": latencies, "server_ms": server_ms, "frames": frames}
+        episode["frames"].append((side_by_side(sim.observation(obs), sim.cameras), 1))
+    return episode
 
 
 def write_move_image(path: Path, sim: MetaWorldTask, seed: int, moves) -> Path:

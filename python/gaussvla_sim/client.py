@@ -6,6 +6,7 @@ the client-only install (numpy, openpi-client)."""
 from __future__ import annotations
 
 import time
+from typing import Any, Callable
 
 import numpy as np
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
@@ -68,3 +69,32 @@ def jsonable(value):
     if isinstance(value, bytes):
         return value.decode(errors="replace")
     return value
+
+
+def closed_loop(obs: Any, request_of: Callable[[Any], dict], infer: Callable[[dict, Any], dict],
+                step: Callable[[np.ndarray], tuple[Any, bool]], action_dim: int, max_steps: int,
+                replan_every: int, frame_of: Callable[[dict, Any], np.ndarray] | None = None) -> tuple[Any, dict]:
+    """One closed-loop episode from the simulator state `obs`: `request_of(obs)` builds a
+    request, `infer(request, obs)` answers it with an action chunk, and the first `replan_every`
+    actions are executed through `step(action) -> (obs, success)`, until success or `max_steps`.
+    With `frame_of(request, obs)` each request adds a GIF frame that lasts the steps executed.
+    Returns the last `obs` and {success, steps, latencies (s), server_ms, frames}."""
+    steps, success = 0, False
+    latencies, server_ms, frames = [], [], []
+    while steps < max_steps and not success:
+        request = request_of(obs)
+        start = time.perf_counter()
+        reply = infer(request, obs)
+        latencies.append(time.perf_counter() - start)
+        if (ms := server_infer_ms(reply)) is not None:
+            server_ms.append(ms)
+        executed = 0
+        for action in action_chunk(reply, action_dim)[:replan_every]:
+            obs, success = step(action)
+            steps += 1
+            executed += 1
+            if success or steps >= max_steps:
+                break
+        if frame_of is not None:
+            frames.append((frame_of(request, obs), executed))
+    return obs, {"success": success, "steps": steps, "latencies": latencies, "server_ms": server_ms, "frames": frames}

@@ -1,4 +1,5 @@
-"""Success rates with confidence intervals, and rollout GIFs: what the evaluators report."""
+"""Success rates with confidence intervals, rollout GIFs and atomically written reports: what the
+evaluators and comparison scripts write."""
 
 from __future__ import annotations
 
@@ -50,3 +51,13 @@ def write_gif(path, frames, fps: float) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     pil[0].save(path, save_all=True, append_images=pil[1:], duration=[round(d) for d in durations], loop=0)
+
+
+def write_text_atomic(path, text: str) -> None:
+    """Writes `text` to `path` through a temporary file beside it, then renames it into place."""
+    from pathlib import Path
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)

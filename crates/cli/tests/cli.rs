@@ -536,55 +536,42 @@ fn error_messages_never_repeat_their_own_text() {
     std::fs::write(dir.join("truncated/model.safetensors"), &weights[..100]).unwrap();
     ok(&gaussvla(&["dataset", "generate", &path("data")]));
     std::fs::write(dir.join("data/data/chunk-000/file-000.parquet"), "garbage").unwrap();
-    let cases: Vec<Vec<String>> = vec![
-        vec!["dataset".into(), "check".into(), path("empty")],
-        vec!["dataset".into(), "check".into(), path("missing")],
-        vec!["dataset".into(), "check".into(), path("bad-info")],
-        vec!["dataset".into(), "check".into(), path("data")],
-        vec!["info".into(), "--checkpoint".into(), path("bad-config")],
-        vec!["info".into(), "--checkpoint".into(), path("missing")],
-        vec!["train".into(), "--config".into(), path("missing.toml")],
-        vec!["train".into(), "--config".into(), path("bad.toml")],
-        vec!["train".into(), "--config".into(), path("no-data.toml")],
-        vec![
-            "forward".into(),
-            "--checkpoint".into(),
-            path("truncated"),
-            "--inputs".into(),
-            path("x"),
-            "--out".into(),
-            path("o"),
-        ],
-        vec![
-            "forward".into(),
-            "--checkpoint".into(),
-            path("ckpt"),
-            "--inputs".into(),
-            path("garbage.safetensors"),
-            "--out".into(),
-            path("o"),
-        ],
-        vec![
-            "forward".into(),
-            "--checkpoint".into(),
-            path("ckpt"),
-            "--inputs".into(),
-            path("missing.safetensors"),
-            "--out".into(),
-            path("o"),
-        ],
-        vec![
-            "inputs".into(),
-            "--checkpoint".into(),
-            path("ckpt"),
-            "--out".into(),
-            path("no/such/dir/x.safetensors"),
-        ],
-        vec!["serve".into(), "--checkpoint".into(), path("ckpt")],
-        vec!["serve".into(), "--checkpoint".into(), path("missing")],
-        vec!["probe".into(), "--checkpoint".into(), path("missing")],
+    let cmd = |parts: &[&str]| -> Vec<String> { parts.iter().map(|p| p.to_string()).collect() };
+    let cases = [
+        cmd(&["dataset", "check", &path("empty")]),
+        cmd(&["dataset", "check", &path("missing")]),
+        cmd(&["dataset", "check", &path("bad-info")]),
+        cmd(&["dataset", "check", &path("data")]),
+        cmd(&["info", "--checkpoint", &path("bad-config")]),
+        cmd(&["info", "--checkpoint", &path("missing")]),
+        cmd(&["train", "--config", &path("missing.toml")]),
+        cmd(&["train", "--config", &path("bad.toml")]),
+        cmd(&["train", "--config", &path("no-data.toml")]),
+        cmd(&["forward", "--checkpoint", &path("truncated"), "--inputs", &path("x"), "--out", &path("o")]),
+        cmd(&[
+            "forward",
+            "--checkpoint",
+            &path("ckpt"),
+            "--inputs",
+            &path("garbage.safetensors"),
+            "--out",
+            &path("o"),
+        ]),
+        cmd(&[
+            "forward",
+            "--checkpoint",
+            &path("ckpt"),
+            "--inputs",
+            &path("missing.safetensors"),
+            "--out",
+            &path("o"),
+        ]),
+        cmd(&["inputs", "--checkpoint", &path("ckpt"), "--out", &path("no/such/dir/x.safetensors")]),
+        cmd(&["serve", "--checkpoint", &path("ckpt")]),
+        cmd(&["serve", "--checkpoint", &path("missing")]),
+        cmd(&["probe", "--checkpoint", &path("missing")]),
     ];
-    for args in cases {
+    for args in &cases {
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let message = fails(&gaussvla(&args));
         assert!(message.starts_with("error: "), "{args:?}: {message}");

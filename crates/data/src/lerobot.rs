@@ -141,8 +141,8 @@ impl DatasetInfo {
     pub fn read(root: &Path) -> Result<Self> {
         let path = root.join("meta/info.json");
         let v = read_json(&path)?;
-        let codebase_version = field(&v, "codebase_version", &path)?.as_str().unwrap_or_default().to_string();
-        let version = match field(&v, "codebase_version", &path)?.as_str() {
+        let codebase_version = field(&v, "codebase_version", &path)?.as_str();
+        let version = match codebase_version {
             Some("v3.0") => Version::V30,
             // v2.0 (openpi's LIBERO set) has v2.1's files; only its statistics differ (one
             // `stats.json` instead of per-episode ones), and those are computed when absent.
@@ -183,7 +183,7 @@ impl DatasetInfo {
         }
         Ok(Self {
             version,
-            codebase_version,
+            codebase_version: codebase_version.unwrap_or_default().to_string(),
             fps,
             total_frames: usize_field(&v, "total_frames", &path)?,
             total_episodes: usize_field(&v, "total_episodes", &path)?,

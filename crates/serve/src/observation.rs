@@ -176,9 +176,11 @@ impl ObservationSpec {
         for (m, cam) in cameras.iter().enumerate() {
             let what = format!("data.cameras[{m}]");
             cam.intrinsics_source(&what)?;
-            match shape.needs_extrinsics {
-                true => poses.push(cam.required_pose_source(&what)?),
-                false => drop(cam.pose_source(&what)?),
+            // Checked whenever given; kept only for a model that reads poses.
+            if shape.needs_extrinsics {
+                poses.push(cam.required_pose_source(&what)?);
+            } else {
+                cam.pose_source(&what)?;
             }
             if shape.needs_depth && cam.depth.is_none() && !depth_model {
                 return Err(format!(
