@@ -41,6 +41,8 @@ pub struct BenchArgs {
     /// Also write the report as markdown to this file (atomically).
     #[arg(long)]
     markdown: Option<PathBuf>,
+    #[command(flatten)]
+    pub device: crate::DeviceArg,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -85,7 +87,17 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
     let iters = args.iters.max(1);
     let wants = |name: &str| args.only.iter().any(|o| o == name);
     let mut md = String::new();
+    // On a GPU every timed component waits for the device (its launches are asynchronous).
+    profile::sync_on(Some(device));
     writeln!(md, "- machine: {}", machine())?;
+    if !device.is_cpu() {
+        writeln!(
+            md,
+            "- device: {} (candle 0.11 CUDA backend, cuBLAS, and the CUDA kernels of every fused op), f32",
+            gaussvla_model::device::name(device)
+        )?;
+        anyhow::ensure!(!wants("gemm"), "--only gemm times the CPU's GEMMs: leave it out with --device cuda");
+    }
     writeln!(
         md,
         "- configuration: `{}` (sequence length {}), median of {iters} runs after a warm-up",
@@ -118,12 +130,14 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         let inputs = random_inputs(&cfg, sb, 1, device)?;
         let noise = random_normal(&[sb, cfg.horizon, cfg.action_dim], 2, device)?;
         model.sample(&inputs, &noise)?; // warm-up
+        device.synchronize()?;
         let mut totals = Vec::new();
         let mut parts: Vec<Vec<f64>> = vec![Vec::new(); Component::ALL.len()];
         for _ in 0..iters {
             profile::enable(true);
             let t0 = Instant::now();
             model.sample(&inputs, &noise)?;
+            device.synchronize()?;
             totals.push(t0.elapsed().as_secs_f64());
             for (i, (_, d)) in profile::totals().into_iter().enumerate() {
                 parts[i].push(d.as_secs_f64());
@@ -193,10 +207,13 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         for i in 0..=iters {
             let t0 = Instant::now();
             let (loss, _) = trainer.loss(&batch, &mut trainer.next_step_rng())?;
+            device.synchronize()?;
             let t1 = Instant::now();
             let grads = loss.backward()?;
+            device.synchronize()?;
             let t2 = Instant::now();
             trainer.apply_gradients(&grads)?;
+            device.synchronize()?;
             let t3 = Instant::now();
             drop(grads);
             if i > 0 {
@@ -252,13 +269,19 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
             if backward {
                 y.sum_all()?.backward()?;
             }
+            device.synchronize()?;
             Ok(())
         };
         let fwd = time_it(iters, || run_scan(false, false))?;
         let both = time_it(iters, || run_scan(false, true))?;
-        let t0 = Instant::now();
-        run_scan(true, true)?;
-        let reference = t0.elapsed();
+        // The per-step loop's backward is quadratic in L (candle's `narrow`): CPU only.
+        let reference = if device.is_cpu() {
+            let t0 = Instant::now();
+            run_scan(true, true)?;
+            Some(t0.elapsed())
+        } else {
+            None
+        };
         writeln!(md, "### Gated selective scan alone (`(C·h + D·x)·SiLU(z)`): B={b}, L={l}, D={d}, N={n}\n")?;
         writeln!(md, "| variant | median ms |\n|---|---|")?;
         writeln!(
@@ -267,12 +290,21 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
             fwd * 1e3,
             both * 1e3
         )?;
-        writeln!(md, "| per-step tensor ops, forward + backward (1 run) | {:.0} |", dur_ms(reference))?;
-        writeln!(
-            md,
-            "\nFused forward + backward is {:.0}× faster than the tensor-op loop.\n",
-            reference.as_secs_f64() / both
-        )?;
+        match reference {
+            Some(reference) => {
+                writeln!(
+                    md,
+                    "| per-step tensor ops, forward + backward (1 run) | {:.0} |",
+                    dur_ms(reference)
+                )?;
+                writeln!(
+                    md,
+                    "\nFused forward + backward is {:.0}× faster than the tensor-op loop.\n",
+                    reference.as_secs_f64() / both
+                )?;
+            }
+            None => writeln!(md)?,
+        }
         print!("{}", &md[start..]);
     }
 

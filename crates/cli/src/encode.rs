@@ -37,6 +37,8 @@ impl EncoderArgs {
 
 #[derive(clap::Args)]
 pub struct EncodeArgs {
+    #[command(flatten)]
+    pub device: crate::DeviceArg,
     /// One image per camera (PNG), in the policy's camera order.
     #[arg(long, num_args = 1.., required = true)]
     images: Vec<PathBuf>,

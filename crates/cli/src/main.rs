@@ -2,6 +2,7 @@
 
 mod bench;
 mod dataset;
+mod device_check;
 mod encode;
 mod info;
 mod serve;
@@ -48,6 +49,21 @@ impl ConfigArgs {
     }
 }
 
+/// `--device cpu|cuda[:N]`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct DeviceArg {
+    /// Where the model runs: cpu, cuda or cuda:N (CUDA needs the binary that
+    /// scripts/build-cuda.sh builds; docs/gpu.md).
+    #[arg(long, default_value = "cpu", env = "GAUSSVLA_DEVICE")]
+    pub device: String,
+}
+
+impl DeviceArg {
+    pub fn open(&self) -> Result<Device> {
+        gaussvla_model::device::open(&self.device).map_err(anyhow::Error::msg)
+    }
+}
+
 #[derive(clap::Args)]
 struct IoArgs {
     /// Checkpoint directory (config.json + model.safetensors).
@@ -59,6 +75,8 @@ struct IoArgs {
     /// Output tensors (safetensors), written atomically.
     #[arg(long)]
     out: PathBuf,
+    #[command(flatten)]
+    device: DeviceArg,
 }
 
 #[derive(Subcommand)]
@@ -180,7 +198,13 @@ enum Command {
         /// Stop with a checkpoint after this step (resume later with --resume).
         #[arg(long)]
         stop_after: Option<u64>,
+        #[command(flatten)]
+        device: DeviceArg,
     },
+    /// Every CUDA op against its CPU twin, the model on both devices, a short training run and
+    /// the benchmarks (scripts/device-check.sh; docs/gpu.md). Hidden: a tool for the GPU check.
+    #[command(hide = true)]
+    DeviceCheck(device_check::DeviceCheckArgs),
     /// Serve a trained checkpoint over openpi's websocket policy protocol.
     Serve(serve::ServeArgs),
     /// Concurrent clients against a server (or one started here): latency percentiles, errors.
@@ -245,9 +269,12 @@ fn run(cli: Cli) -> Result<()> {
             let params: usize = weights.values().map(|t| t.elem_count()).sum();
             println!("wrote {} ({} parameters, {} tensors, {dtype:?})", out.display(), params, weights.len());
         }
-        Command::Encode(args) => encode::run(args, &device)?,
-        Command::Forward(io) => run_io(&io, &device, false)?,
-        Command::Sample(io) => run_io(&io, &device, true)?,
+        Command::Encode(args) => {
+            let device = args.device.open()?;
+            encode::run(args, &device)?
+        }
+        Command::Forward(io) => run_io(&io, &io.device.open()?, false)?,
+        Command::Sample(io) => run_io(&io, &io.device.open()?, true)?,
         Command::Info { checkpoint, config } => {
             let (cfg, counts_from) = match checkpoint {
                 Some(dir) => {
@@ -288,7 +315,11 @@ fn run(cli: Cli) -> Result<()> {
             print!("{markdown}");
             println!("\nwrote {}/probe.md and probe.json", out.display());
         }
-        Command::Bench(args) => bench::run(args, &device)?,
+        Command::Bench(args) => {
+            let device = args.device.open()?;
+            bench::run(args, &device)?
+        }
+        Command::DeviceCheck(args) => device_check::run(args)?,
         Command::Serve(args) => serve::serve(args)?,
         Command::Loadtest(args) => serve::loadtest(args)?,
         Command::Dataset { command: DatasetCommand::Check { path } } => print!("{}", dataset::check(&path)?),
@@ -317,9 +348,11 @@ fn run(cli: Cli) -> Result<()> {
             gaussvla_data::generate::write_dataset(&out, &spec)?;
             println!("wrote {} ({} episodes)", out.display(), spec.episodes);
         }
-        Command::Train { config, resume, stop_after } => {
+        Command::Train { config, resume, stop_after, device } => {
             let cfg = gaussvla_train::config::TrainConfig::load(&config)?;
-            let opts = gaussvla_train::run::RunOptions { resume, stop_after, progress: true, quiet: false };
+            let device = Some(device.open()?);
+            let opts =
+                gaussvla_train::run::RunOptions { resume, stop_after, progress: true, quiet: false, device };
             let summary = gaussvla_train::run::run(&cfg, &opts)?;
             if let Some(v) = summary.last_val {
                 println!(

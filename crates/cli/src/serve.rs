@@ -12,6 +12,8 @@ use gaussvla_serve::ServedPolicy;
 
 #[derive(clap::Args)]
 pub struct ServeArgs {
+    #[command(flatten)]
+    device: crate::DeviceArg,
     /// A checkpoint of `gaussvla train`, or its run directory (serves the `latest`).
     #[arg(long)]
     checkpoint: PathBuf,
@@ -154,11 +156,12 @@ pub fn serve(args: ServeArgs) -> Result<()> {
     let addr = address(&args.host, args.port)?;
     let key = api_key(args.api_key.as_ref())?;
     check_exposure(&addr, key.as_deref(), args.insecure)?;
-    let policy = ServedPolicy::load_with(
+    let policy = ServedPolicy::load_on(
         &args.checkpoint,
         args.seed,
         args.default_prompt.clone(),
         args.encoders.spec(&args.checkpoint)?,
+        &args.device.open()?,
     )?;
     let keys: Vec<String> = policy.observation.expected_keys().iter().map(|k| format!("  {k}")).collect();
     let (dir, h, d) = (policy.dir.clone(), policy.config.horizon, policy.config.action_dim);

@@ -5,6 +5,7 @@
 //! action decoder ([`decoder`]) → velocity and CoT heads, trained by flow matching ([`flow`]).
 
 pub mod config;
+pub mod device;
 pub mod error;
 pub mod ops;
 

@@ -59,8 +59,10 @@ impl Module for Linear {
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
         let x2 = x.reshape((rows, in_dim))?;
-        let y = if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
-            // The fused op: the machine's fastest GEMM (ops::matmul), its own backward.
+        let fused = (x.device().is_cpu() || x.device().is_cuda()) && x.dtype() == candle_core::DType::F32;
+        let y = if fused {
+            // The fused op: the machine's fastest GEMM (ops::matmul; cuBLAS on CUDA), its own
+            // backward. bf16 on CUDA takes candle's matmul (cuBLAS in bf16, f32 accumulation).
             ops::linear::linear_2d(&x2, &self.weight, self.bias.as_ref())?
         } else {
             let y = x2.matmul(&self.weight.t()?)?;

@@ -1,5 +1,6 @@
 //! Wall-clock time per model component, for the benchmark's breakdown (off unless enabled;
-//! candle's CPU ops are synchronous, so a scope's wall time is its compute time).
+//! candle's CPU ops are synchronous, so a scope's wall time is its compute time; on a GPU,
+//! whose launches are asynchronous, [`sync_on`] makes each scope wait for its device).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
@@ -43,6 +44,20 @@ impl Component {
 
 static ENABLED: AtomicBool = AtomicBool::new(false);
 static TOTALS: Mutex<[Duration; 6]> = Mutex::new([Duration::ZERO; 6]);
+static SYNC: Mutex<Option<candle_core::Device>> = Mutex::new(None);
+
+/// Each timed scope waits for `device` before and after it (a GPU's launches are asynchronous,
+/// so a scope would otherwise time only its launches). `None` (the default) waits for nothing.
+pub fn sync_on(device: Option<&candle_core::Device>) {
+    *SYNC.lock().expect("profile lock") = device.filter(|d| !d.is_cpu()).cloned();
+}
+
+fn sync() {
+    if let Some(d) = SYNC.lock().expect("profile lock").as_ref() {
+        // A failed synchronisation shows again in the op that follows; timing goes on.
+        let _ = d.synchronize();
+    }
+}
 
 /// Turns timing on (and clears the totals) or off.
 pub fn enable(on: bool) {
@@ -62,8 +77,10 @@ pub fn timed<T>(component: Component, f: impl FnOnce() -> T) -> T {
     if !ENABLED.load(Ordering::Relaxed) {
         return f();
     }
+    sync();
     let start = Instant::now();
     let out = f();
+    sync();
     TOTALS.lock().expect("profile lock")[component as usize] += start.elapsed();
     out
 }

@@ -108,8 +108,19 @@ impl ServedPolicy {
         default_prompt: Option<String>,
         encoders: Option<EncoderSpec>,
     ) -> Result<Self, ServeError> {
+        Self::load_on(path, seed, default_prompt, encoders, &Device::Cpu)
+    }
+
+    /// [`Self::load_with`] on `device` (the model, the patch encoder and the frozen encoders).
+    pub fn load_on(
+        path: &Path,
+        seed: u64,
+        default_prompt: Option<String>,
+        encoders: Option<EncoderSpec>,
+        device: &Device,
+    ) -> Result<Self, ServeError> {
         let dir = resolve_checkpoint(path)?;
-        let device = Device::Cpu;
+        let device = device.clone();
         let ckpt = Checkpoint::load(&dir, &device).map_err(|e| ServeError(e.to_string()))?;
         let config = ckpt.config.clone();
         let model = ckpt.policy(&device).map_err(|e| ServeError(e.to_string()))?;

@@ -28,8 +28,47 @@ impl Default for AdamWConfig {
 pub struct AdamW {
     pub config: AdamWConfig,
     params: Vec<(String, Var)>,
-    moments: Vec<(Vec<f32>, Vec<f32>)>,
+    moments: Vec<Moments>,
     step: u64,
+}
+
+/// The f32 moments (m, v) of one parameter, where the parameter lives.
+enum Moments {
+    Host(Vec<f32>, Vec<f32>),
+    #[cfg(feature = "cuda")]
+    Cuda(CudaSlice<f32>, CudaSlice<f32>, candle_core::CudaDevice),
+}
+
+#[cfg(feature = "cuda")]
+use candle_core::cuda_backend::cudarc::driver::CudaSlice;
+
+impl Moments {
+    fn zeros(var: &Var) -> Result<Self> {
+        Self::from_host(var, vec![0f32; var.elem_count()], vec![0f32; var.elem_count()])
+    }
+
+    fn from_host(var: &Var, m: Vec<f32>, v: Vec<f32>) -> Result<Self> {
+        match var.device() {
+            #[cfg(feature = "cuda")]
+            candle_core::Device::Cuda(dev) => {
+                use gaussvla_model::ops::cuda::upload;
+                Ok(Self::Cuda(upload(dev, &m)?, upload(dev, &v)?, dev.clone()))
+            }
+            _ => Ok(Self::Host(m, v)),
+        }
+    }
+
+    /// (m, v) on the host.
+    fn to_host(&self, #[allow(unused)] n: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        match self {
+            Self::Host(m, v) => Ok((m.clone(), v.clone())),
+            #[cfg(feature = "cuda")]
+            Self::Cuda(m, v, dev) => {
+                use gaussvla_model::ops::cuda::download;
+                Ok((download(dev, m, n)?, download(dev, v, n)?))
+            }
+        }
+    }
 }
 
 /// What one optimiser step saw.
@@ -42,10 +81,10 @@ pub struct StepReport {
 }
 
 impl AdamW {
-    pub fn new(params: Vec<(String, Var)>, config: AdamWConfig) -> Self {
-        let moments =
-            params.iter().map(|(_, v)| (vec![0f32; v.elem_count()], vec![0f32; v.elem_count()])).collect();
-        Self { config, params, moments, step: 0 }
+    /// Zeroed moments beside each parameter (on its device).
+    pub fn new(params: Vec<(String, Var)>, config: AdamWConfig) -> Result<Self> {
+        let moments = params.iter().map(|(_, v)| Moments::zeros(v)).collect::<Result<Vec<_>>>()?;
+        Ok(Self { config, params, moments, step: 0 })
     }
 
     pub fn params(&self) -> &[(String, Var)] {
@@ -56,9 +95,16 @@ impl AdamW {
         self.step
     }
 
-    /// The moments by parameter name (for saving optimiser state).
-    pub fn moments(&self) -> impl Iterator<Item = (&str, &[f32], &[f32])> {
-        self.params.iter().zip(&self.moments).map(|((n, _), (m, v))| (n.as_str(), m.as_slice(), v.as_slice()))
+    /// The moments (m, v) by parameter name, on the host (for saving optimiser state).
+    pub fn moments(&self) -> Result<Vec<(String, Vec<f32>, Vec<f32>)>> {
+        self.params
+            .iter()
+            .zip(&self.moments)
+            .map(|((name, var), mom)| {
+                let (m, v) = mom.to_host(var.elem_count())?;
+                Ok((name.clone(), m, v))
+            })
+            .collect()
     }
 
     /// The state as named tensors: `step`, and `m.NAME`, `v.NAME` per parameter.
@@ -68,9 +114,10 @@ impl AdamW {
     ) -> Result<std::collections::HashMap<String, Tensor>> {
         let mut out = std::collections::HashMap::new();
         out.insert("step".to_string(), Tensor::new(&[self.step as f64], device)?);
-        for ((name, var), (m, v)) in self.params.iter().zip(&self.moments) {
-            out.insert(format!("m.{name}"), Tensor::from_slice(m, var.shape(), device)?);
-            out.insert(format!("v.{name}"), Tensor::from_slice(v, var.shape(), device)?);
+        for ((name, var), mom) in self.params.iter().zip(&self.moments) {
+            let (m, v) = mom.to_host(var.elem_count())?;
+            out.insert(format!("m.{name}"), Tensor::from_vec(m, var.shape(), device)?);
+            out.insert(format!("v.{name}"), Tensor::from_vec(v, var.shape(), device)?);
         }
         Ok(out)
     }
@@ -88,7 +135,8 @@ impl AdamW {
         }
         let mut moments = Vec::with_capacity(self.params.len());
         for (name, var) in &self.params {
-            moments.push((get(&format!("m.{name}"), var.shape())?, get(&format!("v.{name}"), var.shape())?));
+            let (m, v) = (get(&format!("m.{name}"), var.shape())?, get(&format!("v.{name}"), var.shape())?);
+            moments.push(Moments::from_host(var, m, v)?);
         }
         self.moments = moments;
         self.step = step as u64;
@@ -97,6 +145,20 @@ impl AdamW {
 
     /// Global L2 norm of the gradients present in `grads`.
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
+        if self.params.first().is_some_and(|(_, v)| !v.device().is_cpu()) {
+            // On a GPU: one sum on the device and one copy back, not one per parameter.
+            let sums = self
+                .params
+                .iter()
+                .filter_map(|(_, var)| grads.get(var.as_tensor()))
+                .map(|g| g.to_dtype(candle_core::DType::F32)?.sqr()?.sum_all()?.reshape(1))
+                .collect::<Result<Vec<_>>>()?;
+            if sums.is_empty() {
+                return Ok(0.0);
+            }
+            let total = Tensor::cat(&sums, 0)?.sum_all()?.to_scalar::<f32>()?;
+            return Ok((total as f64).sqrt());
+        }
         let mut total = 0f64;
         for (_, var) in &self.params {
             if let Some(g) = grads.get(var.as_tensor()) {
@@ -125,17 +187,27 @@ impl AdamW {
             bias2: (1.0 - c.beta2.powi(self.step as i32)) as f32,
             grad_scale: clip_scale as f32,
         };
-        for ((_, var), (m, v)) in self.params.iter().zip(self.moments.iter_mut()) {
+        for ((_, var), mom) in self.params.iter().zip(self.moments.iter_mut()) {
             let Some(grad) = grads.get(var.as_tensor()) else { continue };
             let grad = grad.to_dtype(candle_core::DType::F32)?.contiguous()?;
-            if var.device().is_cpu() {
-                let op = FusedUpdate { update, moments: Mutex::new((m.as_mut_slice(), v.as_mut_slice())) };
-                var.as_tensor().inplace_op2(&grad, &op)?;
-            } else {
-                let mut p = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-                let g = grad.flatten_all()?.to_vec1::<f32>()?;
-                update.apply(&mut p, &g, m, v);
-                var.set(&Tensor::from_vec(p, var.shape(), var.device())?)?;
+            match mom {
+                Moments::Host(m, v) if var.device().is_cpu() => {
+                    let op =
+                        FusedUpdate { update, moments: Mutex::new((m.as_mut_slice(), v.as_mut_slice())) };
+                    var.as_tensor().inplace_op2(&grad, &op)?;
+                }
+                Moments::Host(m, v) => {
+                    // A device without a fused update: through the host.
+                    let mut p = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+                    let g = grad.flatten_all()?.to_vec1::<f32>()?;
+                    update.apply(&mut p, &g, m, v);
+                    var.set(&Tensor::from_vec(p, var.shape(), var.device())?)?;
+                }
+                #[cfg(feature = "cuda")]
+                Moments::Cuda(m, v, _) => {
+                    let op = CudaUpdate { update, moments: Mutex::new((m, v)) };
+                    var.as_tensor().inplace_op2(&grad, &op)?;
+                }
             }
         }
         Ok(StepReport { grad_norm, clip_scale })
@@ -199,6 +271,47 @@ impl InplaceOp2 for FusedUpdate<'_> {
     }
 }
 
+/// The fused update on CUDA (gaussvla_model::ops::cuda::adamw_update, adamw.cu).
+#[cfg(feature = "cuda")]
+struct CudaUpdate<'a> {
+    update: Update,
+    moments: Mutex<(&'a mut CudaSlice<f32>, &'a mut CudaSlice<f32>)>,
+}
+
+#[cfg(feature = "cuda")]
+impl InplaceOp2 for CudaUpdate<'_> {
+    fn name(&self) -> &'static str {
+        "adamw_update"
+    }
+
+    fn cpu_fwd(&self, _: &mut CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<()> {
+        candle_core::bail!("adamw: CUDA moments for a CPU parameter")
+    }
+
+    fn cuda_fwd(
+        &self,
+        ps: &mut candle_core::CudaStorage,
+        pl: &Layout,
+        gs: &candle_core::CudaStorage,
+        gl: &Layout,
+    ) -> Result<()> {
+        let u = self.update;
+        let step = gaussvla_model::ops::cuda::AdamWStep {
+            lr: u.lr,
+            beta1: u.beta1,
+            beta2: u.beta2,
+            eps: u.eps,
+            decay: u.decay,
+            bias1: u.bias1,
+            bias2: u.bias2,
+            grad_scale: u.grad_scale,
+        };
+        let mut guard = self.moments.lock().expect("moment lock");
+        let (m, v) = &mut *guard;
+        gaussvla_model::ops::cuda::adamw_update((ps, pl), (gs, gl), m, v, step)
+    }
+}
+
 /// The values of `state[key]`, which must exist with `shape`; errors name the file and key.
 pub(crate) fn state_values(
     state: &std::collections::HashMap<String, Tensor>,
@@ -226,7 +339,7 @@ mod tests {
         let init = [0.5f32, -1.0, 2.0];
         let var = Var::new(&init, &dev)?;
         let config = AdamWConfig { weight_decay: 0.1, max_grad_norm: None, ..Default::default() };
-        let mut opt = AdamW::new(vec![("w".into(), var.clone())], config);
+        let mut opt = AdamW::new(vec![("w".into(), var.clone())], config)?;
         let (mut p, mut m, mut v) = (init.map(|x| x as f64), [0f64; 3], [0f64; 3]);
         for t in 1..=5 {
             let loss = (var.as_tensor().sqr()?.sum_all()? * 0.5)?; // grad = w
@@ -254,7 +367,7 @@ mod tests {
         let a = Var::new(&[3f32], &dev)?;
         let b = Var::new(&[4f32], &dev)?;
         let config = AdamWConfig { max_grad_norm: Some(1.0), ..Default::default() };
-        let mut opt = AdamW::new(vec![("a".into(), a.clone()), ("b".into(), b.clone())], config);
+        let mut opt = AdamW::new(vec![("a".into(), a.clone()), ("b".into(), b.clone())], config)?;
         let loss = ((a.as_tensor().sqr()? + b.as_tensor().sqr()?)?.sum_all()? * 0.5)?;
         let report = opt.step(&loss.backward()?, 1e-3)?;
         assert!((report.grad_norm - 5.0).abs() < 1e-6);

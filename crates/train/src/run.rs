@@ -69,6 +69,8 @@ pub struct RunOptions {
     pub progress: bool,
     /// Print nothing (tests).
     pub quiet: bool,
+    /// Where the model and the frozen encoders run (`None`: the CPU).
+    pub device: Option<Device>,
 }
 
 /// What a run did.
@@ -132,7 +134,9 @@ pub fn open_source(
     source.shape.needs_depth = sample_shape(model_cfg).needs_depth;
     let expected = crate::features::manifest(spec, &cfg.data, &policy);
     let load = || -> RunResult<gaussvla_encoders::FrozenEncoders> {
-        let encoders = gaussvla_encoders::FrozenEncoders::load(spec, candle_core::DType::F32, &Device::Cpu)?;
+        // The frozen encoders run where the model does (`--device`).
+        let device = opts.device.clone().unwrap_or(Device::Cpu);
+        let encoders = gaussvla_encoders::FrozenEncoders::load(spec, candle_core::DType::F32, &device)?;
         encoders.check(&policy)?;
         Ok(encoders)
     };
@@ -255,7 +259,7 @@ impl Output {
 
 /// Runs (or resumes) the training a config describes.
 pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
-    let device = Device::Cpu;
+    let device = opts.device.clone().unwrap_or(Device::Cpu);
     let model_cfg = cfg.model_config().map_err(RunError)?;
     let shape = sample_shape(&model_cfg);
     let t = &cfg.train;

@@ -197,7 +197,7 @@ impl Trainer {
         Ok(Self {
             encoder,
             model,
-            optimizer: AdamW::new(params, optimizer),
+            optimizer: AdamW::new(params, optimizer)?,
             schedule,
             steps_per_epoch: steps_per_epoch.max(1),
             seed,

@@ -15,10 +15,12 @@ const ROWS: usize = 16;
 
 /// SiLU(causal depthwise conv of `x` (B, L, D) with `weight` (D, K) plus `bias` (D)).
 pub fn causal_depthwise_conv1d(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
-        let packed = Tensor::cat(&[weight, &bias.unsqueeze(1)?], 1)?.contiguous()?;
-        let x = if x.stride().last() == Some(&1) { x.clone() } else { x.contiguous()? };
-        x.apply_op2(&packed, CausalConv)
+    if let Some(dtype) = super::fused_dtype(x) {
+        use super::f32_of;
+        let packed = Tensor::cat(&[&f32_of(weight)?, &f32_of(bias)?.unsqueeze(1)?], 1)?.contiguous()?;
+        let x = f32_of(x)?;
+        let x = if x.stride().last() == Some(&1) { x } else { x.contiguous()? };
+        x.apply_op2(&packed, CausalConv)?.to_dtype(dtype)
     } else {
         causal_depthwise_conv1d_reference(x, weight, bias)
     }
@@ -152,6 +154,19 @@ impl CustomOp2 for CausalConv {
         f32_result(y, (b, l, d))
     }
 
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        xs: &candle_core::CudaStorage,
+        xl: &Layout,
+        ws: &candle_core::CudaStorage,
+        wl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let dims = conv_dims(xl, wl)?;
+        let y = super::cuda::causal_conv_fwd((xs, xl), (ws, wl), dims)?;
+        Ok((y, Shape::from((dims.0, dims.1, dims.2))))
+    }
+
     fn bwd(
         &self,
         x: &Tensor,
@@ -273,6 +288,21 @@ impl CustomOp3 for CausalConvBwd {
         }
         let len = out.len();
         f32_result(out, len)
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        xs: &candle_core::CudaStorage,
+        xl: &Layout,
+        ws: &candle_core::CudaStorage,
+        wl: &Layout,
+        gs: &candle_core::CudaStorage,
+        gl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let dims = conv_dims(xl, wl)?;
+        let (out, n) = super::cuda::causal_conv_bwd((xs, xl), (ws, wl), (gs, gl), dims)?;
+        Ok((out, Shape::from(n)))
     }
 }
 

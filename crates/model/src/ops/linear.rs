@@ -96,6 +96,18 @@ impl CustomOp2 for LinearOp {
         forward(f32_data(xs, xl, "linear")?, xl, f32_data(ws, wl, "linear")?, wl, None)
     }
 
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        xs: &candle_core::CudaStorage,
+        xl: &Layout,
+        ws: &candle_core::CudaStorage,
+        wl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let y = super::cuda::linear_fwd((xs, xl), (ws, wl), None)?;
+        Ok((y, Shape::from((xl.dims()[0], wl.dims()[0]))))
+    }
+
     fn bwd(
         &self,
         x: &Tensor,
@@ -124,6 +136,20 @@ impl CustomOp3 for LinearOp {
     ) -> Result<(CpuStorage, Shape)> {
         let b = f32_data(bs, bl, "linear")?;
         forward(f32_data(xs, xl, "linear")?, xl, f32_data(ws, wl, "linear")?, wl, Some(b))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        xs: &candle_core::CudaStorage,
+        xl: &Layout,
+        ws: &candle_core::CudaStorage,
+        wl: &Layout,
+        bs: &candle_core::CudaStorage,
+        bl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let y = super::cuda::linear_fwd((xs, xl), (ws, wl), Some((bs, bl)))?;
+        Ok((y, Shape::from((xl.dims()[0], wl.dims()[0]))))
     }
 
     fn bwd(
@@ -183,6 +209,20 @@ impl CustomOp3 for LinearBwd {
         }
         let n = out.len();
         f32_result(out, n)
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        xs: &candle_core::CudaStorage,
+        xl: &Layout,
+        ws: &candle_core::CudaStorage,
+        wl: &Layout,
+        gs: &candle_core::CudaStorage,
+        gl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let (out, n) = super::cuda::linear_bwd((xs, xl), (ws, wl), (gs, gl), self.input_grad, self.bias)?;
+        Ok((out, Shape::from(n)))
     }
 }
 

@@ -3,8 +3,10 @@
 //! candle's fused `layer_norm`, `rms_norm` and `softmax_last_dim` have no backward (in candle
 //! 0.11 `backward()` succeeds and their gradients are silently absent;
 //! `crates/train/tests/training.rs` checks that every parameter gets one), and per-step loops under
-//! autograd are quadratic. Each op here has a CPU forward and backward and, on other devices,
-//! falls back to an equivalent composition of differentiable tensor ops.
+//! autograd are quadratic. Each op here has a CPU forward and backward and, with the `cuda`
+//! feature, CUDA ones (`cuda/*.cu`, launched from [`cuda`]; bf16 and f16 tensors are computed in
+//! f32 and cast back); on other devices it falls back to an equivalent composition of
+//! differentiable tensor ops.
 
 // Index loops over equal-length buffers are how these kernels are written to vectorise.
 #![allow(clippy::needless_range_loop)]
@@ -42,6 +44,8 @@ macro_rules! dispatch {
 }
 
 pub mod conv;
+#[cfg(feature = "cuda")]
+pub mod cuda;
 pub mod linear;
 pub mod matmul;
 pub mod norm;
@@ -58,6 +62,23 @@ pub use matmul::matmul;
 pub use norm::{layer_norm, rms_norm};
 pub use scan::selective_scan;
 pub use softmax::softmax_last_dim;
+
+/// The dtype a fused op returns for `t`, or `None` where the op falls back to tensor ops: f32
+/// on the CPU; f32, bf16 and f16 on CUDA (computed in f32 with f32 accumulation and state, the
+/// result cast back).
+pub(crate) fn fused_dtype(t: &Tensor) -> Option<candle_core::DType> {
+    use candle_core::DType;
+    match t.dtype() {
+        DType::F32 if t.device().is_cpu() || t.device().is_cuda() => Some(DType::F32),
+        d @ (DType::BF16 | DType::F16) if t.device().is_cuda() => Some(d),
+        _ => None,
+    }
+}
+
+/// `t` as f32 (a no-op for f32).
+pub(crate) fn f32_of(t: &Tensor) -> Result<Tensor> {
+    t.to_dtype(candle_core::DType::F32)
+}
 
 /// The contiguous f32 data of a CPU tensor argument.
 pub(crate) fn f32_data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {

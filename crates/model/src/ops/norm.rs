@@ -9,8 +9,10 @@ const ROWS_PER_TASK: usize = 32;
 
 /// LayerNorm(x) · weight + bias over the last dimension.
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
-        x.contiguous()?.apply_op3(weight, bias, LayerNormOp { eps: eps as f32 })
+    if let Some(dtype) = super::fused_dtype(x) {
+        use super::f32_of;
+        let (w, b) = (f32_of(weight)?.contiguous()?, f32_of(bias)?.contiguous()?);
+        f32_of(x)?.contiguous()?.apply_op3(&w, &b, LayerNormOp { eps: eps as f32 })?.to_dtype(dtype)
     } else {
         candle_nn::ops::layer_norm_slow(x, weight, bias, eps as f32)
     }
@@ -18,8 +20,10 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resul
 
 /// RMSNorm(x) · weight over the last dimension.
 pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
-        x.contiguous()?.apply_op2(weight, RmsNormOp { eps: eps as f32 })
+    if let Some(dtype) = super::fused_dtype(x) {
+        use super::f32_of;
+        let w = f32_of(weight)?.contiguous()?;
+        f32_of(x)?.contiguous()?.apply_op2(&w, RmsNormOp { eps: eps as f32 })?.to_dtype(dtype)
     } else {
         candle_nn::ops::rms_norm_slow(x, weight, eps as f32)
     }
@@ -66,6 +70,19 @@ impl CustomOp3 for LayerNormOp {
             }
         });
         f32_result(y, xl.shape().clone())
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        xs: &candle_core::CudaStorage,
+        xl: &Layout,
+        ws: &candle_core::CudaStorage,
+        wl: &Layout,
+        bs: &candle_core::CudaStorage,
+        bl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        Ok((super::cuda::norm_fwd((xs, xl), (ws, wl), Some((bs, bl)), self.eps)?, xl.shape().clone()))
     }
 
     fn bwd(
@@ -158,6 +175,20 @@ impl CustomOp3 for LayerNormBwd {
         let len = out.len();
         f32_result(out, len)
     }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        xs: &candle_core::CudaStorage,
+        xl: &Layout,
+        ws: &candle_core::CudaStorage,
+        wl: &Layout,
+        gs: &candle_core::CudaStorage,
+        gl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let (out, n) = super::cuda::norm_bwd((xs, xl), (ws, wl), (gs, gl), self.eps, true)?;
+        Ok((out, Shape::from(n)))
+    }
 }
 
 struct RmsNormOp {
@@ -195,6 +226,17 @@ impl CustomOp2 for RmsNormOp {
             }
         });
         f32_result(y, xl.shape().clone())
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        xs: &candle_core::CudaStorage,
+        xl: &Layout,
+        ws: &candle_core::CudaStorage,
+        wl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        Ok((super::cuda::norm_fwd((xs, xl), (ws, wl), None, self.eps)?, xl.shape().clone()))
     }
 
     fn bwd(
@@ -249,9 +291,23 @@ impl CustomOp3 for RmsNormBwd {
         let len = out.len();
         f32_result(out, len)
     }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        xs: &candle_core::CudaStorage,
+        xl: &Layout,
+        ws: &candle_core::CudaStorage,
+        wl: &Layout,
+        gs: &candle_core::CudaStorage,
+        gl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let (out, n) = super::cuda::norm_bwd((xs, xl), (ws, wl), (gs, gl), self.eps, false)?;
+        Ok((out, Shape::from(n)))
+    }
 }
 
-/// Reference LayerNorm from differentiable tensor ops (tests and non-CPU devices).
+/// Reference LayerNorm from differentiable tensor ops (tests and devices without a fused kernel).
 pub fn layer_norm_reference(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
     let mean = x.mean_keepdim(D::Minus1)?;
     let xc = x.broadcast_sub(&mean)?;

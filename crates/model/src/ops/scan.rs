@@ -25,18 +25,19 @@ pub fn selective_scan(
     b: &Tensor,
     c: &Tensor,
 ) -> Result<Tensor> {
-    if u.device().is_cpu() && u.dtype() == candle_core::DType::F32 {
-        let inputs = super::cat_last3(u, dt, z)?;
-        let ad = Tensor::cat(&[a, &d_skip.unsqueeze(1)?], 1)?.contiguous()?;
-        let bc = Tensor::cat(&[b, c], 2)?.contiguous()?;
-        inputs.apply_op3(&ad, &bc, SelectiveScan)
+    if let Some(dtype) = super::fused_dtype(u) {
+        use super::f32_of;
+        let inputs = super::cat_last3(&f32_of(u)?, &f32_of(dt)?, &f32_of(z)?)?;
+        let ad = Tensor::cat(&[&f32_of(a)?, &f32_of(d_skip)?.unsqueeze(1)?], 1)?.contiguous()?;
+        let bc = Tensor::cat(&[&f32_of(b)?, &f32_of(c)?], 2)?.contiguous()?;
+        inputs.apply_op3(&ad, &bc, SelectiveScan)?.to_dtype(dtype)
     } else {
         selective_scan_reference(u, dt, z, a, d_skip, b, c)
     }
 }
 
 /// The same computation as a per-time-step loop of differentiable tensor ops (slow; tests
-/// and non-CPU devices).
+/// and devices without a fused kernel).
 pub fn selective_scan_reference(
     u: &Tensor,
     dt: &Tensor,
@@ -542,6 +543,29 @@ impl CustomOp3 for SelectiveScan {
         f32_result(y, d)
     }
 
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        is: &candle_core::CudaStorage,
+        il: &Layout,
+        ads: &candle_core::CudaStorage,
+        adl: &Layout,
+        bcs: &candle_core::CudaStorage,
+        bcl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let d = dims(il, adl, bcl, 3)?;
+        let y = super::cuda::selective_scan_fwd(
+            (is, il),
+            (ads, adl),
+            (bcs, bcl),
+            d.batch,
+            d.len,
+            d.chans,
+            d.state,
+        )?;
+        Ok((y, Shape::from((d.batch, d.len, d.chans))))
+    }
+
     fn bwd(
         &self,
         inputs: &Tensor,
@@ -578,6 +602,29 @@ impl CustomOp3 for SelectiveScanBwd {
         })?;
         let n = out.len();
         f32_result(out, n)
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        is: &candle_core::CudaStorage,
+        il: &Layout,
+        ads: &candle_core::CudaStorage,
+        adl: &Layout,
+        bcs: &candle_core::CudaStorage,
+        bcl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let d = dims(il, adl, bcl, 4)?;
+        let (out, n) = super::cuda::selective_scan_bwd(
+            (is, il),
+            (ads, adl),
+            (bcs, bcl),
+            d.batch,
+            d.len,
+            d.chans,
+            d.state,
+        )?;
+        Ok((out, Shape::from(n)))
     }
 }
 

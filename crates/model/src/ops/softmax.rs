@@ -9,8 +9,8 @@ const ROWS_PER_TASK: usize = 64;
 
 /// softmax(x) over the last dimension.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
-        x.contiguous()?.apply_op1(SoftmaxOp)
+    if let Some(dtype) = super::fused_dtype(x) {
+        super::f32_of(x)?.contiguous()?.apply_op1(SoftmaxOp)?.to_dtype(dtype)
     } else {
         candle_nn::ops::softmax(x, D::Minus1)
     }
@@ -40,6 +40,16 @@ impl CustomOp1 for SoftmaxOp {
             }
         });
         f32_result(y, l.shape().clone())
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s: &candle_core::CudaStorage,
+        l: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let dim = l.dims().last().copied().unwrap_or(1);
+        Ok((super::cuda::softmax_fwd((s, l), dim)?, l.shape().clone()))
     }
 
     fn bwd(&self, _x: &Tensor, y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -78,6 +88,18 @@ impl CustomOp2 for SoftmaxBwd {
                 }
             });
         f32_result(dx, yl.shape().clone())
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        ys: &candle_core::CudaStorage,
+        yl: &Layout,
+        gs: &candle_core::CudaStorage,
+        gl: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let dim = yl.dims().last().copied().unwrap_or(1);
+        Ok((super::cuda::softmax_bwd((ys, yl), (gs, gl), dim)?, yl.shape().clone()))
     }
 }
 
