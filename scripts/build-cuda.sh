@@ -8,23 +8,27 @@
 #      libcublas.so.13, …) and a stub libcuda.so (the driver's library, which exists only on
 #      a machine with the NVIDIA driver; the stub defines the driver API's symbols so that the
 #      link succeeds, and the real libcuda.so.1 is loaded at run time);
-#   3. builds `cargo build --release --features cuda -p gaussvla-cli` into target/cuda (its own
-#      target directory: no lock shared with target/debug or target/release);
-#   4. copies the binary to dist/cuda/gaussvla (gitignored; the folder scripts/device-check.sh
-#      runs from, and the one to carry to a GPU machine) and prints its path as the last line.
+#   3. builds `cargo build --release --no-default-features --features cuda -p gaussvla-cli` into
+#      target/cuda (its own target directory: no lock shared with target/debug or
+#      target/release). Without the video reader by default: FFmpeg's libraries of this
+#      machine's distribution are not on a GPU machine's (VIDEO=1 keeps it);
+#   4. copies the binary to dist/cuda/gaussvla (gitignored; stripped: 81 MB, mostly candle's and
+#      our kernels) and an xz-compressed copy, dist/cuda/gaussvla.xz (12 MB: the one to carry to
+#      a GPU machine, where scripts/device-check.sh unpacks it), and prints the binary's path as
+#      the last line.
 #
 # Why CUDA 13.0: the GPU machines run NVIDIA driver 580, whose CUDA is 13.0. The PTX the kernels
 # are compiled to must not be newer than the driver's JIT compiler (a 13.1+ nvcc writes PTX that
 # driver 580 refuses), and cudarc 0.19.10 (candle 0.11.1's) supports 13.0 by name.
 #
 # At run time the binary needs (ldd dist/cuda/gaussvla): libcuda.so.1 (the driver), and
-# libcudart.so.13, libcublas.so.13, libcublasLt.so.13, libcurand.so.10, libnvrtc.so.13 (candle
+# libcudart.so.13, libcublas.so.13 (with its libcublasLt.so.13) and libcurand.so.10 (candle
 # links them: cudarc's `dynamic-linking`). On the GPU machines these come with PyTorch's
 # nvidia-* wheels (site-packages/nvidia/cu13/lib); scripts/device-check.sh finds them and puts
 # them on LD_LIBRARY_PATH (docs/gpu.md).
 #
 # Environment: CUDA_COMPUTE_CAP (default 90), JOBS (cargo -j, default 2), PYTHON (default
-# python3), OUT_BIN (default dist/cuda/gaussvla).
+# python3), OUT_BIN (default dist/cuda/gaussvla), VIDEO=1 (with the FFmpeg video reader).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -85,10 +89,24 @@ export CUDARC_CUDA_VERSION=13000
 export PATH=$CUDA/bin:$PATH
 export CARGO_TARGET_DIR=$ROOT/target/cuda
 
-echo "== cargo build --release --features cuda -p gaussvla-cli (CUDA 13.0, sm_$CUDA_COMPUTE_CAP, -j$JOBS)"
-cargo build --release --locked --features cuda -p gaussvla-cli -j"$JOBS"
+FEATURES=cuda
+if [ "${VIDEO:-0}" = 1 ]; then FEATURES=cuda,video; fi
+echo "== cargo build --release --no-default-features --features $FEATURES -p gaussvla-cli (CUDA 13.0, sm_$CUDA_COMPUTE_CAP, -j$JOBS)"
+cargo build --release --locked --no-default-features --features "$FEATURES" -p gaussvla-cli -j"$JOBS"
 
 mkdir -p "$(dirname "$OUT_BIN")"
-cp "$CARGO_TARGET_DIR/release/gaussvla" "$OUT_BIN.tmp" && mv "$OUT_BIN.tmp" "$OUT_BIN"
-echo "== $(du -h "$OUT_BIN" | cut -f1) $OUT_BIN; links: $(ldd "$OUT_BIN" | awk '/cuda|cublas|curand|nvrtc/ {print $1}' | tr '\n' ' ')"
+cp "$CARGO_TARGET_DIR/release/gaussvla" "$OUT_BIN.tmp"
+strip "$OUT_BIN.tmp" 2>/dev/null || true
+mv "$OUT_BIN.tmp" "$OUT_BIN"
+if command -v xz >/dev/null; then
+    xz -T0 -6 -c "$OUT_BIN" > "$OUT_BIN.xz.tmp"
+else
+    "$PYTHON" - "$OUT_BIN" "$OUT_BIN.xz.tmp" <<'PY'
+import lzma, shutil, sys
+with open(sys.argv[1], "rb") as src, lzma.open(sys.argv[2], "wb", preset=6) as dst:
+    shutil.copyfileobj(src, dst)
+PY
+fi
+mv "$OUT_BIN.xz.tmp" "$OUT_BIN.xz"
+echo "== $OUT_BIN: $(du -h "$OUT_BIN" | cut -f1) ($(du -h "$OUT_BIN.xz" | cut -f1) as $OUT_BIN.xz); CUDA libraries it links: $(ldd "$OUT_BIN" | awk '/cuda|cublas|curand|nvrtc/ {print $1}' | tr '\n' ' ')"
 echo "$ROOT/$OUT_BIN"

@@ -285,7 +285,7 @@ fn check_models(rows: &mut Vec<Row>, dev: &Device, presets: &[String], batch: us
             error: rel_error(&loss_dev, &loss_cpu)?,
             tol: TOL_MODEL,
         });
-        let (mut worst, mut worst_name, mut count) = (0f32, String::new(), 0usize);
+        let (mut worst, mut worst_name, mut count) = (-1f32, String::new(), 0usize);
         for ((name, gc), (_, gd)) in g_cpu.iter().zip(&g_dev) {
             match (gc, gd) {
                 (Some(gc), Some(gd)) => {

@@ -581,3 +581,69 @@ fn error_messages_never_repeat_their_own_text() {
     let repeated = "error: d/meta/info.json: No such file or directory (os error 2): No such file or directory (os error 2)";
     assert!(std::panic::catch_unwind(|| assert_never_repeats(repeated)).is_err());
 }
+
+/// `device-check` on the CPU against itself: every op, the `tiny` model and a training run go
+/// through the plumbing scripts/device-check.sh uses on a GPU, and agree exactly.
+#[test]
+fn device_check_on_the_cpu_passes_and_writes_its_report() {
+    let dir = workdir("device-check");
+    let report = dir.join("check.md");
+    let out = ok(&gaussvla(&[
+        "device-check",
+        "--device",
+        "cpu",
+        "--presets",
+        "tiny",
+        "--train-steps",
+        "30",
+        "--markdown",
+        report.to_str().unwrap(),
+    ]));
+    assert!(out.contains("0 failed"), "{out}");
+    let md = std::fs::read_to_string(&report).unwrap();
+    for check in
+        ["selective scan B=2 L=272 D=1024 N=16: every input gradient", "AdamW update", "`tiny`: gradients of"]
+    {
+        assert!(md.contains(check), "{check} missing from\n{md}");
+    }
+    assert!(md.contains("training steps on one batch"), "{md}");
+}
+
+/// `--device cuda` in a build without the feature names the feature and the build script;
+/// a malformed device is refused with the accepted forms.
+#[test]
+fn cuda_without_the_feature_is_a_clear_error() {
+    if gaussvla_model::device::CUDA_BUILT {
+        return;
+    }
+    let dir = workdir("no-cuda");
+    let ckpt = dir.join("ckpt");
+    ok(&gaussvla(&["init", "--preset", "tiny", "--out", ckpt.to_str().unwrap()]));
+    let inputs = dir.join("in.safetensors");
+    write_inputs(&inputs, &GaussVlaConfig::tiny(), 1);
+    let out = dir.join("out.safetensors");
+    let args = |device: &'static str| {
+        vec![
+            "sample".to_string(),
+            "--checkpoint".into(),
+            ckpt.to_str().unwrap().into(),
+            "--inputs".into(),
+            inputs.to_str().unwrap().into(),
+            "--out".into(),
+            out.to_str().unwrap().into(),
+            "--device".into(),
+            device.into(),
+        ]
+    };
+    let run = |device: &'static str| {
+        let a = args(device);
+        gaussvla(&a.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let e = fails(&run("cuda"));
+    assert!(e.contains("scripts/build-cuda.sh") && e.contains("`cuda` feature"), "{e}");
+    let e = fails(&run("cuda:x"));
+    assert!(e.contains("ordinal"), "{e}");
+    let e = fails(&gaussvla(&["bench", "--device", "tpu", "--only", "scan"]));
+    assert!(e.contains("expected cpu, cuda or cuda:N"), "{e}");
+    ok(&run("cpu"));
+}

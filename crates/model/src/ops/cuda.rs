@@ -3,9 +3,10 @@
 //! is called from the `cuda_fwd` of the op of the same name in this module's siblings, whose
 //! CPU kernels are the reference (`gaussvla device-check` compares the two).
 
+use candle_core::backend::BackendStorage;
 use candle_core::cuda_backend::cudarc::cublas::{sys::cublasOperation_t, Gemm, GemmConfig};
 use candle_core::cuda_backend::cudarc::driver::{CudaSlice, CudaView, LaunchConfig, PushKernelArg};
-use candle_core::cuda_backend::{CudaFunc, WrapErr};
+use candle_core::cuda_backend::WrapErr;
 use candle_core::{bail, CudaDevice, CudaStorage, Layout, Result};
 
 macro_rules! ptx {
@@ -32,8 +33,11 @@ const ROWS_PER_CHUNK: usize = 256;
 /// Rows per block of the warp-per-row kernels (norms, softmax): 4 warps.
 const WARP_ROWS: u32 = 4;
 
-fn func(dev: &CudaDevice, module: &str, ptx: &'static str, name: &str) -> Result<CudaFunc> {
-    dev.get_or_load_custom_func(name, module, ptx)
+/// Kernel `$name` of module `$module` (its PTX `$ptx`), loaded once per device.
+macro_rules! func {
+    ($dev:expr, $module:expr, $ptx:expr, $name:expr) => {
+        $dev.get_or_load_custom_func(&$name, $module, $ptx)?
+    };
 }
 
 /// The contiguous f32 data of a CUDA tensor argument.
@@ -102,7 +106,7 @@ pub(crate) fn selective_scan_fwd(
     let dev = &is.device;
     let (inputs, ad, bc) = (view(is, il, OP)?, view(ads, adl, OP)?, view(bcs, bcl, OP)?);
     let nmax = scan_nmax(state)?;
-    let f = func(dev, "gaussvla_scan", SCAN, &format!("selective_scan_fwd_{nmax}"))?;
+    let f = func!(dev, "gaussvla_scan", SCAN, format!("selective_scan_fwd_{nmax}"));
     let y = dev.alloc_zeros::<f32>(batch * len * chans)?;
     let cfg = LaunchConfig {
         grid_dim: (chans.div_ceil(CHANNEL_BLOCK as usize) as u32, batch as u32, 1),
@@ -133,7 +137,7 @@ pub(crate) fn selective_scan_bwd(
     let dev = &is.device;
     let (inputs, ad, bc) = (view(is, il, OP)?, view(ads, adl, OP)?, view(bcs, bcl, OP)?);
     let nmax = scan_nmax(state)?;
-    let f = func(dev, "gaussvla_scan", SCAN, &format!("selective_scan_bwd_{nmax}"))?;
+    let f = func!(dev, "gaussvla_scan", SCAN, format!("selective_scan_bwd_{nmax}"));
     let total = batch * len * 3 * chans + chans * (state + 1) + batch * len * 2 * state;
     let out = dev.alloc_zeros::<f32>(total)?;
     let chunks = len.div_ceil(SCAN_BWD_CHUNK);
@@ -187,7 +191,7 @@ pub(crate) fn causal_conv_fwd(
     }
     let n = batch * len * chans;
     let y = dev.alloc_zeros::<f32>(n)?;
-    let f = func(dev, "gaussvla_conv", CONV, "causal_conv_fwd")?;
+    let f = func!(dev, "gaussvla_conv", CONV, "causal_conv_fwd");
     let (b_i, l_i, d_i, k_i) =
         (i32_of(batch, "B", OP)?, i32_of(len, "L", OP)?, i32_of(chans, "D", OP)?, k as i32);
     let mut b = f.builder();
@@ -218,7 +222,7 @@ pub(crate) fn causal_conv_bwd(
         (i32_of(batch, "B", OP)?, i32_of(len, "L", OP)?, i32_of(chans, "D", OP)?, k as i32);
     let rows_chunk = ROWS_PER_CHUNK as i32;
     {
-        let f = func(dev, "gaussvla_conv", CONV, "causal_conv_bwd_wb")?;
+        let f = func!(dev, "gaussvla_conv", CONV, "causal_conv_bwd_wb");
         let d_wb = out.slice_mut(n..);
         let cfg = LaunchConfig {
             grid_dim: (chans.div_ceil(256) as u32, (batch * len).div_ceil(ROWS_PER_CHUNK).max(1) as u32, 1),
@@ -233,7 +237,7 @@ pub(crate) fn causal_conv_bwd(
         unsafe { b.launch(cfg) }.w()?;
     }
     {
-        let f = func(dev, "gaussvla_conv", CONV, "causal_conv_bwd_dx")?;
+        let f = func!(dev, "gaussvla_conv", CONV, "causal_conv_bwd_dx");
         let mut dx = out.slice_mut(..n);
         let mut b = f.builder();
         b.arg(&wb).arg(&g_pre).arg(&mut dx).arg(&b_i).arg(&l_i).arg(&d_i).arg(&k_i);
@@ -267,14 +271,14 @@ pub(crate) fn norm_fwd(
             if b.len() != dim {
                 bail!("{op}: bias {:?} does not match weight {:?}", bl.dims(), wl.dims());
             }
-            let f = func(dev, "gaussvla_norm", NORM, "layer_norm_fwd")?;
+            let f = func!(dev, "gaussvla_norm", NORM, "layer_norm_fwd");
             let mut l = f.builder();
             l.arg(&x).arg(&w).arg(&b).arg(&y).arg(&rows_i).arg(&dim_i).arg(&eps);
             // SAFETY: x and y hold rows × dim values, w and b dim.
             unsafe { l.launch(warp_rows(rows)) }.w()?;
         }
         None => {
-            let f = func(dev, "gaussvla_norm", NORM, "rms_norm_fwd")?;
+            let f = func!(dev, "gaussvla_norm", NORM, "rms_norm_fwd");
             let mut l = f.builder();
             l.arg(&x).arg(&w).arg(&y).arg(&rows_i).arg(&dim_i).arg(&eps);
             // SAFETY: as above.
@@ -315,12 +319,12 @@ pub(crate) fn norm_bwd(
     } else {
         ("rms_norm_bwd_dx", "rms_norm_bwd_w")
     };
-    let f = func(dev, "gaussvla_norm", NORM, dx_name)?;
+    let f = func!(dev, "gaussvla_norm", NORM, dx_name);
     let mut l = f.builder();
     l.arg(&x).arg(&w).arg(&g).arg(&out).arg(&stats).arg(&rows_i).arg(&dim_i).arg(&eps);
     // SAFETY: out holds dx (rows × dim) and the zeroed weight (and bias) gradients after it.
     unsafe { l.launch(warp_rows(rows)) }.w()?;
-    let f = func(dev, "gaussvla_norm", NORM, wb_name)?;
+    let f = func!(dev, "gaussvla_norm", NORM, wb_name);
     let mut l = f.builder();
     l.arg(&x).arg(&g).arg(&stats).arg(&out).arg(&rows_i).arg(&dim_i).arg(&chunk_i);
     // SAFETY: stats holds each row's statistics written by the launch above (same stream).
@@ -338,7 +342,7 @@ pub(crate) fn softmax_fwd((xs, xl): (&CudaStorage, &Layout), dim: usize) -> Resu
     }
     let rows = x.len() / dim;
     let y = dev.alloc_zeros::<f32>(x.len().max(1))?;
-    let f = func(dev, "gaussvla_softmax", SOFTMAX, "softmax_fwd")?;
+    let f = func!(dev, "gaussvla_softmax", SOFTMAX, "softmax_fwd");
     let (rows_i, dim_i) = (i32_of(rows, "rows", OP)?, i32_of(dim, "dim", OP)?);
     let mut l = f.builder();
     l.arg(&x).arg(&y).arg(&rows_i).arg(&dim_i);
@@ -364,7 +368,7 @@ pub(crate) fn softmax_bwd(
     }
     let rows = y.len() / dim;
     let dx = dev.alloc_zeros::<f32>(y.len().max(1))?;
-    let f = func(dev, "gaussvla_softmax", SOFTMAX, "softmax_bwd")?;
+    let f = func!(dev, "gaussvla_softmax", SOFTMAX, "softmax_bwd");
     let (rows_i, dim_i) = (i32_of(rows, "rows", OP)?, i32_of(dim, "dim", OP)?);
     let mut l = f.builder();
     l.arg(&y).arg(&g).arg(&dx).arg(&rows_i).arg(&dim_i);
@@ -430,7 +434,7 @@ pub(crate) fn linear_fwd(
         if b.len() != out_dim {
             bail!("{OP}: bias {:?} does not fit weight {:?}", bl.dims(), wl.dims());
         }
-        let f = func(dev, "gaussvla_linear", LINEAR, "linear_bias_rows")?;
+        let f = func!(dev, "gaussvla_linear", LINEAR, "linear_bias_rows");
         let out_i = out_dim as i32;
         let mut l = f.builder();
         l.arg(&b).arg(&mut y).arg(&rows).arg(&out_i);
@@ -477,7 +481,7 @@ pub(crate) fn linear_bwd(
         sgemm_rows(dev, (out_dim, in_dim, rows), &g, true, &x, false, &mut dw, false)?;
     }
     if bias {
-        let f = func(dev, "gaussvla_linear", LINEAR, "linear_bias_grad")?;
+        let f = func!(dev, "gaussvla_linear", LINEAR, "linear_bias_grad");
         let mut db = out.slice_mut(n_dx + out_dim * in_dim..);
         let (out_i, chunk_i) = (out_dim as i32, ROWS_PER_CHUNK as i32);
         let mut l = f.builder();
@@ -519,7 +523,7 @@ pub fn adamw_update(
     }
     let Ok(p) = ps.as_cuda_slice_mut::<f32>() else { bail!("{OP}: parameters must be f32") };
     let mut p = p.slice_mut(p0..p1);
-    let f = func(&dev, "gaussvla_adamw", ADAMW, "adamw_update")?;
+    let f = func!(dev, "gaussvla_adamw", ADAMW, "adamw_update");
     let mut l = f.builder();
     l.arg(&mut p).arg(&g).arg(m).arg(v).arg(&n);
     l.arg(&step.lr).arg(&step.beta1).arg(&step.beta2).arg(&step.eps);

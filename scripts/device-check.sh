@@ -1,0 +1,131 @@
+#!/usr/bin/env bash
+# The one prepared check of the GPU path, for a machine with an NVIDIA GPU (an H100: driver
+# 580 / CUDA 13.0, x86-64) and no Rust toolchain or network. It runs the binary that
+# scripts/build-cuda.sh built elsewhere (dist/cuda/gaussvla, gitignored: carry dist/ there) and,
+# in about five minutes:
+#
+#   1. `gaussvla device-check --device cuda`: every CUDA op against its CPU op on random inputs
+#      (f32 to 1e-4, bf16 inputs to 5e-2), the `tiny` and `paper` policies' training loss,
+#      every parameter's gradient and 10-step sampling against the CPU, and a short training
+#      run on the GPU whose loss must fall;
+#   2. `gaussvla bench --device cuda`: sampling at batch 1 with the per-component breakdown,
+#      training steps at batch 64 and 256, the scan alone, the frozen encoders at their
+#      released sizes (random weights);
+#   3. writes docs/benchmarks-gpu.md (and copies it and the logs to $OUT when that is set).
+#
+# Carry dist/cuda/gaussvla.xz alone (12 MB; the tree without target/ and the venvs is ~7 MB).
+# The binary links CUDA 13's libcudart, libcublas (with libcublasLt) and libcurand; this
+# script finds them in the Python packages there (PyTorch's nvidia-* wheels:
+# site-packages/nvidia/cu13/lib) and the driver's libcuda.so.1 through ldconfig, and puts them on
+# LD_LIBRARY_PATH. Environment: GAUSSVLA_BIN (default dist/cuda/gaussvla), DEVICE (default
+# cuda:0), PYTHON (default python3), REPORT (default docs/benchmarks-gpu.md), QUICK=1 (the
+# device check alone).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${GAUSSVLA_BIN:-dist/cuda/gaussvla}
+DEVICE=${DEVICE:-cuda:0}
+PYTHON=${PYTHON:-python3}
+REPORT=${REPORT:-docs/benchmarks-gpu.md}
+LOGS=$(mktemp -d)
+MD=$LOGS/md
+mkdir -p "$MD"
+# $OUT (where a device tool collects files) gets the logs and the report: 5 files.
+trap 'if [ -n "${OUT:-}" ]; then cp "$LOGS"/*.log "$LOGS"/*.md "$OUT"/ 2>/dev/null || true; fi; rm -rf "$LOGS"' EXIT
+
+# The binary, or its xz-compressed copy (what is carried: 12 MB against 81), unpacked here.
+if [ ! -x "$BIN" ] && [ -f "$BIN.xz" ]; then
+    "$PYTHON" - "$BIN.xz" "$LOGS/gaussvla" <<'PY'
+import lzma, os, shutil, sys
+with lzma.open(sys.argv[1], "rb") as src, open(sys.argv[2], "wb") as dst:
+    shutil.copyfileobj(src, dst)
+os.chmod(sys.argv[2], 0o755)
+PY
+    BIN=$LOGS/gaussvla
+fi
+[ -x "$BIN" ] || { echo "device-check.sh: no $BIN (nor $BIN.xz); build it with scripts/build-cuda.sh (docs/gpu.md) and carry dist/" >&2; exit 1; }
+command -v nvidia-smi >/dev/null || { echo "device-check.sh: nvidia-smi not found: no NVIDIA driver here" >&2; exit 1; }
+
+# CUDA 13's libraries from the Python packages (PyTorch's wheels), then the driver's libcuda.
+LIBDIRS=$("$PYTHON" - <<'PY'
+import glob, os, site, sys
+names = ["libcudart.so.13", "libcublas.so.13", "libcublasLt.so.13", "libcurand.so.10"]
+roots = list(site.getsitepackages()) + [site.getusersitepackages()] + sys.path
+dirs = []
+for name in names:
+    hits = [h for r in roots if r and os.path.isdir(r)
+            for h in glob.glob(os.path.join(r, "nvidia", "*", "lib", name)) + glob.glob(os.path.join(r, "nvidia", "lib", name))]
+    if not hits:
+        sys.exit(f"device-check.sh: {name} is in no Python package here (expected PyTorch's nvidia-* CUDA 13 wheels)")
+    d = os.path.dirname(hits[0])
+    if d not in dirs:
+        dirs.append(d)
+print(":".join(dirs))
+PY
+)
+for d in /usr/local/nvidia/lib64 /usr/local/nvidia/lib /usr/lib/x86_64-linux-gnu /usr/lib64; do
+    if [ -e "$d/libcuda.so.1" ]; then LIBDIRS="$LIBDIRS:$d"; break; fi
+done
+export LD_LIBRARY_PATH="$LIBDIRS${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+if ldd "$BIN" | grep -q "not found"; then
+    echo "device-check.sh: libraries missing for $BIN:" >&2
+    ldd "$BIN" | grep "not found" >&2
+    exit 1
+fi
+
+GPU=$(nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | head -n 1)
+echo "== $GPU; $($BIN --version); libraries from $LIBDIRS"
+T0=$(date +%s)
+
+echo "== device check (ops, tiny and paper against the CPU, training)"
+set +e
+"$BIN" device-check --device "$DEVICE" --markdown "$MD/device-check.md" 2>&1 | tee "$LOGS/device-check.log"
+CHECK=${PIPESTATUS[0]}
+set -e
+if [ ! -f "$MD/device-check.md" ]; then
+    { echo "The device check stopped before its report (exit $CHECK); the end of its log:"; echo
+      echo '```'; tail -n 30 "$LOGS/device-check.log"; echo '```'; } > "$MD/device-check.md"
+fi
+T1=$(date +%s)
+
+BENCH_FILES=()
+if [ "${QUICK:-0}" != 1 ]; then
+    echo "== bench: sampling (batch 1), training (batch 64), the scan"
+    "$BIN" bench --device "$DEVICE" --only sample,train,scan --sample-batch 1 --train-batch 64 --iters 10 \
+        --markdown "$MD/bench-64.md" 2>&1 | tee "$LOGS/bench-64.log" || echo "device-check.sh: bench-64 failed (see its log)" >&2
+    BENCH_FILES+=("$MD/bench-64.md")
+    echo "== bench: training (batch 256)"
+    "$BIN" bench --device "$DEVICE" --only train --train-batch 256 --iters 5 \
+        --markdown "$MD/bench-256.md" 2>&1 | tee "$LOGS/bench-256.log" || echo "device-check.sh: bench-256 failed (see its log)" >&2
+    BENCH_FILES+=("$MD/bench-256.md")
+    echo "== bench: frozen encoders at their released sizes (random weights)"
+    "$BIN" bench --device "$DEVICE" --only encoders --iters 10 \
+        --markdown "$MD/bench-encoders.md" 2>&1 | tee "$LOGS/bench-encoders.log" || echo "device-check.sh: bench-encoders failed (see its log)" >&2
+    BENCH_FILES+=("$MD/bench-encoders.md")
+fi
+T2=$(date +%s)
+
+{
+    echo "# GPU benchmarks and the device check"
+    echo
+    echo "Written by \`scripts/device-check.sh\` on $(date -u +%Y-%m-%d) ($GPU; $($BIN --version), built by"
+    echo "\`scripts/build-cuda.sh\`: CUDA 13.0, sm_90). Device check $((T1 - T0)) s, benchmarks $((T2 - T1)) s."
+    echo "How to build and rerun it: [gpu.md](gpu.md)."
+    echo
+    echo "## Device check: the GPU against the CPU"
+    echo
+    cat "$MD/device-check.md"
+    for f in "${BENCH_FILES[@]}"; do
+        echo
+        case $(basename "$f" .md) in
+            bench-64) echo "## Sampling at batch 1, a training step at batch 64, the scan (\`paper\`)" ;;
+            bench-256) echo "## A training step at batch 256 (\`paper\`)" ;;
+            *) echo "## Frozen encoders at their released sizes (random weights)" ;;
+        esac
+        echo
+        [ -f "$f" ] && cat "$f" || echo "(this benchmark failed: see its log)"
+    done
+} > "$REPORT.tmp"
+mv "$REPORT.tmp" "$REPORT"
+cp "$REPORT" "$LOGS/"
+echo "wrote $REPORT ($((T2 - T0)) s)"
+[ "$CHECK" = 0 ] || { echo "device-check.sh: the device check failed (exit $CHECK)" >&2; exit 1; }
