@@ -34,6 +34,8 @@ from libero.libero import benchmark, get_libero_path  # noqa: E402
 from libero.libero.envs import OffScreenRenderEnv  # noqa: E402
 from robosuite.utils.transform_utils import quat2axisangle  # noqa: E402
 
+from gaussvla_sim.observation import CameraInfo  # noqa: E402
+
 # openpi's step limits (examples/libero/main.py); LeRobot uses 280 for libero_spatial.
 SUITES = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
 # LIBERO-PRO's perturbations: the suffix of the perturbed suite's name.
@@ -123,6 +125,21 @@ class LiberoTask:
         for _ in range(SETTLE_STEPS):
             obs, _, _, _ = self.env.step(NOOP)
         return obs
+
+    def reset_random(self, seed: int) -> dict:
+        """A fresh placement of the objects, drawn by LIBERO's own placement samplers (which use
+        numpy's global generator) from `seed`: not one of the fixed initial states that the
+        evaluation uses. After the settle steps; returns the raw observation."""
+        np.random.seed(seed)
+        obs = self.env.reset()
+        for _ in range(SETTLE_STEPS):
+            obs, _, _, _ = self.env.step(NOOP)
+        return obs
+
+    @property
+    def camera_info(self) -> list[CameraInfo]:
+        """The cameras as the stored (upright) images see them, K from their fovy."""
+        return [CameraInfo(cam, fovy, self.image_size, self.image_size) for cam, fovy in CAMERAS.items()]
 
     def step(self, action: np.ndarray) -> tuple[dict, bool]:
         """One 7-D action (clipped to [-1, 1]); returns the observation and success."""

@@ -45,7 +45,7 @@ import metaworld.policies  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .observation import build_observation, camera_pose, clip_depth  # noqa: E402
+from .observation import CameraInfo, build_observation, camera_pose, clip_depth  # noqa: E402
 from .tasks import TASKS  # noqa: E402
 
 # The experts warn that their gains may exceed the action range; actions are clipped anyway.
@@ -131,26 +131,6 @@ class CameraMoves:
             angle = math.radians(rng.uniform(0.0, self.rotation_deg))
             moves[cam] = (offset, np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis]))
         return moves
-
-
-@dataclass(frozen=True)
-class CameraInfo:
-    """A camera as the stored (upright) images see it. K is that of MuJoCo's pinhole with
-    vertical field of view `fovy_deg` and the principal point at the image centre; turning the
-    image by 180° about the centre leaves K unchanged."""
-
-    name: str
-    fovy_deg: float
-    height: int
-    width: int
-
-    @property
-    def focal_px(self) -> float:
-        return 0.5 * self.height / math.tan(math.radians(self.fovy_deg) / 2)
-
-    def intrinsics(self) -> list[list[float]]:
-        f = self.focal_px
-        return [[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]]
 
 
 class RgbdRenderer:

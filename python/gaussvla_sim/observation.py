@@ -21,7 +21,9 @@ Conventions (the Rust side reads the same):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -105,3 +107,23 @@ def build_observation(
     obs[STATE_KEY] = np.ascontiguousarray(state, dtype=np.float32)
     obs[PROMPT_KEY] = str(prompt)
     return obs
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    """A camera as the stored (upright) images see it. K is that of MuJoCo's pinhole with
+    vertical field of view `fovy_deg` and the principal point at the image centre; turning the
+    image by 180° about the centre leaves K unchanged."""
+
+    name: str
+    fovy_deg: float
+    height: int
+    width: int
+
+    @property
+    def focal_px(self) -> float:
+        return 0.5 * self.height / math.tan(math.radians(self.fovy_deg) / 2)
+
+    def intrinsics(self) -> list[list[float]]:
+        f = self.focal_px
+        return [[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]]

@@ -1,0 +1,207 @@
+#!/usr/bin/env python3
+"""Generates a LeRobot v3.0 dataset of LIBERO demonstrations by the scripted pick-and-place
+expert (gaussvla_sim/libero_expert.py), with the keys and units of LeRobot's public LIBERO set
+plus depth. Runs in python/.venv-libero (setup.sh --libero).
+
+Each frame stores:
+    observation.images.image          uint8 PNG (S, S, 3)  agent view, upright (as the public sets)
+    observation.images.image2         uint8 PNG (S, S, 3)  wrist camera, upright
+    observation.images.image_depth    uint16 PNG (S, S)    planar depth, millimetres (depth_scale 0.001)
+    observation.images.image2_depth   uint16 PNG (S, S)
+    observation.state                 float32 (8)          end-effector xyz, axis-angle, gripper qpos (2)
+    action                            float32 (7)          the expert's delta action, gripper −1 open / +1 closed
+and the task's instruction as its task text. Episode k of a task starts from a placement drawn
+by LIBERO's own samplers from seed `--seed + attempt` (not from the fixed initial states that
+the evaluation uses), after openpi's 10 settle steps; it ends `--after-success` steps after the
+first success (default 0: at it, as LIBERO's demonstrations do) or fails at the suite's step
+limit. Only successful episodes are kept; a task is given up after
+--max-attempts-per-episode × episodes attempts.
+
+Beside LeRobot's metadata it writes meta/gaussvla_cameras.json (per camera: name, feature keys,
+fovy, K of the stored image, size, the mirror note below) and meta/gaussvla_generation.json
+(settings; per task the attempts, successes, expert success rate, episodes kept, mean steps;
+every attempt's seed, success and length; timings). The expert's success per task is printed
+at the end too.
+
+The stored images are the cameras' true views mirrored left-right (libero_env.py): a pinhole
+model with a proper pose holds for `image[:, ::-1]`. Camera-frame Gaussians do not need one.
+
+Example (LIBERO-Spatial, 20 demonstrations per task, two worker processes):
+    python generate_libero.py --suite libero_spatial --episodes-per-task 20 --workers 2 \\
+        --out ../runs/libero-spatial-demos
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gaussvla_sim.libero_env import FPS, SUITES, LiberoTask, libero_state, suite_tasks
+from gaussvla_sim.libero_expert import PickPlaceExpert
+from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, image_feature, vector_feature
+from gaussvla_sim.observation import DEPTH_SCALE, MAX_DEPTH_M, STATE_KEY, depth_key, depth_to_millimetres, image_key
+
+# The public LeRobot LIBERO set's name of each simulator camera.
+CAMERA_NAMES = {"agentview": "image", "robot0_eye_in_hand": "image2"}
+STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_left", "gripper_right"]
+ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
+MAX_ATTEMPTS_PER_EPISODE = 3
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--suite", required=True, choices=["libero_spatial", "libero_object"],
+                   help="the suite whose pick-and-place tasks the expert solves")
+    p.add_argument("--tasks", default="all", help="comma-separated task ids, or all (default)")
+    p.add_argument("--episodes-per-task", type=int, default=20, help="successful episodes per task (default 20)")
+    p.add_argument("--seed", type=int, default=1000, help="seed of each task's first attempt (default 1000)")
+    p.add_argument("--image-size", type=int, default=256, help="side of the square images (default 256, the public sets')")
+    p.add_argument("--after-success", type=int, default=0, help="steps recorded after the first success (default 0)")
+    p.add_argument("--max-attempts-per-episode", type=int, default=MAX_ATTEMPTS_PER_EPISODE,
+                   help=f"give up on a task after this many attempts per requested episode (default {MAX_ATTEMPTS_PER_EPISODE})")
+    p.add_argument("--workers", type=int, default=1, help="tasks simulated in parallel processes (default 1)")
+    p.add_argument("--out", type=Path, required=True, help="dataset directory to create (must not exist or be empty)")
+    p.add_argument("--file-size-mb", type=float, default=100.0, help="start a new data file beyond this size (default 100, as LeRobot)")
+    args = p.parse_args(argv)
+    if args.episodes_per_task < 1 or args.image_size < 16 or args.after_success < 0 or args.workers < 1:
+        p.error("need --episodes-per-task >= 1, --image-size >= 16, --after-success >= 0, --workers >= 1")
+    if args.max_attempts_per_episode < 1:
+        p.error("need --max-attempts-per-episode >= 1")
+    n = suite_tasks(args.suite)
+    try:
+        args.tasks = list(range(n)) if args.tasks == "all" else [int(t) for t in args.tasks.split(",") if t.strip()]
+    except ValueError:
+        p.error(f"--tasks {args.tasks}: give task ids (0..{n - 1}) or all")
+    if not args.tasks or any(not 0 <= t < n for t in args.tasks):
+        p.error(f"--tasks: {args.suite} has tasks 0..{n - 1}")
+    return args
+
+
+def record_episode(sim: LiberoTask, expert: PickPlaceExpert, seed: int, args: argparse.Namespace) -> dict:
+    """One attempt of the expert from the placement of `seed`: its frames (encoded images,
+    states, actions) and whether and when it succeeded."""
+    obs = sim.reset_random(seed)
+    expert.reset(obs)
+    images: dict[str, list[bytes]] = {k: [] for c in CAMERA_NAMES.values() for k in (image_key(c), depth_key(c))}
+    states, actions, first_success = [], [], None
+    for step in range(SUITES[args.suite]):
+        rgb, depth = sim.cameras(obs)
+        for cam, name in CAMERA_NAMES.items():
+            images[image_key(name)].append(encode_png(rgb[cam]))
+            images[depth_key(name)].append(encode_png(depth_to_millimetres(depth[cam])))
+        action = expert.action(obs)
+        states.append(libero_state(obs))
+        actions.append(action.astype(np.float32))
+        obs, success = sim.step(action)
+        if success and first_success is None:
+            first_success = step + 1
+        if first_success is not None and step + 1 >= first_success + args.after_success:
+            break
+    return {"images": images, "state": np.stack(states), "action": np.stack(actions),
+            "success": first_success is not None, "first_success_step": first_success}
+
+
+def run_task(job: tuple[int, argparse.Namespace]) -> dict:
+    """All attempts at one task, until --episodes-per-task succeed or the attempts run out."""
+    task_id, args = job
+    kept, attempts, started = [], [], time.perf_counter()
+    with LiberoTask(args.suite, task_id, args.image_size) as sim:
+        expert = PickPlaceExpert(sim)
+        info, cameras = sim.info, sim.camera_info
+        max_attempts = args.max_attempts_per_episode * args.episodes_per_task
+        while len(kept) < args.episodes_per_task and len(attempts) < max_attempts:
+            seed = args.seed + len(attempts)
+            t0 = time.perf_counter()
+            ep = record_episode(sim, expert, seed, args)
+            attempts.append({"task_id": task_id, "seed": seed, "success": ep["success"], "steps": len(ep["action"]),
+                             "first_success_step": ep["first_success_step"], "wall_s": time.perf_counter() - t0})
+            if ep["success"]:
+                kept.append(ep)
+            print(f"task {task_id:>2} seed {seed:>5}  {'success' if ep['success'] else 'FAIL   '}  "
+                  f"{len(ep['action']):>3} steps  {time.perf_counter() - t0:5.1f} s"
+                  f"{'' if ep['success'] else f'  (dropped; the expert ended in phase {expert.phase_name})'}",
+                  flush=True)
+    return {"task_id": task_id, "instruction": info.instruction, "name": info.name, "cameras": cameras,
+            "kept": kept, "attempts": attempts, "wall_s": time.perf_counter() - started}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    size = args.image_size
+    features = {"action": vector_feature(ACTION_NAMES), STATE_KEY: vector_feature(STATE_NAMES)}
+    for name in CAMERA_NAMES.values():
+        features[image_key(name)] = image_feature(size, size, 3)
+        features[depth_key(name)] = image_feature(size, size, 1, depth_scale=DEPTH_SCALE)
+    for feature in features.values():
+        feature["fps"] = float(FPS)  # as LeRobot's LIBERO set
+    try:
+        writer = LeRobotWriter(args.out, FPS, features, robot_type="panda", file_size_mb=args.file_size_mb)
+    except FileExistsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"writing {args.suite} tasks {args.tasks} x {args.episodes_per_task} episodes to {args.out} "
+          f"({size}x{size}, {FPS} fps, {args.workers} workers)", flush=True)
+    started = time.perf_counter()
+    per_task, attempts, cameras = {}, [], None
+    jobs = [(t, args) for t in args.tasks]
+    try:
+        pool = multiprocessing.get_context("spawn").Pool(args.workers) if args.workers > 1 else None
+        results = pool.imap(run_task, jobs) if pool else map(run_task, jobs)
+        for result in results:  # in task order, so the dataset does not depend on --workers
+            cameras = cameras or result["cameras"]
+            indices = [writer.add_episode(result["instruction"], {"action": ep["action"], STATE_KEY: ep["state"]},
+                                          ep["images"]) for ep in result["kept"]]
+            tries = result["attempts"]
+            successes = sum(a["success"] for a in tries)
+            firsts = [a["first_success_step"] for a in tries if a["success"]]
+            per_task[str(result["task_id"])] = {
+                "instruction": result["instruction"], "attempts": len(tries), "successes": successes,
+                "expert_success_rate": successes / len(tries), "kept": len(indices),
+                "episode_indices": indices, "mean_steps_to_success": float(np.mean(firsts)) if firsts else None,
+                "seeds": [args.seed, args.seed + len(tries) - 1], "gave_up": len(indices) < args.episodes_per_task,
+                "wall_s": result["wall_s"]}
+            attempts += tries
+            if len(indices) < args.episodes_per_task:
+                print(f"warning: task {result['task_id']}: only {len(indices)} successful episodes in {len(tries)} "
+                      f"attempts", file=sys.stderr)
+        if pool:
+            pool.close()
+            pool.join()
+        wall = time.perf_counter() - started
+        if not writer.episodes:
+            writer.abort()
+            print(f"error: the expert succeeded in none of {len(attempts)} attempts; nothing written", file=sys.stderr)
+            return 1
+        recorded = sum(a["steps"] for a in attempts)
+        camera_meta = {
+            "cameras": [{"name": c.name, "image": image_key(CAMERA_NAMES[c.name]), "depth": depth_key(CAMERA_NAMES[c.name]),
+                         "fovy_deg": c.fovy_deg, "intrinsics": c.intrinsics(), "height": c.height, "width": c.width,
+                         "upright": True, "mirrored_left_right": True} for c in cameras],
+            "depth": {"unit": "millimetres (uint16 PNG)", "depth_scale": DEPTH_SCALE, "max_depth_m": MAX_DEPTH_M,
+                      "note": "planar depth from MuJoCo's z-buffer, turned upright as the images"},
+        }
+        settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+        generation = {"settings": settings, "per_task": per_task, "attempts": attempts,
+                      "timing": {"wall_s": wall, "frames_kept": writer.total_frames, "frames_recorded": recorded,
+                                 "s_per_recorded_frame": wall / recorded}}
+        root = writer.finish({"gaussvla_cameras.json": camera_meta, "gaussvla_generation.json": generation})
+    except BaseException:
+        writer.abort()
+        raise
+    size_mb = sum(f.stat().st_size for f in root.rglob("*") if f.is_file()) / 1e6
+    print(f"\nwrote {root}: {len(writer.episodes)} episodes, {writer.total_frames} frames, {size_mb:.1f} MB")
+    print("expert success (successes/attempts):")
+    for tid, s in per_task.items():
+        print(f"  task {tid:>2} {s['successes']}/{s['attempts']} ({100 * s['expert_success_rate']:.0f}%), kept {s['kept']}"
+              f"{'  GAVE UP' if s['gave_up'] else ''}  {s['instruction']}")
+    print(f"time {wall:.1f} s: {1e3 * wall / recorded:.0f} ms per recorded frame")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
