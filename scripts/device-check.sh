@@ -29,7 +29,7 @@ REPORT=${REPORT:-docs/benchmarks-gpu.md}
 LOGS=$(mktemp -d)
 MD=$LOGS/md
 mkdir -p "$MD"
-# $OUT (where a device tool collects files) gets the logs and the report: 5 files.
+# $OUT (where a device tool collects files) gets the logs and the report: 6 files.
 trap 'if [ -n "${OUT:-}" ]; then cp "$LOGS"/*.log "$LOGS"/*.md "$OUT"/ 2>/dev/null || true; fi; rm -rf "$LOGS"' EXIT
 
 # The binary, or its xz-compressed copy (what is carried: 12 MB against 81), unpacked here.
@@ -93,6 +93,10 @@ if [ "${QUICK:-0}" != 1 ]; then
     "$BIN" bench --device "$DEVICE" --only sample,train,scan --sample-batch 1 --train-batch 64 --iters 10 \
         --markdown "$MD/bench-64.md" 2>&1 | tee "$LOGS/bench-64.log" || echo "device-check.sh: bench-64 failed (see its log)" >&2
     BENCH_FILES+=("$MD/bench-64.md")
+    echo "== bench: sampling at batch 1 with bf16 weights and activations"
+    "$BIN" bench --device "$DEVICE" --only sample --sample-batch 1 --dtype bf16 --iters 10 \
+        --markdown "$MD/bench-bf16.md" 2>&1 | tee "$LOGS/bench-bf16.log" || echo "device-check.sh: bench-bf16 failed (see its log)" >&2
+    BENCH_FILES+=("$MD/bench-bf16.md")
     echo "== bench: training (batch 256)"
     "$BIN" bench --device "$DEVICE" --only train --train-batch 256 --iters 5 \
         --markdown "$MD/bench-256.md" 2>&1 | tee "$LOGS/bench-256.log" || echo "device-check.sh: bench-256 failed (see its log)" >&2
@@ -119,6 +123,7 @@ T2=$(date +%s)
         case $(basename "$f" .md) in
             bench-64) echo "## Sampling at batch 1, a training step at batch 64, the scan (\`paper\`)" ;;
             bench-256) echo "## A training step at batch 256 (\`paper\`)" ;;
+            bench-bf16) echo "## Sampling at batch 1 in bf16 (\`paper\`)" ;;
             *) echo "## Frozen encoders at their released sizes (random weights)" ;;
         esac
         echo

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use candle_core::{Device, Var};
-use gaussvla_model::checkpoint::{policy_from_weights, write_text_atomic};
+use gaussvla_model::checkpoint::{policy_from_weights_as, write_text_atomic};
 use gaussvla_model::flops::{observation_flops, sampling_flops, velocity_flops};
 use gaussvla_model::init::initial_weights;
 use gaussvla_model::ops::scan::{selective_scan, selective_scan_reference};
@@ -43,6 +43,10 @@ pub struct BenchArgs {
     markdown: Option<PathBuf>,
     #[command(flatten)]
     pub device: crate::DeviceArg,
+    /// The weights' dtype in the sampling benchmark (bf16: activations in bf16, the fused ops
+    /// and the Euler state in f32).
+    #[arg(long, value_enum, default_value_t = crate::SaveDtype::F32)]
+    pub dtype: crate::SaveDtype,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -125,7 +129,7 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
     if wants("sample") {
         let start = md.len();
         let weights = initial_weights(&cfg, 0, device)?;
-        let model = policy_from_weights(&cfg, &weights, device)?;
+        let model = policy_from_weights_as(&cfg, &weights, device, args.dtype.dtype())?;
         let sb = args.sample_batch.max(1);
         let inputs = random_inputs(&cfg, sb, 1, device)?;
         let noise = random_normal(&[sb, cfg.horizon, cfg.action_dim], 2, device)?;
@@ -149,8 +153,9 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         let sbf = sb as f64; // FLOPs below are per sample
         writeln!(
             md,
-            "### Sampling: batch {sb}, {} Euler steps (observation encoded once)\n",
-            cfg.euler_steps
+            "### Sampling: batch {sb}, {} Euler steps (observation encoded once), {:?} weights\n",
+            cfg.euler_steps,
+            args.dtype.dtype()
         )?;
         writeln!(md, "| component | median ms | share | GFLOP | GFLOP/s |\n|---|---|---|---|---|")?;
         for (i, c) in Component::ALL.iter().enumerate() {
@@ -481,6 +486,7 @@ fn encoder_benchmarks(iters: usize, device: &Device) -> Result<String> {
     let pixels = random_normal(&[1, 3, 224, 224], 5, device)?;
     let s = time_it(iters, || {
         siglip.encoder.forward(&pixels)?;
+        device.synchronize()?;
         Ok(())
     })?;
     writeln!(
@@ -497,6 +503,7 @@ fn encoder_benchmarks(iters: usize, device: &Device) -> Result<String> {
         let pixels = random_normal(&[1, 3, 518, 518], 6, device)?;
         let s = time_it(iters, || {
             depth.encoder.forward(&pixels)?;
+            device.synchronize()?;
             Ok(())
         })?;
         writeln!(
@@ -510,6 +517,7 @@ fn encoder_benchmarks(iters: usize, device: &Device) -> Result<String> {
     let ids = vec![vec![0u32; 77]];
     let s = time_it(iters, || {
         clip.encoder.forward(&ids)?;
+        device.synchronize()?;
         Ok(())
     })?;
     writeln!(

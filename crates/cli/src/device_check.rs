@@ -18,7 +18,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
-use gaussvla_model::checkpoint::{policy_from_weights, write_text_atomic};
+use gaussvla_model::checkpoint::{policy_from_weights, policy_from_weights_as, write_text_atomic};
 use gaussvla_model::init::initial_weights;
 use gaussvla_model::ops;
 use gaussvla_model::synthetic::{random_inputs, random_normal};
@@ -53,6 +53,9 @@ const TOL_F32: f32 = 1e-4;
 const TOL_BF16: f32 = 5e-2;
 /// Whole-model comparisons: many ops deep, reductions in another order.
 const TOL_MODEL: f32 = 1e-3;
+/// The whole policy sampled with bf16 weights and activations against f32 (measured on the
+/// CPU: 3.3e-2 for `paper`, 2.5e-3 for `tiny`).
+const TOL_MODEL_BF16: f32 = 1e-1;
 
 struct Row {
     check: String,
@@ -258,6 +261,15 @@ fn check_models(rows: &mut Vec<Row>, dev: &Device, presets: &[String], batch: us
             ),
             error: rel_error(&got, &want)?,
             tol: TOL_MODEL,
+        });
+        // bf16 inference (weights and activations in bf16; fused ops and the Euler state in
+        // f32) against f32 on the CPU: what bf16 costs in accuracy.
+        let model = policy_from_weights_as(&cfg, &on_dev, dev, DType::BF16)?;
+        let got = model.sample(&random_inputs(&cfg, batch, 1, dev)?, &noise.to_device(dev)?)?;
+        rows.push(Row {
+            check: format!("`{preset}`: sampling with bf16 weights and activations, against f32"),
+            error: rel_error(&got, &want)?,
+            tol: TOL_MODEL_BF16,
         });
         // Training loss and the gradient of every parameter.
         let schedule = LrSchedule { peak: 1e-4, warmup_steps: 1, total_steps: 10, floor_fraction: 0.1 };

@@ -26,9 +26,18 @@ struct Cli {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
-enum SaveDtype {
+pub enum SaveDtype {
     F32,
     Bf16,
+}
+
+impl SaveDtype {
+    pub fn dtype(self) -> DType {
+        match self {
+            SaveDtype::F32 => DType::F32,
+            SaveDtype::Bf16 => DType::BF16,
+        }
+    }
 }
 
 #[derive(clap::Args)]

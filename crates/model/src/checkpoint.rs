@@ -197,6 +197,17 @@ pub fn policy_from_weights(
     weights: &HashMap<String, Tensor>,
     device: &Device,
 ) -> Result<GaussVla> {
-    let vb = VarBuilder::from_tensors(weights.clone(), DType::F32, device);
+    policy_from_weights_as(cfg, weights, device, DType::F32)
+}
+
+/// [`policy_from_weights`] with the weights cast to `dtype` (bf16 or f16 for inference; the
+/// fused ops compute in f32, and sampling keeps its Euler state in f32).
+pub fn policy_from_weights_as(
+    cfg: &GaussVlaConfig,
+    weights: &HashMap<String, Tensor>,
+    device: &Device,
+    dtype: DType,
+) -> Result<GaussVla> {
+    let vb = VarBuilder::from_tensors(weights.clone(), dtype, device);
     Ok(GaussVla::new(cfg, vb)?)
 }

@@ -122,11 +122,13 @@ impl GaussianSpatialTokenizer {
         let freqs: Vec<f32> =
             (0..bands).map(|l| (2f64.powi(l as i32) * std::f64::consts::PI) as f32).collect();
         let freqs = Tensor::from_vec(freqs, (bands, 1), mu.device())?;
-        let args = mu.unsqueeze(mu.rank() - 1)?.broadcast_mul(&freqs)?; // (…, L, 3)
+        // In f32 whatever μ's dtype: 2^{L−1}·π·μ in bf16 would be off by radians.
+        let mu32 = mu.to_dtype(candle_core::DType::F32)?;
+        let args = mu32.unsqueeze(mu.rank() - 1)?.broadcast_mul(&freqs)?; // (…, L, 3)
         let enc = Tensor::stack(&[args.sin()?, args.cos()?], args.rank() - 1)?; // (…, L, 2, 3)
         let mut dims = mu.dims().to_vec();
         *dims.last_mut().expect("μ has a last axis") = 6 * bands;
-        enc.reshape(dims)
+        enc.reshape(dims)?.to_dtype(mu.dtype())
     }
 }
 

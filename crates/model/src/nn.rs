@@ -184,7 +184,9 @@ impl TimeMlp {
 
     /// (B) flow times → (B, w) embeddings.
     pub fn forward(&self, tau: &Tensor) -> Result<Tensor> {
-        let emb = sincos_embedding(tau, self.width)?;
+        // sincos in f32 (1000·τ in bf16 would be off by radians), then the weights' dtype.
+        let emb = sincos_embedding(&tau.to_dtype(candle_core::DType::F32)?, self.width)?
+            .to_dtype(self.fc1.weight().dtype())?;
         self.fc2.forward(&self.fc1.forward(&emb)?.silu()?)
     }
 }

@@ -97,6 +97,9 @@ pub struct GaussVla {
     decoder: ActionDecoder,
     velocity_head: Linear,
     cot_head: Option<Linear>,
+    /// The weights' dtype (f32; bf16 or f16 for inference): inputs are cast to it, and the
+    /// Euler state and sampled actions stay f32.
+    dtype: candle_core::DType,
 }
 
 impl GaussVla {
@@ -123,6 +126,7 @@ impl GaussVla {
             decoder: ActionDecoder::new(cfg, vb.pp("decoder"))?,
             velocity_head: linear(cfg.d_model, cfg.action_dim, vb.pp("velocity_head"))?,
             cot_head,
+            dtype: vb.dtype(),
         })
     }
 
@@ -130,13 +134,41 @@ impl GaussVla {
         &self.cfg
     }
 
+    /// The dtype the weights (and activations) are in.
+    pub fn dtype(&self) -> candle_core::DType {
+        self.dtype
+    }
+
+    /// `inputs` in the weights' dtype (a no-op for f32).
+    fn cast_inputs(&self, inputs: &PolicyInputs) -> Result<PolicyInputs> {
+        let d = self.dtype;
+        let cast = |t: &Tensor| t.to_dtype(d);
+        Ok(PolicyInputs {
+            semantic: cast(&inputs.semantic)?,
+            depth: cast(&inputs.depth)?,
+            // The rays are computed from the intrinsics in f64 and cast where they are used.
+            intrinsics: inputs.intrinsics.clone(),
+            language: cast(&inputs.language)?,
+            proprio: inputs.proprio.as_ref().map(cast).transpose()?,
+            extrinsics: inputs.extrinsics.as_ref().map(cast).transpose()?,
+        })
+    }
+
     /// Everything that depends only on the observation: visual tokens, the DA-CoT context, the
     /// embedded observation tokens and their first-layer projections.
     pub fn observe(&self, inputs: &PolicyInputs) -> Result<ObservationCache> {
+        let cast;
+        let inputs = if self.dtype == candle_core::DType::F32 {
+            inputs
+        } else {
+            cast = self.cast_inputs(inputs)?;
+            &cast
+        };
         let (visual_tokens, gst) = match &self.visual {
             VisualTokenizer::Gst(gst) => {
                 let out = timed(Component::Gst, || {
-                    let rays = patch_rays(&inputs.intrinsics, self.cfg.patch_grid(), self.cfg.patch_size)?;
+                    let rays = patch_rays(&inputs.intrinsics, self.cfg.patch_grid(), self.cfg.patch_size)?
+                        .to_dtype(self.dtype)?;
                     gst.forward(&inputs.semantic, &inputs.depth, &rays, inputs.extrinsics.as_ref())
                 })?;
                 (out.tokens.clone(), Some(out))
@@ -226,9 +258,11 @@ impl GaussVla {
     pub fn sample(&self, inputs: &PolicyInputs, noise: &Tensor) -> Result<Tensor> {
         let obs = self.observe(inputs)?;
         let batch = noise.dim(0)?;
-        flow::euler_sample(noise, self.cfg.euler_steps, |z, tau| {
+        // The Euler state and τ stay f32 whatever the weights' dtype.
+        let noise = noise.to_dtype(candle_core::DType::F32)?;
+        flow::euler_sample(&noise, self.cfg.euler_steps, |z, tau| {
             let tau = Tensor::full(tau as f32, batch, noise.device())?;
-            Ok(self.velocity(&obs, z, &tau)?.velocity)
+            self.velocity(&obs, &z.to_dtype(self.dtype)?, &tau)?.velocity.to_dtype(candle_core::DType::F32)
         })
     }
 }

@@ -319,3 +319,30 @@ fn the_paper_configuration_runs_at_full_size() -> Result<()> {
     }
     Ok(())
 }
+
+/// bf16 inference (weights and activations in bf16, the fused ops and the Euler state in f32)
+/// samples what f32 samples, within bf16's precision, for every variant's token path.
+#[test]
+fn bf16_sampling_is_close_to_f32() -> candle_core::Result<()> {
+    use candle_core::{DType, Device};
+    use gaussvla_model::checkpoint::{policy_from_weights, policy_from_weights_as};
+    use gaussvla_model::init::initial_weights;
+    use gaussvla_model::synthetic::{random_inputs, random_normal};
+    let dev = Device::Cpu;
+    for set in [&[][..], &["visual_tokens=flat2d"], &["gst_frame=world", "proprio_dim=3"]] {
+        let mut cfg = gaussvla_model::GaussVlaConfig::tiny();
+        cfg.set_all(&set.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap();
+        let weights = initial_weights(&cfg, 0, &dev)?;
+        let inputs = random_inputs(&cfg, 2, 1, &dev)?;
+        let noise = random_normal(&[2, cfg.horizon, cfg.action_dim], 2, &dev)?;
+        let f32_actions = policy_from_weights(&cfg, &weights, &dev).unwrap().sample(&inputs, &noise)?;
+        let model = policy_from_weights_as(&cfg, &weights, &dev, DType::BF16).unwrap();
+        assert_eq!(model.dtype(), DType::BF16);
+        let bf16_actions = model.sample(&inputs, &noise)?;
+        assert_eq!(bf16_actions.dtype(), DType::F32);
+        let diff = (&bf16_actions - &f32_actions)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        let scale = f32_actions.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?.max(1.0);
+        assert!(diff / scale < 5e-2, "{set:?}: bf16 against f32 {diff} (scale {scale})");
+    }
+    Ok(())
+}

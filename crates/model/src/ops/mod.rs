@@ -63,14 +63,14 @@ pub use norm::{layer_norm, rms_norm};
 pub use scan::selective_scan;
 pub use softmax::softmax_last_dim;
 
-/// The dtype a fused op returns for `t`, or `None` where the op falls back to tensor ops: f32
-/// on the CPU; f32, bf16 and f16 on CUDA (computed in f32 with f32 accumulation and state, the
-/// result cast back).
+/// The dtype a fused op returns for `t`, or `None` where the op falls back to tensor ops: f32,
+/// bf16 and f16 on the CPU and on CUDA (bf16 and f16 computed in f32 with f32 accumulation and
+/// state, the result cast back).
 pub(crate) fn fused_dtype(t: &Tensor) -> Option<candle_core::DType> {
     use candle_core::DType;
     match t.dtype() {
         DType::F32 if t.device().is_cpu() || t.device().is_cuda() => Some(DType::F32),
-        d @ (DType::BF16 | DType::F16) if t.device().is_cuda() => Some(d),
+        d @ (DType::BF16 | DType::F16) if t.device().is_cpu() || t.device().is_cuda() => Some(d),
         _ => None,
     }
 }
