@@ -11,7 +11,10 @@
 #   2. `gaussvla bench --device cuda`: sampling at batch 1 with the per-component breakdown,
 #      training steps at batch 64 and 256, the scan alone, the frozen encoders at their
 #      released sizes (random weights);
-#   3. writes docs/benchmarks-gpu.md (and copies it and the logs to $OUT when that is set).
+#   3. `gaussvla train --device cuda` on a generated dataset (the `tiny` model, 40 steps), then
+#      `gaussvla loadtest --device cuda` against a server of that run on the GPU: the training
+#      loop, checkpoints and the server's path on the device, and the server's latency;
+#   4. writes docs/benchmarks-gpu.md (and copies it and the logs to $OUT when that is set).
 #
 # Carry dist/cuda/gaussvla.xz alone (12 MB; the tree without target/ and the venvs is ~7 MB).
 # The binary links CUDA 13's libcudart, libcublas (with libcublasLt) and libcurand; this
@@ -29,7 +32,7 @@ REPORT=${REPORT:-docs/benchmarks-gpu.md}
 LOGS=$(mktemp -d)
 MD=$LOGS/md
 mkdir -p "$MD"
-# $OUT (where a device tool collects files) gets the logs and the report: 6 files.
+# $OUT (where a device tool collects files) gets the logs and the report: 7 files.
 trap 'if [ -n "${OUT:-}" ]; then cp "$LOGS"/*.log "$LOGS"/*.md "$OUT"/ 2>/dev/null || true; fi; rm -rf "$LOGS"' EXIT
 
 # The binary, or its xz-compressed copy (what is carried: 12 MB against 81), unpacked here.
@@ -72,6 +75,43 @@ if ldd "$BIN" | grep -q "not found"; then
     exit 1
 fi
 
+# Generated data → `train --device` → `loadtest --device` (a server of the run on the device).
+serve_check() {
+    local w=$1
+    mkdir -p "$w"
+    "$BIN" dataset generate "$w/data" --episodes 8 --frames 10 --image-size 56
+    cat > "$w/train.toml" <<'TOML'
+[model]
+preset = "tiny"
+[data]
+root = "data"
+action = "action"
+val_fraction = 0.25
+[[data.cameras]]
+image = "observation.images.top"
+depth = "observation.images.top_depth"
+depth_scale = 0.001
+fovy_deg = 60
+[[data.cameras]]
+image = "observation.images.side"
+flip = "rotate180"
+depth = "observation.images.side_depth"
+depth_scale = 0.001
+fovy_deg = 60
+[train]
+output_dir = "run"
+steps = 40
+batch_size = 16
+lr = 2e-3
+warmup_steps = 5
+log_every = 10
+val_every = 40
+checkpoint_every = 40
+TOML
+    "$BIN" train --device "$DEVICE" --config "$w/train.toml"
+    "$BIN" loadtest --device "$DEVICE" --checkpoint "$w/run" --clients 2 --requests 100 --duration-s 60
+}
+
 GPU=$(nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | head -n 1)
 echo "== $GPU; $($BIN --version); libraries from $LIBDIRS"
 T0=$(date +%s)
@@ -105,6 +145,11 @@ if [ "${QUICK:-0}" != 1 ]; then
     "$BIN" bench --device "$DEVICE" --only encoders --iters 10 \
         --markdown "$MD/bench-encoders.md" 2>&1 | tee "$LOGS/bench-encoders.log" || echo "device-check.sh: bench-encoders failed (see its log)" >&2
     BENCH_FILES+=("$MD/bench-encoders.md")
+    echo "== train on the GPU (tiny, generated data), then a server on the GPU under load"
+    serve_check "$LOGS/serve-run" > "$LOGS/train-serve.log" 2>&1 || echo "device-check.sh: train/serve failed (see its log)" >&2
+    cat "$LOGS/train-serve.log"
+    { echo '```'; grep -E "^steps|^validation|latency|requests|p50|p99|errors" "$LOGS/train-serve.log" || true; echo '```'; } > "$MD/serve.md"
+    BENCH_FILES+=("$MD/serve.md")
 fi
 T2=$(date +%s)
 
@@ -124,6 +169,7 @@ T2=$(date +%s)
             bench-64) echo "## Sampling at batch 1, a training step at batch 64, the scan (\`paper\`)" ;;
             bench-256) echo "## A training step at batch 256 (\`paper\`)" ;;
             bench-bf16) echo "## Sampling at batch 1 in bf16 (\`paper\`)" ;;
+            serve) echo "## Training and serving on the GPU (\`tiny\`, generated data; the server under 2 clients)" ;;
             *) echo "## Frozen encoders at their released sizes (random weights)" ;;
         esac
         echo

@@ -191,6 +191,9 @@ pub struct LoadtestArgs {
     /// The checkpoint whose data config shapes the requests (random images, depth 1 m).
     #[arg(long)]
     checkpoint: PathBuf,
+    /// Where the server started here (without --url) runs the policy.
+    #[command(flatten)]
+    device: crate::DeviceArg,
     /// Server to load (`ws://host:port`); without it, one is started here on a free port.
     #[arg(long)]
     url: Option<String>,
@@ -226,7 +229,8 @@ pub struct LoadtestArgs {
 
 pub fn loadtest(args: LoadtestArgs) -> Result<()> {
     anyhow::ensure!(args.clients >= 1 && args.requests >= 1, "--clients and --requests must be at least 1");
-    let policy = ServedPolicy::load(&args.checkpoint, 0, None)?;
+    let device = if args.url.is_some() { candle_core::Device::Cpu } else { args.device.open()? };
+    let policy = ServedPolicy::load_on(&args.checkpoint, 0, None, None, &device)?;
     let size = args.image_size.unwrap_or(policy.config.image_size);
     let mut request = Vec::new();
     rmpv::encode::write_value(&mut request, &policy.observation.example_request(size, "load test", 0))?;
