@@ -210,7 +210,27 @@ fn check_ops(rows: &mut Vec<Row>, dev: &Device) -> Result<()> {
         false,
     )?;
     rows.push(adamw_case(dev)?);
+    rows.push(ema_case(dev)?);
     Ok(())
+}
+
+/// Three EMA updates (on a GPU the shadow stays there) of the same parameters on both devices.
+fn ema_case(dev: &Device) -> Result<Row> {
+    let run = |device: &Device| -> Result<Tensor> {
+        let p = Var::from_tensor(&randn(&[500], 40)?.to_device(device)?)?;
+        let params = vec![("p".to_string(), p.clone())];
+        let mut ema = gaussvla_train::Ema::new(
+            0.9,
+            &std::collections::HashMap::from([("p".to_string(), p.as_tensor().clone())]),
+        )?;
+        for i in 0..3 {
+            p.set(&randn(&[500], 41 + i)?.to_device(device)?)?;
+            ema.update(&params)?;
+        }
+        Ok(ema.weights(&Device::Cpu)?["p"].clone())
+    };
+    let (want, got) = (run(&Device::Cpu)?, run(dev)?);
+    Ok(Row { check: "EMA of the weights, 3 updates".into(), error: rel_error(&got, &want)?, tol: TOL_F32 })
 }
 
 /// Five AdamW steps (clipping on) of the same parameters and gradients on both devices.
