@@ -5,7 +5,8 @@ the training seeds, the overall rate of each seed, and the difference of each va
 first with a 95% interval (Newcombe's method from the two Wilson intervals; it counts episodes
 as independent, so it covers evaluation noise, not the spread between training seeds, which
 the per-seed rates show). Reads RUNS/NAME/eval/results.json as python/eval_metaworld.py writes
-it, NAME being the variant for seed 0 and VARIANT-seedS otherwise (as scripts/metaworld.sh).
+it (or python/eval_libero.py: `--eval eval-position` reads RUNS/NAME/eval-position/), NAME being
+the variant for seed 0 and VARIANT-seedS otherwise (as scripts/metaworld.sh and scripts/libero.sh).
 With `--by group` the rows are the difficulty groups (MT50: easy, medium, hard, very_hard),
 each with its difference from the first variant.
 
@@ -45,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=Path, required=True, help="directory holding one subdirectory per variant")
     p.add_argument("--variants", required=True, help="comma-separated variant names; the first is the reference")
     p.add_argument("--seeds", default="0", help="comma-separated training seeds to pool (default 0)")
+    p.add_argument("--eval", default="eval", help="each run's subdirectory holding results.json (default eval)")
     p.add_argument("--out", type=Path, help="also write the table here (markdown)")
     p.add_argument("--by", choices=["task", "group"], default="task", help="rows per task (default) or per difficulty group")
     args = p.parse_args(argv)
@@ -55,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     for v in variants:
         results[v] = []
         for seed in seeds:
-            path = args.runs / (v if seed == 0 else f"{v}-seed{seed}") / "eval" / "results.json"
+            path = args.runs / (v if seed == 0 else f"{v}-seed{seed}") / args.eval / "results.json"
             if not path.is_file():
                 print(f"compare_variants: {path} not found (evaluate variant {v}, seed {seed} first)", file=sys.stderr)
                 return 1
@@ -80,8 +82,13 @@ def main(argv: list[str] | None = None) -> int:
     if len(seeds) > 1:
         per_seed = [" / ".join(f"{r['overall']['rate']:.0%}" for r in results[v]) for v in variants]
         lines.append(f"| seeds {', '.join(map(str, seeds))} | " + " | ".join(per_seed) + " |")
+    normalised = [[r["overall"].get("normalised_to", {}).get("normalised_rate") for r in results[v]] for v in variants]
+    if all(x is not None for n in normalised for x in n):  # LIBERO-PRO: each seed's rate over its unperturbed one
+        lines.append("| normalised | " + " | ".join(" / ".join(f"{x:.2f}" for x in n) for n in normalised) + " |")
     lines.append("")
-    lines.append("Cells: successes/episodes pooled over the seeds (rate, 95% Wilson interval).")
+    lines.append("Cells: successes/episodes pooled over the seeds (rate, 95% Wilson interval)."
+                 + (" Normalised: the rate over the unperturbed evaluation's, per seed (LIBERO-PRO)."
+                    if all(x is not None for n in normalised for x in n) else ""))
     ref = variants[0]
     for v in variants[1:]:
         d, lo, hi = newcombe_difference(*pooled(ref), *pooled(v))

@@ -28,7 +28,9 @@ results, given a results.json of the unperturbed run with --baseline).
 
 Writes DIR/results.json (per task and overall: episodes, successes, rate, 95% Wilson interval;
 settings; server metadata; timing), DIR/results.md and GIFs of the first --videos episodes of
-each task under DIR/videos/; results are rewritten after every task.
+each task under DIR/videos/; results are rewritten after every task, and --resume keeps the
+tasks that DIR/results.json holds complete when its settings are these (a stopped evaluation
+goes on where it stopped).
 
 Example:
     python eval_libero.py --port 8000 --suite libero_spatial --episodes-per-task 50 --out ../runs/libero-eval
@@ -45,10 +47,10 @@ from pathlib import Path
 import numpy as np
 
 from gaussvla_sim.client import close, closed_loop, connect, jsonable
-from gaussvla_sim.libero_env import ACTION_DIM, CAMERAS, FPS, PERTURBATIONS, STATE_DIM, SUITES, LiberoTask
+from gaussvla_sim.libero_env import ACTION_DIM, CAMERAS, FPS, PERTURBATIONS, STATE_DIM, SUITES, LiberoTask, TaskInfo
 from gaussvla_sim.libero_env import libero_state, suite_name, suite_tasks
 from gaussvla_sim.observation import PROMPT_KEY
-from gaussvla_sim.stats import rate_entry, write_gif, write_text_atomic
+from gaussvla_sim.stats import rate_entry, resumable_episodes, write_gif, write_text_atomic
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -67,6 +69,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, required=True, help="output directory (created; results are overwritten)")
     p.add_argument("--videos", type=int, default=2, help="GIFs of the first N episodes of each task (default 2)")
     p.add_argument("--baseline", type=Path, help="results.json of the unperturbed run, to normalise by")
+    p.add_argument("--resume", action="store_true", help="keep the complete tasks of DIR/results.json if its settings match")
     args = p.parse_args(argv)
     if args.episodes_per_task < 1 or args.replan_every < 1 or args.image_size < 16 or args.videos < 0:
         p.error("need --episodes-per-task >= 1, --replan-every >= 1, --image-size >= 16, --videos >= 0")
@@ -134,10 +137,14 @@ def run_episode(sim: LiberoTask, client, layout: RequestLayout, episode: int, ar
     return result
 
 
+def settings_of(args: argparse.Namespace) -> dict:
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+
+
 def write_results(args: argparse.Namespace, metadata: dict, tasks: dict, episodes: list[dict],
                   latencies: list[float], started: float, complete: bool) -> dict:
     per_task = {}
-    for tid, info in tasks.items():
+    for tid, info in sorted(tasks.items()):
         eps = [e for e in episodes if e["task_id"] == tid]
         if eps:
             per_task[str(tid)] = {"name": info.name, "instruction": info.instruction,
@@ -151,7 +158,7 @@ def write_results(args: argparse.Namespace, metadata: dict, tasks: dict, episode
     lat = np.asarray(latencies) * 1e3
     results = {
         "complete": complete,
-        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        "settings": settings_of(args),
         "server_metadata": metadata,
         "per_task": per_task,
         "overall": overall,
@@ -186,15 +193,22 @@ def main(argv: list[str] | None = None) -> int:
     print(f"connected to {args.host}:{args.port}; evaluating {args.benchmark}: images {layout.images}, "
           f"depth {layout.depths or 'not sent'}, state {layout.state or 'not sent'}", flush=True)
     started = time.perf_counter()
-    episodes, latencies, tasks = [], [], {}
     task_ids = None if args.tasks == "all" else [int(t) for t in args.tasks.split(",") if t.strip()]
     n_tasks = suite_tasks(args.benchmark)
     task_ids = task_ids if task_ids is not None else list(range(n_tasks))
     if not task_ids or any(not 0 <= t < n_tasks for t in task_ids):
         print(f"error: --tasks {args.tasks}: {args.benchmark} has tasks 0..{n_tasks - 1}", file=sys.stderr)
         return 2
-    results = None
+    episodes = resumable_episodes(args.out / "results.json", settings_of(args), "task_id", task_ids,
+                                  args.episodes_per_task) if args.resume else []
+    latencies, tasks, results = [], {}, None
+    if episodes:
+        old = json.loads((args.out / "results.json").read_text())["per_task"]
+        for tid in {e["task_id"] for e in episodes}:
+            tasks[tid] = TaskInfo(args.benchmark, tid, old[str(tid)]["name"], old[str(tid)]["instruction"], 0)
     for tid in task_ids:
+        if tid in tasks:
+            continue
         try:
             sim = LiberoTask(args.benchmark, tid, args.image_size, args.seed)
         except ValueError as e:
@@ -214,7 +228,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"task {tid:>2} ep {k:>3}  {'success' if ep['success'] else 'FAIL   '}  {ep['steps']:>3} steps  "
                       f"{len(ep['latencies']):>3} requests  {time.perf_counter() - t0:6.1f} s", flush=True)
         results = write_results(args, metadata, tasks, episodes, latencies, started,
-                                complete=tid == task_ids[-1])
+                                complete=set(task_ids) <= set(tasks))
+    if results is None:  # every task was resumed
+        results = write_results(args, metadata, tasks, episodes, latencies, started, complete=True)
     close(client)
     print()
     print((args.out / "results.md").read_text())

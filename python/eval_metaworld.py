@@ -60,7 +60,7 @@ from gaussvla_sim.metaworld_env import (
     MetaWorldTask,
 )
 from gaussvla_sim.observation import image_key
-from gaussvla_sim.stats import GIF_SCALE, rate_entry, write_gif
+from gaussvla_sim.stats import GIF_SCALE, rate_entry, resumable_episodes, write_gif
 from gaussvla_sim.tasks import GROUPS, TASKS
 from plot_mt50 import covers_all_groups, draw_chart, markdown_table, run_row
 
@@ -213,38 +213,17 @@ def settings_of(args: argparse.Namespace) -> dict:
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "moves"}
 
 
-# Settings that do not change what an episode does: a resumed run may differ in them.
-RESUME_IGNORES = {"host", "port", "wait_s", "videos", "resume", "out"}
-
-
-def resumable_episodes(args: argparse.Namespace) -> list[dict]:
-    """The episodes of DIR/results.json's complete tasks, when its settings equal these (else
-    none, with a note on why)."""
-    path = args.out / "results.json"
-    if not (args.resume and path.is_file()):
+def resumable(args: argparse.Namespace) -> list[dict]:
+    """With --resume, the episodes of DIR/results.json's complete tasks (stats.resumable_episodes)."""
+    if not args.resume:
         return []
-    try:
-        old = json.loads(path.read_text())
-        settings = settings_of(args)
-        differ = sorted(k for k in set(settings) | set(old["settings"])
-                        if k not in RESUME_IGNORES and settings.get(k) != old["settings"].get(k))
-        episodes = old["episodes"]
-    except (ValueError, KeyError, TypeError) as e:
-        print(f"--resume: {path} is not a results file of this script ({e}); evaluating from the start", flush=True)
-        return []
-    if differ:
-        print(f"--resume: {path} has other settings ({', '.join(differ)}); evaluating from the start", flush=True)
-        return []
-    complete = {t for t in args.tasks if sum(e["task"] == t for e in episodes) == args.episodes_per_task}
-    kept = [e for e in episodes if e["task"] in complete]
-    print(f"--resume: keeping {len(complete)} complete tasks ({len(kept)} episodes) of {path}", flush=True)
-    return kept
+    return resumable_episodes(args.out / "results.json", settings_of(args), "task", args.tasks, args.episodes_per_task)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    kept = resumable_episodes(args)
+    kept = resumable(args)
     done_tasks = {e["task"] for e in kept}
     client = None
     if args.policy == "server":

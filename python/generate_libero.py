@@ -17,6 +17,10 @@ first success (default 0: at it, as LIBERO's demonstrations do) or fails at the 
 limit. Only successful episodes are kept; a task is given up after
 --max-attempts-per-episode × episodes attempts.
 
+Resumable by task: each finished task is saved (atomically) under OUT.parts/ beside OUT; a
+rerun with the same settings keeps those tasks and simulates only the others. The dataset is
+written from the parts at the end, then the parts are removed.
+
 Beside LeRobot's metadata it writes meta/gaussvla_cameras.json (per camera: name, feature keys,
 fovy, K of the stored image, size, the mirror note below) and meta/gaussvla_generation.json
 (settings; per task the attempts, successes, expert success rate, episodes kept, mean steps;
@@ -35,6 +39,9 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing
+import os
+import pickle
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -43,7 +50,7 @@ import numpy as np
 
 from gaussvla_sim.libero_env import FPS, SUITES, LiberoTask, libero_state, suite_tasks
 from gaussvla_sim.libero_expert import PickPlaceExpert
-from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, image_feature, vector_feature
+from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, rgbd_features, vector_feature
 from gaussvla_sim.observation import DEPTH_SCALE, MAX_DEPTH_M, STATE_KEY, depth_key, depth_to_millimetres, image_key
 
 # The public LeRobot LIBERO set's name of each simulator camera.
@@ -130,13 +137,70 @@ def run_task(job: tuple[int, argparse.Namespace]) -> dict:
             "kept": kept, "attempts": attempts, "wall_s": time.perf_counter() - started}
 
 
+# Settings that do not change what a task's episodes are: parts made with other values are kept.
+PART_IGNORES = {"tasks", "workers", "out", "file_size_mb"}
+
+
+def part_settings(args: argparse.Namespace) -> dict:
+    return {k: v for k, v in vars(args).items() if k not in PART_IGNORES}
+
+
+def parts_dir(args: argparse.Namespace) -> Path:
+    return args.out.parent / f"{args.out.name}.parts"
+
+
+def load_part(args: argparse.Namespace, task_id: int) -> dict | None:
+    """The saved result of a task made with these settings, or None."""
+    path = parts_dir(args) / f"task-{task_id:03d}.pkl"
+    if not path.is_file():
+        return None
+    try:
+        with open(path, "rb") as f:
+            part = pickle.load(f)
+    except (OSError, pickle.UnpicklingError, EOFError) as e:
+        print(f"{path}: unreadable ({e}); simulating task {task_id} again", flush=True)
+        return None
+    if part.get("settings") != part_settings(args):
+        print(f"{path}: made with other settings; simulating task {task_id} again", flush=True)
+        return None
+    return part["result"]
+
+
+def run_and_save_task(job: tuple[int, argparse.Namespace]) -> dict:
+    """`run_task`, its result saved atomically under the parts directory."""
+    task_id, args = job
+    result = run_task(job)
+    path = parts_dir(args) / f"task-{task_id:03d}.pkl"
+    tmp = path.with_suffix(f".tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        pickle.dump({"settings": part_settings(args), "result": result}, f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(tmp, path)
+    return result
+
+
+def task_results(args: argparse.Namespace):
+    """Each task's result, in task order: saved parts first, the others simulated (in
+    --workers processes)."""
+    parts_dir(args).mkdir(parents=True, exist_ok=True)
+    saved = {t: load_part(args, t) for t in args.tasks}
+    todo = [(t, args) for t in args.tasks if saved[t] is None]
+    if len(todo) < len(args.tasks):
+        print(f"keeping the saved tasks {[t for t in args.tasks if saved[t] is not None]} of {parts_dir(args)}",
+              flush=True)
+    pool = multiprocessing.get_context("spawn").Pool(args.workers) if args.workers > 1 and todo else None
+    fresh = pool.imap(run_and_save_task, todo) if pool else map(run_and_save_task, todo)
+    for task_id in args.tasks:
+        yield saved[task_id] if saved[task_id] is not None else next(fresh)
+    if pool:
+        pool.close()
+        pool.join()
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     size = args.image_size
-    features = {"action": vector_feature(ACTION_NAMES), STATE_KEY: vector_feature(STATE_NAMES)}
-    for name in CAMERA_NAMES.values():
-        features[image_key(name)] = image_feature(size, size, 3)
-        features[depth_key(name)] = image_feature(size, size, 1, depth_scale=DEPTH_SCALE)
+    features = {"action": vector_feature(ACTION_NAMES), STATE_KEY: vector_feature(STATE_NAMES),
+                **rgbd_features(list(CAMERA_NAMES.values()), size)}
     for feature in features.values():
         feature["fps"] = float(FPS)  # as LeRobot's LIBERO set
     try:
@@ -148,11 +212,8 @@ def main(argv: list[str] | None = None) -> int:
           f"({size}x{size}, {FPS} fps, {args.workers} workers)", flush=True)
     started = time.perf_counter()
     per_task, attempts, cameras = {}, [], None
-    jobs = [(t, args) for t in args.tasks]
     try:
-        pool = multiprocessing.get_context("spawn").Pool(args.workers) if args.workers > 1 else None
-        results = pool.imap(run_task, jobs) if pool else map(run_task, jobs)
-        for result in results:  # in task order, so the dataset does not depend on --workers
+        for result in task_results(args):  # in task order, so the dataset does not depend on --workers
             cameras = cameras or result["cameras"]
             indices = [writer.add_episode(result["instruction"], {"action": ep["action"], STATE_KEY: ep["state"]},
                                           ep["images"]) for ep in result["kept"]]
@@ -169,9 +230,6 @@ def main(argv: list[str] | None = None) -> int:
             if len(indices) < args.episodes_per_task:
                 print(f"warning: task {result['task_id']}: only {len(indices)} successful episodes in {len(tries)} "
                       f"attempts", file=sys.stderr)
-        if pool:
-            pool.close()
-            pool.join()
         wall = time.perf_counter() - started
         if not writer.episodes:
             writer.abort()
@@ -188,18 +246,22 @@ def main(argv: list[str] | None = None) -> int:
         settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
         generation = {"settings": settings, "per_task": per_task, "attempts": attempts,
                       "timing": {"wall_s": wall, "frames_kept": writer.total_frames, "frames_recorded": recorded,
-                                 "s_per_recorded_frame": wall / recorded}}
+                                 "task_s": sum(t["wall_s"] for t in per_task.values()),
+                                 "task_s_per_recorded_frame": sum(t["wall_s"] for t in per_task.values()) / recorded}}
         root = writer.finish({"gaussvla_cameras.json": camera_meta, "gaussvla_generation.json": generation})
     except BaseException:
         writer.abort()
         raise
+    shutil.rmtree(parts_dir(args), ignore_errors=True)
     size_mb = sum(f.stat().st_size for f in root.rglob("*") if f.is_file()) / 1e6
     print(f"\nwrote {root}: {len(writer.episodes)} episodes, {writer.total_frames} frames, {size_mb:.1f} MB")
     print("expert success (successes/attempts):")
     for tid, s in per_task.items():
         print(f"  task {tid:>2} {s['successes']}/{s['attempts']} ({100 * s['expert_success_rate']:.0f}%), kept {s['kept']}"
               f"{'  GAVE UP' if s['gave_up'] else ''}  {s['instruction']}")
-    print(f"time {wall:.1f} s: {1e3 * wall / recorded:.0f} ms per recorded frame")
+    task_s = generation["timing"]["task_s"]
+    print(f"time {wall:.1f} s; the tasks took {task_s:.1f} s of process time in all, "
+          f"{1e3 * task_s / recorded:.0f} ms per recorded frame")
     return 0
 
 

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from gaussvla_sim.cli import add_camera_move_arguments, add_episode_arguments, camera_moves, parse_episode_arguments
-from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, image_feature, vector_feature
+from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, rgbd_features, vector_feature
 from gaussvla_sim.metaworld_env import (
     ACTION_NAMES,
     ENVIRONMENT_STATE_NAMES,
@@ -134,9 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     size = args.image_size
     features = {"action": vector_feature(ACTION_NAMES), STATE_KEY: vector_feature(STATE_NAMES),
                 ENVIRONMENT_STATE_KEY: vector_feature(ENVIRONMENT_STATE_NAMES)}
+    features.update(rgbd_features(args.cameras, size))
     for cam in args.cameras:
-        features[image_key(cam)] = image_feature(size, size, 3)
-        features[depth_key(cam)] = image_feature(size, size, 1, depth_scale=DEPTH_SCALE)
         features[pose_key(cam)] = vector_feature(POSE_NAMES)
     try:
         writer = LeRobotWriter(args.out, FPS, features, robot_type="sawyer", file_size_mb=args.file_size_mb)

@@ -11,6 +11,9 @@
 #     budget): demos → dataset check → training → serve → evaluation → group table and chart;
 #   - a smoke run of the LIBERO evaluator (python/eval_libero.py, its own venv) against a tiny
 #     model trained on a generated set of openpi's LIBERO schema;
+#   - the LIBERO tests (python/tests_libero) and a smoke run of the LIBERO experiment
+#     (scripts/libero.sh): expert demonstration → training → served → evaluated unperturbed and
+#     under a LIBERO-PRO perturbation;
 #   - a smoke run of the moved-camera experiment (scripts/camera-shift.sh) with a world-frame
 #     model: poses recorded → trained → served → evaluated at home and with moved cameras.
 set -euo pipefail
@@ -121,5 +124,33 @@ r = json.load(open(f"{sys.argv[1]}/results.json"))
 assert r["complete"] and r["overall"]["episodes"] == 1 and r["episodes"][0]["steps"] == 10, r["overall"]
 assert r["server_metadata"]["action_dim"] == 7 and len(r["server_metadata"]["cameras"]) == 2
 assert any(f.endswith(".gif") for f in os.listdir(f"{sys.argv[1]}/videos"))
+PY
+echo "== LIBERO tests (python/tests_libero: the expert's geometry, generate_libero.py's resumption)"
+if ! out=$(cd python && .venv-libero/bin/python -m unittest discover -s tests_libero 2>&1); then
+  echo "$out"
+  exit 1
+fi
+echo "$out" | tail -n 3
+if grep -q "skipped" <<< "$out"; then
+  echo "test.sh: LIBERO tests were skipped" >&2
+  exit 1
+fi
+
+echo "== LIBERO experiment smoke run (scripts/libero.sh: one expert demonstration of one task, 10"
+echo "   training steps, one 10-step episode unperturbed and under LIBERO-PRO's position perturbation)"
+GAUSSVLA_BIN=target/debug/gaussvla DEMO_TASKS=0 EPISODES=1 IMAGE_SIZE=32 WORKERS=1 STEPS=10 VARIANTS=gst \
+  EVAL_TASKS=0 EVAL_EPISODES=1 EVAL_MAX_STEPS=10 PERTURBATIONS=position OUT="$smoke/libero-experiment" \
+  PORT=18768 scripts/libero.sh
+python3 - "$smoke/libero-experiment" <<'PY'
+import json, sys
+out = sys.argv[1]
+g = json.load(open(f"{out}/data/meta/gaussvla_generation.json"))
+assert g["per_task"]["0"]["kept"] == 1, g["per_task"]  # the expert solved the task
+info = json.load(open(f"{out}/data/meta/info.json"))
+assert {"observation.images.image", "observation.images.image2_depth", "observation.state", "action"} <= set(info["features"])
+base = json.load(open(f"{out}/gst/eval/results.json"))
+moved = json.load(open(f"{out}/gst/eval-position/results.json"))
+assert base["complete"] and moved["complete"] and moved["settings"]["perturbation"] == "position", moved["settings"]
+assert "normalised_to" in moved["overall"] and base["server_metadata"]["cameras"][0]["reads_depth"]
 PY
 echo "test.sh: all tests passed"

@@ -66,6 +66,18 @@ def image_feature(height: int, width: int, channels: int, depth_scale: float | N
     }
 
 
+def rgbd_features(cameras: list[str], size: int) -> dict[str, dict]:
+    """Per camera its RGB image feature (`observation.images.{camera}`) and its depth map
+    (`…_depth`, uint16 millimetres), square images of side `size`."""
+    from gaussvla_sim.observation import DEPTH_SCALE, depth_key, image_key
+
+    features = {}
+    for camera in cameras:
+        features[image_key(camera)] = image_feature(size, size, 3)
+        features[depth_key(camera)] = image_feature(size, size, 1, depth_scale=DEPTH_SCALE)
+    return features
+
+
 def vector_feature(names: list[str]) -> dict:
     """A float32 vector feature of info.json."""
     return {"dtype": "float32", "shape": [len(names)], "names": names}

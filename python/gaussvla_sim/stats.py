@@ -3,7 +3,9 @@ evaluators and comparison scripts write."""
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -61,3 +63,30 @@ def write_text_atomic(path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
     tmp.replace(path)
+
+
+# Settings of an evaluator that do not change what an episode does: a resumed run may differ in them.
+RESUME_IGNORES = frozenset({"host", "port", "wait_s", "videos", "resume", "out", "baseline"})
+
+
+def resumable_episodes(path: Path, settings: dict, task_key: str, tasks: list, episodes_per_task: int) -> list[dict]:
+    """For an evaluator's --resume: the episodes of the tasks that the results file `path` holds
+    complete (`episodes_per_task` episodes whose `task_key` is the task), when its settings equal
+    `settings` but for RESUME_IGNORES; else none, with a note on why."""
+    if not path.is_file():
+        return []
+    try:
+        old = json.loads(path.read_text())
+        differ = sorted(k for k in set(settings) | set(old["settings"])
+                        if k not in RESUME_IGNORES and settings.get(k) != old["settings"].get(k))
+        episodes = old["episodes"]
+        complete = {t for t in tasks if sum(e[task_key] == t for e in episodes) == episodes_per_task}
+    except (ValueError, KeyError, TypeError) as e:
+        print(f"--resume: {path} is not a results file of this evaluator ({e}); evaluating from the start", flush=True)
+        return []
+    if differ:
+        print(f"--resume: {path} has other settings ({', '.join(differ)}); evaluating from the start", flush=True)
+        return []
+    kept = [e for e in episodes if e[task_key] in complete]
+    print(f"--resume: keeping {len(complete)} complete tasks ({len(kept)} episodes) of {path}", flush=True)
+    return kept
