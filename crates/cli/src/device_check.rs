@@ -81,6 +81,9 @@ fn rel_error(got: &Tensor, want: &Tensor) -> Result<f32> {
 
 type OpFn = dyn Fn(&[Tensor]) -> candle_core::Result<Tensor>;
 
+/// Each parameter's name and gradient (absent when it got none).
+type ParamGrads = Vec<(String, Option<Tensor>)>;
+
 /// One op on both devices: the forward and the gradient of Σ y·c with respect to every input;
 /// then (when `bf16`) the forward from bf16 inputs.
 fn op_case(
@@ -293,7 +296,7 @@ fn check_models(rows: &mut Vec<Row>, dev: &Device, presets: &[String], batch: us
         });
         // Training loss and the gradient of every parameter.
         let schedule = LrSchedule { peak: 1e-4, warmup_steps: 1, total_steps: 10, floor_fraction: 0.1 };
-        let grads = |device: &Device| -> Result<(Tensor, Vec<(String, Option<Tensor>)>)> {
+        let grads = |device: &Device| -> Result<(Tensor, ParamGrads)> {
             let trainer = Trainer::new(&cfg, &weights, AdamWConfig::default(), schedule, 10, 0, device)?;
             let batch = TrainBatch::from_inputs(
                 random_inputs(&cfg, batch, 3, device)?,
@@ -323,7 +326,8 @@ fn check_models(rows: &mut Vec<Row>, dev: &Device, presets: &[String], batch: us
                 (Some(gc), Some(gd)) => {
                     let e = rel_error(gd, gc)?;
                     count += 1;
-                    if !(e <= worst) {
+                    // NaN counts as the worst.
+                    if e.is_nan() || e > worst {
                         worst = e;
                         worst_name = name.clone();
                     }

@@ -24,6 +24,9 @@ impl Default for AdamWConfig {
     }
 }
 
+/// A parameter's name and its first and second moments.
+pub type NamedMoments = (String, Vec<f32>, Vec<f32>);
+
 /// Optimiser state: first and second moments per parameter, and the step count.
 pub struct AdamW {
     pub config: AdamWConfig,
@@ -96,7 +99,7 @@ impl AdamW {
     }
 
     /// The moments (m, v) by parameter name, on the host (for saving optimiser state).
-    pub fn moments(&self) -> Result<Vec<(String, Vec<f32>, Vec<f32>)>> {
+    pub fn moments(&self) -> Result<Vec<NamedMoments>> {
         self.params
             .iter()
             .zip(&self.moments)
