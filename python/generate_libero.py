@@ -17,9 +17,10 @@ first success (default 0: at it, as LIBERO's demonstrations do) or fails at the 
 limit. Only successful episodes are kept; a task is given up after
 --max-attempts-per-episode × episodes attempts.
 
-Resumable by task: each finished task is saved (atomically) under OUT.parts/ beside OUT; a
-rerun with the same settings keeps those tasks and simulates only the others. The dataset is
-written from the parts at the end, then the parts are removed.
+Resumable: every attempt is saved (atomically) under OUT.parts/ beside OUT as it ends; a rerun
+with the same settings (the number of episodes, attempts and workers may differ) keeps the
+saved attempts and simulates only what is missing. The dataset is written from the parts at
+the end, then the parts are removed.
 
 Beside LeRobot's metadata it writes meta/gaussvla_cameras.json (per camera: name, feature keys,
 fovy, K of the stored image, size, the mirror note below) and meta/gaussvla_generation.json
@@ -48,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gaussvla_sim.libero_env import FPS, SUITES, LiberoTask, libero_state, suite_tasks
+from gaussvla_sim.libero_env import FPS, SUITES, LiberoTask, camera_info, libero_state, suite_tasks, task_text
 from gaussvla_sim.libero_expert import PickPlaceExpert
 from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, rgbd_features, vector_feature
 from gaussvla_sim.observation import DEPTH_SCALE, MAX_DEPTH_M, STATE_KEY, depth_key, depth_to_millimetres, image_key
@@ -113,32 +114,9 @@ def record_episode(sim: LiberoTask, expert: PickPlaceExpert, seed: int, args: ar
             "success": first_success is not None, "first_success_step": first_success}
 
 
-def run_task(job: tuple[int, argparse.Namespace]) -> dict:
-    """All attempts at one task, until --episodes-per-task succeed or the attempts run out."""
-    task_id, args = job
-    kept, attempts, started = [], [], time.perf_counter()
-    with LiberoTask(args.suite, task_id, args.image_size) as sim:
-        expert = PickPlaceExpert(sim)
-        info, cameras = sim.info, sim.camera_info
-        max_attempts = args.max_attempts_per_episode * args.episodes_per_task
-        while len(kept) < args.episodes_per_task and len(attempts) < max_attempts:
-            seed = args.seed + len(attempts)
-            t0 = time.perf_counter()
-            ep = record_episode(sim, expert, seed, args)
-            attempts.append({"task_id": task_id, "seed": seed, "success": ep["success"], "steps": len(ep["action"]),
-                             "first_success_step": ep["first_success_step"], "wall_s": time.perf_counter() - t0})
-            if ep["success"]:
-                kept.append(ep)
-            print(f"task {task_id:>2} seed {seed:>5}  {'success' if ep['success'] else 'FAIL   '}  "
-                  f"{len(ep['action']):>3} steps  {time.perf_counter() - t0:5.1f} s"
-                  f"{'' if ep['success'] else f'  (dropped; the expert ended in phase {expert.phase_name})'}",
-                  flush=True)
-    return {"task_id": task_id, "instruction": info.instruction, "name": info.name, "cameras": cameras,
-            "kept": kept, "attempts": attempts, "wall_s": time.perf_counter() - started}
-
-
-# Settings that do not change what a task's episodes are: parts made with other values are kept.
-PART_IGNORES = {"tasks", "workers", "out", "file_size_mb"}
+# Settings that do not change what an attempt records: attempts saved with other values of these
+# are kept (a rerun may ask for more or fewer episodes, or run more workers).
+PART_IGNORES = {"tasks", "workers", "out", "file_size_mb", "episodes_per_task", "max_attempts_per_episode"}
 
 
 def part_settings(args: argparse.Namespace) -> dict:
@@ -149,51 +127,88 @@ def parts_dir(args: argparse.Namespace) -> Path:
     return args.out.parent / f"{args.out.name}.parts"
 
 
-def load_part(args: argparse.Namespace, task_id: int) -> dict | None:
-    """The saved result of a task made with these settings, or None."""
-    path = parts_dir(args) / f"task-{task_id:03d}.pkl"
-    if not path.is_file():
-        return None
-    try:
-        with open(path, "rb") as f:
-            part = pickle.load(f)
-    except (OSError, pickle.UnpicklingError, EOFError) as e:
-        print(f"{path}: unreadable ({e}); simulating task {task_id} again", flush=True)
-        return None
-    if part.get("settings") != part_settings(args):
-        print(f"{path}: made with other settings; simulating task {task_id} again", flush=True)
-        return None
-    return part["result"]
+def attempt_path(args: argparse.Namespace, task_id: int, attempt: int) -> Path:
+    return parts_dir(args) / f"task-{task_id:03d}" / f"attempt-{attempt:05d}.pkl"
 
 
-def run_and_save_task(job: tuple[int, argparse.Namespace]) -> dict:
-    """`run_task`, its result saved atomically under the parts directory."""
-    task_id, args = job
-    result = run_task(job)
-    path = parts_dir(args) / f"task-{task_id:03d}.pkl"
+def saved_attempts(args: argparse.Namespace, task_id: int) -> list[dict]:
+    """The attempts of a task saved by earlier runs with these settings, in order from the
+    first, up to the first missing, unreadable or other-settings one."""
+    saved = []
+    while (path := attempt_path(args, task_id, len(saved))).is_file():
+        try:
+            with open(path, "rb") as f:
+                part = pickle.load(f)
+        except (OSError, pickle.UnpicklingError, EOFError) as e:
+            print(f"{path}: unreadable ({e}); task {task_id} goes on from attempt {len(saved)}", flush=True)
+            break
+        if part.get("settings") != part_settings(args):
+            print(f"{path}: made with other settings; task {task_id} goes on from attempt {len(saved)}", flush=True)
+            break
+        saved.append(part)
+    return saved
+
+
+def save_attempt(args: argparse.Namespace, task_id: int, attempt: dict, episode: dict | None) -> None:
+    """One attempt (and its episode when kept), written atomically."""
+    path = attempt_path(args, task_id, attempt["attempt"])
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp-{os.getpid()}")
     with open(tmp, "wb") as f:
-        pickle.dump({"settings": part_settings(args), "result": result}, f, protocol=pickle.HIGHEST_PROTOCOL)
+        pickle.dump({"settings": part_settings(args), "attempt": attempt, "episode": episode}, f,
+                    protocol=pickle.HIGHEST_PROTOCOL)
     os.replace(tmp, path)
-    return result
+
+
+def run_task(job: tuple[int, argparse.Namespace]) -> dict:
+    """All attempts at one task, until --episodes-per-task succeed or the attempts run out;
+    each attempt is saved as it ends, and saved attempts are not simulated again."""
+    task_id, args = job
+    kept, attempts, started = [], [], time.perf_counter()
+    max_attempts = args.max_attempts_per_episode * args.episodes_per_task
+
+    def more() -> bool:
+        return len(kept) < args.episodes_per_task and len(attempts) < max_attempts
+
+    for part in saved_attempts(args, task_id):
+        if not more():
+            break
+        attempts.append(part["attempt"])
+        if part["episode"] is not None:
+            kept.append(part["episode"])
+    if attempts:
+        print(f"task {task_id:>2}: keeping {len(attempts)} saved attempts ({len(kept)} kept)", flush=True)
+    name, instruction = task_text(args.suite, task_id)
+    if more():
+        with LiberoTask(args.suite, task_id, args.image_size) as sim:
+            expert = PickPlaceExpert(sim)
+            while more():
+                seed = args.seed + len(attempts)
+                t0 = time.perf_counter()
+                ep = record_episode(sim, expert, seed, args)
+                attempt = {"task_id": task_id, "attempt": len(attempts), "seed": seed, "success": ep["success"],
+                           "steps": len(ep["action"]), "first_success_step": ep["first_success_step"],
+                           "wall_s": time.perf_counter() - t0}
+                save_attempt(args, task_id, attempt, ep if ep["success"] else None)
+                attempts.append(attempt)
+                if ep["success"]:
+                    kept.append(ep)
+                print(f"task {task_id:>2} seed {seed:>5}  {'success' if ep['success'] else 'FAIL   '}  "
+                      f"{len(ep['action']):>3} steps  {time.perf_counter() - t0:5.1f} s"
+                      f"{'' if ep['success'] else f'  (dropped; the expert ended in phase {expert.phase_name})'}",
+                      flush=True)
+    return {"task_id": task_id, "instruction": instruction, "name": name, "kept": kept, "attempts": attempts,
+            "wall_s": time.perf_counter() - started}
 
 
 def task_results(args: argparse.Namespace):
-    """Each task's result, in task order: saved parts first, the others simulated (in
-    --workers processes)."""
-    parts_dir(args).mkdir(parents=True, exist_ok=True)
-    saved = {t: load_part(args, t) for t in args.tasks}
-    todo = [(t, args) for t in args.tasks if saved[t] is None]
-    if len(todo) < len(args.tasks):
-        print(f"keeping the saved tasks {[t for t in args.tasks if saved[t] is not None]} of {parts_dir(args)}",
-              flush=True)
-    pool = multiprocessing.get_context("spawn").Pool(args.workers) if args.workers > 1 and todo else None
-    fresh = pool.imap(run_and_save_task, todo) if pool else map(run_and_save_task, todo)
-    for task_id in args.tasks:
-        yield saved[task_id] if saved[task_id] is not None else next(fresh)
-    if pool:
-        pool.close()
-        pool.join()
+    """Each task's result, in task order (tasks run in --workers processes)."""
+    jobs = [(t, args) for t in args.tasks]
+    if args.workers == 1:
+        yield from map(run_task, jobs)
+        return
+    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+        yield from pool.imap(run_task, jobs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -211,10 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"writing {args.suite} tasks {args.tasks} x {args.episodes_per_task} episodes to {args.out} "
           f"({size}x{size}, {FPS} fps, {args.workers} workers)", flush=True)
     started = time.perf_counter()
-    per_task, attempts, cameras = {}, [], None
+    per_task, attempts = {}, []
     try:
         for result in task_results(args):  # in task order, so the dataset does not depend on --workers
-            cameras = cameras or result["cameras"]
             indices = [writer.add_episode(result["instruction"], {"action": ep["action"], STATE_KEY: ep["state"]},
                                           ep["images"]) for ep in result["kept"]]
             tries = result["attempts"]
@@ -225,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
                 "expert_success_rate": successes / len(tries), "kept": len(indices),
                 "episode_indices": indices, "mean_steps_to_success": float(np.mean(firsts)) if firsts else None,
                 "seeds": [args.seed, args.seed + len(tries) - 1], "gave_up": len(indices) < args.episodes_per_task,
-                "wall_s": result["wall_s"]}
+                "wall_s": sum(a["wall_s"] for a in tries)}
             attempts += tries
             if len(indices) < args.episodes_per_task:
                 print(f"warning: task {result['task_id']}: only {len(indices)} successful episodes in {len(tries)} "
@@ -239,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         camera_meta = {
             "cameras": [{"name": c.name, "image": image_key(CAMERA_NAMES[c.name]), "depth": depth_key(CAMERA_NAMES[c.name]),
                          "fovy_deg": c.fovy_deg, "intrinsics": c.intrinsics(), "height": c.height, "width": c.width,
-                         "upright": True, "mirrored_left_right": True} for c in cameras],
+                         "upright": True, "mirrored_left_right": True} for c in camera_info(size)],
             "depth": {"unit": "millimetres (uint16 PNG)", "depth_scale": DEPTH_SCALE, "max_depth_m": MAX_DEPTH_M,
                       "note": "planar depth from MuJoCo's z-buffer, turned upright as the images"},
         }

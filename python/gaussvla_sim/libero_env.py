@@ -72,6 +72,18 @@ def suite_tasks(name: str) -> int:
     return benchmark.get_benchmark_dict()[name]().n_tasks
 
 
+def task_text(suite: str, task_id: int) -> tuple[str, str]:
+    """The name and the instruction of task `task_id` of benchmark `suite`."""
+    task = benchmark.get_benchmark_dict()[suite]().get_task(task_id)
+    return task.name, task.language
+
+
+def camera_info(image_size: int) -> list[CameraInfo]:
+    """The cameras as the stored (upright) square images of side `image_size` see them, K from
+    their fovy."""
+    return [CameraInfo(cam, fovy, image_size, image_size) for cam, fovy in CAMERAS.items()]
+
+
 def libero_state(obs: dict) -> np.ndarray:
     """openpi's 8-D state: end-effector position, axis-angle orientation, gripper qpos (2)."""
     return np.concatenate([obs["robot0_eef_pos"], quat2axisangle(np.array(obs["robot0_eef_quat"])),
@@ -135,11 +147,6 @@ class LiberoTask:
         for _ in range(SETTLE_STEPS):
             obs, _, _, _ = self.env.step(NOOP)
         return obs
-
-    @property
-    def camera_info(self) -> list[CameraInfo]:
-        """The cameras as the stored (upright) images see them, K from their fovy."""
-        return [CameraInfo(cam, fovy, self.image_size, self.image_size) for cam, fovy in CAMERAS.items()]
 
     def step(self, action: np.ndarray) -> tuple[dict, bool]:
         """One 7-D action (clipped to [-1, 1]); returns the observation and success."""

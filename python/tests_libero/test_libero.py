@@ -19,7 +19,6 @@ import generate_libero  # noqa: E402
 from gaussvla_sim.libero_env import LiberoTask  # noqa: E402
 from gaussvla_sim.libero_expert import PickPlaceExpert, footprint_top, yaw_of  # noqa: E402
 from gaussvla_sim.lerobot_writer import encode_png  # noqa: E402
-from gaussvla_sim.observation import CameraInfo  # noqa: E402
 
 
 class Geometry(unittest.TestCase):
@@ -51,13 +50,33 @@ class Refusal(unittest.TestCase):
                 PickPlaceExpert(sim)
 
 
-def fake_task(calls: list, fail_on: int | None = None):
-    """A stand-in for generate_libero.run_task: one 3-frame successful episode per task."""
-    def run_task(job):
-        task_id, args = job
-        calls.append(task_id)
-        if task_id == fail_on:
+class FakeTask:
+    """A stand-in for LiberoTask (no simulator): generate_libero only enters and leaves it."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        pass
+
+    def __enter__(self) -> "FakeTask":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
+class FakeExpert:
+    phase_name = "release"
+
+    def __init__(self, sim) -> None:
+        pass
+
+
+def fake_recorder(calls: list, stop_at: int | None = None, fail_seeds: tuple = ()):
+    """A stand-in for generate_libero.record_episode: a 3-frame episode, failed on `fail_seeds`;
+    the `stop_at`-th call (from 0) raises KeyboardInterrupt, as a stopped run would."""
+    def record_episode(sim, expert, seed, args):
+        if stop_at is not None and len(calls) == stop_at:
             raise KeyboardInterrupt("stopped")
+        calls.append(seed)
         size = args.image_size
         rgb = encode_png(np.zeros((size, size, 3), np.uint8))
         depth = encode_png(np.zeros((size, size), np.uint16))
@@ -65,52 +84,74 @@ def fake_task(calls: list, fail_on: int | None = None):
         for name in generate_libero.CAMERA_NAMES.values():
             images[f"observation.images.{name}"] = [rgb] * 3
             images[f"observation.images.{name}_depth"] = [depth] * 3
-        episode = {"images": images, "state": np.zeros((3, 8), np.float32), "action": np.ones((3, 7), np.float32),
-                   "success": True, "first_success_step": 3}
-        return {"task_id": task_id, "instruction": f"task {task_id}", "name": f"t{task_id}",
-                "cameras": [CameraInfo(c, 45.0, size, size) for c in generate_libero.CAMERA_NAMES],
-                "kept": [episode], "attempts": [{"task_id": task_id, "seed": 1000, "success": True, "steps": 3,
-                                                 "first_success_step": 3, "wall_s": 0.1}], "wall_s": 0.1}
-    return run_task
+        success = seed not in fail_seeds
+        return {"images": images, "state": np.zeros((3, 8), np.float32), "action": np.ones((3, 7), np.float32),
+                "success": success, "first_success_step": 3 if success else None}
+    return record_episode
+
+
+def fakes(recorder):
+    return mock.patch.multiple(generate_libero, LiberoTask=FakeTask, PickPlaceExpert=FakeExpert,
+                               record_episode=recorder)
 
 
 class Resumption(unittest.TestCase):
-    def test_a_stopped_generation_keeps_its_finished_tasks(self):
+    def test_a_stopped_generation_keeps_its_saved_attempts(self):
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "demos"
-            argv = ["--suite", "libero_spatial", "--tasks", "0,1,2", "--episodes-per-task", "1",
+            argv = ["--suite", "libero_spatial", "--tasks", "0,1", "--episodes-per-task", "2",
                     "--image-size", "16", "--out", str(out)]
             calls: list[int] = []
-            with mock.patch.object(generate_libero, "run_task", fake_task(calls, fail_on=2)):
+            # Task 0: seeds 1000 (fails), 1001, 1002; task 1: 1000 (fails), then the run stops.
+            with fakes(fake_recorder(calls, stop_at=4, fail_seeds=(1000,))):
                 with self.assertRaises(KeyboardInterrupt):
                     generate_libero.main(argv)
-            self.assertEqual(calls, [0, 1, 2])
+            self.assertEqual(calls, [1000, 1001, 1002, 1000])
             self.assertFalse(out.exists(), "no partial dataset")
-            self.assertEqual(sorted(p.name for p in (Path(tmp) / "demos.parts").iterdir()),
-                             ["task-000.pkl", "task-001.pkl"])
+            parts = Path(tmp) / "demos.parts"
+            self.assertEqual(sorted(p.name for p in (parts / "task-000").iterdir()),
+                             ["attempt-00000.pkl", "attempt-00001.pkl", "attempt-00002.pkl"])
             calls.clear()
-            with mock.patch.object(generate_libero, "run_task", fake_task(calls)):
+            with fakes(fake_recorder(calls)):
                 self.assertEqual(generate_libero.main(argv), 0)
-            self.assertEqual(calls, [2], "only the unfinished task is simulated again")
+            self.assertEqual(calls, [1001, 1002], "only task 1's missing attempts are simulated")
             info = json.loads((out / "meta/info.json").read_text())
-            self.assertEqual((info["total_episodes"], info["total_frames"]), (3, 9))
+            self.assertEqual((info["total_episodes"], info["total_frames"]), (4, 12))
             self.assertIn("observation.images.image2_depth", info["features"])
-            self.assertFalse((Path(tmp) / "demos.parts").exists(), "the parts are removed")
+            self.assertFalse(parts.exists(), "the parts are removed")
             generation = json.loads((out / "meta/gaussvla_generation.json").read_text())
-            self.assertEqual(sorted(generation["per_task"]), ["0", "1", "2"])
+            self.assertEqual(generation["per_task"]["0"]["attempts"], 3)
+            self.assertEqual(generation["per_task"]["0"]["successes"], 2)
+            self.assertEqual(generation["per_task"]["1"]["seeds"], [1000, 1002])
+            self.assertEqual(generation["per_task"]["1"]["successes"], 2)
 
-    def test_parts_made_with_other_settings_are_simulated_again(self):
+    def test_attempts_made_with_other_settings_are_simulated_again(self):
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "demos"
-            argv = ["--suite", "libero_spatial", "--tasks", "0,1", "--episodes-per-task", "1", "--out", str(out)]
+            argv = ["--suite", "libero_spatial", "--tasks", "0", "--episodes-per-task", "2", "--out", str(out)]
             calls: list[int] = []
-            with mock.patch.object(generate_libero, "run_task", fake_task(calls, fail_on=1)):
+            with fakes(fake_recorder(calls, stop_at=1)):
                 with self.assertRaises(KeyboardInterrupt):
                     generate_libero.main(argv + ["--image-size", "16"])
             calls.clear()
-            with mock.patch.object(generate_libero, "run_task", fake_task(calls)):
+            with fakes(fake_recorder(calls)):
                 self.assertEqual(generate_libero.main(argv + ["--image-size", "24"]), 0)
-            self.assertEqual(calls, [0, 1])
+            self.assertEqual(calls, [1000, 1001])
+
+    def test_fewer_episodes_use_the_first_saved_attempts(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "demos"
+            argv = ["--suite", "libero_spatial", "--tasks", "0", "--image-size", "16", "--out", str(out)]
+            calls: list[int] = []
+            with fakes(fake_recorder(calls, stop_at=3)):
+                with self.assertRaises(KeyboardInterrupt):
+                    generate_libero.main(argv + ["--episodes-per-task", "5"])
+            calls.clear()
+            with fakes(fake_recorder(calls)):
+                self.assertEqual(generate_libero.main(argv + ["--episodes-per-task", "2"]), 0)
+            self.assertEqual(calls, [])
+            generation = json.loads((out / "meta/gaussvla_generation.json").read_text())
+            self.assertEqual(generation["per_task"]["0"]["seeds"], [1000, 1001])
 
 
 if __name__ == "__main__":
