@@ -29,6 +29,10 @@
 #
 # Environment: CUDA_COMPUTE_CAP (default 90), JOBS (cargo -j, default 2), PYTHON (default
 # python3), OUT_BIN (default dist/cuda/gaussvla), VIDEO=1 (with the FFmpeg video reader).
+#
+# `scripts/build-cuda.sh --kernels-only` stops after step 1 and compiles only our kernels
+# (crates/model/src/ops/cuda/*.cu) to PTX and then to sm_90 machine code with ptxas, as
+# build.rs and the driver would: the cheap check CI runs (the full build does not fit its time).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -66,6 +70,19 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "${WHEELS[*]}" ]; then
 fi
 CUDA=$("$VENV/bin/python" -c 'import nvidia, os; print(os.path.join(list(nvidia.__path__)[0], "cu13"))')
 [ -x "$CUDA/bin/nvcc" ] || { echo "build-cuda.sh: no nvcc in $CUDA" >&2; exit 1; }
+
+if [ "${1:-}" = --kernels-only ]; then
+    out=$ROOT/target/cuda/kernels-check
+    mkdir -p "$out"
+    for src in crates/model/src/ops/cuda/*.cu; do
+        name=$(basename "$src" .cu)
+        "$CUDA/bin/nvcc" --ptx "-arch=compute_${CUDA_COMPUTE_CAP%a}" -O3 -std=c++17 -Icrates/model/src/ops/cuda \
+            -o "$out/$name.ptx" "$src"
+        "$CUDA/bin/ptxas" "-arch=sm_${CUDA_COMPUTE_CAP%a}" -o "$out/$name.cubin" "$out/$name.ptx"
+        echo "ok $src → PTX → sm_${CUDA_COMPUTE_CAP%a}"
+    done
+    exit 0
+fi
 
 # Unversioned names for the linker (the wheels ship only the sonames).
 for lib in cudart cublas cublasLt nvrtc; do ln -sf "lib$lib.so.13" "$CUDA/lib/lib$lib.so"; done
