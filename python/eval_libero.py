@@ -29,8 +29,8 @@ results, given a results.json of the unperturbed run with --baseline).
 Writes DIR/results.json (per task and overall: episodes, successes, rate, 95% Wilson interval;
 settings; server metadata; timing), DIR/results.md and GIFs of the first --videos episodes of
 each task under DIR/videos/; results are rewritten after every task, and --resume keeps the
-tasks that DIR/results.json holds complete when its settings are these (a stopped evaluation
-goes on where it stopped).
+episodes that DIR/results.json holds when its settings are these but for the number of episodes
+(a stopped evaluation goes on where it stopped; a rerun may ask for more episodes per task).
 
 Example:
     python eval_libero.py --port 8000 --suite libero_spatial --episodes-per-task 50 --out ../runs/libero-eval
@@ -69,7 +69,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, required=True, help="output directory (created; results are overwritten)")
     p.add_argument("--videos", type=int, default=2, help="GIFs of the first N episodes of each task (default 2)")
     p.add_argument("--baseline", type=Path, help="results.json of the unperturbed run, to normalise by")
-    p.add_argument("--resume", action="store_true", help="keep the complete tasks of DIR/results.json if its settings match")
+    p.add_argument("--resume", action="store_true", help="keep the episodes of DIR/results.json if its settings match (but for --episodes-per-task)")
     args = p.parse_args(argv)
     if args.episodes_per_task < 1 or args.replan_every < 1 or args.image_size < 16 or args.videos < 0:
         p.error("need --episodes-per-task >= 1, --replan-every >= 1, --image-size >= 16, --videos >= 0")
@@ -202,12 +202,13 @@ def main(argv: list[str] | None = None) -> int:
     episodes = resumable_episodes(args.out / "results.json", settings_of(args), "task_id", task_ids,
                                   args.episodes_per_task) if args.resume else []
     latencies, tasks, results = [], {}, None
+    done = {(e["task_id"], e["episode"]) for e in episodes}
     if episodes:
         old = json.loads((args.out / "results.json").read_text())["per_task"]
         for tid in {e["task_id"] for e in episodes}:
             tasks[tid] = TaskInfo(args.benchmark, tid, old[str(tid)]["name"], old[str(tid)]["instruction"], 0)
     for tid in task_ids:
-        if tid in tasks:
+        if all((tid, k) in done for k in range(args.episodes_per_task)):
             continue
         try:
             sim = LiberoTask(args.benchmark, tid, args.image_size, args.seed)
@@ -217,6 +218,8 @@ def main(argv: list[str] | None = None) -> int:
         with sim:
             tasks[tid] = sim.info
             for k in range(args.episodes_per_task):
+                if (tid, k) in done:
+                    continue
                 t0 = time.perf_counter()
                 ep = run_episode(sim, client, layout, k, args, record=k < args.videos)
                 latencies += ep["latencies"]
@@ -228,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"task {tid:>2} ep {k:>3}  {'success' if ep['success'] else 'FAIL   '}  {ep['steps']:>3} steps  "
                       f"{len(ep['latencies']):>3} requests  {time.perf_counter() - t0:6.1f} s", flush=True)
         results = write_results(args, metadata, tasks, episodes, latencies, started,
-                                complete=set(task_ids) <= set(tasks))
+                                complete=all(sum(e["task_id"] == t for e in episodes) >= args.episodes_per_task
+                                             for t in task_ids))
     if results is None:  # every task was resumed
         results = write_results(args, metadata, tasks, episodes, latencies, started, complete=True)
     close(client)

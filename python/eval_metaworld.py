@@ -26,8 +26,9 @@ Writes DIR/results.json (per task, per difficulty group and overall: episodes, s
 95% Wilson interval; settings; server metadata; timing), DIR/results.md (a table) and GIFs of
 the first --videos episodes of each task (cameras side by side, the frames the policy saw)
 under DIR/videos/. Results are rewritten after every task, so a stopped run keeps its finished
-tasks; `--resume` then evaluates only the tasks DIR/results.json does not hold complete (when
-its settings are the same), and the latency figures cover the requests of the last process. When the run is complete and its tasks cover all four difficulty groups (e.g. --tasks
+tasks; `--resume` then evaluates only the episodes DIR/results.json does not hold (when its
+settings are the same but for the number of episodes, so a rerun may ask for more), and the
+latency figures cover the requests of the last process. When the run is complete and its tasks cover all four difficulty groups (e.g. --tasks
 all), it also writes DIR/mt50.png, the groups' success rates with 95% Wilson intervals next to
 the paper's Table 2, and DIR/mt50.md, the same numbers as a table (plot_mt50.py, which also
 compares several runs' results.json).
@@ -75,7 +76,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--replan-every", type=int, default=4, help="actions executed per request (default 4)")
     p.add_argument("--out", type=Path, required=True, help="output directory (created; results are overwritten)")
     p.add_argument("--videos", type=int, default=2, help="GIFs of the first N episodes of each task (default 2)")
-    p.add_argument("--resume", action="store_true", help="keep the complete tasks of DIR/results.json if its settings match")
+    p.add_argument("--resume", action="store_true", help="keep the episodes of DIR/results.json if its settings match (but for --episodes-per-task)")
     add_camera_move_arguments(p, "the moved-camera test")
     args = parse_episode_arguments(p, argv)
     args.moves = camera_moves(p, args)
@@ -224,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     kept = resumable(args)
-    done_tasks = {e["task"] for e in kept}
+    finished = {(e["task"], e["episode"]) for e in kept}
     client = None
     if args.policy == "server":
         client = connect(args.host, args.port, args.wait_s)
@@ -236,13 +237,15 @@ def main(argv: list[str] | None = None) -> int:
     episodes, latencies, server_ms = list(kept), [], []
     results = None
     for task in args.tasks:
-        if task in done_tasks:
+        if all((task, k) in finished for k in range(args.episodes_per_task)):
             continue
         with MetaWorldTask(task, args.cameras, args.image_size) as sim:
             if args.moves is not None and not (args.out / "camera-move.png").exists():
                 print(f"camera moves: {write_move_image(args.out / 'camera-move.png', sim, args.seed, args.moves)}")
             plan = make_planner(client, sim)
             for k in range(args.episodes_per_task):
+                if (task, k) in finished:
+                    continue
                 seed = args.seed + k
                 t0 = time.perf_counter()
                 ep = run_episode(sim, plan, seed, args, record=k < args.videos)
@@ -257,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{task:<30} ep {k:>3} seed {seed:>5}  {'success' if ep['success'] else 'FAIL   '}  "
                       f"{ep['steps']:>3} steps  {len(ep['latencies']):>3} requests ({lat:.1f} ms)  "
                       f"{time.perf_counter() - t0:5.1f} s", flush=True)
-        done = set(args.tasks) <= {e["task"] for e in episodes}
+        done = all(sum(e["task"] == t for e in episodes) >= args.episodes_per_task for t in args.tasks)
         results = write_results(args.out, args, metadata, episodes, latencies, server_ms, started, complete=done)
     if results is None:  # every task was resumed
         results = write_results(args.out, args, metadata, episodes, latencies, server_ms, started, complete=True)

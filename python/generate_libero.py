@@ -20,7 +20,8 @@ limit. Only successful episodes are kept; a task is given up after
 Resumable: every attempt is saved (atomically) under OUT.parts/ beside OUT as it ends; a rerun
 with the same settings (the number of episodes, attempts and workers may differ) keeps the
 saved attempts and simulates only what is missing. The dataset is written from the parts at
-the end, then the parts are removed.
+the end, then the parts are removed (unless --keep-parts: a later run with more episodes per
+task then simulates only the extra attempts).
 
 Beside LeRobot's metadata it writes meta/gaussvla_cameras.json (per camera: name, feature keys,
 fovy, K of the stored image, size, the mirror note below) and meta/gaussvla_generation.json
@@ -43,6 +44,7 @@ import multiprocessing
 import os
 import pickle
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -74,6 +76,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help=f"give up on a task after this many attempts per requested episode (default {MAX_ATTEMPTS_PER_EPISODE})")
     p.add_argument("--workers", type=int, default=1, help="tasks simulated in parallel processes (default 1)")
     p.add_argument("--out", type=Path, required=True, help="dataset directory to create (must not exist or be empty)")
+    p.add_argument("--keep-parts", action="store_true", help="keep OUT.parts/ after writing the dataset")
     p.add_argument("--file-size-mb", type=float, default=100.0, help="start a new data file beyond this size (default 100, as LeRobot)")
     args = p.parse_args(argv)
     if args.episodes_per_task < 1 or args.image_size < 16 or args.after_success < 0 or args.workers < 1:
@@ -116,7 +119,8 @@ def record_episode(sim: LiberoTask, expert: PickPlaceExpert, seed: int, args: ar
 
 # Settings that do not change what an attempt records: attempts saved with other values of these
 # are kept (a rerun may ask for more or fewer episodes, or run more workers).
-PART_IGNORES = {"tasks", "workers", "out", "file_size_mb", "episodes_per_task", "max_attempts_per_episode"}
+PART_IGNORES = {"tasks", "workers", "out", "file_size_mb", "episodes_per_task", "max_attempts_per_episode",
+                "keep_parts"}
 
 
 def part_settings(args: argparse.Namespace) -> dict:
@@ -213,6 +217,9 @@ def task_results(args: argparse.Namespace):
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    # A terminated run unwinds as an interrupted one: the worker pool is stopped with it and no
+    # partial dataset is left (the saved attempts stay).
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     size = args.image_size
     features = {"action": vector_feature(ACTION_NAMES), STATE_KEY: vector_feature(STATE_NAMES),
                 **rgbd_features(list(CAMERA_NAMES.values()), size)}
@@ -266,7 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     except BaseException:
         writer.abort()
         raise
-    shutil.rmtree(parts_dir(args), ignore_errors=True)
+    if not args.keep_parts:
+        shutil.rmtree(parts_dir(args), ignore_errors=True)
     size_mb = sum(f.stat().st_size for f in root.rglob("*") if f.is_file()) / 1e6
     print(f"\nwrote {root}: {len(writer.episodes)} episodes, {writer.total_frames} frames, {size_mb:.1f} MB")
     print("expert success (successes/attempts):")

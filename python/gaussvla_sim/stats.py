@@ -65,28 +65,28 @@ def write_text_atomic(path, text: str) -> None:
     tmp.replace(path)
 
 
-# Settings of an evaluator that do not change what an episode does: a resumed run may differ in them.
-RESUME_IGNORES = frozenset({"host", "port", "wait_s", "videos", "resume", "out", "baseline"})
+# Settings of an evaluator that do not change what an episode does: a resumed run may differ in
+# them (episode k of a task is the same episode whatever the number asked for).
+RESUME_IGNORES = frozenset({"host", "port", "wait_s", "videos", "resume", "out", "baseline", "episodes_per_task"})
 
 
 def resumable_episodes(path: Path, settings: dict, task_key: str, tasks: list, episodes_per_task: int) -> list[dict]:
-    """For an evaluator's --resume: the episodes of the tasks that the results file `path` holds
-    complete (`episodes_per_task` episodes whose `task_key` is the task), when its settings equal
-    `settings` but for RESUME_IGNORES; else none, with a note on why."""
+    """For an evaluator's --resume: the episodes 0..episodes_per_task-1 of `tasks` that the
+    results file `path` holds, when its settings equal `settings` but for RESUME_IGNORES (else
+    none, with a note on why). Each episode names its task under `task_key` and its index under
+    `episode`; a rerun evaluates only the episodes missing, so it may also ask for more."""
     if not path.is_file():
         return []
     try:
         old = json.loads(path.read_text())
         differ = sorted(k for k in set(settings) | set(old["settings"])
                         if k not in RESUME_IGNORES and settings.get(k) != old["settings"].get(k))
-        episodes = old["episodes"]
-        complete = {t for t in tasks if sum(e[task_key] == t for e in episodes) == episodes_per_task}
+        kept = [e for e in old["episodes"] if e[task_key] in tasks and 0 <= e["episode"] < episodes_per_task]
     except (ValueError, KeyError, TypeError) as e:
         print(f"--resume: {path} is not a results file of this evaluator ({e}); evaluating from the start", flush=True)
         return []
     if differ:
         print(f"--resume: {path} has other settings ({', '.join(differ)}); evaluating from the start", flush=True)
         return []
-    kept = [e for e in episodes if e[task_key] in complete]
-    print(f"--resume: keeping {len(complete)} complete tasks ({len(kept)} episodes) of {path}", flush=True)
+    print(f"--resume: keeping {len(kept)} episodes of {len({e[task_key] for e in kept})} tasks of {path}", flush=True)
     return kept

@@ -445,31 +445,34 @@ class CameraShiftTableTest(unittest.TestCase):
 
 
 class ResumeTest(unittest.TestCase):
-    def test_resume_keeps_complete_tasks_with_the_same_settings_only(self):
+    def test_resume_keeps_finished_episodes_with_the_same_settings_only(self):
         import eval_metaworld
 
         with tempfile.TemporaryDirectory() as tmp:
-            argv = ["--policy", "expert", "--tasks", "reach-v3,push-v3", "--episodes-per-task", "2", "--out", tmp]
-            args = eval_metaworld.parse_args(argv + ["--resume"])
+            argv = ["--policy", "expert", "--tasks", "reach-v3,push-v3", "--out", tmp]
+            args = eval_metaworld.parse_args(argv + ["--episodes-per-task", "2", "--resume"])
             episodes = [{"task": "reach-v3", "episode": k, "seed": 1000 + k, "success": True, "steps": 40,
                          "wall_s": 0.1} for k in range(2)] + [
                 {"task": "push-v3", "episode": 0, "seed": 1000, "success": False, "steps": 200, "wall_s": 0.1}]
             settings = eval_metaworld.settings_of(args)
             (Path(tmp) / "results.json").write_text(json.dumps({"settings": settings, "episodes": episodes}))
-            with contextlib.redirect_stdout(io.StringIO()):
-                kept = eval_metaworld.resumable_episodes(args)
-                # push-v3 has one of its two episodes: it is evaluated again.
-                self.assertEqual([e["task"] for e in kept], ["reach-v3", "reach-v3"])
-                other = eval_metaworld.parse_args(argv + ["--resume", "--max-steps", "100"])
-                self.assertEqual(eval_metaworld.resumable_episodes(other), [])
-                # The port, videos and output directory may differ.
-                moved = eval_metaworld.parse_args(argv + ["--resume", "--port", "9999", "--videos", "0"])
-                self.assertEqual(len(eval_metaworld.resumable_episodes(moved)), 2)
-                # Moved cameras are another evaluation.
-                cameras = eval_metaworld.parse_args(argv + ["--resume", "--moved-cameras"])
-                self.assertEqual(eval_metaworld.resumable_episodes(cameras), [])
-                fresh = eval_metaworld.parse_args(argv)
-                self.assertEqual(eval_metaworld.resumable_episodes(fresh), [])
+
+            def kept(*extra: str) -> list[tuple[str, int]]:
+                with contextlib.redirect_stdout(io.StringIO()):
+                    return [(e["task"], e["episode"]) for e in eval_metaworld.resumable(eval_metaworld.parse_args(argv + list(extra)))]
+
+            # Every finished episode is kept; push-v3's episode 1 is what remains to evaluate.
+            self.assertEqual(kept("--episodes-per-task", "2", "--resume"),
+                             [("reach-v3", 0), ("reach-v3", 1), ("push-v3", 0)])
+            # More episodes per task keep them all; fewer keep the first ones.
+            self.assertEqual(len(kept("--episodes-per-task", "5", "--resume")), 3)
+            self.assertEqual(kept("--episodes-per-task", "1", "--resume"), [("reach-v3", 0), ("push-v3", 0)])
+            self.assertEqual(kept("--episodes-per-task", "2", "--resume", "--max-steps", "100"), [])
+            # The port, videos and output directory may differ.
+            self.assertEqual(len(kept("--episodes-per-task", "2", "--resume", "--port", "9999", "--videos", "0")), 3)
+            # Moved cameras are another evaluation; without --resume nothing is kept.
+            self.assertEqual(kept("--episodes-per-task", "2", "--resume", "--moved-cameras"), [])
+            self.assertEqual(kept("--episodes-per-task", "2"), [])
 
 
 class IntervalTest(unittest.TestCase):
