@@ -3,6 +3,12 @@
 // same name is the reference the device check compares it to.
 #pragma once
 
+// The block's dynamic shared memory as `T name[]` (crates/model/tests/cuda_emulation runs these
+// kernels on the CPU, where it is a buffer of the emulated launch).
+#ifndef DYNAMIC_SHARED
+#define DYNAMIC_SHARED(T, name) extern __shared__ T name[]
+#endif
+
 // softplus(x) = ln(1 + e^x) = max(x, 0) + ln(1 + e^{−|x|}), stable for large |x|.
 __device__ __forceinline__ float softplus_f(float x) { return fmaxf(x, 0.f) + log1pf(expf(-fabsf(x))); }
 

@@ -26,7 +26,7 @@
 template <int NMAX>
 __device__ void scan_fwd(const float* __restrict__ in, const float* __restrict__ ad,
                          const float* __restrict__ bc, float* __restrict__ y, int len, int chans, int n) {
-    extern __shared__ float bc_chunk[];  // FWD_CHUNK × 2n
+    DYNAMIC_SHARED(float, bc_chunk);  // FWD_CHUNK × 2n
     const int b = blockIdx.y;
     const int c = blockIdx.x * blockDim.x + threadIdx.x;
     const bool live = c < chans;
