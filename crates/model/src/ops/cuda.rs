@@ -22,7 +22,8 @@ const SOFTMAX: &str = ptx!("softmax");
 const ADAMW: &str = ptx!("adamw");
 const LINEAR: &str = ptx!("linear");
 
-/// Threads per block of the one-thread-per-channel kernels (the scan's `__launch_bounds__`).
+/// Threads per block of the one-thread-per-channel kernels (the scan's `BLOCK_THREADS`, which
+/// its `__launch_bounds__` and shared-memory reduction assume).
 const CHANNEL_BLOCK: u32 = 128;
 /// Time steps of B, C staged in shared memory by the scan's forward (`FWD_CHUNK` in scan.cu).
 const SCAN_FWD_CHUNK: usize = 64;

@@ -7,7 +7,7 @@
 // block per (batch element, group of 128 channels), one thread per channel whose N states stay
 // in registers for the whole sequence; the sequence is walked in chunks whose B_t, C_t (shared
 // by every channel) are staged in shared memory; the backward recomputes the states instead of
-// reading them from the forward.
+// reading them from the forward. Launched with BLOCK_THREADS threads per block.
 //
 // Layouts (as the CPU op packs them):
 //   in  (B, L, P·D): [u | dt | z] (P = 3) or, for the backward, [u | dt | z | ∂y] (P = 4)
@@ -22,6 +22,9 @@
 // Time steps per recomputed chunk of states (backward): a thread keeps the chunk's states in
 // local memory, and a checkpoint of its state at the start of every chunk in global memory.
 #define BWD_CHUNK 16
+// Threads per block (a channel each; the launch's block size) and their warps.
+#define BLOCK_THREADS 128
+#define BLOCK_WARPS (BLOCK_THREADS / 32)
 
 template <int NMAX>
 __device__ void scan_fwd(const float* __restrict__ in, const float* __restrict__ ad,
@@ -72,6 +75,8 @@ __device__ void scan_bwd(const float* __restrict__ in, const float* __restrict__
                          const float* __restrict__ bc, float* __restrict__ out, float* __restrict__ ckpt,
                          int batch, int len, int chans, int n) {
     __shared__ float bc_chunk[BWD_CHUNK * 2 * NMAX];
+    // Each warp's sums of ∂B_t, ∂C_t over its channels, summed over the block before one atomic.
+    __shared__ float warp_part[BLOCK_WARPS][2 * NMAX];
     const int b = blockIdx.y;
     const int c = blockIdx.x * blockDim.x + threadIdx.x;
     const bool live = c < chans;
@@ -132,7 +137,7 @@ __device__ void scan_bwd(const float* __restrict__ in, const float* __restrict__
     // Pass 2, chunks from the last: recompute the chunk's states from its checkpoint, then walk
     // it backwards carrying ∂L/∂h.
     float hs[BWD_CHUNK + 1][NMAX];
-    const unsigned lane = threadIdx.x & 31u;
+    const unsigned lane = threadIdx.x & 31u, warp = threadIdx.x / 32;
     for (int k = chunks - 1; k >= 0; --k) {
         const int t0 = k * BWD_CHUNK, steps = min(BWD_CHUNK, len - t0);
         load_chunk(t0, steps);
@@ -178,14 +183,22 @@ __device__ void scan_bwd(const float* __restrict__ in, const float* __restrict__
                     d_x += gc * delta * b_t[s];
                     dh[s] = gc * decay;
                     // ∂B_t[s] = Σ_c ∂h_t·δx, ∂C_t[s] = Σ_c ∂y·h_t: summed over the warp's
-                    // channels, then across warps and blocks by atomics.
+                    // channels here, over the block's warps below, across blocks by atomics.
                     const float sb = warp_sum(gc * dx), sc = warp_sum(gy * hs[i + 1][s]);
                     if (lane == 0) {
-                        atomicAdd(d_b_t + s, sb);
-                        atomicAdd(d_b_t + n + s, sc);
+                        warp_part[warp][s] = sb;
+                        warp_part[warp][n + s] = sc;
                     }
                 }
             }
+            __syncthreads();
+            for (int j = threadIdx.x; j < 2 * n; j += blockDim.x) {
+                float v = 0.f;
+#pragma unroll
+                for (int w = 0; w < BLOCK_WARPS; ++w) v += warp_part[w][j];
+                atomicAdd(d_b_t + j, v);
+            }
+            __syncthreads();
             if (live) {
                 float* o = d_in + ((size_t)b * len + t) * 3 * chans;
                 o[c] = d_x;
@@ -203,11 +216,11 @@ __device__ void scan_bwd(const float* __restrict__ in, const float* __restrict__
 }
 
 #define SCAN_KERNELS(NMAX)                                                                          \
-    extern "C" __global__ void __launch_bounds__(128) selective_scan_fwd_##NMAX(                    \
+    extern "C" __global__ void __launch_bounds__(BLOCK_THREADS) selective_scan_fwd_##NMAX(          \
         const float* in, const float* ad, const float* bc, float* y, int len, int chans, int n) {   \
         scan_fwd<NMAX>(in, ad, bc, y, len, chans, n);                                               \
     }                                                                                               \
-    extern "C" __global__ void __launch_bounds__(128) selective_scan_bwd_##NMAX(                    \
+    extern "C" __global__ void __launch_bounds__(BLOCK_THREADS) selective_scan_bwd_##NMAX(          \
         const float* in, const float* ad, const float* bc, float* out, float* ckpt, int batch,      \
         int len, int chans, int n) {                                                                \
         scan_bwd<NMAX>(in, ad, bc, out, ckpt, batch, len, chans, n);                                \
