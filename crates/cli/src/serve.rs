@@ -14,6 +14,10 @@ use gaussvla_serve::ServedPolicy;
 pub struct ServeArgs {
     #[command(flatten)]
     device: crate::DeviceArg,
+    /// The policy's weights and activations: f32, or bf16 (the fused ops and the sampling
+    /// state stay f32; docs/gpu.md#bf16-inference).
+    #[arg(long, value_enum, default_value_t = crate::SaveDtype::F32)]
+    dtype: crate::SaveDtype,
     /// A checkpoint of `gaussvla train`, or its run directory (serves the `latest`).
     #[arg(long)]
     checkpoint: PathBuf,
@@ -156,12 +160,13 @@ pub fn serve(args: ServeArgs) -> Result<()> {
     let addr = address(&args.host, args.port)?;
     let key = api_key(args.api_key.as_ref())?;
     check_exposure(&addr, key.as_deref(), args.insecure)?;
-    let policy = ServedPolicy::load_on(
+    let policy = ServedPolicy::load_on_as(
         &args.checkpoint,
         args.seed,
         args.default_prompt.clone(),
         args.encoders.spec(&args.checkpoint)?,
         &args.device.open()?,
+        args.dtype.dtype(),
     )?;
     let keys: Vec<String> = policy.observation.expected_keys().iter().map(|k| format!("  {k}")).collect();
     let (dir, h, d) = (policy.dir.clone(), policy.config.horizon, policy.config.action_dim);

@@ -119,11 +119,26 @@ impl ServedPolicy {
         encoders: Option<EncoderSpec>,
         device: &Device,
     ) -> Result<Self, ServeError> {
+        Self::load_on_as(path, seed, default_prompt, encoders, device, candle_core::DType::F32)
+    }
+
+    /// [`Self::load_on`] with the policy's weights in `dtype` (bf16: activations in bf16, the
+    /// fused ops and the Euler state in f32; the encoders stay f32).
+    pub fn load_on_as(
+        path: &Path,
+        seed: u64,
+        default_prompt: Option<String>,
+        encoders: Option<EncoderSpec>,
+        device: &Device,
+        dtype: candle_core::DType,
+    ) -> Result<Self, ServeError> {
         let dir = resolve_checkpoint(path)?;
         let device = device.clone();
         let ckpt = Checkpoint::load(&dir, &device).map_err(|e| ServeError(e.to_string()))?;
         let config = ckpt.config.clone();
-        let model = ckpt.policy(&device).map_err(|e| ServeError(e.to_string()))?;
+        let model =
+            gaussvla_model::checkpoint::policy_from_weights_as(&config, &ckpt.weights, &device, dtype)
+                .map_err(|e| ServeError(e.to_string()))?;
         let train_path = dir.join(CONFIG_COPY);
         if !train_path.is_file() {
             return Err(ServeError(format!(
