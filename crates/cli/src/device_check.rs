@@ -30,8 +30,8 @@ pub struct DeviceCheckArgs {
     /// The device checked against the CPU (`cpu` compares the CPU with itself).
     #[arg(long, default_value = "cuda")]
     device: String,
-    /// Which checks (comma-separated): ops, models, train.
-    #[arg(long, default_value = "ops,models,train", value_delimiter = ',')]
+    /// Which checks (comma-separated): ops, encoders, models, train.
+    #[arg(long, default_value = "ops,encoders,models,train", value_delimiter = ',')]
     only: Vec<String>,
     /// The presets whose loss, gradients and sampling are compared.
     #[arg(long, default_value = "tiny,paper", value_delimiter = ',')]
@@ -258,6 +258,41 @@ fn adamw_case(dev: &Device) -> Result<Row> {
     })
 }
 
+/// The frozen encoders from one set of random weights on both devices: SigLIP's vision tower
+/// (the SO400M shapes, 2 of its 27 layers), Depth-Anything-V2 ViT-S at 518², CLIP's text tower.
+fn check_encoders(rows: &mut Vec<Row>, dev: &Device) -> Result<()> {
+    use gaussvla_encoders::depth_anything::{DepthAnythingConfig, DepthSize};
+    use gaussvla_encoders::language::TextConfig;
+    use gaussvla_encoders::random;
+    let mut siglip = gaussvla_encoders::semantic::so400m_patch14_224();
+    siglip.num_hidden_layers = 2;
+    let (cpu, other) = random::semantic_pair(siglip, dev)?;
+    let pixels = randn(&[1, 3, 224, 224], 50)?;
+    let (want, got) = (cpu.forward(&pixels)?, other.forward(&pixels.to_device(dev)?)?);
+    rows.push(Row {
+        check: "SigLIP vision tower (SO400M widths, 2 layers), 224²".into(),
+        error: rel_error(&got, &want)?,
+        tol: TOL_MODEL,
+    });
+    let (cpu, other) = random::depth_pair(&DepthAnythingConfig::released(DepthSize::Small, None), dev)?;
+    let pixels = randn(&[1, 3, 518, 518], 51)?;
+    let (want, got) = (cpu.forward(&pixels)?, other.forward(&pixels.to_device(dev)?)?);
+    rows.push(Row {
+        check: "Depth-Anything-V2 ViT-S, 518²".into(),
+        error: rel_error(&got, &want)?,
+        tol: TOL_MODEL,
+    });
+    let (cpu, other) = random::language_pair(TextConfig::vit_base_patch32(), dev)?;
+    let ids: Vec<Vec<u32>> = vec![(0..77).map(|i| (i * 37 % 1000) as u32).collect()];
+    let (want, got) = (cpu.forward(&ids)?, other.forward(&ids)?);
+    rows.push(Row {
+        check: "CLIP ViT-B/32 text tower, 77 tokens".into(),
+        error: rel_error(&got, &want)?,
+        tol: TOL_MODEL,
+    });
+    Ok(())
+}
+
 fn check_models(rows: &mut Vec<Row>, dev: &Device, presets: &[String], batch: usize) -> Result<()> {
     for preset in presets {
         let cfg = GaussVlaConfig::preset(preset)?;
@@ -382,6 +417,9 @@ pub fn run(args: DeviceCheckArgs) -> Result<()> {
     let start = Instant::now();
     if wants("ops") {
         check_ops(&mut rows, &dev)?;
+    }
+    if wants("encoders") {
+        check_encoders(&mut rows, &dev)?;
     }
     if wants("models") {
         check_models(&mut rows, &dev, &args.presets, args.batch)?;

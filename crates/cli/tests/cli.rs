@@ -592,6 +592,9 @@ fn device_check_on_the_cpu_passes_and_writes_its_report() {
         "device-check",
         "--device",
         "cpu",
+        // The encoders' comparison (about a minute on 2 cores) is left to the GPU machine.
+        "--only",
+        "ops,models,train",
         "--presets",
         "tiny",
         "--train-steps",

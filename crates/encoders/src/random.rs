@@ -42,9 +42,48 @@ pub fn depth(config: &DepthAnythingConfig, device: &Device) -> Result<Random<Dep
     Ok(Random { encoder, parameters: count(&map) })
 }
 
-/// With a one-word tokenizer: benchmarks feed token ids.
-pub fn language(config: TextConfig, device: &Device) -> Result<Random<LanguageEncoder>> {
+/// One set of random weights (drawn on the CPU) as two encoders: on the CPU and on `device`
+/// (the device check compares their outputs). `build` constructs the encoder from a VarBuilder.
+pub fn on_cpu_and<T>(device: &Device, build: impl Fn(VarBuilder) -> Result<T>) -> Result<(T, T)> {
     let map = VarMap::new();
+    let cpu = build(VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu))?;
+    let tensors = map
+        .data()
+        .lock()
+        .map_err(|_| EncoderError::Checkpoint("random weights: poisoned lock".into()))?
+        .iter()
+        .map(|(name, var)| Ok((name.clone(), var.as_tensor().to_device(device)?)))
+        .collect::<Result<std::collections::HashMap<_, _>>>()?;
+    let other = build(VarBuilder::from_tensors(tensors, DType::F32, device))?;
+    Ok((cpu, other))
+}
+
+/// A SigLIP vision tower, a Depth-Anything-V2 and a CLIP text tower of `semantic`, `depth` and
+/// `language` configurations, each as [`on_cpu_and`] pairs.
+pub fn semantic_pair(
+    config: siglip::VisionConfig,
+    device: &Device,
+) -> Result<(SemanticEncoder, SemanticEncoder)> {
+    on_cpu_and(device, |vb| {
+        SemanticEncoder::new(config.clone(), ImageProcessor::siglip(config.image_size), vb.pp("vision_model"))
+    })
+}
+
+/// See [`semantic_pair`].
+pub fn depth_pair(config: &DepthAnythingConfig, device: &Device) -> Result<(DepthEncoder, DepthEncoder)> {
+    on_cpu_and(device, |vb| {
+        DepthEncoder::new(config, ImageProcessor::depth_anything(config.backbone_config.image_size), vb)
+    })
+}
+
+/// See [`semantic_pair`] (the one-word tokenizer of [`language`]).
+pub fn language_pair(config: TextConfig, device: &Device) -> Result<(LanguageEncoder, LanguageEncoder)> {
+    on_cpu_and(device, |vb| {
+        LanguageEncoder::new(config.clone(), one_word_tokenizer()?, "<|endoftext|>", "<|endoftext|>", vb)
+    })
+}
+
+fn one_word_tokenizer() -> Result<Tokenizer> {
     let vocab = [("<|endoftext|>".to_string(), 0u32)].into_iter().collect();
     let model = WordLevel::builder()
         .vocab(vocab)
@@ -55,7 +94,13 @@ pub fn language(config: TextConfig, device: &Device) -> Result<Random<LanguageEn
     tokenizer
         .add_special_tokens([AddedToken::from("<|endoftext|>", true)])
         .map_err(|e| EncoderError::Checkpoint(format!("benchmark tokenizer: {e}")))?;
+    Ok(tokenizer)
+}
+
+/// With a one-word tokenizer: benchmarks feed token ids.
+pub fn language(config: TextConfig, device: &Device) -> Result<Random<LanguageEncoder>> {
+    let map = VarMap::new();
     let vb = VarBuilder::from_varmap(&map, DType::F32, device);
-    let encoder = LanguageEncoder::new(config, tokenizer, "<|endoftext|>", "<|endoftext|>", vb)?;
+    let encoder = LanguageEncoder::new(config, one_word_tokenizer()?, "<|endoftext|>", "<|endoftext|>", vb)?;
     Ok(Random { encoder, parameters: count(&map) })
 }
