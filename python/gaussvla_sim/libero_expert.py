@@ -19,12 +19,15 @@ closing along the world x or y axis (`choose_grasp`), and goes through these pha
 Grasp points, from the collision geometry (`collision_bounds`):
 - a bowl (`*bowl*`) is too wide for the gripper (9.4 cm outer diameter, 7.8 cm between the
   open fingers): its rim wall is pinched, at BOWL_RIM_M from its centre along the finger axis,
-  3.2 cm above its base. Of the four such points (±x, ±y), the one under whose hand footprint
-  (the hand is 20 cm long along the finger axis) the scene is lowest: a bowl in a drawer is
-  reached with the hand along the drawer, not across the cabinet; ties go to the point farther
-  from other objects.
-- anything else is grasped at its centre, 4.5 cm below its top (at least 1.2 cm above its
-  bottom, for flat boxes), the fingers closing across its narrower side.
+  3.2 cm above its base, at one of four such points (±x, ±y).
+- anything else is grasped 4.5 cm below its top (at least 1.2 cm above its bottom, for flat
+  boxes), at the middle of its bounding box or shifted along its length, the fingers closing
+  across a side that fits between them.
+Of these candidates the expert takes the one under whose hand footprint (the hand is 21 cm long
+along the finger axis) the least of the scene stands above the hand's bottom: a bowl in a drawer
+is reached with the hand along the drawer, not across the cabinet, and a box beside a can is
+taken where the hand clears the can. Ties go to an item's middle and narrower side, and to the
+bowl rim point farthest from other objects.
 
 A phase that cannot reach its point (an object in the way, the plate under the bowl) moves on
 after its step limit, so an episode always ends; the environment decides success.
@@ -49,6 +52,12 @@ HAND_HALF_WIDTH_M = 0.035
 YAW_TOLERANCE = 0.05
 # Gain of the yaw error (radians) to the rotation action (±1 = the controller's ±0.5 rad).
 YAW_GAIN = 2.0
+# The hand's bottom above the grip site (metres): the scene below it does not block a grasp.
+HAND_CLEARANCE_M = 0.03
+# An item wider than this (metres) across the finger axis does not fit the open fingers (7.8 cm).
+MAX_GRASP_WIDTH_M = 0.07
+# Grasps shifted along an item's length stay this far (metres) inside its ends.
+GRASP_MARGIN_M = 0.015
 # Steps with the gripper closing before the lift.
 CLOSE_STEPS = 15
 # Proportional gain of the position error (metres) to the action (±1 = the controller's ±5 cm).
@@ -62,8 +71,11 @@ TOLERANCE_M = {"above": 0.01, "descend": 0.006, "lift": 0.02, "carry": 0.01, "lo
 
 def geom_bounds(model, data, geom: int) -> tuple[np.ndarray, np.ndarray]:
     """The world-axis bounding box (min, max corners, metres) of one geom (its mesh vertices,
-    or its box/other corners)."""
+    its box/other corners, or for a plane the plane itself)."""
     centre, rotation = data.geom_xpos[geom], data.geom_xmat[geom].reshape(3, 3)
+    if model.geom_type[geom] == 0:  # mjGEOM_PLANE (the floor): unbounded, its top at its height
+        unbounded = np.array([np.inf, np.inf, 0.0])
+        return centre - unbounded, centre + unbounded
     if model.geom_type[geom] == 7:  # mjGEOM_MESH
         mesh = model.geom_dataid[geom]
         start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
@@ -136,12 +148,7 @@ class PickPlaceExpert:
         self.object_height = float(high[2] - low[2])
         self.object_top = float(high[2] - position[2])
         self.object_bottom = float(low[2])
-        if "bowl" in self.object:
-            self.axis, self.grasp = self.choose_rim_grasp(obs, position)
-        else:
-            width = high[:2] - low[:2]
-            self.axis = 0 if width[0] < width[1] - 0.005 else 1
-            self.grasp = np.array([0.0, 0.0, max(high[2] - 0.045, low[2] + 0.012) - position[2]])
+        self.axis, self.grasp = self.choose_grasp(obs, position, low, high)
         # The closing axis is symmetric under a half turn: the nearer of the two yaws.
         target_yaw = 0.0 if self.axis == 0 else np.pi / 2
         self.yaw_error = lambda quat: float((target_yaw - yaw_of(quat) + np.pi / 2) % np.pi - np.pi / 2)
@@ -149,27 +156,56 @@ class PickPlaceExpert:
         self.phase = 0
         self.steps_in_phase = 0
 
-    def choose_rim_grasp(self, obs: dict, position: np.ndarray) -> tuple[int, np.ndarray]:
-        """The finger axis and the bowl-relative rim point: the lowest scene under the hand's
-        footprint, then the most room to other objects."""
+    def grasp_candidates(self, position: np.ndarray, low: np.ndarray, high: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """(finger axis, grasp point relative to the object's origin) pairs the gripper can
+        close on: a bowl's four rim points; an item's middle and, shifted along its length, two
+        more points, on each axis across which it fits between the open fingers."""
+        if "bowl" in self.object:
+            candidates = []
+            for axis in (1, 0):
+                for side in (1.0, -1.0):
+                    grasp = np.array([0.0, 0.0, BOWL_GRASP_HEIGHT_M])
+                    grasp[axis] = side * BOWL_RIM_M
+                    candidates.append((axis, grasp))
+            return candidates
+        # The middle of its bounding box (a body's origin need not be its middle).
+        middle = (low + high) / 2 - position
+        middle[2] = max(high[2] - 0.045, low[2] + 0.012) - position[2]
+        width = high[:2] - low[:2]
+        candidates = []
+        for axis in sorted((0, 1), key=lambda a: width[a]):  # the narrower side first
+            if width[axis] > MAX_GRASP_WIDTH_M and candidates:
+                continue
+            along = 1 - axis
+            shift = max(width[along] / 2 - GRASP_MARGIN_M, 0.0)
+            for offset in (0.0, shift, -shift):
+                grasp = middle.copy()
+                grasp[along] += offset
+                candidates.append((axis, grasp))
+        return candidates
+
+    def choose_grasp(self, obs: dict, position: np.ndarray, low: np.ndarray, high: np.ndarray) -> tuple[int, np.ndarray]:
+        """Of the `grasp_candidates`, the one whose hand footprint meets the least of the scene
+        above the hand's bottom at the grasp (HAND_CLEARANCE_M above the grip site); ties go to
+        the earlier candidate for an item (its middle, its narrower side), to the point farthest
+        from other objects for a bowl."""
         model, data = self.sim.env.env.sim.model, self.sim.env.env.sim.data
         obstacles = [geom_bounds(model, data, g)
                      for g in colliding_geoms(model, exclude=("robot0_", "gripper0_", self.object))]
         others = [k[:-4] for k in obs if k.endswith("_pos") and not k.startswith("robot0")
                   and "_to_robot0" not in k and k[:-4] not in (self.object, self.target)]
+        candidates = self.grasp_candidates(position, low, high)
 
-        def score(option: tuple[int, float]) -> tuple[float, float]:
-            axis, side = option
-            point = position.copy()
-            point[axis] += side * BOWL_RIM_M
-            top = footprint_top(obstacles, point, axis)
+        def score(index: int) -> tuple[float, float]:
+            axis, grasp = candidates[index]
+            point = position + grasp
+            blocked = max(footprint_top(obstacles, point, axis) - (point[2] + HAND_CLEARANCE_M), 0.0)
+            if "bowl" not in self.object:
+                return round(blocked, 2), index
             room = min([float(np.linalg.norm((obs[f"{k}_pos"] - point)[:2])) for k in others] + [np.inf])
-            return round(top, 2), -room  # tops within a centimetre tie
+            return round(blocked, 2), -room  # within a centimetre, the most room
 
-        axis, side = min([(1, 1.0), (1, -1.0), (0, 1.0), (0, -1.0)], key=score)
-        grasp = np.array([0.0, 0.0, BOWL_GRASP_HEIGHT_M])
-        grasp[axis] = side * BOWL_RIM_M
-        return axis, grasp
+        return candidates[min(range(len(candidates)), key=score)]
 
     @property
     def phase_name(self) -> str:
