@@ -86,6 +86,10 @@ struct IoArgs {
     out: PathBuf,
     #[command(flatten)]
     device: DeviceArg,
+    /// The policy's weights and activations (`sample` only): f32, or bf16 with the fused ops
+    /// and the Euler state in f32 (docs/gpu.md#bf16-inference).
+    #[arg(long, value_enum, default_value_t = SaveDtype::F32)]
+    dtype: SaveDtype,
 }
 
 #[derive(Subcommand)]
@@ -385,7 +389,11 @@ fn run(cli: Cli) -> Result<()> {
 fn run_io(io: &IoArgs, device: &Device, sample: bool) -> Result<()> {
     let (inputs, out) = (io.inputs.as_path(), io.out.as_path());
     let ckpt = Checkpoint::load(&io.checkpoint, device)?;
-    let model = ckpt.policy(device)?;
+    anyhow::ensure!(
+        sample || matches!(io.dtype, SaveDtype::F32),
+        "--dtype bf16 is for `sample`: `forward` runs in f32 (its losses are the reference values)"
+    );
+    let model = checkpoint::policy_from_weights_as(&ckpt.config, &ckpt.weights, device, io.dtype.dtype())?;
     let tensors = read_tensors(inputs, device)?;
     let reader = InputReader::new(inputs, &tensors);
     let outputs = if sample { run_sample(&model, &reader)? } else { run_forward(&model, &reader)? };

@@ -650,3 +650,41 @@ fn cuda_without_the_feature_is_a_clear_error() {
     assert!(e.contains("expected cpu, cuda or cuda:N"), "{e}");
     ok(&run("cpu"));
 }
+
+/// `sample --dtype bf16` samples with bf16 weights (f32 actions out); `forward` refuses it.
+#[test]
+fn sample_in_bf16_and_forward_refuses_it() {
+    let dir = workdir("bf16");
+    let ckpt = dir.join("ckpt");
+    ok(&gaussvla(&["init", "--preset", "tiny", "--out", ckpt.to_str().unwrap()]));
+    let inputs = dir.join("in.safetensors");
+    write_inputs(&inputs, &GaussVlaConfig::tiny(), 2);
+    let (c, i) = (ckpt.to_str().unwrap(), inputs.to_str().unwrap());
+    let out = dir.join("a.safetensors");
+    ok(&gaussvla(&[
+        "sample",
+        "--checkpoint",
+        c,
+        "--inputs",
+        i,
+        "--out",
+        out.to_str().unwrap(),
+        "--dtype",
+        "bf16",
+    ]));
+    let actions = candle_core::safetensors::load(&out, &Device::Cpu).unwrap().remove("actions").unwrap();
+    assert_eq!(actions.dtype(), candle_core::DType::F32);
+    let f = dir.join("f.safetensors");
+    let e = fails(&gaussvla(&[
+        "forward",
+        "--checkpoint",
+        c,
+        "--inputs",
+        i,
+        "--out",
+        f.to_str().unwrap(),
+        "--dtype",
+        "bf16",
+    ]));
+    assert!(e.contains("--dtype bf16 is for `sample`"), "{e}");
+}
