@@ -24,7 +24,7 @@ Grasp points, from the collision geometry (`collision_bounds`):
   boxes), at the middle of its bounding box or shifted along its length, the fingers closing
   across a side that fits between them.
 Of these candidates the expert takes the one under whose hand footprint (the hand is 21 cm long
-along the finger axis) the least of the scene stands above the hand's bottom: a bowl in a drawer
+along the finger axis) the scene is lowest, tops within a centimetre tying: a bowl in a drawer
 is reached with the hand along the drawer, not across the cabinet, and a box beside a can is
 taken where the hand clears the can. Ties go to an item's middle and narrower side, and to the
 bowl rim point farthest from other objects.
@@ -52,8 +52,6 @@ HAND_HALF_WIDTH_M = 0.035
 YAW_TOLERANCE = 0.05
 # Gain of the yaw error (radians) to the rotation action (±1 = the controller's ±0.5 rad).
 YAW_GAIN = 2.0
-# The hand's bottom above the grip site (metres): the scene below it does not block a grasp.
-HAND_CLEARANCE_M = 0.03
 # An item wider than this (metres) across the finger axis does not fit the open fingers (7.8 cm).
 MAX_GRASP_WIDTH_M = 0.07
 # Grasps shifted along an item's length stay this far (metres) inside its ends.
@@ -185,10 +183,9 @@ class PickPlaceExpert:
         return candidates
 
     def choose_grasp(self, obs: dict, position: np.ndarray, low: np.ndarray, high: np.ndarray) -> tuple[int, np.ndarray]:
-        """Of the `grasp_candidates`, the one whose hand footprint meets the least of the scene
-        above the hand's bottom at the grasp (HAND_CLEARANCE_M above the grip site); ties go to
-        the earlier candidate for an item (its middle, its narrower side), to the point farthest
-        from other objects for a bowl."""
+        """Of the `grasp_candidates`, the one under whose hand footprint the scene is lowest;
+        tops within a centimetre tie, and ties go to the earlier candidate for an item (its
+        middle, its narrower side), to the point farthest from other objects for a bowl."""
         model, data = self.sim.env.env.sim.model, self.sim.env.env.sim.data
         obstacles = [geom_bounds(model, data, g)
                      for g in colliding_geoms(model, exclude=("robot0_", "gripper0_", self.object))]
@@ -199,11 +196,11 @@ class PickPlaceExpert:
         def score(index: int) -> tuple[float, float]:
             axis, grasp = candidates[index]
             point = position + grasp
-            blocked = max(footprint_top(obstacles, point, axis) - (point[2] + HAND_CLEARANCE_M), 0.0)
+            top = round(footprint_top(obstacles, point, axis), 2)
             if "bowl" not in self.object:
-                return round(blocked, 2), index
+                return top, index
             room = min([float(np.linalg.norm((obs[f"{k}_pos"] - point)[:2])) for k in others] + [np.inf])
-            return round(blocked, 2), -room  # within a centimetre, the most room
+            return top, -room
 
         return candidates[min(range(len(candidates)), key=score)]
 
