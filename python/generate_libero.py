@@ -53,7 +53,8 @@ import numpy as np
 
 from gaussvla_sim.libero_env import FPS, SUITES, LiberoTask, camera_info, libero_state, suite_tasks, task_text
 from gaussvla_sim.libero_expert import PickPlaceExpert
-from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, rgbd_features, vector_feature
+from gaussvla_sim.lerobot_writer import create_writer, encode_png, rgbd_features, vector_feature
+from gaussvla_sim.stats import rate_entry
 from gaussvla_sim.observation import DEPTH_SCALE, MAX_DEPTH_M, STATE_KEY, depth_key, depth_to_millimetres, image_key
 
 # The public LeRobot LIBERO set's name of each simulator camera.
@@ -77,6 +78,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--workers", type=int, default=1, help="tasks simulated in parallel processes (default 1)")
     p.add_argument("--out", type=Path, required=True, help="dataset directory to create (must not exist or be empty)")
     p.add_argument("--keep-parts", action="store_true", help="keep OUT.parts/ after writing the dataset")
+    p.add_argument("--report-parts", action="store_true",
+                   help="only print the expert's success over the attempts saved under OUT.parts/ (a markdown table)")
     p.add_argument("--file-size-mb", type=float, default=100.0, help="start a new data file beyond this size (default 100, as LeRobot)")
     args = p.parse_args(argv)
     if args.episodes_per_task < 1 or args.image_size < 16 or args.after_success < 0 or args.workers < 1:
@@ -120,7 +123,7 @@ def record_episode(sim: LiberoTask, expert: PickPlaceExpert, seed: int, args: ar
 # Settings that do not change what an attempt records: attempts saved with other values of these
 # are kept (a rerun may ask for more or fewer episodes, or run more workers).
 PART_IGNORES = {"tasks", "workers", "out", "file_size_mb", "episodes_per_task", "max_attempts_per_episode",
-                "keep_parts"}
+                "keep_parts", "report_parts"}
 
 
 def part_settings(args: argparse.Namespace) -> dict:
@@ -215,8 +218,35 @@ def task_results(args: argparse.Namespace):
         yield from pool.imap(run_task, jobs)
 
 
+def report_parts(args: argparse.Namespace) -> int:
+    """Prints the expert's success per task over the attempts saved under OUT.parts/."""
+    lines = ["| task | instruction | successes/attempts | rate (95% CI) | mean steps to success |", "|---|---|---|---|---|"]
+    total = [0, 0]
+    for task_id in args.tasks:
+        attempts = [part["attempt"] for part in saved_attempts(args, task_id)]
+        if not attempts:
+            continue
+        wins = [a for a in attempts if a["success"]]
+        r = rate_entry(len(wins), len(attempts))
+        steps = f"{np.mean([a['steps'] for a in wins]):.0f}" if wins else "–"
+        lines.append(f"| {task_id} | {task_text(args.suite, task_id)[1]} | {len(wins)}/{len(attempts)} | "
+                     f"{100 * r['rate']:.0f}% ({100 * r['ci95'][0]:.0f}–{100 * r['ci95'][1]:.0f}%) | {steps} |")
+        total[0] += len(wins)
+        total[1] += len(attempts)
+    if not total[1]:
+        print(f"error: no saved attempts of these settings under {parts_dir(args)}", file=sys.stderr)
+        return 1
+    r = rate_entry(*total)
+    lines.append(f"| **all** | | {total[0]}/{total[1]} | {100 * r['rate']:.0f}% ({100 * r['ci95'][0]:.0f}–"
+                 f"{100 * r['ci95'][1]:.0f}%) | |")
+    print("\n".join(lines))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.report_parts:
+        return report_parts(args)
     # A terminated run unwinds as an interrupted one: the worker pool is stopped with it and no
     # partial dataset is left (the saved attempts stay).
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
@@ -225,10 +255,8 @@ def main(argv: list[str] | None = None) -> int:
                 **rgbd_features(list(CAMERA_NAMES.values()), size)}
     for feature in features.values():
         feature["fps"] = float(FPS)  # as LeRobot's LIBERO set
-    try:
-        writer = LeRobotWriter(args.out, FPS, features, robot_type="panda", file_size_mb=args.file_size_mb)
-    except FileExistsError as e:
-        print(f"error: {e}", file=sys.stderr)
+    writer = create_writer(args.out, FPS, features, "panda", args.file_size_mb)
+    if writer is None:
         return 2
     print(f"writing {args.suite} tasks {args.tasks} x {args.episodes_per_task} episodes to {args.out} "
           f"({size}x{size}, {FPS} fps, {args.workers} workers)", flush=True)

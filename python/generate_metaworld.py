@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from gaussvla_sim.cli import add_camera_move_arguments, add_episode_arguments, camera_moves, parse_episode_arguments
-from gaussvla_sim.lerobot_writer import LeRobotWriter, encode_png, rgbd_features, vector_feature
+from gaussvla_sim.lerobot_writer import create_writer, encode_png, rgbd_features, vector_feature
 from gaussvla_sim.metaworld_env import (
     ACTION_NAMES,
     ENVIRONMENT_STATE_NAMES,
@@ -137,10 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     features.update(rgbd_features(args.cameras, size))
     for cam in args.cameras:
         features[pose_key(cam)] = vector_feature(POSE_NAMES)
-    try:
-        writer = LeRobotWriter(args.out, FPS, features, robot_type="sawyer", file_size_mb=args.file_size_mb)
-    except FileExistsError as e:
-        print(f"error: {e}", file=sys.stderr)
+    writer = create_writer(args.out, FPS, features, "sawyer", args.file_size_mb)
+    if writer is None:
         return 2
     print(f"writing {len(args.tasks)} tasks x {args.episodes_per_task} episodes to {args.out} "
           f"(cameras {','.join(args.cameras)}, {size}x{size}, {FPS} fps)", flush=True)

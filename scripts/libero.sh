@@ -56,13 +56,7 @@ stage "Python side (python/setup.sh --libero)"
 python/setup.sh --libero
 PY=$PWD/python/.venv-libero/bin/python
 
-if [[ -n ${GAUSSVLA_BIN:-} ]]; then
-  BIN=$GAUSSVLA_BIN
-else
-  stage "release build of gaussvla"
-  cargo build --release -p gaussvla-cli
-  BIN=target/release/gaussvla
-fi
+BIN=$(scripts/gaussvla-bin.sh)
 
 stage "demonstrations: $SUITE, $EPISODES per task at ${IMAGE_SIZE}² → $DATA"
 if [[ -f $DATA/meta/info.json ]]; then

@@ -80,13 +80,7 @@ stage "Python side (python/setup.sh)"
 python/setup.sh
 PY=python/.venv/bin/python
 
-if [[ -n ${GAUSSVLA_BIN:-} ]]; then
-  BIN=$GAUSSVLA_BIN
-else
-  stage "release build of gaussvla"
-  cargo build --release -p gaussvla-cli
-  BIN=target/release/gaussvla
-fi
+BIN=$(scripts/gaussvla-bin.sh)
 
 DATA=${DATA:-$OUT/data}
 stage "demonstrations: $TASKS, $EPISODES each → $DATA"

@@ -21,6 +21,7 @@ import io
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -95,6 +96,16 @@ def feature_stats(values: np.ndarray) -> dict:
         "q99": np.quantile(v, 0.99, axis=0).tolist(),
         "count": [int(v.shape[0])],
     }
+
+
+def create_writer(root: Path, fps: int, features: dict[str, dict], robot_type: str,
+                  file_size_mb: float) -> "LeRobotWriter | None":
+    """A LeRobotWriter, or None after printing why not (the destination is not empty)."""
+    try:
+        return LeRobotWriter(root, fps, features, robot_type=robot_type, file_size_mb=file_size_mb)
+    except FileExistsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return None
 
 
 class LeRobotWriter:
