@@ -4,6 +4,8 @@
 #   2. the release build of `gaussvla`;
 #   3. scripted-expert demonstrations of SUITE (python/generate_libero.py): the public LeRobot
 #      LIBERO set's keys plus depth, random placements (not the evaluation's initial states);
+#      every attempt is kept under DATA.parts (delete it when done), so that a rerun with more
+#      EPISODES (after deleting DATA) simulates only the extra attempts;
 #   4. training of a small GaussVLA per variant (examples/train-libero-demos.toml);
 #   5. per variant, `gaussvla serve` and python/eval_libero.py: the suite from its fixed initial
 #      states, then each of PERTURBATIONS (LIBERO-PRO), normalised by the suite's rate;
@@ -15,7 +17,7 @@
 #   VARIANTS=gst EVAL_EPISODES=2 scripts/libero.sh      # a quicker look
 #
 # Settings (environment): SUITE (libero_spatial | libero_object), EPISODES (demonstrations per
-# task, 20), DEMO_TASKS (task ids with demonstrations, all), IMAGE_SIZE (128), WORKERS
+# task, 10), DEMO_TASKS (task ids with demonstrations, all), IMAGE_SIZE (128), WORKERS
 # (simulator processes for the demonstrations, 2), STEPS (training steps, 3000), VARIANTS
 # (comma-separated: gst, flat2d, nodacot; default gst,flat2d), PROPRIO (0 | 1: the 8-D state as
 # a token; runs named VARIANT-proprio), SEED (training seed), EVAL_EPISODES (per task, 5;
@@ -29,7 +31,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 SUITE=${SUITE:-libero_spatial}
-EPISODES=${EPISODES:-20}
+EPISODES=${EPISODES:-10}
 DEMO_TASKS=${DEMO_TASKS:-all}
 IMAGE_SIZE=${IMAGE_SIZE:-128}
 WORKERS=${WORKERS:-2}
@@ -64,7 +66,7 @@ if [[ -f $DATA/meta/info.json ]]; then
 else
   data_dir=$(realpath -m "$DATA")
   (cd python && $PY generate_libero.py --suite "$SUITE" --tasks "$DEMO_TASKS" --episodes-per-task "$EPISODES" \
-    --image-size "$IMAGE_SIZE" --workers "$WORKERS" --out "$data_dir")
+    --image-size "$IMAGE_SIZE" --workers "$WORKERS" --keep-parts --out "$data_dir")
 fi
 mkdir -p "$OUT"
 $BIN dataset check "$DATA" > "$OUT/dataset-check.txt"
