@@ -141,7 +141,12 @@ class LiberoTask:
     def reset_random(self, seed: int) -> dict:
         """A fresh placement of the objects, drawn by LIBERO's own placement samplers (which use
         numpy's global generator) from `seed`: not one of the fixed initial states that the
-        evaluation uses. After the settle steps; returns the raw observation."""
+        evaluation uses. After the settle steps; returns the raw observation.
+
+        The seed alone does not fix the placement where objects lie in a fixture: the bowl in
+        LIBERO-Spatial's drawer (task 4) landed 2 cm apart for the same seed after three other
+        episodes in the same environment (also with one or two extra resets around the
+        seeding). The attempts of a task run in order in a fresh environment are repeatable."""
         np.random.seed(seed)
         obs = self.env.reset()
         for _ in range(SETTLE_STEPS):
