@@ -139,7 +139,7 @@ impl GaussVla {
         self.dtype
     }
 
-    /// `inputs` in the weights' dtype (a no-op for f32).
+    /// `inputs` in the weights' dtype (shared handles for f32).
     fn cast_inputs(&self, inputs: &PolicyInputs) -> Result<PolicyInputs> {
         let d = self.dtype;
         let cast = |t: &Tensor| t.to_dtype(d);
@@ -157,13 +157,8 @@ impl GaussVla {
     /// Everything that depends only on the observation: visual tokens, the DA-CoT context, the
     /// embedded observation tokens and their first-layer projections.
     pub fn observe(&self, inputs: &PolicyInputs) -> Result<ObservationCache> {
-        let cast;
-        let inputs = if self.dtype == candle_core::DType::F32 {
-            inputs
-        } else {
-            cast = self.cast_inputs(inputs)?;
-            &cast
-        };
+        // A cast to the dtype a tensor has already is a shared handle, not a copy.
+        let inputs = &self.cast_inputs(inputs)?;
         let (visual_tokens, gst) = match &self.visual {
             VisualTokenizer::Gst(gst) => {
                 let out = timed(Component::Gst, || {
