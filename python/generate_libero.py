@@ -26,7 +26,7 @@ task then simulates only the extra attempts).
 Beside LeRobot's metadata it writes meta/gaussvla_cameras.json (per camera: name, feature keys,
 fovy, K of the stored image, size, the mirror note below) and meta/gaussvla_generation.json
 (settings; per task the attempts, successes, expert success rate, episodes kept, mean steps;
-every attempt's seed, success and length; timings). The expert's success per task is printed
+every attempt's seed, success, length and grasp retries; timings). The expert's success per task is printed
 at the end too.
 
 The stored images are the cameras' true views mirrored left-right (libero_env.py): a pinhole
@@ -195,13 +195,14 @@ def run_task(job: tuple[int, argparse.Namespace]) -> dict:
                 ep = record_episode(sim, expert, seed, args)
                 attempt = {"task_id": task_id, "attempt": len(attempts), "seed": seed, "success": ep["success"],
                            "steps": len(ep["action"]), "first_success_step": ep["first_success_step"],
-                           "wall_s": time.perf_counter() - t0}
+                           "grasp_retries": expert.retries, "wall_s": time.perf_counter() - t0}
                 save_attempt(args, task_id, attempt, ep if ep["success"] else None)
                 attempts.append(attempt)
                 if ep["success"]:
                     kept.append(ep)
                 print(f"task {task_id:>2} seed {seed:>5}  {'success' if ep['success'] else 'FAIL   '}  "
                       f"{len(ep['action']):>3} steps  {time.perf_counter() - t0:5.1f} s"
+                      f"{f'  ({expert.retries} grasp retries)' if expert.retries else ''}"
                       f"{'' if ep['success'] else f'  (dropped; the expert ended in phase {expert.phase_name})'}",
                       flush=True)
     return {"task_id": task_id, "instruction": instruction, "name": name, "kept": kept, "attempts": attempts,

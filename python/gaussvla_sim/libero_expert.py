@@ -5,7 +5,7 @@ from the simulator's object poses. Used by generate_libero.py to make demonstrat
 
 The task's goal comes from its BDDL problem (`('on', object, target)` or `('in', object,
 region)`); any other goal is refused. The expert keeps the gripper pointing down, its fingers
-closing along the world x or y axis (`choose_grasp`), and goes through these phases:
+closing along the world x or y axis (`rank_grasps`), and goes through these phases:
 
     above    to 8 cm above the object's grasp point, open, turning the hand to the finger axis
     descend  to the grasp point
@@ -29,8 +29,11 @@ is reached with the hand along the drawer, not across the cabinet, and a box bes
 taken where the hand clears the can. Ties go to an item's middle and narrower side, and to the
 bowl rim point farthest from other objects.
 
-A phase that cannot reach its point (an object in the way, the plate under the bowl) moves on
-after its step limit, so an episode always ends; the environment decides success.
+A descent that ends its step limit more than RETRY_SHORTFALL_M short of the grasp point (the
+hand stands on a fixture the footprint rule missed) goes back above the object and tries the
+next candidate in the ranking, so a misjudged grasp costs one approach, not the episode. Any
+other phase that cannot reach its point (an object in the way, the plate under the bowl) moves
+on after its step limit, so an episode always ends; the environment decides success.
 """
 
 from __future__ import annotations
@@ -63,6 +66,8 @@ GAIN = 12.0
 PHASES = ("above", "descend", "close", "lift", "carry", "lower", "release")
 # Steps after which a phase moves on even if its point is not reached.
 PHASE_LIMITS = {"above": 60, "descend": 30, "lift": 40, "carry": 60, "lower": 25}
+# A descent ending farther than this (metres) from its grasp point retries the next grasp.
+RETRY_SHORTFALL_M = 0.015
 # Distance (metres) at which a phase's point counts as reached.
 TOLERANCE_M = {"above": 0.01, "descend": 0.006, "lift": 0.02, "carry": 0.01, "lower": 0.01}
 
@@ -146,13 +151,23 @@ class PickPlaceExpert:
         self.object_height = float(high[2] - low[2])
         self.object_top = float(high[2] - position[2])
         self.object_bottom = float(low[2])
-        self.axis, self.grasp = self.choose_grasp(obs, position, low, high)
-        # The closing axis is symmetric under a half turn: the nearer of the two yaws.
-        target_yaw = 0.0 if self.axis == 0 else np.pi / 2
-        self.yaw_error = lambda quat: float((target_yaw - yaw_of(quat) + np.pi / 2) % np.pi - np.pi / 2)
+        self.ranked_grasps = self.rank_grasps(obs, position, low, high)
+        self.retries = 0
+        self.use_grasp(0)
         self.target_top = float(collision_bounds(model, data, self.target)[1][2])
+
+    def use_grasp(self, rank: int) -> None:
+        """Approach with the `rank`-th of the ranked grasps, from the first phase."""
+        self.grasp_rank = rank
+        self.axis, self.grasp = self.ranked_grasps[rank]
         self.phase = 0
         self.steps_in_phase = 0
+
+    def yaw_error(self, quat_xyzw: np.ndarray) -> float:
+        """The yaw (radians) the hand still has to turn for its fingers to close along the
+        grasp's axis; the closing axis is symmetric under a half turn, so the nearer of two."""
+        target_yaw = 0.0 if self.axis == 0 else np.pi / 2
+        return float((target_yaw - yaw_of(quat_xyzw) + np.pi / 2) % np.pi - np.pi / 2)
 
     def grasp_candidates(self, position: np.ndarray, low: np.ndarray, high: np.ndarray) -> list[tuple[int, np.ndarray]]:
         """(finger axis, grasp point relative to the object's origin) pairs the gripper can
@@ -182,10 +197,11 @@ class PickPlaceExpert:
                 candidates.append((axis, grasp))
         return candidates
 
-    def choose_grasp(self, obs: dict, position: np.ndarray, low: np.ndarray, high: np.ndarray) -> tuple[int, np.ndarray]:
-        """Of the `grasp_candidates`, the one under whose hand footprint the scene is lowest;
-        tops within a centimetre tie, and ties go to the earlier candidate for an item (its
-        middle, its narrower side), to the point farthest from other objects for a bowl."""
+    def rank_grasps(self, obs: dict, position: np.ndarray, low: np.ndarray, high: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """The `grasp_candidates`, best first: the lower the scene under the hand's footprint,
+        the better; tops within a centimetre tie, and ties go to the earlier candidate for an
+        item (its middle, its narrower side), to the point farthest from other objects for a
+        bowl."""
         model, data = self.sim.env.env.sim.model, self.sim.env.env.sim.data
         obstacles = [geom_bounds(model, data, g)
                      for g in colliding_geoms(model, exclude=("robot0_", "gripper0_", self.object))]
@@ -202,7 +218,7 @@ class PickPlaceExpert:
             room = min([float(np.linalg.norm((obs[f"{k}_pos"] - point)[:2])) for k in others] + [np.inf])
             return top, -room
 
-        return candidates[min(range(len(candidates)), key=score)]
+        return [candidates[i] for i in sorted(range(len(candidates)), key=score)]
 
     @property
     def phase_name(self) -> str:
@@ -246,6 +262,11 @@ class PickPlaceExpert:
         else:
             reached = np.linalg.norm(error) < TOLERANCE_M[name] and (name != "above" or abs(yaw_error) < YAW_TOLERANCE)
             done = reached or self.steps_in_phase >= PHASE_LIMITS[name]
+            if done and name == "descend" and np.linalg.norm(error) > RETRY_SHORTFALL_M \
+                    and self.grasp_rank + 1 < len(self.ranked_grasps):
+                self.retries += 1
+                self.use_grasp(self.grasp_rank + 1)
+                return action
         if done:
             self.phase += 1
             self.steps_in_phase = 0

@@ -40,6 +40,43 @@ class Geometry(unittest.TestCase):
         self.assertAlmostEqual(np.sin(yaw_of(turn)), 0.0, places=6)
 
 
+class GraspRetry(unittest.TestCase):
+    def expert_descending(self) -> tuple[PickPlaceExpert, dict]:
+        """An expert in its descent with two ranked grasps (no simulator: its state set by
+        hand), and an observation with the hand above the first grasp point."""
+        expert = PickPlaceExpert.__new__(PickPlaceExpert)
+        expert.object, expert.target, expert.relation = "bowl_1", "plate_1", "on"
+        expert.object_top, expert.object_height, expert.object_bottom, expert.target_top = 0.06, 0.06, 0.9, 0.91
+        expert.ranked_grasps = [(1, np.array([0.0, 0.047, 0.032])), (0, np.array([0.047, 0.0, 0.032]))]
+        expert.retries = 0
+        expert.use_grasp(0)
+        expert.phase = 1  # descend
+        obs = {"bowl_1_pos": np.array([0.1, 0.0, 0.9]), "plate_1_pos": np.array([0.0, 0.2, 0.9]),
+               "robot0_eef_quat": np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])}
+        return expert, obs
+
+    def test_a_descent_stopped_short_tries_the_next_grasp(self):
+        expert, obs = self.expert_descending()
+        # The hand stands 5 cm above the grasp point (on a fixture) for the whole descent.
+        obs["robot0_eef_pos"] = obs["bowl_1_pos"] + expert.grasp + [0.0, 0.0, 0.05]
+        for _ in range(30):
+            self.assertEqual(expert.phase_name, "descend")
+            expert.action(obs)
+        self.assertEqual((expert.phase_name, expert.grasp_rank, expert.axis, expert.retries), ("above", 1, 0, 1))
+        # The second grasp stopped short too: no third to try, so the expert closes where it is.
+        expert.phase = 1
+        obs["robot0_eef_pos"] = obs["bowl_1_pos"] + expert.grasp + [0.0, 0.0, 0.05]
+        for _ in range(30):
+            expert.action(obs)
+        self.assertEqual((expert.phase_name, expert.grasp_rank, expert.retries), ("close", 1, 1))
+
+    def test_a_descent_that_reaches_its_point_closes(self):
+        expert, obs = self.expert_descending()
+        obs["robot0_eef_pos"] = obs["bowl_1_pos"] + expert.grasp + [0.0, 0.0, 0.004]
+        expert.action(obs)
+        self.assertEqual((expert.phase_name, expert.grasp_rank, expert.retries), ("close", 0, 0))
+
+
 class Refusal(unittest.TestCase):
     def test_a_goal_other_than_one_pick_and_place_is_refused(self):
         # libero_goal task 0 opens a drawer: no `on`/`in` goal of one object.
@@ -65,6 +102,7 @@ class FakeTask:
 
 class FakeExpert:
     phase_name = "release"
+    retries = 0
 
     def __init__(self, sim) -> None:
         pass
