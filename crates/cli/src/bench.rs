@@ -44,7 +44,8 @@ pub struct BenchArgs {
     #[command(flatten)]
     pub device: crate::DeviceArg,
     /// The weights' dtype in the sampling benchmark (bf16: activations in bf16, the fused ops
-    /// and the Euler state in f32).
+    /// and the Euler state in f32); in the training benchmark, bf16 is mixed precision (f32
+    /// master weights and AdamW moments, bf16 forward and backward).
     #[arg(long, value_enum, default_value_t = crate::SaveDtype::F32)]
     pub dtype: crate::SaveDtype,
 }
@@ -202,7 +203,12 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         let b = args.train_batch;
         let weights = initial_weights(&cfg, 0, device)?;
         let schedule = LrSchedule { peak: 2.5e-5, warmup_steps: 10, total_steps: 1000, floor_fraction: 0.1 };
-        let mut trainer = Trainer::new(&cfg, &weights, AdamWConfig::default(), schedule, 100, 0, device)?;
+        let precision = match args.dtype {
+            crate::SaveDtype::F32 => gaussvla_train::config::Precision::F32,
+            crate::SaveDtype::Bf16 => gaussvla_train::config::Precision::Bf16,
+        };
+        let mut trainer = Trainer::new(&cfg, &weights, AdamWConfig::default(), schedule, 100, 0, device)?
+            .with_precision(precision);
         let batch = TrainBatch::from_inputs(
             random_inputs(&cfg, b, 3, device)?,
             random_normal(&[b, cfg.horizon, cfg.action_dim], 4, device)?,
@@ -231,7 +237,11 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
         let one = observation_flops(&cfg).total() + velocity_flops(&cfg).total();
         let step_flops = 3.0 * one * b as f64;
         let total = median(tot);
-        writeln!(md, "### Training step: batch {b} (forward + backward + AdamW)\n")?;
+        writeln!(
+            md,
+            "### Training step: batch {b} (forward + backward + AdamW), {}\n",
+            precision.describe()
+        )?;
         writeln!(md, "| phase | median ms |\n|---|---|")?;
         writeln!(
             md,

@@ -23,6 +23,7 @@ use gaussvla_model::init::initial_weights;
 use gaussvla_model::ops;
 use gaussvla_model::synthetic::{random_inputs, random_normal};
 use gaussvla_model::GaussVlaConfig;
+use gaussvla_train::config::Precision;
 use gaussvla_train::{AdamW, AdamWConfig, LrSchedule, TrainBatch, Trainer};
 
 #[derive(clap::Args)]
@@ -380,13 +381,14 @@ fn check_models(rows: &mut Vec<Row>, dev: &Device, presets: &[String], batch: us
     Ok(())
 }
 
-/// Training steps of `tiny` on one fixed batch: the mean loss of the last five steps must be
-/// under 70% of the first five's. Returns the row and the losses.
-fn check_training(dev: &Device, steps: usize) -> Result<(Row, Vec<f32>)> {
+/// Training steps of `tiny` on one fixed batch in `precision`: the mean loss of the last five
+/// steps must be under 70% of the first five's. Returns the row and the losses.
+fn check_training(dev: &Device, steps: usize, precision: Precision) -> Result<(Row, Vec<f32>)> {
     let cfg = GaussVlaConfig::preset("tiny")?;
     let weights = initial_weights(&cfg, 0, dev)?;
     let schedule = LrSchedule { peak: 3e-3, warmup_steps: 5, total_steps: steps as u64, floor_fraction: 0.1 };
-    let mut trainer = Trainer::new(&cfg, &weights, AdamWConfig::default(), schedule, 100, 0, dev)?;
+    let mut trainer = Trainer::new(&cfg, &weights, AdamWConfig::default(), schedule, 100, 0, dev)?
+        .with_precision(precision);
     let b = 8;
     let actions = (random_normal(&[b, cfg.horizon, cfg.action_dim], 4, dev)? * 0.5)?;
     let batch = TrainBatch::from_inputs(random_inputs(&cfg, b, 3, dev)?, actions, None);
@@ -399,8 +401,9 @@ fn check_training(dev: &Device, steps: usize) -> Result<(Row, Vec<f32>)> {
     Ok((
         Row {
             check: format!(
-                "`tiny`: {} training steps on one batch, loss {head:.3} → {tail:.3} (last/first)",
-                losses.len()
+                "`tiny`: {} training steps on one batch ({}), loss {head:.3} → {tail:.3} (last/first)",
+                losses.len(),
+                precision.describe()
             ),
             error: tail / head,
             tol: 0.7,
@@ -425,7 +428,9 @@ pub fn run(args: DeviceCheckArgs) -> Result<()> {
         check_models(&mut rows, &dev, &args.presets, args.batch)?;
     }
     if wants("train") {
-        rows.push(check_training(&dev, args.train_steps)?.0);
+        for precision in [Precision::F32, Precision::Bf16] {
+            rows.push(check_training(&dev, args.train_steps, precision)?.0);
+        }
     }
     let failed = rows.iter().filter(|r| !r.pass()).count();
     let mut md = String::new();

@@ -47,7 +47,8 @@ impl PatchEncoder {
             .permute((0, 2, 4, 1, 3, 5))?
             .contiguous()?
             .reshape((n, g * g, 3 * p * p))?;
-        let centred = ((patches - 0.5)? * 2.0)?;
+        // Pixels in the weights' dtype (bf16 in mixed-precision training).
+        let centred = ((patches - 0.5)? * 2.0)?.to_dtype(self.pos_embed.dtype())?;
         let features = self.patch_embed.forward(&centred)?.broadcast_add(&self.pos_embed)?;
         self.norm.forward(&features)
     }

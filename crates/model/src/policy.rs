@@ -231,10 +231,12 @@ impl GaussVla {
         target: &Tensor,
         action_mask: Option<&Tensor>,
     ) -> Result<Losses> {
+        // The losses in f32 whatever the weights' dtype (a no-op for f32).
+        let f32 = |t: &Tensor| t.to_dtype(candle_core::DType::F32);
         // Eq. 20: L_FM = ‖v − U‖²  and  Eq. 24: L_CoT = ‖Û_CoT − U‖² / (H·d_a)
-        let fm = masked_mse(&out.velocity, target, action_mask)?;
-        let cot = out.cot_velocity.as_ref().map(|c| masked_mse(c, target, action_mask)).transpose()?;
-        let gst = obs.gst.as_ref().map(|g| g.loss.clone());
+        let fm = masked_mse(&f32(&out.velocity)?, target, action_mask)?;
+        let cot = out.cot_velocity.as_ref().map(|c| masked_mse(&f32(c)?, target, action_mask)).transpose()?;
+        let gst = obs.gst.as_ref().map(|g| f32(&g.loss)).transpose()?;
         Ok(Losses { fm, gst, cot })
     }
 

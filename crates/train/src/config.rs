@@ -76,6 +76,29 @@ pub struct TrainSection {
     pub prefetch: usize,
     /// Where the frozen encoders' outputs are cached (relative: to `output_dir`).
     pub feature_cache: PathBuf,
+    /// `f32`, or `bf16`: mixed precision (f32 master weights and AdamW moments, forward and
+    /// backward in bf16, the fused ops accumulating in f32, the losses in f32).
+    pub precision: Precision,
+}
+
+/// The arithmetic of the forward and backward passes of training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32,
+    /// Mixed precision: the weights are kept and updated in f32 and cast to bf16 for each step.
+    Bf16,
+}
+
+impl Precision {
+    /// How reports name it.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16 mixed precision",
+        }
+    }
 }
 
 impl Default for TrainSection {
@@ -98,6 +121,7 @@ impl Default for TrainSection {
             workers: 2,
             prefetch: 4,
             feature_cache: PathBuf::from("features"),
+            precision: Precision::F32,
         }
     }
 }
@@ -291,6 +315,12 @@ mod tests {
         let bad = MINIMAL.replacen("[data]", "[train]\nbatch = 3\n[data]", 1);
         let e = TrainConfig::from_toml(&bad, "t.toml", Path::new(".")).unwrap_err().to_string();
         assert!(e.contains("unknown field `batch`"), "{e}");
+        let mixed = MINIMAL.replacen("[data]", "[train]\nprecision = \"bf16\"\n[data]", 1);
+        let cfg = TrainConfig::from_toml(&mixed, "t.toml", Path::new(".")).unwrap();
+        assert_eq!(cfg.train.precision, Precision::Bf16);
+        let bad = MINIMAL.replacen("[data]", "[train]\nprecision = \"fp8\"\n[data]", 1);
+        let e = TrainConfig::from_toml(&bad, "t.toml", Path::new(".")).unwrap_err().to_string();
+        assert!(e.contains("precision") && e.contains("fp8") && e.contains("bf16"), "{e}");
         let bad = MINIMAL.replace("fovy_deg = 45", "fovy_deg = \"wide\"");
         let e = TrainConfig::from_toml(&bad, "t.toml", Path::new(".")).unwrap_err().to_string();
         assert!(e.contains("fovy_deg"), "{e}");

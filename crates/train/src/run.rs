@@ -338,7 +338,8 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
         let name = std::fs::read_to_string(&latest_path).map_err(io_err(&latest_path))?;
         let dir = checkpoints.join(name.trim());
         let trainer = Trainer::resume(&dir, optimizer, schedule, steps_per_epoch, t.seed, &device)
-            .map_err(|e| RunError(format!("{}: {e}", dir.display())))?;
+            .map_err(|e| RunError(format!("{}: {e}", dir.display())))?
+            .with_precision(t.precision);
         let start = trainer.optimizer().step_count();
         say(format!("resuming from {} at step {start}", dir.display()));
         (trainer, metrics_upto(&out_dir.join(METRICS_FILE), start)?)
@@ -359,13 +360,17 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
             weights.extend(initial_encoder_weights(&model_cfg, t.seed.wrapping_add(1), &device)?);
         }
         let mut trainer =
-            Trainer::new(&model_cfg, &weights, optimizer, schedule, steps_per_epoch, t.seed, &device)?;
+            Trainer::new(&model_cfg, &weights, optimizer, schedule, steps_per_epoch, t.seed, &device)?
+                .with_precision(t.precision);
         if let Some(decay) = t.ema_decay {
             trainer = trainer.with_ema(decay)?;
         }
         (trainer, String::new())
     };
     let start = trainer.optimizer().step_count();
+    if t.precision == crate::config::Precision::Bf16 {
+        say(format!("{}: bf16 forward and backward, f32 weights and AdamW moments", t.precision.describe()));
+    }
     let end = opts.stop_after.map_or(t.steps, |s| s.min(t.steps));
     let metrics_path = out_dir.join(METRICS_FILE);
     write_text_atomic(&metrics_path, &metrics_text)?;

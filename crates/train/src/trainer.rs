@@ -13,6 +13,7 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 
 use crate::adamw::{AdamW, AdamWConfig, StepReport};
+use crate::config::Precision;
 use crate::ema::Ema;
 use crate::schedule::LrSchedule;
 use candle_core::backprop::GradStore;
@@ -124,7 +125,15 @@ pub struct Trainer {
     ema: Option<Ema>,
     /// The trainable patch encoder, when the semantic stream is pixels.
     encoder: Option<PatchEncoder>,
+    /// The arithmetic of the training steps' forward and backward passes.
+    precision: Precision,
     device: Device,
+}
+
+/// The modules a training step runs: the f32 ones, or views of them in another dtype.
+struct ComputeModules<'a> {
+    model: std::borrow::Cow<'a, GaussVla>,
+    encoder: Option<std::borrow::Cow<'a, PatchEncoder>>,
 }
 
 /// The generator of one training step.
@@ -202,8 +211,49 @@ impl Trainer {
             steps_per_epoch: steps_per_epoch.max(1),
             seed,
             ema: None,
+            precision: Precision::F32,
             device: device.clone(),
         })
+    }
+
+    /// Trains in `precision`; with `Bf16` the weights and AdamW moments stay f32 (the master
+    /// copy) and every step runs on their bf16 casts.
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.precision = precision;
+        self
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// The modules of a training step. Mixed precision casts the f32 weights to bf16 inside
+    /// the step's graph, so the backward pass brings each gradient back to its f32 weight
+    /// through the cast (summed there in f32).
+    fn compute_modules(&self) -> Result<ComputeModules<'_>> {
+        use std::borrow::Cow;
+        let dtype = match self.precision {
+            Precision::F32 => {
+                return Ok(ComputeModules {
+                    model: Cow::Borrowed(&self.model),
+                    encoder: self.encoder.as_ref().map(Cow::Borrowed),
+                })
+            }
+            Precision::Bf16 => DType::BF16,
+        };
+        let casts = self
+            .optimizer
+            .params()
+            .iter()
+            .map(|(name, var)| Ok((name.clone(), var.as_tensor().to_dtype(dtype)?)))
+            .collect::<Result<HashMap<_, _>>>()?;
+        let vb = VarBuilder::from_tensors(casts, dtype, &self.device);
+        let cfg = self.model.config();
+        let encoder = match self.encoder {
+            Some(_) => Some(Cow::Owned(PatchEncoder::new(cfg, vb.pp(patch_encoder::PREFIX))?)),
+            None => None,
+        };
+        Ok(ComputeModules { model: Cow::Owned(GaussVla::new(cfg, vb)?), encoder })
     }
 
     /// Keeps an exponential moving average of the weights, updated after every step.
@@ -284,13 +334,17 @@ impl Trainer {
         batch.policy_inputs(self.encoder.as_ref())
     }
 
-    /// The total loss of a batch, with τ and ε drawn from `rng`.
+    /// The total loss of a batch, with τ and ε drawn from `rng`, in the training precision.
     pub fn loss(&self, batch: &TrainBatch, rng: &mut StdRng) -> Result<(Tensor, gaussvla_model::Losses)> {
-        self.loss_of_inputs(&self.policy_inputs(batch)?, batch, rng)
+        let modules = self.compute_modules()?;
+        let inputs = batch.policy_inputs(modules.encoder.as_deref())?;
+        self.loss_of_inputs(&modules.model, &inputs, batch, rng)
     }
 
+    /// The losses (f32 whatever `model`'s dtype) of `model` on a batch.
     fn loss_of_inputs(
         &self,
+        model: &GaussVla,
         inputs: &PolicyInputs,
         batch: &TrainBatch,
         rng: &mut StdRng,
@@ -300,21 +354,22 @@ impl Trainer {
         let noise = seeded_normal(batch.actions.dims(), rng, &self.device)?;
         let z_tau = interpolate(&batch.actions, &noise, &tau)?;
         let target = target_velocity(&batch.actions, &noise)?;
-        let obs = self.model.observe(inputs)?;
-        let out = self.model.velocity(&obs, &z_tau, &tau)?;
-        let losses = self.model.losses(&obs, &out, &target, batch.action_mask.as_ref())?;
+        let obs = model.observe(inputs)?;
+        let out = model.velocity(&obs, &z_tau.to_dtype(model.dtype())?, &tau)?;
+        let losses = model.losses(&obs, &out, &target, batch.action_mask.as_ref())?;
         let epoch = self.optimizer.step_count() as f64 / self.steps_per_epoch as f64;
         let (lambda_gst, lambda_cot) = aux_loss_weights(epoch);
-        let total = self.model.training_loss(&losses, lambda_gst, lambda_cot)?;
+        let total = model.training_loss(&losses, lambda_gst, lambda_cot)?;
         Ok((total, losses))
     }
 
     /// Validation metrics of a batch: the loss with τ, ε from `rng` (no gradient step), and the
     /// error of the action chunk sampled with the configured Euler steps from noise of `rng`,
-    /// beside that of predicting `action_mean` (d_a, normalised: the training set's mean).
+    /// beside that of predicting `action_mean` (d_a, normalised: the training set's mean). In
+    /// f32, of the f32 weights, whatever the training precision.
     pub fn validate(&self, batch: &TrainBatch, rng: &mut StdRng, action_mean: &Tensor) -> Result<ValStats> {
         let inputs = self.policy_inputs(batch)?;
-        let (total, losses) = self.loss_of_inputs(&inputs, batch, rng)?;
+        let (total, losses) = self.loss_of_inputs(&self.model, &inputs, batch, rng)?;
         let noise = seeded_normal(batch.actions.dims(), rng, &self.device)?;
         let sampled = self.model.sample(&detached(&inputs)?, &noise)?;
         let mask = match &batch.action_mask {

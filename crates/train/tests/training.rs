@@ -160,3 +160,102 @@ fn a_resumed_run_repeats_the_uninterrupted_one_exactly() -> Result<()> {
     assert!(err.contains("training_state.safetensors") && err.contains("m.velocity_head.weight"), "{err}");
     Ok(())
 }
+
+/// Gradients of the total loss on one batch: (weight name, gradient as f32 values).
+fn gradients(trainer: &Trainer, batch: &TrainBatch) -> Result<Vec<(String, Vec<f32>)>> {
+    let (total, _) = trainer.loss(batch, &mut gaussvla_train::step_rng(7, 0))?;
+    let grads = total.backward()?;
+    trainer
+        .optimizer()
+        .params()
+        .iter()
+        .filter_map(|(name, var)| grads.get(var.as_tensor()).map(|g| (name, g)))
+        .map(|(name, g)| {
+            assert_eq!(g.dtype(), DType::F32, "{name}: the master weight's gradient must be f32");
+            Ok((name.clone(), g.flatten_all()?.to_vec1::<f32>()?))
+        })
+        .collect()
+}
+
+/// A tiny batch of pixels for the trainable patch encoder (B = 4).
+fn pixel_batch(cfg: &GaussVlaConfig, dev: &Device) -> Result<TrainBatch> {
+    let b = 4;
+    let inputs = random_inputs(cfg, b, 31, dev)?;
+    let s = cfg.image_size;
+    let pixels = Tensor::rand(0f32, 1f32, (b, cfg.t_obs, cfg.num_cameras, 3, s, s), dev)?;
+    let mut batch = TrainBatch::from_inputs(
+        inputs,
+        (random_normal(&[b, cfg.horizon, cfg.action_dim], 32, dev)? * 0.5)?,
+        None,
+    );
+    batch.semantic = gaussvla_train::Semantic::Pixels(pixels);
+    Ok(batch)
+}
+
+/// Mixed precision (bf16 forward and backward on casts of f32 master weights) gives every
+/// weight an f32 gradient close to the f32 run's, and trains: the loss falls and the weights
+/// stay f32.
+#[test]
+fn bf16_mixed_precision_matches_f32_gradients_and_trains() -> Result<()> {
+    use gaussvla_train::config::Precision;
+    let cfg = GaussVlaConfig::tiny();
+    let dev = Device::Cpu;
+    let mut weights = initial_weights(&cfg, 41, &dev)?;
+    weights.extend(gaussvla_train::initial_encoder_weights(&cfg, 42, &dev)?);
+    let steps = 150;
+    let schedule = LrSchedule { peak: 3e-3, warmup_steps: 20, total_steps: steps, floor_fraction: 0.1 };
+    let opt = AdamWConfig { weight_decay: 0.0, ..Default::default() };
+    let new = |p: Precision| {
+        Ok::<_, candle_core::Error>(
+            Trainer::new(&cfg, &weights, opt, schedule, 1, 43, &dev)?.with_precision(p),
+        )
+    };
+    let batch = pixel_batch(&cfg, &dev)?;
+
+    let (full, mixed) =
+        (gradients(&new(Precision::F32)?, &batch)?, gradients(&new(Precision::Bf16)?, &batch)?);
+    let names = |g: &[(String, Vec<f32>)]| g.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&full), names(&mixed), "the same weights get gradients");
+    let encoder_prefix = format!("{}.", gaussvla_model::patch_encoder::PREFIX);
+    assert!(full.iter().any(|(n, _)| n.starts_with(&encoder_prefix)), "the patch encoder trains");
+    let (mut dot, mut nf, mut nm, mut diff) = (0f64, 0f64, 0f64, 0f64);
+    for ((_, f), (_, m)) in full.iter().zip(&mixed) {
+        for (a, b) in f.iter().zip(m) {
+            let (a, b) = (*a as f64, *b as f64);
+            assert!(b.is_finite());
+            dot += a * b;
+            nf += a * a;
+            nm += b * b;
+            diff += (a - b) * (a - b);
+        }
+    }
+    let cosine = dot / (nf.sqrt() * nm.sqrt());
+    let relative = diff.sqrt() / nf.sqrt();
+    eprintln!("bf16 mixed precision against f32: gradient cosine {cosine:.5}, relative error {relative:.4}");
+    // Close to f32, and not f32 itself: bf16's rounding shows in the gradients.
+    assert!(
+        cosine > 0.99 && relative < 0.15 && relative > 1e-4,
+        "cosine {cosine}, relative error {relative}"
+    );
+
+    let mut trainer = new(Precision::Bf16)?;
+    let eval = |t: &Trainer| -> Result<f64> {
+        let mut sum = 0.0;
+        for i in 0..8 {
+            sum += t.loss(&batch, &mut gaussvla_train::step_rng(1000, i))?.0.to_scalar::<f32>()? as f64;
+        }
+        Ok(sum / 8.0)
+    };
+    let before = eval(&trainer)?;
+    for _ in 0..steps {
+        let s = trainer.step(&batch)?;
+        assert!(s.loss.is_finite() && s.grad_norm.is_finite());
+    }
+    let after = eval(&trainer)?;
+    eprintln!("bf16 overfit: total loss {before:.4} → {after:.4} in {steps} steps");
+    assert!(after * 5.0 < before, "total loss {before:.4} → {after:.4}: less than a 5× fall");
+    for (name, w) in trainer.weights()? {
+        assert_eq!(w.dtype(), DType::F32, "{name}: master weights stay f32");
+    }
+    Ok(())
+}
