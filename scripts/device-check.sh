@@ -141,6 +141,10 @@ if [ "${QUICK:-0}" != 1 ]; then
     "$BIN" bench --device "$DEVICE" --only train --train-batch 256 --iters 5 \
         --markdown "$MD/bench-256.md" 2>&1 | tee "$LOGS/bench-256.log" || echo "device-check.sh: bench-256 failed (see its log)" >&2
     BENCH_FILES+=("$MD/bench-256.md")
+    echo "== bench: training (batch 256) in bf16 mixed precision"
+    "$BIN" bench --device "$DEVICE" --only train --train-batch 256 --dtype bf16 --iters 5 \
+        --markdown "$MD/bench-256-bf16.md" 2>&1 | tee "$LOGS/bench-256-bf16.log" || echo "device-check.sh: bench-256-bf16 failed (see its log)" >&2
+    BENCH_FILES+=("$MD/bench-256-bf16.md")
     echo "== bench: frozen encoders at their released sizes (random weights)"
     "$BIN" bench --device "$DEVICE" --only encoders --iters 10 \
         --markdown "$MD/bench-encoders.md" 2>&1 | tee "$LOGS/bench-encoders.log" || echo "device-check.sh: bench-encoders failed (see its log)" >&2
@@ -168,6 +172,7 @@ T2=$(date +%s)
         case $(basename "$f" .md) in
             bench-64) echo "## Sampling at batch 1, a training step at batch 64, the scan (\`paper\`)" ;;
             bench-256) echo "## A training step at batch 256 (\`paper\`)" ;;
+            bench-256-bf16) echo "## A training step at batch 256 in bf16 mixed precision (\`paper\`)" ;;
             bench-bf16) echo "## Sampling at batch 1 in bf16 (\`paper\`)" ;;
             serve) echo "## Training and serving on the GPU (\`tiny\`, generated data; the server under 2 clients)" ;;
             *) echo "## Frozen encoders at their released sizes (random weights)" ;;
