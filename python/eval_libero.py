@@ -28,7 +28,7 @@ results, given a results.json of the unperturbed run with --baseline).
 
 Writes DIR/results.json (per task and overall: episodes, successes, rate, 95% Wilson interval;
 settings; server metadata; timing), DIR/results.md and GIFs of the first --videos episodes of
-each task under DIR/videos/; results are rewritten after every task, and --resume keeps the
+each task under DIR/videos/; results are rewritten after every episode, and --resume keeps the
 episodes that DIR/results.json holds when its settings are these but for the number of episodes
 (a stopped evaluation goes on where it stopped; a rerun may ask for more episodes per task).
 
@@ -230,9 +230,10 @@ def main(argv: list[str] | None = None) -> int:
                                  "wall_s": time.perf_counter() - t0})
                 print(f"task {tid:>2} ep {k:>3}  {'success' if ep['success'] else 'FAIL   '}  {ep['steps']:>3} steps  "
                       f"{len(ep['latencies']):>3} requests  {time.perf_counter() - t0:6.1f} s", flush=True)
-        results = write_results(args, metadata, tasks, episodes, latencies, started,
-                                complete=all(sum(e["task_id"] == t for e in episodes) >= args.episodes_per_task
-                                             for t in task_ids))
+                # After every episode, so that a stopped run loses only the episode in flight.
+                results = write_results(args, metadata, tasks, episodes, latencies, started,
+                                        complete=all(sum(e["task_id"] == t for e in episodes) >= args.episodes_per_task
+                                                     for t in task_ids))
     if results is None:  # every task was resumed
         results = write_results(args, metadata, tasks, episodes, latencies, started, complete=True)
     close(client)

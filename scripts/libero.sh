@@ -21,7 +21,8 @@
 # (simulator processes for the demonstrations, 2), STEPS (training steps, 3000), VARIANTS
 # (comma-separated: gst, flat2d, nodacot; default gst,flat2d), PROPRIO (0 | 1: the 8-D state as
 # a token; runs named VARIANT-proprio), SEED (training seed), EVAL_EPISODES (per task, 5;
-# openpi uses 50), EVAL_TASKS (task ids or all), PERTURBATIONS (comma-separated LIBERO-PRO
+# openpi uses 50), PERTURBATION_EPISODES (per task under each perturbation; EVAL_EPISODES),
+# EVAL_TASKS (task ids or all), PERTURBATIONS (comma-separated LIBERO-PRO
 # perturbations, default position,object; empty for none), REPLAN (actions executed per
 # request, 5), EVAL_MAX_STEPS (per episode; default the suite's, openpi's), OUT (runs/libero),
 # DATA (OUT/data), PORT (8777), TRAIN_CONFIG (examples/train-libero-demos.toml), GAUSSVLA_BIN
@@ -40,6 +41,7 @@ VARIANTS=${VARIANTS:-gst,flat2d}
 PROPRIO=${PROPRIO:-0}
 SEED=${SEED:-0}
 EVAL_EPISODES=${EVAL_EPISODES:-5}
+PERTURBATION_EPISODES=${PERTURBATION_EPISODES:-$EVAL_EPISODES}
 EVAL_TASKS=${EVAL_TASKS:-all}
 PERTURBATIONS=${PERTURBATIONS-position,object}
 REPLAN=${REPLAN:-5}
@@ -113,16 +115,18 @@ for VARIANT in "${variants[@]}"; do
     $BIN train --config "$CONFIG"
   fi
 
-  stage "serving $RUN on 127.0.0.1:$PORT; evaluating ${evaluations[*]}, $EVAL_EPISODES episodes per task"
+  stage "serving $RUN on 127.0.0.1:$PORT; evaluating ${evaluations[*]}, $EVAL_EPISODES episodes per task (perturbed: $PERTURBATION_EPISODES)"
   $BIN serve --checkpoint "$RUN" --host 127.0.0.1 --port "$PORT" --quiet > "$OUT/serve-$NAME.log" 2>&1 &
   server=$!
   trap 'kill -INT $server 2>/dev/null || true' EXIT
   for evaluation in "${evaluations[@]}"; do
     args=(--suite "$SUITE")
     eval_dir=$RUN/eval
+    episodes=$EVAL_EPISODES
     if [[ $evaluation != "$SUITE" ]]; then
       args+=(--perturbation "$evaluation" --baseline "$(realpath "$RUN/eval/results.json")")
       eval_dir=$RUN/eval-$evaluation
+      episodes=$PERTURBATION_EPISODES
     fi
     if [[ -f $eval_dir/results.json && $RUN/latest -nt $eval_dir/results.json ]]; then
       echo "$eval_dir is older than the checkpoint; evaluating again"
@@ -130,7 +134,7 @@ for VARIANT in "${variants[@]}"; do
     fi
     eval_abs=$(realpath -m "$eval_dir")
     (cd python && $PY eval_libero.py --port "$PORT" "${args[@]}" --tasks "$EVAL_TASKS" \
-      --episodes-per-task "$EVAL_EPISODES" --image-size "$IMAGE_SIZE" --replan-every "$REPLAN" "${max_steps[@]}" \
+      --episodes-per-task "$episodes" --image-size "$IMAGE_SIZE" --replan-every "$REPLAN" "${max_steps[@]}" \
       --out "$eval_abs" --resume)
   done
   kill -INT $server
