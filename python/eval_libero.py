@@ -235,7 +235,11 @@ def main(argv: list[str] | None = None) -> int:
                                         complete=all(sum(e["task_id"] == t for e in episodes) >= args.episodes_per_task
                                                      for t in task_ids))
     if results is None:  # every task was resumed
-        results = write_results(args, metadata, tasks, episodes, latencies, started, complete=True)
+        old = json.loads((args.out / "results.json").read_text()) if episodes else None
+        if old is not None and old.get("complete") and len(old["episodes"]) == len(episodes):
+            results = old  # nothing new: the file keeps its timing and latencies
+        else:
+            results = write_results(args, metadata, tasks, episodes, latencies, started, complete=True)
     close(client)
     print()
     print((args.out / "results.md").read_text())
