@@ -92,7 +92,11 @@ mod tests {
         let out = enc.forward(&both)?;
         assert_eq!(out.dims(), &[2, cfg.num_patches(), cfg.d_sem]);
         let diff = (out.get(0)? - out.get(1)?)?.abs()?.sum(1)?.to_vec1::<f32>()?;
-        let changed: Vec<usize> = (0..diff.len()).filter(|&i| diff[i] > 1e-5).collect();
+        // Relative to the patch that changed: a BLAS may round the rows of the two images
+        // differently (they fall in different blocks of one product) by ~1e-5.
+        let largest = diff.iter().cloned().fold(0f32, f32::max);
+        assert!(largest > 1e-2, "the white patch changed nothing: {diff:?}");
+        let changed: Vec<usize> = (0..diff.len()).filter(|&i| diff[i] > 1e-3 * largest).collect();
         assert_eq!(changed, vec![4 + 2]);
         Ok(())
     }
