@@ -152,7 +152,6 @@ class PickPlaceExpert:
         self.object_top = float(high[2] - position[2])
         self.object_bottom = float(low[2])
         self.ranked_grasps = self.rank_grasps(obs, position, low, high)
-        self.retries = 0
         self.use_grasp(0)
         self.target_top = float(collision_bounds(model, data, self.target)[1][2])
 
@@ -221,6 +220,11 @@ class PickPlaceExpert:
         return [candidates[i] for i in sorted(range(len(candidates)), key=score)]
 
     @property
+    def retries(self) -> int:
+        """Grasps given up in this episode: each retry moves one down the ranking."""
+        return self.grasp_rank
+
+    @property
     def phase_name(self) -> str:
         return PHASES[self.phase]
 
@@ -264,7 +268,6 @@ class PickPlaceExpert:
             done = reached or self.steps_in_phase >= PHASE_LIMITS[name]
             if done and name == "descend" and np.linalg.norm(error) > RETRY_SHORTFALL_M \
                     and self.grasp_rank + 1 < len(self.ranked_grasps):
-                self.retries += 1
                 self.use_grasp(self.grasp_rank + 1)
                 return action
         if done:

@@ -48,7 +48,6 @@ class GraspRetry(unittest.TestCase):
         expert.object, expert.target, expert.relation = "bowl_1", "plate_1", "on"
         expert.object_top, expert.object_height, expert.object_bottom, expert.target_top = 0.06, 0.06, 0.9, 0.91
         expert.ranked_grasps = [(1, np.array([0.0, 0.047, 0.032])), (0, np.array([0.047, 0.0, 0.032]))]
-        expert.retries = 0
         expert.use_grasp(0)
         expert.phase = 1  # descend
         obs = {"bowl_1_pos": np.array([0.1, 0.0, 0.9]), "plate_1_pos": np.array([0.0, 0.2, 0.9]),

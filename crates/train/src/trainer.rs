@@ -223,10 +223,6 @@ impl Trainer {
         self
     }
 
-    pub fn precision(&self) -> Precision {
-        self.precision
-    }
-
     /// The modules of a training step. Mixed precision casts the f32 weights to bf16 inside
     /// the step's graph, so the backward pass brings each gradient back to its f32 weight
     /// through the cast (summed there in f32).
