@@ -18,9 +18,9 @@
 #
 # Settings (environment): SUITE (libero_spatial | libero_object), EPISODES (demonstrations per
 # task, 10), DEMO_TASKS (task ids with demonstrations, all), IMAGE_SIZE (128), WORKERS
-# (simulator processes for the demonstrations, 2), STEPS (training steps, 3000), VARIANTS
-# (comma-separated: gst, flat2d, nodacot; default gst,flat2d), PROPRIO (0 | 1: the 8-D state as
-# a token; runs named VARIANT-proprio), SEED (training seed), EVAL_EPISODES (per task, 5;
+# (simulator processes for the demonstrations, 2), STEPS (training steps, 6000), VARIANTS
+# (comma-separated: gst, flat2d, nodacot; default gst,flat2d), PROPRIO (1: the 8-D state as a
+# token, runs named VARIANT-proprio; 0: images only), SEED (training seed), EVAL_EPISODES (per task, 5;
 # openpi uses 50), PERTURBATION_EPISODES (per task under each perturbation; EVAL_EPISODES),
 # EVAL_TASKS (task ids or all), PERTURBATIONS (comma-separated LIBERO-PRO
 # perturbations, default position,object; empty for none), REPLAN (actions executed per
@@ -36,9 +36,9 @@ EPISODES=${EPISODES:-10}
 DEMO_TASKS=${DEMO_TASKS:-all}
 IMAGE_SIZE=${IMAGE_SIZE:-128}
 WORKERS=${WORKERS:-2}
-STEPS=${STEPS:-3000}
+STEPS=${STEPS:-6000}
 VARIANTS=${VARIANTS:-gst,flat2d}
-PROPRIO=${PROPRIO:-0}
+PROPRIO=${PROPRIO:-1}
 SEED=${SEED:-0}
 EVAL_EPISODES=${EVAL_EPISODES:-5}
 PERTURBATION_EPISODES=${PERTURBATION_EPISODES:-$EVAL_EPISODES}

@@ -137,7 +137,8 @@ if grep -q "skipped" <<< "$out"; then
 fi
 
 echo "== LIBERO experiment smoke run (scripts/libero.sh: one expert demonstration of one task, 10"
-echo "   training steps, one 10-step episode unperturbed and under LIBERO-PRO's position perturbation)"
+echo "   training steps with the robot state, one 10-step episode unperturbed and under LIBERO-PRO's"
+echo "   position perturbation)"
 GAUSSVLA_BIN=target/debug/gaussvla DEMO_TASKS=0 EPISODES=1 IMAGE_SIZE=32 WORKERS=1 STEPS=10 VARIANTS=gst \
   EVAL_TASKS=0 EVAL_EPISODES=1 EVAL_MAX_STEPS=10 PERTURBATIONS=position OUT="$smoke/libero-experiment" \
   PORT=18768 scripts/libero.sh
@@ -148,9 +149,10 @@ g = json.load(open(f"{out}/data/meta/gaussvla_generation.json"))
 assert g["per_task"]["0"]["kept"] == 1, g["per_task"]  # the expert solved the task
 info = json.load(open(f"{out}/data/meta/info.json"))
 assert {"observation.images.image", "observation.images.image2_depth", "observation.state", "action"} <= set(info["features"])
-base = json.load(open(f"{out}/gst/eval/results.json"))
-moved = json.load(open(f"{out}/gst/eval-position/results.json"))
+base = json.load(open(f"{out}/gst-proprio/eval/results.json"))
+moved = json.load(open(f"{out}/gst-proprio/eval-position/results.json"))
 assert base["complete"] and moved["complete"] and moved["settings"]["perturbation"] == "position", moved["settings"]
 assert "normalised_to" in moved["overall"] and base["server_metadata"]["cameras"][0]["reads_depth"]
+assert base["server_metadata"]["proprio_dim"] == 8, "libero.sh trains with the robot state by default"
 PY
 echo "test.sh: all tests passed"
