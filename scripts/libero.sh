@@ -20,8 +20,8 @@
 # task, 10), DEMO_TASKS (task ids with demonstrations, all), IMAGE_SIZE (128), WORKERS
 # (simulator processes for the demonstrations, 2), STEPS (training steps, 6000), VARIANTS
 # (comma-separated: gst, flat2d, nodacot; default gst,flat2d), PROPRIO (1: the 8-D state as a
-# token, runs named VARIANT-proprio; 0: images only), SEED (training seed), EVAL_EPISODES (per task, 5;
-# openpi uses 50), PERTURBATION_EPISODES (per task under each perturbation; EVAL_EPISODES),
+# token, runs named VARIANT-proprio; 0: images only), SEED (training seed), EVAL_EPISODES
+# (per task, 5; openpi uses 50), PERTURBATION_EPISODES (per task under each perturbation; EVAL_EPISODES),
 # EVAL_TASKS (task ids or all), PERTURBATIONS (comma-separated LIBERO-PRO
 # perturbations, default position,object; empty for none), REPLAN (actions executed per
 # request, 5), EVAL_MAX_STEPS (per episode; default the suite's, openpi's), OUT (runs/libero),
