@@ -6,14 +6,15 @@
 #
 #   1. `gaussvla device-check --device cuda`: every CUDA op against its CPU op on random inputs
 #      (f32 to 1e-4, bf16 inputs to 5e-2), the `tiny` and `paper` policies' training loss,
-#      every parameter's gradient and 10-step sampling against the CPU, and a short training
-#      run on the GPU whose loss must fall;
+#      every parameter's gradient and 10-step sampling against the CPU (and sampling replayed
+#      as a CUDA graph against eager), and a short training run on the GPU whose loss must fall;
 #   2. `gaussvla bench --device cuda`: sampling at batch 1 with the per-component breakdown,
-#      training steps at batch 64 and 256, the scan alone, the frozen encoders at their
+#      eager and as a CUDA graph, training steps at batch 64 and 256, the scan alone, the frozen encoders at their
 #      released sizes (random weights);
 #   3. `gaussvla train --device cuda` on a generated dataset (the `tiny` model, 40 steps), then
 #      `gaussvla loadtest --device cuda` against a server of that run on the GPU: the training
-#      loop, checkpoints and the server's path on the device, and the server's latency;
+#      loop, checkpoints and the server's path on the device, and the server's latency, eager
+#      and with `--cuda-graph`;
 #   4. writes docs/benchmarks-gpu.md (and copies it and the logs to $OUT when that is set).
 #
 # Carry dist/cuda/gaussvla.xz alone (12 MB; the tree without target/ and the venvs is ~7 MB).
@@ -109,7 +110,12 @@ val_every = 40
 checkpoint_every = 40
 TOML
     "$BIN" train --device "$DEVICE" --config "$w/train.toml"
+    echo "== loadtest: eager sampling"
     "$BIN" loadtest --device "$DEVICE" --checkpoint "$w/run" --clients 2 --requests 100 --duration-s 60
+    if [ "${DEVICE%%:*}" = cuda ]; then
+        echo "== loadtest: the Euler steps replayed as CUDA graphs (serve --cuda-graph)"
+        "$BIN" loadtest --device "$DEVICE" --cuda-graph --checkpoint "$w/run" --clients 2 --requests 100 --duration-s 60
+    fi
 }
 
 GPU=$(nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | head -n 1)
@@ -152,7 +158,7 @@ if [ "${QUICK:-0}" != 1 ]; then
     echo "== train on the GPU (tiny, generated data), then a server on the GPU under load"
     serve_check "$LOGS/serve-run" > "$LOGS/train-serve.log" 2>&1 || echo "device-check.sh: train/serve failed (see its log)" >&2
     cat "$LOGS/train-serve.log"
-    { echo '```'; grep -E "^steps|^validation|latency|requests|p50|p99|errors" "$LOGS/train-serve.log" || true; echo '```'; } > "$MD/serve.md"
+    { echo '```'; grep -E "^== loadtest|^steps|^validation|latency|requests|p50|p99|errors" "$LOGS/train-serve.log" || true; echo '```'; } > "$MD/serve.md"
     BENCH_FILES+=("$MD/serve.md")
 fi
 T2=$(date +%s)

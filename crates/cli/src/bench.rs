@@ -5,13 +5,15 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use candle_core::{Device, Var};
+use candle_core::{Device, Tensor, Var};
 use gaussvla_model::checkpoint::{policy_from_weights_as, write_text_atomic};
 use gaussvla_model::flops::{observation_flops, sampling_flops, velocity_flops};
+use gaussvla_model::graph::{self, GraphSampler};
 use gaussvla_model::init::initial_weights;
 use gaussvla_model::ops::scan::{selective_scan, selective_scan_reference};
 use gaussvla_model::profile::{self, Component};
 use gaussvla_model::synthetic::{random_inputs, random_normal};
+use gaussvla_model::{GaussVla, PolicyInputs};
 use gaussvla_train::{AdamWConfig, LrSchedule, TrainBatch, Trainer};
 
 use crate::ConfigArgs;
@@ -85,6 +87,50 @@ fn machine() -> String {
         "{model}, {threads} threads, candle 0.11 CPU backend, f32; products on {}",
         gaussvla_model::ops::matmul::backend_description()
     )
+}
+
+/// Sampling timed whole, without the breakdown's waits between components: eager, and with the
+/// Euler steps replayed as one CUDA graph where the device can capture one (item 3 of the GPU
+/// path, docs/gpu.md#cuda-graphs). The observation is encoded eagerly in both.
+fn launch_overhead(
+    md: &mut String,
+    model: &GaussVla,
+    inputs: &PolicyInputs,
+    noise: &Tensor,
+    iters: usize,
+    device: &Device,
+) -> Result<()> {
+    let eager = time_it(iters, || {
+        model.sample(inputs, noise)?;
+        Ok(device.synchronize()?)
+    })?;
+    writeln!(
+        md,
+        "| sampling, whole (no waits between components) | median ms | against eager |\n|---|---|---|"
+    )?;
+    writeln!(md, "| eager: every kernel launched from the host | {:.2} | 1.00 |", eager * 1e3)?;
+    if !graph::can_capture(device) {
+        writeln!(md, "\n(CUDA graphs need a CUDA device: `--device cuda`.)\n")?;
+        return Ok(());
+    }
+    // A capture that fails is reported, and the benchmarks after it still run.
+    match GraphSampler::new(model, inputs, noise) {
+        Ok(mut sampler) => {
+            let replayed = time_it(iters, || {
+                sampler.sample(inputs, noise)?;
+                Ok(device.synchronize()?)
+            })?;
+            writeln!(
+                md,
+                "| CUDA graph: the {} Euler steps replayed with one launch | {:.2} | {:.2} |\n",
+                model.config().euler_steps,
+                replayed * 1e3,
+                replayed / eager
+            )?;
+        }
+        Err(e) => writeln!(md, "\nCUDA graph capture failed: {e}\n")?,
+    }
+    Ok(())
 }
 
 pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
@@ -195,6 +241,7 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
                 None => "(`--only gemm,sample` compares the rate with the GEMM's.)".to_string(),
             }
         )?;
+        launch_overhead(&mut md, &model, &inputs, &noise, iters, device)?;
         print!("{}", &md[start..]);
     }
 

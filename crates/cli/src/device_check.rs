@@ -6,7 +6,8 @@
 //!    the CPU op: f32 to 1e-4 of max(1, max |CPU|); bf16 inputs (computed in f32 inside the
 //!    ops) against the CPU's f32 to a stated tolerance;
 //! 2. the `tiny` and `paper` policies from the same weights and inputs on both devices: the
-//!    training loss, the gradient of every parameter, and 10-step sampling;
+//!    training loss, the gradient of every parameter, and 10-step sampling, eager and with
+//!    the Euler steps replayed as a CUDA graph ([`GraphSampler`]);
 //! 3. a short training run on the device whose loss must fall.
 //!
 //! With `--device cpu` it compares the CPU with itself, which proves the plumbing (a test
@@ -19,6 +20,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor, Var};
 use gaussvla_model::checkpoint::{policy_from_weights, policy_from_weights_as, write_text_atomic};
+use gaussvla_model::graph::{self, GraphSampler};
 use gaussvla_model::init::initial_weights;
 use gaussvla_model::ops;
 use gaussvla_model::synthetic::{random_inputs, random_normal};
@@ -320,6 +322,32 @@ fn check_models(rows: &mut Vec<Row>, dev: &Device, presets: &[String], batch: us
             ),
             error: rel_error(&got, &want)?,
             tol: TOL_MODEL,
+        });
+        // The Euler steps recorded once (a CUDA graph on a GPU) and replayed for two other
+        // observations, against eager sampling of them on the same device.
+        let model = policy_from_weights(&cfg, &on_dev, dev)?;
+        let noise_dev = noise.to_device(dev)?;
+        let graph_error = || -> Result<f32> {
+            let mut sampler = GraphSampler::new(&model, &random_inputs(&cfg, batch, 1, dev)?, &noise_dev)?;
+            let mut worst = 0f32;
+            for seed in [5, 6] {
+                let inputs = random_inputs(&cfg, batch, seed, dev)?;
+                let eager = model.sample(&inputs, &noise_dev)?;
+                worst = worst.max(rel_error(&sampler.sample(&inputs, &noise_dev)?, &eager)?);
+            }
+            Ok(worst)
+        };
+        rows.push(Row {
+            check: format!(
+                "`{preset}`: sampling {}, against eager sampling on the device",
+                if graph::can_capture(dev) { "replayed as a CUDA graph" } else { "over recorded buffers" }
+            ),
+            // A capture that fails is a failed check, not a stopped device check.
+            error: graph_error().unwrap_or_else(|e| {
+                eprintln!("device-check: `{preset}`: graph sampler: {e:#}");
+                f32::INFINITY
+            }),
+            tol: TOL_F32,
         });
         // bf16 inference (weights and activations in bf16; fused ops and the Euler state in
         // f32) against f32 on the CPU: what bf16 costs in accuracy.

@@ -18,6 +18,10 @@ pub struct ServeArgs {
     /// state stay f32; docs/gpu.md#bf16-inference).
     #[arg(long, value_enum, default_value_t = crate::SaveDtype::F32)]
     dtype: crate::SaveDtype,
+    /// Replay the 10 Euler steps of each batch size as one CUDA graph, captured at its first
+    /// request (needs `--device cuda`; docs/gpu.md#cuda-graphs).
+    #[arg(long)]
+    cuda_graph: bool,
     /// A checkpoint of `gaussvla train`, or its run directory (serves the `latest`).
     #[arg(long)]
     checkpoint: PathBuf,
@@ -168,6 +172,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         &args.device.open()?,
         args.dtype.dtype(),
     )?;
+    let policy = if args.cuda_graph { policy.with_cuda_graphs()? } else { policy };
     let keys: Vec<String> = policy.observation.expected_keys().iter().map(|k| format!("  {k}")).collect();
     let (dir, h, d) = (policy.dir.clone(), policy.config.horizon, policy.config.action_dim);
     let keyed = key.is_some();
@@ -202,6 +207,9 @@ pub struct LoadtestArgs {
     /// Server to load (`ws://host:port`); without it, one is started here on a free port.
     #[arg(long)]
     url: Option<String>,
+    /// The server started here replays the Euler steps as CUDA graphs (`serve --cuda-graph`).
+    #[arg(long, conflicts_with = "url")]
+    cuda_graph: bool,
     #[arg(long, default_value_t = 4)]
     clients: usize,
     /// Requests over all clients.
@@ -236,6 +244,7 @@ pub fn loadtest(args: LoadtestArgs) -> Result<()> {
     anyhow::ensure!(args.clients >= 1 && args.requests >= 1, "--clients and --requests must be at least 1");
     let device = if args.url.is_some() { candle_core::Device::Cpu } else { args.device.open()? };
     let policy = ServedPolicy::load_on(&args.checkpoint, 0, None, None, &device)?;
+    let policy = if args.cuda_graph { policy.with_cuda_graphs()? } else { policy };
     let size = args.image_size.unwrap_or(policy.config.image_size);
     let mut request = Vec::new();
     rmpv::encode::write_value(&mut request, &policy.observation.example_request(size, "load test", 0))?;

@@ -30,6 +30,18 @@ pub struct DaCotContext {
     cross_queries: Tensor,
 }
 
+impl DaCotContext {
+    /// The context's tensors, named.
+    pub fn buffers(&self) -> [(&'static str, &Tensor); 4] {
+        [
+            ("dacot.keys", &self.static_kv.keys),
+            ("dacot.values", &self.static_kv.values),
+            ("dacot.y1", &self.y1),
+            ("dacot.cross_queries", &self.cross_queries),
+        ]
+    }
+}
+
 impl DaCot {
     pub fn new(cfg: &GaussVlaConfig, vb: VarBuilder) -> Result<Self> {
         let d_c = cfg.d_cot;

@@ -17,6 +17,7 @@ pub mod decoder;
 pub mod embed;
 pub mod flat;
 pub mod flow;
+pub mod graph;
 pub mod gst;
 pub mod mamba;
 pub mod nn;

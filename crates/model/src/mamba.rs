@@ -108,6 +108,13 @@ pub struct PrecomputedRows {
     pub projected: Projected,
 }
 
+impl PrecomputedRows {
+    /// The precomputed rows' tensors, named.
+    pub fn buffers(&self) -> [(&'static str, &Tensor); 2] {
+        [("first_layer_rows.x", &self.projected.x), ("first_layer_rows.z", &self.projected.z)]
+    }
+}
+
 impl MambaLayer {
     /// `in_proj(RMSNorm(x))` for the given rows of `x` (B, L, d_b).
     pub fn project(&self, x: &Tensor) -> Result<Projected> {

@@ -54,6 +54,19 @@ pub struct ObservationCache {
     first_layer_rows: PrecomputedRows,
 }
 
+impl ObservationCache {
+    /// Every tensor [`GaussVla::velocity`] reads of the cache, in a fixed order: the buffers a
+    /// recorded sampler ([`crate::graph::GraphSampler`]) refills for each observation.
+    pub fn velocity_buffers(&self) -> Vec<(&'static str, &Tensor)> {
+        let mut buffers = vec![("observation_tokens", &self.observation_tokens)];
+        buffers.extend(self.first_layer_rows.buffers());
+        if let Some(ctx) = &self.dacot {
+            buffers.extend(ctx.buffers());
+        }
+        buffers
+    }
+}
+
 /// One velocity evaluation.
 #[derive(Debug, Clone)]
 pub struct VelocityOutput {
@@ -253,13 +266,18 @@ impl GaussVla {
 
     /// Actions (B, H, d_a) by `euler_steps` Euler steps from `noise` at τ = 1.
     pub fn sample(&self, inputs: &PolicyInputs, noise: &Tensor) -> Result<Tensor> {
-        let obs = self.observe(inputs)?;
+        self.sample_observed(&self.observe(inputs)?, noise)
+    }
+
+    /// [`Self::sample`] of an encoded observation: the Euler steps alone, which read nothing
+    /// of the host (what [`crate::graph::GraphSampler`] records as one CUDA graph).
+    pub fn sample_observed(&self, obs: &ObservationCache, noise: &Tensor) -> Result<Tensor> {
         let batch = noise.dim(0)?;
         // The Euler state and τ stay f32 whatever the weights' dtype.
         let noise = noise.to_dtype(candle_core::DType::F32)?;
         flow::euler_sample(&noise, self.cfg.euler_steps, |z, tau| {
             let tau = Tensor::full(tau as f32, batch, noise.device())?;
-            self.velocity(&obs, &z.to_dtype(self.dtype)?, &tau)?.velocity.to_dtype(candle_core::DType::F32)
+            self.velocity(obs, &z.to_dtype(self.dtype)?, &tau)?.velocity.to_dtype(candle_core::DType::F32)
         })
     }
 }

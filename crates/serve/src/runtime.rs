@@ -13,6 +13,7 @@ use gaussvla_data::source::SemanticKind;
 use gaussvla_data::Normalizer;
 use gaussvla_encoders::pipeline::{EncoderSpec, FrozenEncoders, PolicyShape};
 use gaussvla_model::checkpoint::{Checkpoint, CONFIG_FILE};
+use gaussvla_model::graph::{self, GraphSampler};
 use gaussvla_model::patch_encoder::PatchEncoder;
 use gaussvla_model::{GaussVla, GaussVlaConfig, PolicyInputs};
 use gaussvla_train::config::TrainConfig;
@@ -66,6 +67,9 @@ pub struct ServedPolicy {
     normalizer: Normalizer,
     device: Device,
     rng: StdRng,
+    /// Samplers whose Euler steps replay as CUDA graphs, one per batch size seen
+    /// ([`Self::with_cuda_graphs`]); `None` samples eagerly.
+    graphs: Option<Vec<GraphSampler>>,
 }
 
 /// A checkpoint directory, or a run directory whose `latest` names one.
@@ -213,6 +217,7 @@ impl ServedPolicy {
             action_feature: train.data.action,
             model,
             encoder,
+            graphs: None,
             normalizer,
             device,
             rng: StdRng::seed_from_u64(seed),
@@ -222,7 +227,8 @@ impl ServedPolicy {
     /// Action chunks (each H × d_a, row-major, in the dataset's units) for a batch of inputs,
     /// sampled with the configured Euler steps from fresh noise.
     pub fn infer(&mut self, batch: &[&InferInput]) -> Result<Vec<Vec<f32>>, ServeError> {
-        let cfg = &self.config;
+        // A copy (a few numbers): sampling below borrows the policy mutably.
+        let cfg = &self.config.clone();
         let (b, t, m, p) = (batch.len(), cfg.t_obs, cfg.num_cameras, cfg.num_patches());
         let mut semantic = Vec::new();
         let mut depth = Vec::with_capacity(b * t * m * p);
@@ -290,9 +296,41 @@ impl ServedPolicy {
             self.rng.random(),
             dev,
         )?;
-        let mut actions = self.model.sample(&inputs, &noise)?.flatten_all()?.to_vec1::<f32>()?;
+        let mut actions = self.sample(&inputs, &noise)?.flatten_all()?.to_vec1::<f32>()?;
         self.normalizer.unnormalize(&mut actions);
         Ok(actions.chunks(cfg.horizon * cfg.action_dim).map(<[f32]>::to_vec).collect())
+    }
+
+    /// Replays the Euler steps of each batch size as a CUDA graph, captured at the first
+    /// request of that size (docs/gpu.md#cuda-graphs). Needs a CUDA device.
+    pub fn with_cuda_graphs(mut self) -> Result<Self, ServeError> {
+        if !graph::can_capture(&self.device) {
+            return Err(ServeError(format!(
+                "CUDA graphs need a CUDA device and a CUDA build; this policy runs on {}",
+                gaussvla_model::device::name(&self.device)
+            )));
+        }
+        self.graphs = Some(Vec::new());
+        Ok(self)
+    }
+
+    /// Actions of one batch: replayed from the batch size's graph when graphs are on (a capture
+    /// that fails turns them off, with a warning, and samples eagerly), else eager.
+    fn sample(&mut self, inputs: &PolicyInputs, noise: &Tensor) -> Result<Tensor, ServeError> {
+        let batch = noise.dim(0)?;
+        let Some(graphs) = &mut self.graphs else { return Ok(self.model.sample(inputs, noise)?) };
+        if !graphs.iter().any(|g| g.batch() == batch) {
+            match GraphSampler::new(&self.model, inputs, noise) {
+                Ok(sampler) => graphs.push(sampler),
+                Err(e) => {
+                    eprintln!("warning: CUDA graph capture at batch {batch} failed ({e}); sampling eagerly from now on");
+                    self.graphs = None;
+                    return Ok(self.model.sample(inputs, noise)?);
+                }
+            }
+        }
+        let sampler = graphs.iter_mut().find(|g| g.batch() == batch).expect("captured above");
+        Ok(sampler.sample(inputs, noise)?)
     }
 
     /// What the server sends when a client connects.

@@ -553,3 +553,28 @@ pub fn download(dev: &CudaDevice, s: &CudaSlice<f32>, n: usize) -> Result<Vec<f3
     v.truncate(n);
     Ok(v)
 }
+
+/// `dst`'s storage overwritten with `src`'s (the same dtype and size), one device-to-device copy
+/// on candle's stream (inside a graph capture, a copy node).
+pub(crate) fn copy_storage(dst: &mut CudaStorage, src: &CudaStorage, what: &str) -> Result<()> {
+    use candle_core::cuda_backend::cudarc::driver::DeviceSlice;
+    let dev = src.device().clone();
+    macro_rules! copy {
+        ($t:ty) => {{
+            let s = src.as_cuda_slice::<$t>()?;
+            let d = dst.as_cuda_slice_mut::<$t>()?;
+            if d.len() != s.len() {
+                bail!("{what}: the buffer's storage holds {} values, the tensor's {}", d.len(), s.len());
+            }
+            dev.memcpy_dtod(s, d)
+        }};
+    }
+    match src.dtype() {
+        candle_core::DType::F32 => copy!(f32),
+        candle_core::DType::BF16 => copy!(half::bf16),
+        candle_core::DType::F16 => copy!(half::f16),
+        candle_core::DType::U32 => copy!(u32),
+        candle_core::DType::I64 => copy!(i64),
+        other => bail!("{what}: copying {other:?} buffers is not supported"),
+    }
+}

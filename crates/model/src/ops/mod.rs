@@ -44,6 +44,7 @@ macro_rules! dispatch {
 }
 
 pub mod conv;
+pub mod copy;
 #[cfg(feature = "cuda")]
 pub mod cuda;
 pub mod linear;
@@ -58,6 +59,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, Layout, Result, Shape, Tensor};
 
 pub use conv::causal_depthwise_conv1d;
+pub use copy::copy_into;
 pub use matmul::matmul;
 pub use norm::{layer_norm, rms_norm};
 pub use scan::selective_scan;
