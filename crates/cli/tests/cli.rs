@@ -232,7 +232,14 @@ fn bench_runs_and_writes_its_report() {
     ]));
     assert!(out.contains("Sampling: batch 1") && out.contains("Training step: batch 2"), "{out}");
     let report = std::fs::read_to_string(&md).unwrap();
-    for section in ["machine:", "| Mamba backbone |", "| **step** |", "fused op, forward + backward"] {
+    for section in [
+        "machine:",
+        "| Mamba backbone |",
+        "| eager: every kernel launched from the host |",
+        "(CUDA graphs need a CUDA device",
+        "| **step** |",
+        "fused op, forward + backward",
+    ] {
         assert!(report.contains(section), "missing {section}: {report}");
     }
 }
@@ -604,9 +611,12 @@ fn device_check_on_the_cpu_passes_and_writes_its_report() {
     ]));
     assert!(out.contains("0 failed"), "{out}");
     let md = std::fs::read_to_string(&report).unwrap();
-    for check in
-        ["selective scan B=2 L=272 D=1024 N=16: every input gradient", "AdamW update", "`tiny`: gradients of"]
-    {
+    for check in [
+        "selective scan B=2 L=272 D=1024 N=16: every input gradient",
+        "AdamW update",
+        "`tiny`: gradients of",
+        "`tiny`: sampling over recorded buffers, against eager sampling on the device",
+    ] {
         assert!(md.contains(check), "{check} missing from\n{md}");
     }
     assert!(md.contains("training steps on one batch"), "{md}");

@@ -166,9 +166,10 @@ mod captured {
             // The capture is ended whatever the steps returned, so the stream is usable after.
             // Memory the steps allocate and keep is the graph's, freed at each relaunch.
             let flags = sys::CUgraphInstantiate_flags::CUDA_GRAPH_INSTANTIATE_FLAG_AUTO_FREE_ON_LAUNCH;
-            let graph = stream.end_capture(flags).w()?;
+            let graph = stream.end_capture(flags);
+            // A step that failed is the cause of the capture's failure: report it first.
             recorded?;
-            let Some(graph) = graph else {
+            let Some(graph) = graph.w()? else {
                 candle_core::bail!("graph sampler: the capture recorded nothing");
             };
             graph.upload().w()?;

@@ -274,6 +274,14 @@ fn a_world_frame_model_reads_the_poses_the_request_carries() {
     assert!(camera.observation.expected_keys().iter().all(|k| !k.key.contains("extrinsics")));
 }
 
+/// CUDA graphs are refused where nothing can be captured, with the device named.
+#[test]
+fn cuda_graphs_on_the_cpu_are_refused() {
+    let policy = ServedPolicy::load(&trained_run().0, SEED, None).unwrap();
+    let e = policy.with_cuda_graphs().err().expect("the CPU captures no graph").to_string();
+    assert!(e.contains("CUDA graphs need a CUDA device") && e.contains("runs on cpu"), "{e}");
+}
+
 #[test]
 fn replies_are_training_preprocessing_then_sampling() {
     let (run_dir, cfg) = trained_run();
