@@ -32,7 +32,8 @@
 #
 # `scripts/build-cuda.sh --kernels-only` stops after step 1 and compiles only our kernels
 # (crates/model/src/ops/cuda/*.cu) to PTX and then to sm_90 machine code with ptxas, as
-# build.rs and the driver would: the cheap check CI runs (the full build does not fit its time).
+# build.rs and the driver would; `--check` runs clippy over the Rust code of the `cuda`
+# feature with nvcc stood in for. CI runs both (the full build does not fit its time).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -81,6 +82,35 @@ if [ "${1:-}" = --kernels-only ]; then
         "$CUDA/bin/ptxas" "-arch=sm_${CUDA_COMPUTE_CAP%a}" -o "$out/$name.cubin" "$out/$name.ptx"
         echo "ok $src → PTX → sm_${CUDA_COMPUTE_CAP%a}"
     done
+    exit 0
+fi
+
+if [ "${1:-}" = --check ]; then
+    # clippy (-D warnings) of the Rust code behind the `cuda` feature: the crates with CUDA code
+    # (gaussvla-model: the ops' launches, the graph sampler; gaussvla-train: AdamW's device
+    # state) and candle's CUDA backend they call. nvcc is replaced by a stand-in that answers
+    # nvcc's queries from the real one and writes empty outputs, since a type check needs no
+    # kernel: ours are compiled by --kernels-only, candle's by the full build (20 min here).
+    stand_in=$ROOT/target/cuda/check-toolkit/bin/nvcc
+    mkdir -p "$(dirname "$stand_in")"
+    cat > "$stand_in.tmp" <<SH
+#!/usr/bin/env bash
+# nvcc for a type check only (scripts/build-cuda.sh --check): queries go to the real nvcc,
+# compiles write empty outputs (-o FILE, or FILE.ptx in --output-directory for --ptx).
+for a in "\$@"; do case \$a in --version|--list-gpu-code) exec "$CUDA/bin/nvcc" "\$@" ;; esac; done
+out= dir= prev= src=
+for a in "\$@"; do
+    case \$prev in -o) out=\$a ;; --output-directory) dir=\$a ;; esac
+    prev=\$a; src=\$a
+done
+if [ -n "\$out" ]; then : > "\$out"; elif [ -n "\$dir" ]; then : > "\$dir/\$(basename "\$src" .cu).ptx"; fi
+SH
+    chmod +x "$stand_in.tmp" && mv "$stand_in.tmp" "$stand_in"
+    export NVCC=$stand_in CUDA_ROOT=$ROOT/target/cuda/check-toolkit CUDARC_CUDA_VERSION=13000
+    export CARGO_TARGET_DIR=$ROOT/target/cuda-check
+    echo "== cargo clippy of the cuda feature (gaussvla-model, gaussvla-train; nvcc stood in for)"
+    cargo clippy --locked -p gaussvla-model -p gaussvla-train --all-targets -j"$JOBS" \
+        --features gaussvla-model/cuda,gaussvla-train/cuda -- -D warnings
     exit 0
 fi
 

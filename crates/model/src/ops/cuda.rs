@@ -557,7 +557,6 @@ pub fn download(dev: &CudaDevice, s: &CudaSlice<f32>, n: usize) -> Result<Vec<f3
 /// `dst`'s storage overwritten with `src`'s (the same dtype and size), one device-to-device copy
 /// on candle's stream (inside a graph capture, a copy node).
 pub(crate) fn copy_storage(dst: &mut CudaStorage, src: &CudaStorage, what: &str) -> Result<()> {
-    use candle_core::cuda_backend::cudarc::driver::DeviceSlice;
     let dev = src.device().clone();
     macro_rules! copy {
         ($t:ty) => {{
