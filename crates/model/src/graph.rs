@@ -199,11 +199,21 @@ mod tests {
     #[test]
     fn recorded_sampler_matches_eager_sampling_on_new_observations() -> crate::Result<()> {
         let dev = Device::Cpu;
-        for cfg in [GaussVlaConfig::tiny(), {
+        let with = |f: &dyn Fn(&mut GaussVlaConfig)| {
             let mut c = GaussVlaConfig::tiny();
-            c.proprio_dim = 3;
+            f(&mut c);
             c
-        }] {
+        };
+        // The observation caches of every variant: GST with DA-CoT, with the robot state, and
+        // flat patch tokens without DA-CoT (no reasoning tokens to refill).
+        for cfg in [
+            GaussVlaConfig::tiny(),
+            with(&|c| c.proprio_dim = 3),
+            with(&|c| {
+                c.visual_tokens = crate::VisualTokens::Flat2d;
+                c.dacot = crate::Switch::OFF;
+            }),
+        ] {
             let model = policy_from_weights(&cfg, &initial_weights(&cfg, 0, &dev)?, &dev)?;
             let shape = [1, cfg.horizon, cfg.action_dim];
             let first = random_inputs(&cfg, 1, 1, &dev)?;
