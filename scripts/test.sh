@@ -29,9 +29,28 @@ echo "== cargo test --workspace --locked"
 cargo test --workspace --locked
 
 # The products run on a system BLAS when one loads (crates/model/src/ops/matmul.rs); the
-# model's tests again on the pure-Rust GEMM, the fallback of machines without one.
-echo "== cargo test -p gaussvla-model --locked (GAUSSVLA_GEMM=rust)"
-GAUSSVLA_GEMM=rust cargo test -p gaussvla-model --locked
+# model's tests again on the pure-Rust GEMM, the fallback of machines without one. The test
+# binaries the workspace run built are run again as they are (`cargo test -p gaussvla-model`
+# would resolve the dependencies' features apart from the workspace and rebuild candle and the
+# model crate: 3-4 min cold); the CUDA kernels' emulation has no product to vary and is left out.
+echo "== gaussvla-model's tests again on the pure-Rust GEMM (GAUSSVLA_GEMM=rust)"
+model_tests=$(cargo test --workspace --locked --no-run --message-format=json 2>/dev/null | python3 -c '
+import json, sys
+for line in sys.stdin:
+    m = json.loads(line)
+    if m.get("reason") == "compiler-artifact" and m.get("executable") and "gaussvla-model@" in m["package_id"] \
+            and m["target"]["name"] != "cuda_emulation":
+        print(m["executable"])
+')
+[ "$(wc -l <<< "$model_tests")" -ge 4 ] || { echo "test.sh: gaussvla-model's test binaries not found: $model_tests" >&2; exit 1; }
+for test_binary in $model_tests; do
+  if ! out=$(cd crates/model && GAUSSVLA_GEMM=rust "$test_binary" -q 2>&1); then
+    echo "$out"
+    echo "test.sh: $test_binary failed with GAUSSVLA_GEMM=rust" >&2
+    exit 1
+  fi
+  grep -E "^test result" <<< "$out"
+done
 
 echo "== python tests"
 if ! out=$(cd python && .venv/bin/python -m unittest discover -s tests 2>&1); then
