@@ -9,8 +9,9 @@
 #      every parameter's gradient and 10-step sampling against the CPU (and sampling replayed
 #      as a CUDA graph against eager), and a short training run on the GPU whose loss must fall;
 #   2. `gaussvla bench --device cuda`: sampling at batch 1 with the per-component breakdown,
-#      eager and as a CUDA graph, training steps at batch 64 and 256, the scan alone, the frozen encoders at their
-#      released sizes (random weights);
+#      eager and as a CUDA graph, training steps at batch 64 and 256, the scan alone, the frozen
+#      encoders at their released sizes (random weights), and one control step end to end in
+#      bf16 (two 640×480 frames through SigLIP and Depth-Anything-V2 ViT-L, then sampling);
 #   3. `gaussvla train --device cuda` on a generated dataset (the `tiny` model, 40 steps), then
 #      `gaussvla loadtest --device cuda` against a server of that run on the GPU: the training
 #      loop, checkpoints and the server's path on the device, and the server's latency, eager
@@ -155,6 +156,10 @@ if [ "${QUICK:-0}" != 1 ]; then
     "$BIN" bench --device "$DEVICE" --only encoders --iters 10 \
         --markdown "$MD/bench-encoders.md" 2>&1 | tee "$LOGS/bench-encoders.log" || echo "device-check.sh: bench-encoders failed (see its log)" >&2
     BENCH_FILES+=("$MD/bench-encoders.md")
+    echo "== bench: one control step end to end (two cameras through SigLIP and Depth-Anything-V2 ViT-L, then sampling), bf16"
+    "$BIN" bench --device "$DEVICE" --only e2e --dtype bf16 --iters 10 \
+        --markdown "$MD/bench-e2e.md" 2>&1 | tee "$LOGS/bench-e2e.log" || echo "device-check.sh: bench-e2e failed (see its log)" >&2
+    BENCH_FILES+=("$MD/bench-e2e.md")
     echo "== train on the GPU (tiny, generated data), then a server on the GPU under load"
     serve_check "$LOGS/serve-run" > "$LOGS/train-serve.log" 2>&1 || echo "device-check.sh: train/serve failed (see its log)" >&2
     cat "$LOGS/train-serve.log"
@@ -180,6 +185,7 @@ T2=$(date +%s)
             bench-256) echo "## A training step at batch 256 (\`paper\`)" ;;
             bench-256-bf16) echo "## A training step at batch 256 in bf16 mixed precision (\`paper\`)" ;;
             bench-bf16) echo "## Sampling at batch 1 in bf16 (\`paper\`)" ;;
+            bench-e2e) echo "## One control step end to end in bf16 (\`paper\`, two cameras, the paper's encoders with random weights)" ;;
             serve) echo "## Training and serving on the GPU (\`tiny\`, generated data; the server under 2 clients)" ;;
             *) echo "## Frozen encoders at their released sizes (random weights)" ;;
         esac

@@ -5,7 +5,9 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use candle_core::{Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
+use gaussvla_encoders::pipeline::{FrameFeatures, PolicyShape};
+use gaussvla_encoders::{FrozenEncoders, RgbImage};
 use gaussvla_model::checkpoint::{policy_from_weights_as, write_text_atomic};
 use gaussvla_model::flops::{observation_flops, sampling_flops, velocity_flops};
 use gaussvla_model::graph::{self, GraphSampler};
@@ -13,7 +15,7 @@ use gaussvla_model::init::initial_weights;
 use gaussvla_model::ops::scan::{selective_scan, selective_scan_reference};
 use gaussvla_model::profile::{self, Component};
 use gaussvla_model::synthetic::{random_inputs, random_normal};
-use gaussvla_model::{GaussVla, PolicyInputs};
+use gaussvla_model::{GaussVla, GaussVlaConfig, PolicyInputs};
 use gaussvla_train::{AdamWConfig, LrSchedule, TrainBatch, Trainer};
 
 use crate::ConfigArgs;
@@ -32,8 +34,10 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 8)]
     train_batch: usize,
     /// Which benchmarks to run (comma-separated): gemm, sample, train, scan; `encoders` (the
-    /// frozen encoders at their released sizes); `loader` (needs --train-config) times the data
-    /// loader alone and training steps on its batches.
+    /// frozen encoders at their released sizes); `e2e` (one control step: two camera frames
+    /// through SigLIP and Depth-Anything-V2 ViT-L, then sampling; the paper's shapes);
+    /// `loader` (needs --train-config) times the data loader alone and training steps on its
+    /// batches.
     #[arg(long, default_value = "gemm,sample,train,scan", value_delimiter = ',')]
     only: Vec<String>,
     /// A train.toml whose dataset, cameras, batch size, workers and model the `loader`
@@ -45,9 +49,9 @@ pub struct BenchArgs {
     markdown: Option<PathBuf>,
     #[command(flatten)]
     pub device: crate::DeviceArg,
-    /// The weights' dtype in the sampling benchmark (bf16: activations in bf16, the fused ops
-    /// and the Euler state in f32); in the training benchmark, bf16 is mixed precision (f32
-    /// master weights and AdamW moments, bf16 forward and backward).
+    /// The weights' dtype in the sampling, encoder and end-to-end benchmarks (bf16: activations
+    /// in bf16, the policy's fused ops and Euler state in f32); in the training benchmark, bf16
+    /// is mixed precision (f32 master weights and AdamW moments, bf16 forward and backward).
     #[arg(long, value_enum, default_value_t = crate::SaveDtype::F32)]
     pub dtype: crate::SaveDtype,
 }
@@ -130,6 +134,105 @@ fn launch_overhead(
         }
         Err(e) => writeln!(md, "\nCUDA graph capture failed: {e}\n")?,
     }
+    Ok(())
+}
+
+/// One control step as the server runs it: a 640×480 frame per camera through the image
+/// processors, the semantic and depth encoders, the patch features and depth onto the device,
+/// then 10-step sampling (eager, and with the Euler steps as a CUDA graph where one can be
+/// captured). The instruction's embedding is computed once per prompt (the server caches it)
+/// and not counted. The paper's breakdown (supplementary latency table, RTX Pro 6000, BF16):
+/// encoders 8.50 ms, trainable modules 4.47 ms, 12.97 ms in all.
+fn end_to_end(
+    md: &mut String,
+    cfg: &GaussVlaConfig,
+    (encoders, encoder_names): (&FrozenEncoders, &str),
+    iters: usize,
+    device: &Device,
+    dtype: DType,
+) -> Result<()> {
+    let shape = PolicyShape {
+        image_size: cfg.image_size,
+        patch_size: cfg.patch_size,
+        d_sem: cfg.d_sem,
+        d_lang: cfg.d_lang,
+    };
+    encoders
+        .check(&shape)
+        .map_err(|e| anyhow::anyhow!("--only e2e: {e} (the paper's encoders need --preset paper)"))?;
+    let model = policy_from_weights_as(cfg, &initial_weights(cfg, 0, device)?, device, dtype)?;
+    let (t, m, p) = (cfg.t_obs, cfg.num_cameras, cfg.num_patches());
+    let frames = (0..m)
+        .map(|c| {
+            RgbImage::new(640, 480, (0..640 * 480 * 3).map(|i| ((i * 7 + c * 31) % 251) as u8).collect())
+        })
+        .collect::<gaussvla_encoders::Result<Vec<_>>>()?;
+    let sensors = vec![None; m];
+    // The instruction, intrinsics and robot state of a step; the frames' features replace the rest.
+    let template = random_inputs(cfg, 1, 1, device)?;
+    let noise = random_normal(&[1, cfg.horizon, cfg.action_dim], 2, device)?;
+    let inputs_of = |f: &FrameFeatures| -> Result<PolicyInputs> {
+        // A window's older frames are features the server kept: the newest frame's, repeated here.
+        Ok(PolicyInputs {
+            semantic: Tensor::from_vec(f.semantic.repeat(t), (1, t, m, p, cfg.d_sem), device)?,
+            depth: Tensor::from_vec(f.depth.repeat(t), (1, t, m, p), device)?,
+            ..template.clone()
+        })
+    };
+    let mut graph = match graph::can_capture(device) {
+        true => {
+            Some(GraphSampler::new(&model, &inputs_of(&encoders.encode_frame(&frames, &sensors)?)?, &noise))
+        }
+        false => None,
+    };
+    let (mut encode, mut eager, mut replayed) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..=iters {
+        let t0 = Instant::now();
+        // Ends with the features' copy to the host, so it has waited for the device.
+        let features = encoders.encode_frame(&frames, &sensors)?;
+        let t1 = Instant::now();
+        let inputs = inputs_of(&features)?;
+        model.sample(&inputs, &noise)?;
+        device.synchronize()?;
+        let t2 = Instant::now();
+        if let Some(Ok(sampler)) = graph.as_mut() {
+            sampler.sample(&inputs, &noise)?;
+            device.synchronize()?;
+        }
+        if i > 0 {
+            encode.push(t1.duration_since(t0).as_secs_f64());
+            eager.push(t2.duration_since(t1).as_secs_f64());
+            replayed.push(t2.elapsed().as_secs_f64());
+        }
+    }
+    let (encode, eager) = (median(encode), median(eager));
+    writeln!(
+        md,
+        "### One control step end to end: {m} cameras at 640×480, {dtype:?}, batch 1, median of {iters}\n"
+    )?;
+    writeln!(md, "| stage | median ms | paper (RTX Pro 6000, BF16) ms |\n|---|---|---|")?;
+    writeln!(
+        md,
+        "| frozen encoders: image processors, {encoder_names} on {m} frames, features to the host | {:.2} | 8.50 |",
+        encode * 1e3
+    )?;
+    writeln!(
+        md,
+        "| policy: features onto the device, observation, {} Euler steps (eager) | {:.2} | 4.47 |",
+        cfg.euler_steps,
+        eager * 1e3
+    )?;
+    writeln!(md, "| **control step, eager** | **{:.2}** | **12.97** |", (encode + eager) * 1e3)?;
+    match graph {
+        Some(Ok(_)) => {
+            let replayed = median(replayed);
+            writeln!(md, "| policy with the Euler steps as a CUDA graph | {:.2} | |", replayed * 1e3)?;
+            writeln!(md, "| **control step, CUDA graph** | **{:.2}** | |", (encode + replayed) * 1e3)?;
+        }
+        Some(Err(e)) => writeln!(md, "\nCUDA graph capture failed: {e}")?,
+        None => {}
+    }
+    writeln!(md, "\nTarget on one H100 (paper configuration, bf16): ≤ 10 ms per control step.\n")?;
     Ok(())
 }
 
@@ -372,7 +475,26 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
 
     if wants("encoders") {
         let start = md.len();
-        md.push_str(&encoder_benchmarks(iters, device)?);
+        md.push_str(&encoder_benchmarks(iters, device, args.dtype.dtype())?);
+        print!("{}", &md[start..]);
+    }
+
+    if wants("e2e") {
+        use gaussvla_encoders::depth_anything::{DepthAnythingConfig, DepthSize};
+        use gaussvla_encoders::random;
+        let start = md.len();
+        let dtype = args.dtype.dtype();
+        // The paper's encoders (§4.1): SigLIP-SO400M/14, Depth-Anything-V2 ViT-L, CLIP ViT-B/32.
+        let encoders = FrozenEncoders::new(
+            random::semantic(gaussvla_encoders::semantic::so400m_patch14_224(), dtype, device)?.encoder,
+            Some(
+                random::depth(&DepthAnythingConfig::released(DepthSize::Large, None), dtype, device)?.encoder,
+            ),
+            random::language(gaussvla_encoders::language::TextConfig::vit_base_patch32(), dtype, device)?
+                .encoder,
+        );
+        let names = "SigLIP-SO400M/14 and Depth-Anything-V2 ViT-L";
+        end_to_end(&mut md, &cfg, (&encoders, names), iters, device, dtype)?;
         print!("{}", &md[start..]);
     }
 
@@ -532,14 +654,14 @@ fn loader_bench(md: &mut String, path: &std::path::Path, iters: usize, device: &
 
 /// The frozen encoders at their released sizes (random weights: the time depends on the
 /// shapes alone), batch 1, next to the paper's Table 8 (RTX Pro 6000 Blackwell, BF16).
-fn encoder_benchmarks(iters: usize, device: &Device) -> Result<String> {
+fn encoder_benchmarks(iters: usize, device: &Device, dtype: DType) -> Result<String> {
     use gaussvla_encoders::depth_anything::{DepthAnythingConfig, DepthSize};
     use gaussvla_encoders::language::TextConfig;
     use gaussvla_encoders::{random, RgbImage};
     let mut md = String::new();
-    writeln!(md, "### Frozen encoders: released architectures, random weights, batch 1\n")?;
+    writeln!(md, "### Frozen encoders: released architectures, random weights, batch 1, {dtype:?}\n")?;
     writeln!(md, "| encoder | input | parameters (M) | median ms | paper Table 8 ms (GPU, BF16) |\n|---|---|---|---|---|")?;
-    let siglip = random::semantic(gaussvla_encoders::semantic::so400m_patch14_224(), device)?;
+    let siglip = random::semantic(gaussvla_encoders::semantic::so400m_patch14_224(), dtype, device)?;
     let pixels = random_normal(&[1, 3, 224, 224], 5, device)?;
     let s = time_it(iters, || {
         siglip.encoder.forward(&pixels)?;
@@ -556,7 +678,7 @@ fn encoder_benchmarks(iters: usize, device: &Device) -> Result<String> {
     for (size, name, paper) in
         [(DepthSize::Small, "S", "—"), (DepthSize::Base, "B", "—"), (DepthSize::Large, "L", "3.30")]
     {
-        let depth = random::depth(&DepthAnythingConfig::released(size, None), device)?;
+        let depth = random::depth(&DepthAnythingConfig::released(size, None), dtype, device)?;
         let pixels = random_normal(&[1, 3, 518, 518], 6, device)?;
         let s = time_it(iters, || {
             depth.encoder.forward(&pixels)?;
@@ -570,7 +692,7 @@ fn encoder_benchmarks(iters: usize, device: &Device) -> Result<String> {
             s * 1e3
         )?;
     }
-    let clip = random::language(TextConfig::vit_base_patch32(), device)?;
+    let clip = random::language(TextConfig::vit_base_patch32(), dtype, device)?;
     let ids = vec![vec![0u32; 77]];
     let s = time_it(iters, || {
         clip.encoder.forward(&ids)?;
@@ -597,4 +719,54 @@ fn encoder_benchmarks(iters: usize, device: &Device) -> Result<String> {
     }
     writeln!(md)?;
     Ok(md)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gaussvla_encoders::depth_anything::{DepthAnythingConfig, DepthSize};
+    use gaussvla_encoders::language::TextConfig;
+    use gaussvla_encoders::random;
+
+    /// The released encoders' shapes with fewer layers: the paper's token counts and widths.
+    fn shallow_encoders(dev: &Device) -> Result<FrozenEncoders> {
+        let mut siglip = gaussvla_encoders::semantic::so400m_patch14_224();
+        siglip.num_hidden_layers = 1;
+        let mut depth = DepthAnythingConfig::released(DepthSize::Small, None);
+        depth.backbone_config.num_hidden_layers = 1;
+        depth.backbone_config.out_indices = Some(vec![1, 1, 1, 1]);
+        let mut clip = TextConfig::vit_base_patch32();
+        clip.num_hidden_layers = 1;
+        Ok(FrozenEncoders::new(
+            random::semantic(siglip, DType::F32, dev)?.encoder,
+            Some(random::depth(&depth, DType::F32, dev)?.encoder),
+            random::language(clip, DType::F32, dev)?.encoder,
+        ))
+    }
+
+    #[test]
+    fn end_to_end_times_a_control_step_and_refuses_other_shapes() -> Result<()> {
+        let dev = Device::Cpu;
+        let encoders = shallow_encoders(&dev)?;
+        let mut cfg = GaussVlaConfig::tiny();
+        (cfg.image_size, cfg.d_sem, cfg.d_lang) = (224, 1152, 512);
+        let mut md = String::new();
+        end_to_end(&mut md, &cfg, (&encoders, "one-layer encoders"), 1, &dev, DType::F32)?;
+        for row in [
+            "### One control step end to end: 2 cameras at 640×480",
+            "| **control step, eager** |",
+            "≤ 10 ms",
+        ] {
+            assert!(md.contains(row), "{row} missing from\n{md}");
+        }
+        // No graph on the CPU, and every time measured.
+        assert!(!md.contains("CUDA graph |") && !md.contains("NaN"), "{md}");
+        let e =
+            end_to_end(&mut md, &GaussVlaConfig::tiny(), (&encoders, "-"), 1, &dev, DType::F32).unwrap_err();
+        assert!(
+            e.to_string().contains("image_size = 224") && e.to_string().contains("--preset paper"),
+            "{e}"
+        );
+        Ok(())
+    }
 }

@@ -24,21 +24,27 @@ fn count(map: &VarMap) -> usize {
     map.all_vars().iter().map(|v| v.elem_count()).sum()
 }
 
-pub fn semantic(config: siglip::VisionConfig, device: &Device) -> Result<Random<SemanticEncoder>> {
+/// SigLIP's vision tower of `config` with its weights in `dtype`.
+pub fn semantic(
+    config: siglip::VisionConfig,
+    dtype: DType,
+    device: &Device,
+) -> Result<Random<SemanticEncoder>> {
     let map = VarMap::new();
     let processor = ImageProcessor::siglip(config.image_size);
     let encoder = SemanticEncoder::new(
         config,
         processor,
-        VarBuilder::from_varmap(&map, DType::F32, device).pp("vision_model"),
+        VarBuilder::from_varmap(&map, dtype, device).pp("vision_model"),
     )?;
     Ok(Random { encoder, parameters: count(&map) })
 }
 
-pub fn depth(config: &DepthAnythingConfig, device: &Device) -> Result<Random<DepthEncoder>> {
+/// Depth-Anything-V2 of `config` with its weights in `dtype`.
+pub fn depth(config: &DepthAnythingConfig, dtype: DType, device: &Device) -> Result<Random<DepthEncoder>> {
     let map = VarMap::new();
     let processor = ImageProcessor::depth_anything(config.backbone_config.image_size);
-    let encoder = DepthEncoder::new(config, processor, VarBuilder::from_varmap(&map, DType::F32, device))?;
+    let encoder = DepthEncoder::new(config, processor, VarBuilder::from_varmap(&map, dtype, device))?;
     Ok(Random { encoder, parameters: count(&map) })
 }
 
@@ -97,10 +103,10 @@ fn one_word_tokenizer() -> Result<Tokenizer> {
     Ok(tokenizer)
 }
 
-/// With a one-word tokenizer: benchmarks feed token ids.
-pub fn language(config: TextConfig, device: &Device) -> Result<Random<LanguageEncoder>> {
+/// With a one-word tokenizer: benchmarks feed token ids. Weights in `dtype`.
+pub fn language(config: TextConfig, dtype: DType, device: &Device) -> Result<Random<LanguageEncoder>> {
     let map = VarMap::new();
-    let vb = VarBuilder::from_varmap(&map, DType::F32, device);
+    let vb = VarBuilder::from_varmap(&map, dtype, device);
     let encoder = LanguageEncoder::new(config, one_word_tokenizer()?, "<|endoftext|>", "<|endoftext|>", vb)?;
     Ok(Random { encoder, parameters: count(&map) })
 }
