@@ -192,13 +192,16 @@ impl DepthEncoder {
         Ok(self.model.backbone_stages(&pixel_values.to_dtype(self.dtype)?)?)
     }
 
-    /// One depth map per image; images of equal size run as one batch.
+    /// One depth map per image. On a GPU images of equal size run as one batch; on the CPU one
+    /// at a time, which halves the peak memory of two cameras (ViT-L at 518²: 8.9 GB for one
+    /// image; two at once were killed at 24 GB); its products are large at batch 1 already.
     pub fn predict(&self, images: &[RgbImage]) -> Result<Vec<DepthMap>> {
         let mut out: Vec<Option<DepthMap>> = vec![None; images.len()];
         let mut groups: Vec<((usize, usize), Vec<usize>)> = Vec::new();
+        let batched = !self.device.is_cpu();
         for (i, img) in images.iter().enumerate() {
             let key = (img.width, img.height);
-            match groups.iter_mut().find(|(k, _)| *k == key) {
+            match groups.iter_mut().find(|(k, _)| batched && *k == key) {
                 Some((_, members)) => members.push(i),
                 None => groups.push((key, vec![i])),
             }
