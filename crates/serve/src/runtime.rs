@@ -321,7 +321,13 @@ impl ServedPolicy {
         let Some(graphs) = &mut self.graphs else { return Ok(self.model.sample(inputs, noise)?) };
         if !graphs.iter().any(|g| g.batch() == batch) {
             match GraphSampler::new(&self.model, inputs, noise) {
-                Ok(sampler) => graphs.push(sampler),
+                Ok(sampler) => {
+                    eprintln!(
+                        "captured the {} Euler steps at batch {batch} as a CUDA graph",
+                        self.config.euler_steps
+                    );
+                    graphs.push(sampler)
+                }
                 Err(e) => {
                     eprintln!("warning: CUDA graph capture at batch {batch} failed ({e}); sampling eagerly from now on");
                     self.graphs = None;
