@@ -195,14 +195,16 @@ fn end_to_end(
         model.sample(&inputs, &noise)?;
         device.synchronize()?;
         let t2 = Instant::now();
-        if let Some(Ok(sampler)) = graph.as_mut() {
-            sampler.sample(&inputs, &noise)?;
-            device.synchronize()?;
-        }
         if i > 0 {
             encode.push(t1.duration_since(t0).as_secs_f64());
             eager.push(t2.duration_since(t1).as_secs_f64());
-            replayed.push(t2.elapsed().as_secs_f64());
+        }
+        if let Some(Ok(sampler)) = graph.as_mut() {
+            sampler.sample(&inputs, &noise)?;
+            device.synchronize()?;
+            if i > 0 {
+                replayed.push(t2.elapsed().as_secs_f64());
+            }
         }
     }
     let (encode, eager) = (median(encode), median(eager));

@@ -21,7 +21,6 @@ use crate::policy::{GaussVla, ObservationCache, PolicyInputs};
 pub struct GraphSampler {
     /// The policy whose weights the graph reads (a handle: the weights are shared, not copied).
     policy: GaussVla,
-    batch: usize,
     /// The buffers the recorded steps read: the observation cache and the f32 noise (B, H, d_a).
     obs: ObservationCache,
     noise: Tensor,
@@ -37,7 +36,6 @@ impl GraphSampler {
     /// kernel and putting every small host constant into candle's capture cache) and captures
     /// them.
     pub fn new(policy: &GaussVla, inputs: &PolicyInputs, noise: &Tensor) -> Result<Self> {
-        let batch = noise.dim(0)?;
         // The buffers are the sampler's own: deep copies, so no caller's tensor is written.
         let owned = |t: &Tensor| t.copy();
         let inputs = PolicyInputs {
@@ -54,7 +52,6 @@ impl GraphSampler {
         #[cfg_attr(not(feature = "cuda"), allow(unused_mut))]
         let mut sampler = Self {
             policy: policy.clone(),
-            batch,
             obs,
             noise,
             actions,
@@ -69,9 +66,9 @@ impl GraphSampler {
         Ok(sampler)
     }
 
-    /// The batch size it was recorded for.
+    /// The batch size it was recorded for (its noise buffer's).
     pub fn batch(&self) -> usize {
-        self.batch
+        self.noise.dims()[0]
     }
 
     /// Whether the steps replay as a captured CUDA graph (false on the CPU, where they run
@@ -85,10 +82,10 @@ impl GraphSampler {
 
     /// Actions (B, H, d_a) for `inputs` from `noise`, as [`GaussVla::sample`] gives them.
     pub fn sample(&mut self, inputs: &PolicyInputs, noise: &Tensor) -> Result<Tensor> {
-        if noise.dim(0)? != self.batch {
+        if noise.dim(0)? != self.batch() {
             candle_core::bail!(
                 "graph sampler: recorded for batch {}, asked for batch {}",
-                self.batch,
+                self.batch(),
                 noise.dim(0)?
             );
         }

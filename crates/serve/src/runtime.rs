@@ -319,23 +319,25 @@ impl ServedPolicy {
     fn sample(&mut self, inputs: &PolicyInputs, noise: &Tensor) -> Result<Tensor, ServeError> {
         let batch = noise.dim(0)?;
         let Some(graphs) = &mut self.graphs else { return Ok(self.model.sample(inputs, noise)?) };
-        if !graphs.iter().any(|g| g.batch() == batch) {
-            match GraphSampler::new(&self.model, inputs, noise) {
+        let at = match graphs.iter().position(|g| g.batch() == batch) {
+            Some(at) => at,
+            None => match GraphSampler::new(&self.model, inputs, noise) {
                 Ok(sampler) => {
                     eprintln!(
                         "captured the {} Euler steps at batch {batch} as a CUDA graph",
                         self.config.euler_steps
                     );
-                    graphs.push(sampler)
+                    graphs.push(sampler);
+                    graphs.len() - 1
                 }
                 Err(e) => {
                     eprintln!("warning: CUDA graph capture at batch {batch} failed ({e}); sampling eagerly from now on");
                     self.graphs = None;
                     return Ok(self.model.sample(inputs, noise)?);
                 }
-            }
-        }
-        let sampler = graphs.iter_mut().find(|g| g.batch() == batch).expect("captured above");
+            },
+        };
+        let sampler = &mut graphs[at];
         Ok(sampler.sample(inputs, noise)?)
     }
 
