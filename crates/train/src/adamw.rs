@@ -217,19 +217,15 @@ impl AdamW {
     }
 }
 
-#[derive(Clone, Copy)]
-struct Update {
-    lr: f32,
-    beta1: f32,
-    beta2: f32,
-    eps: f32,
-    decay: f32,
-    bias1: f32,
-    bias2: f32,
-    grad_scale: f32,
+/// One step's hyper-parameters, as the CPU update below and the CUDA kernel take them.
+type Update = gaussvla_model::ops::launch::AdamWStep;
+
+/// The CPU update (the CUDA one is `adamw.cu`'s kernel).
+trait Apply {
+    fn apply(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]);
 }
 
-impl Update {
+impl Apply for Update {
     /// θ ← θ·(1 − lr·λ) − lr·m̂/(√v̂ + ε).
     fn apply(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
         const CHUNK: usize = 1 << 14;
@@ -298,20 +294,9 @@ impl InplaceOp2 for CudaUpdate<'_> {
         gs: &candle_core::CudaStorage,
         gl: &Layout,
     ) -> Result<()> {
-        let u = self.update;
-        let step = gaussvla_model::ops::cuda::AdamWStep {
-            lr: u.lr,
-            beta1: u.beta1,
-            beta2: u.beta2,
-            eps: u.eps,
-            decay: u.decay,
-            bias1: u.bias1,
-            bias2: u.bias2,
-            grad_scale: u.grad_scale,
-        };
         let mut guard = self.moments.lock().expect("moment lock");
         let (m, v) = &mut *guard;
-        gaussvla_model::ops::cuda::adamw_update((ps, pl), (gs, gl), m, v, step)
+        gaussvla_model::ops::cuda::adamw_update((ps, pl), (gs, gl), m, v, self.update)
     }
 }
 
@@ -361,6 +346,55 @@ mod tests {
         for i in 0..3 {
             assert!((got[i] as f64 - p[i]).abs() < 1e-5, "{got:?} vs {p:?}");
         }
+        Ok(())
+    }
+
+    /// What the GPU would launch for one update (gaussvla_model::ops::launch), in emulation,
+    /// against the CPU update: a parameter that starts inside its storage (a view), moments
+    /// longer than it (their tails untouched).
+    #[test]
+    fn cuda_launch_plan_matches_the_cpu_update_in_emulation() -> Result<()> {
+        use gaussvla_model::ops::{emulation, launch};
+        let n = 70_000;
+        let values = |seed: u64, len: usize| -> Result<Vec<f32>> {
+            let t = gaussvla_model::synthetic::random_normal(&[len], seed, &Device::Cpu)?;
+            t.to_vec1::<f32>()
+        };
+        let (p, g) = (values(1, n + 9)?, values(2, n)?);
+        let m = values(3, n + 4)?;
+        let v: Vec<f32> = values(4, n + 4)?.iter().map(|x| x * x).collect();
+        let update = Update {
+            lr: 1e-2,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            decay: 0.999,
+            bias1: 0.19,
+            bias2: 0.002,
+            grad_scale: 0.7,
+        };
+        let (mut want_p, mut want_m, mut want_v) = (p[5..5 + n].to_vec(), m.clone(), v.clone());
+        update.apply(&mut want_p, &g, &mut want_m[..n], &mut want_v[..n]);
+        let layouts = [
+            Layout::contiguous_with_offset(n, 5),
+            Layout::contiguous(n),
+            Layout::contiguous(n + 4),
+            Layout::contiguous(n + 4),
+        ];
+        let storages = [p.clone(), g, m, v];
+        let inputs: [launch::Input; 4] =
+            std::array::from_fn(|i| launch::Input { layout: &layouts[i], storage_len: storages[i].len() });
+        let plan = launch::adamw_update(&inputs, update)?;
+        let after = emulation::emulate(&plan, &storages)?.inputs;
+        let close = |got: &[f32], want: &[f32], what: &str| {
+            let worst = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(got.len() == want.len() && worst <= 1e-5, "{what}: max difference {worst}");
+        };
+        close(&after[0][5..5 + n], &want_p, "parameter");
+        close(&after[0][..5], &p[..5], "the storage before the parameter");
+        close(&after[0][5 + n..], &p[5 + n..], "the storage after the parameter");
+        close(&after[2], &want_m, "first moment");
+        close(&after[3], &want_v, "second moment");
         Ok(())
     }
 

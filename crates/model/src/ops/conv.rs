@@ -312,6 +312,30 @@ mod tests {
     use crate::ops::testing::{assert_close, grads_of};
     use candle_core::{Device, Var};
 
+    /// What the GPU would launch (ops/launch.rs), in emulation, against this CPU op: the input
+    /// read in place from a wider tensor (in_proj's x half, from an offset, rows spaced apart),
+    /// more rows than one chunk of the weight gradient's column sums (256), each width to 4.
+    #[test]
+    fn cuda_launch_plans_match_the_cpu_op_in_emulation() -> Result<()> {
+        use crate::ops::launch;
+        use crate::ops::testing::{arity, assert_plan_matches};
+        let dev = Device::Cpu;
+        for (b, l, d, k) in [(3, 21, 6, 4), (2, 150, 40, 1), (1, 9, 300, 3)] {
+            let wide = Tensor::randn(0f32, 1., (b, l, d + 5), &dev)?;
+            let x = wide.narrow(2, 2, d)?;
+            let wb = Tensor::randn(0f32, 1., (d, k + 1), &dev)?;
+            let dims = conv_dims(x.layout(), wb.layout())?;
+            let want = x.apply_op2_no_bwd(&wb, &CausalConv)?;
+            assert_plan_matches(&[&x, &wb], |i| launch::causal_conv_fwd(arity(i)?, dims), &want)
+                .map_err(|e| candle_core::Error::Msg(format!("forward {dims:?}: {e}")))?;
+            let g = Tensor::randn(0f32, 1., (b, l, d), &dev)?;
+            let want = x.apply_op3_no_bwd(&wb, &g, &CausalConvBwd)?;
+            assert_plan_matches(&[&x, &wb, &g], |i| launch::causal_conv_bwd(arity(i)?, dims), &want)
+                .map_err(|e| candle_core::Error::Msg(format!("backward {dims:?}: {e}")))?;
+        }
+        Ok(())
+    }
+
     #[test]
     fn conv_forward_and_backward_match_reference() -> Result<()> {
         let dev = Device::Cpu;

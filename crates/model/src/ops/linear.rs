@@ -232,6 +232,43 @@ mod tests {
     use crate::ops::testing::{assert_close, grads_of};
     use candle_core::{Device, Var};
 
+    /// What the GPU would launch (ops/launch.rs), in emulation, against this CPU op: the
+    /// row-major products through column-major cuBLAS with every transpose, the bias broadcast
+    /// and its gradient over more rows than one chunk of column sums (256).
+    #[test]
+    fn cuda_launch_plans_match_the_cpu_op_in_emulation() -> Result<()> {
+        use crate::ops::launch;
+        use crate::ops::testing::{arity, assert_plan_matches};
+        let dev = Device::Cpu;
+        for (rows, in_dim, out_dim) in [(37, 19, 23), (300, 8, 5), (1, 6, 4)] {
+            let x = Tensor::randn(0f32, 1., (rows, in_dim), &dev)?;
+            let w = Tensor::randn(0f32, 1., (out_dim, in_dim), &dev)?;
+            let b = Tensor::randn(0f32, 1., out_dim, &dev)?;
+            let g = Tensor::randn(0f32, 1., (rows, out_dim), &dev)?;
+            let at = |what: &str| {
+                let what = what.to_string();
+                move |e: candle_core::Error| {
+                    candle_core::Error::Msg(format!("{what} {rows}×{in_dim} → {out_dim}: {e}"))
+                }
+            };
+            let op = LinearOp { input_grad: true };
+            let want = x.apply_op3_no_bwd(&w, &b, &op)?;
+            assert_plan_matches(&[&x, &w, &b], launch::linear_fwd, &want).map_err(at("with bias"))?;
+            let want = x.apply_op2_no_bwd(&w, &op)?;
+            assert_plan_matches(&[&x, &w], launch::linear_fwd, &want).map_err(at("without bias"))?;
+            for (input_grad, bias) in [(true, true), (false, true), (true, false), (false, false)] {
+                let want = x.apply_op3_no_bwd(&w, &g, &LinearBwd { input_grad, bias })?;
+                assert_plan_matches(
+                    &[&x, &w, &g],
+                    |i| launch::linear_bwd(arity(i)?, input_grad, bias),
+                    &want,
+                )
+                .map_err(at(&format!("backward (input gradient {input_grad}, bias {bias})")))?;
+            }
+        }
+        Ok(())
+    }
+
     #[test]
     fn matches_matmul_in_value_and_gradient() -> Result<()> {
         let dev = Device::Cpu;

@@ -47,6 +47,9 @@ pub mod conv;
 pub mod copy;
 #[cfg(feature = "cuda")]
 pub mod cuda;
+#[doc(hidden)]
+pub mod emulation;
+pub mod launch;
 pub mod linear;
 pub mod matmul;
 pub mod norm;

@@ -327,6 +327,39 @@ mod tests {
     use crate::ops::testing::{assert_close, grads_of};
     use candle_core::{Device, Var};
 
+    /// What the GPU would launch (ops/launch.rs), in emulation, against these CPU ops: rows not
+    /// a multiple of a block's four warps, widths below and above a warp, more rows than one
+    /// chunk of the weight gradients' column sums (256).
+    #[test]
+    fn cuda_launch_plans_match_the_cpu_ops_in_emulation() -> Result<()> {
+        use crate::ops::launch;
+        use crate::ops::testing::{arity, assert_plan_matches};
+        let dev = Device::Cpu;
+        let eps = 1e-5f32;
+        for (rows, dim) in [(15, 17), (300, 70), (6, 9)] {
+            let x = (Tensor::randn(0f32, 2., (rows, dim), &dev)? + 0.7)?;
+            let w = Tensor::randn(1f32, 0.3, dim, &dev)?;
+            let b = Tensor::randn(0f32, 0.3, dim, &dev)?;
+            let g = Tensor::randn(0f32, 1., (rows, dim), &dev)?;
+            let at = |what: &str| {
+                let what = what.to_string();
+                move |e: candle_core::Error| candle_core::Error::Msg(format!("{what} {rows}×{dim}: {e}"))
+            };
+            let want = x.apply_op3_no_bwd(&w, &b, &LayerNormOp { eps })?;
+            assert_plan_matches(&[&x, &w, &b], |i| launch::norm_fwd(i, eps), &want)
+                .map_err(at("LayerNorm"))?;
+            let want = x.apply_op3_no_bwd(&w, &g, &LayerNormBwd { eps })?;
+            assert_plan_matches(&[&x, &w, &g], |i| launch::norm_bwd(arity(i)?, eps, true), &want)
+                .map_err(at("LayerNorm backward"))?;
+            let want = x.apply_op2_no_bwd(&w, &RmsNormOp { eps })?;
+            assert_plan_matches(&[&x, &w], |i| launch::norm_fwd(i, eps), &want).map_err(at("RMSNorm"))?;
+            let want = x.apply_op3_no_bwd(&w, &g, &RmsNormBwd { eps })?;
+            assert_plan_matches(&[&x, &w, &g], |i| launch::norm_bwd(arity(i)?, eps, false), &want)
+                .map_err(at("RMSNorm backward"))?;
+        }
+        Ok(())
+    }
+
     #[test]
     fn layer_norm_forward_and_backward_match_reference() -> Result<()> {
         let dev = Device::Cpu;

@@ -26,14 +26,29 @@ pub fn selective_scan(
     c: &Tensor,
 ) -> Result<Tensor> {
     if let Some(dtype) = super::fused_dtype(u) {
-        use super::f32_of;
-        let inputs = super::cat_last3(&f32_of(u)?, &f32_of(dt)?, &f32_of(z)?)?;
-        let ad = Tensor::cat(&[&f32_of(a)?, &f32_of(d_skip)?.unsqueeze(1)?], 1)?.contiguous()?;
-        let bc = Tensor::cat(&[&f32_of(b)?, &f32_of(c)?], 2)?.contiguous()?;
+        let (inputs, ad, bc) = pack(u, dt, z, a, d_skip, b, c)?;
         inputs.apply_op3(&ad, &bc, SelectiveScan)?.to_dtype(dtype)
     } else {
         selective_scan_reference(u, dt, z, a, d_skip, b, c)
     }
+}
+
+/// The fused op's three f32 inputs: [u | dt | z] (B, L, 3D), [A | D] (D, N + 1), [B | C]
+/// (B, L, 2N).
+fn pack(
+    u: &Tensor,
+    dt: &Tensor,
+    z: &Tensor,
+    a: &Tensor,
+    d_skip: &Tensor,
+    b: &Tensor,
+    c: &Tensor,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    use super::f32_of;
+    let inputs = super::cat_last3(&f32_of(u)?, &f32_of(dt)?, &f32_of(z)?)?;
+    let ad = Tensor::cat(&[&f32_of(a)?, &f32_of(d_skip)?.unsqueeze(1)?], 1)?.contiguous()?;
+    let bc = Tensor::cat(&[&f32_of(b)?, &f32_of(c)?], 2)?.contiguous()?;
+    Ok((inputs, ad, bc))
 }
 
 /// The same computation as a per-time-step loop of differentiable tensor ops (slow; tests
@@ -649,6 +664,29 @@ mod tests {
     fn scan(v: &[Tensor], reference: bool) -> Result<Tensor> {
         let f = if reference { selective_scan_reference } else { selective_scan };
         f(&v[0], &v[1], &v[2], &v[3], &v[4], &v[5], &v[6])
+    }
+
+    /// What the GPU would launch (ops/launch.rs), in emulation, against this CPU op: a partial
+    /// block of channels, more than one forward (64) and backward (16) chunk of steps, three
+    /// of the kernels' state bounds (8, 16, 64).
+    #[test]
+    fn cuda_launch_plans_match_the_cpu_op_in_emulation() -> Result<()> {
+        use crate::ops::launch;
+        use crate::ops::testing::{arity, assert_plan_matches};
+        for (b, l, d, n) in [(2, 70, 150, 5), (1, 20, 40, 16), (1, 17, 33, 40)] {
+            let v: Vec<Tensor> = inputs(b, l, d, n)?.iter().map(|v| v.as_tensor().clone()).collect();
+            let (packed, ad, bc) = pack(&v[0], &v[1], &v[2], &v[3], &v[4], &v[5], &v[6])?;
+            let want = packed.apply_op3_no_bwd(&ad, &bc, &SelectiveScan)?;
+            let dims = (b, l, d, n);
+            assert_plan_matches(&[&packed, &ad, &bc], |i| launch::selective_scan_fwd(arity(i)?, dims), &want)
+                .map_err(|e| candle_core::Error::Msg(format!("forward {dims:?}: {e}")))?;
+            let grad = Tensor::randn(0f32, 1., (b, l, d), &Device::Cpu)?;
+            let packed = super::super::cat_last_no_grad(&[&packed, &grad])?;
+            let want = packed.apply_op3_no_bwd(&ad, &bc, &SelectiveScanBwd)?;
+            assert_plan_matches(&[&packed, &ad, &bc], |i| launch::selective_scan_bwd(arity(i)?, dims), &want)
+                .map_err(|e| candle_core::Error::Msg(format!("backward {dims:?}: {e}")))?;
+        }
+        Ok(())
     }
 
     #[test]

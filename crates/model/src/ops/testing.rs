@@ -2,6 +2,8 @@
 
 use candle_core::{bail, Result, Tensor, Var};
 
+use super::launch::{Input, Plan};
+
 /// Fails unless max |a − b| ≤ tol · max(1, max |b|).
 pub fn assert_close(a: &Tensor, b: &Tensor, tol: f32) -> Result<()> {
     if a.dims() != b.dims() {
@@ -25,4 +27,26 @@ pub fn grads_of(loss: &Tensor, vars: &[&Var]) -> Result<Vec<Tensor>> {
             None => bail!("no gradient for variable {i}"),
         })
         .collect()
+}
+
+/// Fails unless the op's CUDA launch plan (`make`, from `ops::launch`), carried out in
+/// emulation over `inputs` (`ops::emulation`), gives `want`, the CPU op's output, to 1e-4 of
+/// max(1, max |want|): the tolerance the device check holds the GPU to.
+pub fn assert_plan_matches(
+    inputs: &[&Tensor],
+    make: impl FnOnce(&[Input]) -> Result<Plan>,
+    want: &Tensor,
+) -> Result<()> {
+    let got = super::emulation::emulate_op(inputs, make)?;
+    if got.len() != want.elem_count() {
+        bail!("the plan's result holds {} values, the CPU op's {}", got.len(), want.elem_count());
+    }
+    assert_close(&Tensor::from_vec(got, want.shape(), want.device())?, want, 1e-4)
+}
+
+/// A plan builder's fixed number of inputs.
+pub fn arity<'a, 'b, const N: usize>(inputs: &'b [Input<'a>]) -> Result<&'b [Input<'a>; N]> {
+    inputs
+        .try_into()
+        .map_err(|_| candle_core::Error::Msg(format!("expected {N} inputs, got {}", inputs.len())))
 }

@@ -74,7 +74,9 @@ inline std::common_type_t<A, B> min(A a, B b) {
 inline void emu_launch(dim3 grid, dim3 block, size_t shared_bytes, const std::function<void()>& kernel) {
     gridDim = grid;
     blockDim = block;
-    emu_dynamic_shared.assign(shared_bytes / sizeof(float) + 1, 0.f);
+    // Exactly the bytes asked for, in a fresh allocation (an access past them is an overflow
+    // that AddressSanitizer reports).
+    emu_dynamic_shared = std::vector<float>((shared_bytes + sizeof(float) - 1) / sizeof(float));
     const unsigned threads = block.x;
     std::barrier<> bar(threads);
     emu_block_barrier = &bar;
