@@ -37,6 +37,7 @@ fn emulator() -> Result<&'static Path> {
         let out = if out.status.success() {
             out
         } else {
+            eprintln!("emulation: {compiler} has no AddressSanitizer; out-of-bounds accesses go unchecked");
             build(false).map_err(|e| format!("run {compiler}: {e}"))?
         };
         if !out.status.success() {

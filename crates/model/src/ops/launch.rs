@@ -88,6 +88,32 @@ pub struct Kernel {
     pub args: Vec<Arg>,
 }
 
+impl Kernel {
+    /// The launch within what any CUDA GPU of compute capability 7 or later accepts without
+    /// opting in to more shared memory (cuda.rs does not): at most 1024 threads per block, in
+    /// whole warps (the kernels' warp reductions assume them), at most 48 KiB of dynamic
+    /// shared memory, a grid of 1 to 2³¹ − 1 blocks across and 1 to 65 535 down.
+    fn check_limits(&self) -> std::result::Result<(), String> {
+        let k = &self.name;
+        if self.block == 0 || self.block > 1024 || !self.block.is_multiple_of(32) {
+            return Err(format!("{k}: {} threads per block (whole warps, at most 1024)", self.block));
+        }
+        if self.shared_bytes > 48 * 1024 {
+            return Err(format!(
+                "{k}: {} bytes of dynamic shared memory (at most 48 KiB)",
+                self.shared_bytes
+            ));
+        }
+        if self.grid.0 == 0 || self.grid.0 > i32::MAX as u32 || self.grid.1 == 0 || self.grid.1 > 65_535 {
+            return Err(format!(
+                "{k}: a grid of {:?} blocks (1 to 2³¹ − 1 across, 1 to 65 535 down)",
+                self.grid
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// One `cublasSgemm` on column-major operands, with α = 1: `c` = op(`a`)·op(`b`) + β·`c`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Gemm {
@@ -215,6 +241,7 @@ impl Plan {
         for step in &self.steps {
             match step {
                 Step::Kernel(k) => {
+                    k.check_limits().map_err(|e| candle_core::Error::Msg(format!("{}: {e}", self.op)))?;
                     for a in &k.args {
                         if let Arg::Ptr(r) = a {
                             fits(r)?;
@@ -818,4 +845,85 @@ pub fn adamw_update(inputs: &[Input; 4], step: AdamWStep) -> Result<Plan> {
         ],
     );
     Ok(plan)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Contiguous inputs of these shapes (their storages exactly as long).
+    fn with_inputs<const N: usize, T>(shapes: [&[usize]; N], f: impl FnOnce(&[Input; N]) -> T) -> T {
+        let layouts: Vec<Layout> = shapes.iter().map(|s| Layout::contiguous(s.to_vec())).collect();
+        let inputs: [Input; N] = std::array::from_fn(|i| Input {
+            layout: &layouts[i],
+            storage_len: layouts[i].shape().elem_count(),
+        });
+        f(&inputs)
+    }
+
+    /// The plans at the paper configuration's sizes in training at batch 256 (272 tokens,
+    /// d_model 512, d_inner 1024, 16 states, the GST's 8-head attention from 128 queries over
+    /// two cameras' 512 patches, the SigLIP features' 1152 → 512 projection) fit the launch
+    /// limits and the kernels' int arguments: sizes the emulation tests cannot run.
+    #[test]
+    fn plans_at_the_papers_training_sizes_fit_the_launch_limits() -> Result<()> {
+        let (b, l, d, n, k) = (256, 272, 1024, 16, 4);
+        with_inputs([&[b, l, 3 * d], &[d, n + 1], &[b, l, 2 * n]], |i| selective_scan_fwd(i, (b, l, d, n)))?
+            .check(&[b * l * 3 * d, d * (n + 1), b * l * 2 * n])?;
+        with_inputs([&[b, l, 4 * d], &[d, n + 1], &[b, l, 2 * n]], |i| selective_scan_bwd(i, (b, l, d, n)))?
+            .check(&[b * l * 4 * d, d * (n + 1), b * l * 2 * n])?;
+        with_inputs([&[b, l, d], &[d, k + 1]], |i| causal_conv_fwd(i, (b, l, d, k)))?
+            .check(&[b * l * d, d * (k + 1)])?;
+        with_inputs([&[b, l, d], &[d, k + 1], &[b, l, d]], |i| causal_conv_bwd(i, (b, l, d, k)))?
+            .check(&[b * l * d, d * (k + 1), b * l * d])?;
+        let rows = b * l;
+        with_inputs([&[rows, 512], &[512], &[512]], |i| norm_fwd(i, 1e-5))?.check(&[rows * 512, 512, 512])?;
+        with_inputs([&[rows, 512], &[512], &[rows, 512]], |i| norm_bwd(i, 1e-5, true))?.check(&[
+            rows * 512,
+            512,
+            rows * 512,
+        ])?;
+        let attn = [b, 8, 128, 512];
+        let attn_len = attn.iter().product();
+        with_inputs([&attn], |i| softmax_fwd(i, 512))?.check(&[attn_len])?;
+        with_inputs([&attn, &attn], |i| softmax_bwd(i, 512))?.check(&[attn_len, attn_len])?;
+        let patches = b * 512;
+        with_inputs([&[patches, 1152], &[512, 1152], &[512]], |i| linear_fwd(i))?.check(&[
+            patches * 1152,
+            512 * 1152,
+            512,
+        ])?;
+        with_inputs([&[rows, 512], &[2048, 512], &[rows, 2048]], |i| linear_bwd(i, true, true))?.check(&[
+            rows * 512,
+            2048 * 512,
+            rows * 2048,
+        ])?;
+        Ok(())
+    }
+
+    /// What no GPU launches is refused before it reaches the driver, naming the op and kernel.
+    #[test]
+    fn launches_past_the_limits_are_refused() -> Result<()> {
+        // 70 000 batch elements: a scan grid 70 000 blocks down.
+        let (b, l, d, n) = (70_000, 1, 128, 4);
+        let plan = with_inputs([&[b, l, 3 * d], &[d, n + 1], &[b, l, 2 * n]], |i| {
+            selective_scan_fwd(i, (b, l, d, n))
+        })?;
+        let err = plan.check(&[b * l * 3 * d, d * (n + 1), b * l * 2 * n]).unwrap_err().to_string();
+        assert!(err.contains("selective_scan: selective_scan_fwd_8: a grid of (1, 70000)"), "{err}");
+        // A region past its buffer (a storage shorter than its layout says).
+        let b = 2;
+        let plan = with_inputs([&[b, l, 3 * d], &[d, n + 1], &[b, l, 2 * n]], |i| {
+            selective_scan_fwd(i, (b, l, d, n))
+        })?;
+        plan.check(&[b * l * 3 * d, d * (n + 1), b * l * 2 * n])?;
+        let err = plan.check(&[b * l * 3 * d - 1, d * (n + 1), b * l * 2 * n]).unwrap_err().to_string();
+        assert!(err.contains("overrun input 0"), "{err}");
+        // An input whose layout does not match the dimensions given.
+        let err = with_inputs([&[2, 3, 30], &[10, 5], &[2, 3, 8]], |i| selective_scan_fwd(i, (2, 3, 11, 4)))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("u|dt|z holds 180 values, expected 198"), "{err}");
+        Ok(())
+    }
 }
