@@ -13,7 +13,7 @@ use candle_core::cuda_backend::WrapErr;
 use candle_core::{bail, CudaDevice, CudaStorage, Layout, Result};
 
 pub use super::launch::AdamWStep;
-use super::launch::{self, Arg, Buf, Input, Module, Plan, Region, Step};
+use super::launch::{self, arity, Arg, Buf, Input, Module, Plan, Region, Step};
 
 macro_rules! ptx {
     ($name:literal) => {
@@ -133,12 +133,21 @@ fn run(dev: &CudaDevice, plan: &Plan, inputs: &[(u64, usize)]) -> Result<Vec<Cud
     Ok(allocs)
 }
 
-/// Runs an op's plan on the device of `inputs`' first storage; returns the op's result (the
-/// plan's first buffer) and its length.
-fn run_op(plan: Result<Plan>, inputs: &[&CudaStorage]) -> Result<(CudaStorage, usize)> {
-    let plan = plan?;
-    let dev = &inputs[0].device;
-    let buffers = inputs.iter().map(|s| f32_buffer(s, plan.op)).collect::<Result<Vec<_>>>()?;
+/// Builds an op's plan (`make`) for these storages and runs it on their device; returns the
+/// op's result (the plan's first buffer) and its length.
+fn run_op(
+    operands: &[(&CudaStorage, &Layout)],
+    make: impl FnOnce(&[Input]) -> Result<Plan>,
+) -> Result<(CudaStorage, usize)> {
+    let dev = &operands[0].0.device;
+    let mut inputs = Vec::with_capacity(operands.len());
+    let mut buffers = Vec::with_capacity(operands.len());
+    for &(storage, layout) in operands {
+        let (ptr, len) = f32_buffer(storage, "a fused op")?;
+        inputs.push(Input { layout, storage_len: len });
+        buffers.push((ptr, len));
+    }
+    let plan = make(&inputs)?;
     let mut allocs = run(dev, &plan, &buffers)?;
     let (Some(len), false) = (plan.result, allocs.is_empty()) else {
         bail!("{}: the plan has no result", plan.op)
@@ -146,132 +155,100 @@ fn run_op(plan: Result<Plan>, inputs: &[&CudaStorage]) -> Result<(CudaStorage, u
     Ok((CudaStorage::wrap_cuda_slice(allocs.swap_remove(0), dev.clone()), len))
 }
 
-fn input<'a>(storage: &CudaStorage, layout: &'a Layout) -> Input<'a> {
-    let storage_len = storage.as_cuda_slice::<f32>().map_or(0, |s| s.len());
-    Input { layout, storage_len }
-}
-
 /// Scan forward: `inputs` [u | dt | z] (B, L, 3D), `ad` (D, N + 1), `bc` (B, L, 2N) → y (B, L, D).
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn selective_scan_fwd(
-    (is, il): (&CudaStorage, &Layout),
-    (ads, adl): (&CudaStorage, &Layout),
-    (bcs, bcl): (&CudaStorage, &Layout),
-    batch: usize,
-    len: usize,
-    chans: usize,
-    state: usize,
+    inputs: (&CudaStorage, &Layout),
+    ad: (&CudaStorage, &Layout),
+    bc: (&CudaStorage, &Layout),
+    dims: (usize, usize, usize, usize),
 ) -> Result<CudaStorage> {
-    let plan = launch::selective_scan_fwd(
-        &[input(is, il), input(ads, adl), input(bcs, bcl)],
-        (batch, len, chans, state),
-    );
-    Ok(run_op(plan, &[is, ads, bcs])?.0)
+    Ok(run_op(&[inputs, ad, bc], |i| launch::selective_scan_fwd(arity(i)?, dims))?.0)
 }
 
 /// Scan backward: `inputs` [u | dt | z | ∂y] (B, L, 4D) → [∂(u|dt|z) | ∂(A|D) | ∂(B|C)] flat.
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn selective_scan_bwd(
-    (is, il): (&CudaStorage, &Layout),
-    (ads, adl): (&CudaStorage, &Layout),
-    (bcs, bcl): (&CudaStorage, &Layout),
-    batch: usize,
-    len: usize,
-    chans: usize,
-    state: usize,
+    inputs: (&CudaStorage, &Layout),
+    ad: (&CudaStorage, &Layout),
+    bc: (&CudaStorage, &Layout),
+    dims: (usize, usize, usize, usize),
 ) -> Result<(CudaStorage, usize)> {
-    let plan = launch::selective_scan_bwd(
-        &[input(is, il), input(ads, adl), input(bcs, bcl)],
-        (batch, len, chans, state),
-    );
-    run_op(plan, &[is, ads, bcs])
+    run_op(&[inputs, ad, bc], |i| launch::selective_scan_bwd(arity(i)?, dims))
 }
 
 /// Causal conv forward: SiLU(bias + Σ_k w_k·x_{t−K+1+k}) → (B, L, D).
 pub(crate) fn causal_conv_fwd(
-    (xs, xl): (&CudaStorage, &Layout),
-    (ws, wl): (&CudaStorage, &Layout),
+    x: (&CudaStorage, &Layout),
+    wb: (&CudaStorage, &Layout),
     dims: (usize, usize, usize, usize),
 ) -> Result<CudaStorage> {
-    Ok(run_op(launch::causal_conv_fwd(&[input(xs, xl), input(ws, wl)], dims), &[xs, ws])?.0)
+    Ok(run_op(&[x, wb], |i| launch::causal_conv_fwd(arity(i)?, dims))?.0)
 }
 
 /// Causal conv backward → [dx (B, L, D) | d(weight|bias) (D, K + 1)] flat.
 pub(crate) fn causal_conv_bwd(
-    (xs, xl): (&CudaStorage, &Layout),
-    (ws, wl): (&CudaStorage, &Layout),
-    (gs, gl): (&CudaStorage, &Layout),
+    x: (&CudaStorage, &Layout),
+    wb: (&CudaStorage, &Layout),
+    grad: (&CudaStorage, &Layout),
     dims: (usize, usize, usize, usize),
 ) -> Result<(CudaStorage, usize)> {
-    run_op(launch::causal_conv_bwd(&[input(xs, xl), input(ws, wl), input(gs, gl)], dims), &[xs, ws, gs])
+    run_op(&[x, wb, grad], |i| launch::causal_conv_bwd(arity(i)?, dims))
 }
 
-/// LayerNorm (with `bias`) or RMSNorm (without) forward over rows of width `dim`.
+/// LayerNorm (with `bias`) or RMSNorm (without) forward over rows of the weight's width.
 pub(crate) fn norm_fwd(
-    (xs, xl): (&CudaStorage, &Layout),
-    (ws, wl): (&CudaStorage, &Layout),
+    x: (&CudaStorage, &Layout),
+    weight: (&CudaStorage, &Layout),
     bias: Option<(&CudaStorage, &Layout)>,
     eps: f32,
 ) -> Result<CudaStorage> {
-    match bias {
-        Some((bs, bl)) => {
-            let plan = launch::norm_fwd(&[input(xs, xl), input(ws, wl), input(bs, bl)], eps);
-            Ok(run_op(plan, &[xs, ws, bs])?.0)
-        }
-        None => Ok(run_op(launch::norm_fwd(&[input(xs, xl), input(ws, wl)], eps), &[xs, ws])?.0),
-    }
+    let operands: Vec<_> = [Some(x), Some(weight), bias].into_iter().flatten().collect();
+    Ok(run_op(&operands, |i| launch::norm_fwd(i, eps))?.0)
 }
 
 /// LayerNorm backward → [dx | dw | db], or RMSNorm backward → [dx | dw] (`layer` false).
 pub(crate) fn norm_bwd(
-    (xs, xl): (&CudaStorage, &Layout),
-    (ws, wl): (&CudaStorage, &Layout),
-    (gs, gl): (&CudaStorage, &Layout),
+    x: (&CudaStorage, &Layout),
+    weight: (&CudaStorage, &Layout),
+    grad: (&CudaStorage, &Layout),
     eps: f32,
     layer: bool,
 ) -> Result<(CudaStorage, usize)> {
-    run_op(launch::norm_bwd(&[input(xs, xl), input(ws, wl), input(gs, gl)], eps, layer), &[xs, ws, gs])
+    run_op(&[x, weight, grad], |i| launch::norm_bwd(arity(i)?, eps, layer))
 }
 
 /// Softmax over the last axis (width `dim`).
-pub(crate) fn softmax_fwd((xs, xl): (&CudaStorage, &Layout), dim: usize) -> Result<CudaStorage> {
-    Ok(run_op(launch::softmax_fwd(&[input(xs, xl)], dim), &[xs])?.0)
+pub(crate) fn softmax_fwd(x: (&CudaStorage, &Layout), dim: usize) -> Result<CudaStorage> {
+    Ok(run_op(&[x], |i| launch::softmax_fwd(arity(i)?, dim))?.0)
 }
 
 /// Softmax backward from the output `y` and its gradient.
 pub(crate) fn softmax_bwd(
-    (ys, yl): (&CudaStorage, &Layout),
-    (gs, gl): (&CudaStorage, &Layout),
+    y: (&CudaStorage, &Layout),
+    grad: (&CudaStorage, &Layout),
     dim: usize,
 ) -> Result<CudaStorage> {
-    Ok(run_op(launch::softmax_bwd(&[input(ys, yl), input(gs, gl)], dim), &[ys, gs])?.0)
+    Ok(run_op(&[y, grad], |i| launch::softmax_bwd(arity(i)?, dim))?.0)
 }
 
 /// The trainable linear: y (rows, out) = x (rows, in) · Wᵀ (+ b).
 pub(crate) fn linear_fwd(
-    (xs, xl): (&CudaStorage, &Layout),
-    (ws, wl): (&CudaStorage, &Layout),
+    x: (&CudaStorage, &Layout),
+    weight: (&CudaStorage, &Layout),
     bias: Option<(&CudaStorage, &Layout)>,
 ) -> Result<CudaStorage> {
-    match bias {
-        Some((bs, bl)) => {
-            let plan = launch::linear_fwd(&[input(xs, xl), input(ws, wl), input(bs, bl)]);
-            Ok(run_op(plan, &[xs, ws, bs])?.0)
-        }
-        None => Ok(run_op(launch::linear_fwd(&[input(xs, xl), input(ws, wl)]), &[xs, ws])?.0),
-    }
+    let operands: Vec<_> = [Some(x), Some(weight), bias].into_iter().flatten().collect();
+    Ok(run_op(&operands, launch::linear_fwd)?.0)
 }
 
 /// The linear's backward → [dx (when `input_grad`) | dW | db (when `bias`)] flat.
 pub(crate) fn linear_bwd(
-    (xs, xl): (&CudaStorage, &Layout),
-    (ws, wl): (&CudaStorage, &Layout),
-    (gs, gl): (&CudaStorage, &Layout),
+    x: (&CudaStorage, &Layout),
+    weight: (&CudaStorage, &Layout),
+    grad: (&CudaStorage, &Layout),
     input_grad: bool,
     bias: bool,
 ) -> Result<(CudaStorage, usize)> {
-    let plan = launch::linear_bwd(&[input(xs, xl), input(ws, wl), input(gs, gl)], input_grad, bias);
-    run_op(plan, &[xs, ws, gs])
+    run_op(&[x, weight, grad], |i| launch::linear_bwd(arity(i)?, input_grad, bias))
 }
 
 /// The fused AdamW update of one parameter in place, with its moments `m`, `v` on the device.

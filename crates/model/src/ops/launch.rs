@@ -336,6 +336,13 @@ fn i32_of(v: usize, what: &str, op: &str) -> Result<i32> {
         .map_err(|_| candle_core::Error::Msg(format!("{op}: {what} = {v} is too large for the CUDA kernel")))
 }
 
+/// A plan builder's fixed number of inputs.
+pub fn arity<'a, 'b, const N: usize>(inputs: &'b [Input<'a>]) -> Result<&'b [Input<'a>; N]> {
+    inputs
+        .try_into()
+        .map_err(|_| candle_core::Error::Msg(format!("expected {N} inputs, got {}", inputs.len())))
+}
+
 /// Input `i`'s values as one region: its tensor must be contiguous (from any offset).
 fn contiguous(inputs: &[Input], i: usize, op: &str) -> Result<Region> {
     match inputs[i].layout.contiguous_offsets() {

@@ -573,10 +573,7 @@ impl CustomOp3 for SelectiveScan {
             (is, il),
             (ads, adl),
             (bcs, bcl),
-            d.batch,
-            d.len,
-            d.chans,
-            d.state,
+            (d.batch, d.len, d.chans, d.state),
         )?;
         Ok((y, Shape::from((d.batch, d.len, d.chans))))
     }
@@ -634,10 +631,7 @@ impl CustomOp3 for SelectiveScanBwd {
             (is, il),
             (ads, adl),
             (bcs, bcl),
-            d.batch,
-            d.len,
-            d.chans,
-            d.state,
+            (d.batch, d.len, d.chans, d.state),
         )?;
         Ok((out, Shape::from(n)))
     }
@@ -668,7 +662,8 @@ mod tests {
 
     /// What the GPU would launch (ops/launch.rs), in emulation, against this CPU op: a partial
     /// block of channels, more than one forward (64) and backward (16) chunk of steps, three
-    /// of the kernels' state bounds (8, 16, 64).
+    /// of the kernels' state bounds (8, 16, 64). (The paper's sizes take minutes in emulation:
+    /// `launch.rs` checks their plans against the launch limits.)
     #[test]
     fn cuda_launch_plans_match_the_cpu_op_in_emulation() -> Result<()> {
         use crate::ops::launch;

@@ -2,6 +2,7 @@
 
 use candle_core::{bail, Result, Tensor, Var};
 
+pub use super::launch::arity;
 use super::launch::{Input, Plan};
 
 /// Fails unless max |a − b| ≤ tol · max(1, max |b|).
@@ -42,11 +43,4 @@ pub fn assert_plan_matches(
         bail!("the plan's result holds {} values, the CPU op's {}", got.len(), want.elem_count());
     }
     assert_close(&Tensor::from_vec(got, want.shape(), want.device())?, want, 1e-4)
-}
-
-/// A plan builder's fixed number of inputs.
-pub fn arity<'a, 'b, const N: usize>(inputs: &'b [Input<'a>]) -> Result<&'b [Input<'a>; N]> {
-    inputs
-        .try_into()
-        .map_err(|_| candle_core::Error::Msg(format!("expected {N} inputs, got {}", inputs.len())))
 }
