@@ -72,7 +72,7 @@ fn run(dev: &CudaDevice, plan: &Plan, inputs: &[(u64, usize)]) -> Result<Vec<Cud
     for step in &plan.steps {
         match step {
             Step::Kernel(k) => {
-                let f = dev.get_or_load_custom_func(&k.name, k.module.name(), ptx(k.module))?;
+                let f = dev.get_or_load_custom_func(k.name, k.module.name(), ptx(k.module))?;
                 let values: Vec<Value> = k
                     .args
                     .iter()

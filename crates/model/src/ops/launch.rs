@@ -81,7 +81,7 @@ impl Module {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Kernel {
     pub module: Module,
-    pub name: String,
+    pub name: &'static str,
     pub grid: (u32, u32),
     pub block: u32,
     pub shared_bytes: u32,
@@ -175,8 +175,7 @@ impl Plan {
         Region { buf, offset: 0, len: self.allocs[i] }
     }
 
-    fn kernel(&mut self, module: Module, name: impl Into<String>, launch: Launch, args: Vec<Arg>) {
-        let name = name.into();
+    fn kernel(&mut self, module: Module, name: &'static str, launch: Launch, args: Vec<Arg>) {
         self.steps.push(Step::Kernel(Kernel {
             module,
             name,
@@ -221,19 +220,23 @@ impl Plan {
     /// and cuBLAS's accesses are bounded by (checked before anything is launched).
     pub fn check(&self, input_lens: &[usize]) -> Result<()> {
         let fits = |r: &Region| -> Result<()> {
-            let (size, what) = match r.buf {
+            let size = match r.buf {
                 Buf::Input(i) => match input_lens.get(i) {
-                    Some(&n) => (n, format!("input {i}")),
+                    Some(&n) => n,
                     None => {
                         bail!("{}: the plan reads input {i}, but {} were given", self.op, input_lens.len())
                     }
                 },
                 Buf::Alloc(i) => match self.allocs.get(i) {
-                    Some(&n) => (n, format!("buffer {i}")),
+                    Some(&n) => n,
                     None => bail!("{}: the plan names buffer {i} of {}", self.op, self.allocs.len()),
                 },
             };
             if r.offset.checked_add(r.len).is_none_or(|end| end > size) {
+                let what = match r.buf {
+                    Buf::Input(i) => format!("input {i}"),
+                    Buf::Alloc(i) => format!("buffer {i}"),
+                };
                 bail!("{}: {} values from {} overrun {what} ({size} values)", self.op, r.len, r.offset);
             }
             Ok(())
@@ -374,6 +377,20 @@ fn scan_nmax(n: usize) -> Result<usize> {
     }
 }
 
+/// The scan kernel (forward or backward) compiled for `nmax` states.
+fn scan_kernel(forward: bool, nmax: usize) -> &'static str {
+    match (forward, nmax) {
+        (true, 8) => "selective_scan_fwd_8",
+        (true, 16) => "selective_scan_fwd_16",
+        (true, 32) => "selective_scan_fwd_32",
+        (true, _) => "selective_scan_fwd_64",
+        (false, 8) => "selective_scan_bwd_8",
+        (false, 16) => "selective_scan_bwd_16",
+        (false, 32) => "selective_scan_bwd_32",
+        (false, _) => "selective_scan_bwd_64",
+    }
+}
+
 /// Scan forward: inputs [u | dt | z] (B, L, 3D), [A | D] (D, N + 1), [B | C] (B, L, 2N) → y
 /// (B, L, D).
 pub fn selective_scan_fwd(
@@ -392,7 +409,7 @@ pub fn selective_scan_fwd(
     let y_all = plan.whole(y);
     plan.kernel(
         Module::Scan,
-        format!("selective_scan_fwd_{nmax}"),
+        scan_kernel(true, nmax),
         channel_blocks(chans, batch, SCAN_FWD_CHUNK * 2 * state * 4),
         vec![
             Arg::Ptr(packed),
@@ -429,7 +446,7 @@ pub fn selective_scan_bwd(
     let (out_all, ckpt_all) = (plan.whole(out), plan.whole(ckpt));
     plan.kernel(
         Module::Scan,
-        format!("selective_scan_bwd_{nmax}"),
+        scan_kernel(false, nmax),
         channel_blocks(chans, batch, 0),
         vec![
             Arg::Ptr(packed),
