@@ -4,9 +4,10 @@
 //! 0.11 `backward()` succeeds and their gradients are silently absent;
 //! `crates/train/tests/training.rs` checks that every parameter gets one), and per-step loops under
 //! autograd are quadratic. Each op here has a CPU forward and backward and, with the `cuda`
-//! feature, CUDA ones (`cuda/*.cu`, launched from [`cuda`]; bf16 and f16 tensors are computed in
-//! f32 and cast back); on other devices it falls back to an equivalent composition of
-//! differentiable tensor ops.
+//! feature, CUDA ones (`cuda/*.cu`, launched from `cuda.rs` as the plans of [`launch`] say,
+//! which the tests carry out in emulation; bf16 and f16 tensors are computed in f32 and cast
+//! back); on other devices it falls back to an equivalent composition of differentiable tensor
+//! ops.
 
 // Index loops over equal-length buffers are how these kernels are written to vectorise.
 #![allow(clippy::needless_range_loop)]
