@@ -15,23 +15,49 @@ use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor};
 
 use super::launch::{Arg, Buf, Input, Plan, Region, Step};
 
-/// The compiled emulator, built once per process.
+/// The sources the emulator is compiled from (it `#include`s the rest).
+const SOURCES: [&str; 8] = [
+    "tests/cuda_emulation/plan.cpp",
+    "tests/cuda_emulation/emu.h",
+    "src/ops/cuda/common.cuh",
+    "src/ops/cuda/scan.cu",
+    "src/ops/cuda/conv.cu",
+    "src/ops/cuda/norm.cu",
+    "src/ops/cuda/softmax.cu",
+    "src/ops/cuda/linear.cu",
+];
+
+/// The compiled emulator. It is cached in the temporary directory under a hash of its sources
+/// (and `adamw.cu`), so test runs after the first skip the compile (~10 s); a build writes a
+/// temporary file and renames it, so concurrent test binaries never run a half-written one.
 fn emulator() -> Result<&'static Path> {
     static EXE: OnceLock<std::result::Result<PathBuf, String>> = OnceLock::new();
     let built = EXE.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/cuda_emulation");
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        // FNV-1a over the sources.
+        let mut hash = 0xcbf2_9ce4_8422_2325u64;
+        for src in SOURCES.iter().copied().chain(["src/ops/cuda/adamw.cu"]) {
+            let text = std::fs::read(root.join(src)).map_err(|e| format!("{src}: {e}"))?;
+            for b in text.iter().chain(src.as_bytes()) {
+                hash = (hash ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
+            }
+        }
+        let exe = std::env::temp_dir().join(format!("gaussvla-cuda-plan-{hash:016x}"));
+        if exe.is_file() {
+            return Ok(exe);
+        }
         let compiler = ["c++", "g++", "clang++"]
             .into_iter()
             .find(|c| Command::new(c).arg("--version").output().is_ok_and(|o| o.status.success()))
             .ok_or("a C++20 compiler (c++, g++ or clang++) is needed to emulate the CUDA kernels")?;
-        let exe = std::env::temp_dir().join(format!("gaussvla-cuda-plan-{}", std::process::id()));
+        let partial = exe.with_extension(format!("{}.tmp", std::process::id()));
         let build = |sanitize: bool| {
             let mut cmd = Command::new(compiler);
             cmd.args(["-std=c++20", "-O1", "-g", "-pthread", "-w"]);
             if sanitize {
                 cmd.arg("-fsanitize=address");
             }
-            cmd.arg("-o").arg(&exe).arg(dir.join("plan.cpp")).output()
+            cmd.arg("-o").arg(&partial).arg(root.join(SOURCES[0])).output()
         };
         let out = build(true).map_err(|e| format!("run {compiler}: {e}"))?;
         let out = if out.status.success() {
@@ -43,6 +69,7 @@ fn emulator() -> Result<&'static Path> {
         if !out.status.success() {
             return Err(format!("{compiler} failed on plan.cpp:\n{}", String::from_utf8_lossy(&out.stderr)));
         }
+        std::fs::rename(&partial, &exe).map_err(|e| format!("{}: {e}", exe.display()))?;
         Ok(exe)
     });
     match built {
