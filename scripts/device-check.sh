@@ -16,7 +16,12 @@
 #      `gaussvla loadtest --device cuda` against a server of that run on the GPU: the training
 #      loop, checkpoints and the server's path on the device, and the server's latency, eager
 #      and with `--cuda-graph`;
-#   4. writes docs/benchmarks-gpu.md (and copies it and the logs to $OUT when that is set).
+#   4. writes docs/benchmarks-gpu.md.
+#
+# When $OUT is set (a device tool's folder of files to bring back), the logs are written there
+# as the stages run, and the report is copied there at the end: a run stopped at its time limit
+# still brings back what it finished. Each stage has a time limit (CHECK_LIMIT, BENCH_LIMIT,
+# SERVE_LIMIT: 240, 120 and 180 s), so that one that hangs does not take the others' time.
 #
 # Carry dist/cuda/gaussvla.xz alone (12 MB; the tree without target/ and the venvs is ~7 MB).
 # The binary links CUDA 13's libcudart, libcublas (with libcublasLt) and libcurand; this
@@ -24,28 +29,43 @@
 # site-packages/nvidia/cu13/lib) and the driver's libcuda.so.1 through ldconfig, and puts them on
 # LD_LIBRARY_PATH. Environment: GAUSSVLA_BIN (default dist/cuda/gaussvla), DEVICE (default
 # cuda:0), PYTHON (default python3), REPORT (default docs/benchmarks-gpu.md), QUICK=1 (the
-# device check alone).
+# device check alone), OUT, and the stage limits above.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${GAUSSVLA_BIN:-dist/cuda/gaussvla}
 DEVICE=${DEVICE:-cuda:0}
 PYTHON=${PYTHON:-python3}
 REPORT=${REPORT:-docs/benchmarks-gpu.md}
-LOGS=$(mktemp -d)
+# The logs go straight into $OUT when it is set (where a device tool collects files), so that a
+# run stopped at its time limit still brings back every finished stage's log (the device check
+# prints each row as it finishes); the unpacked binary and the train/serve run stay outside.
+WORK=$(mktemp -d)
+if [ -n "${OUT:-}" ]; then
+    LOGS=$OUT
+    trap 'rm -rf "$WORK"' EXIT
+else
+    LOGS=$WORK/logs
+    mkdir -p "$LOGS"
+    trap 'rm -rf "$WORK"' EXIT
+fi
 MD=$LOGS/md
 mkdir -p "$MD"
-# $OUT (where a device tool collects files) gets the logs and the report: 7 files.
-trap 'if [ -n "${OUT:-}" ]; then cp "$LOGS"/*.log "$LOGS"/*.md "$OUT"/ 2>/dev/null || true; fi; rm -rf "$LOGS"' EXIT
+# Each stage has a time limit (seconds; the environment may set others), so that one that
+# hangs (a capture that never ends) leaves time for the rest.
+CHECK_LIMIT=${CHECK_LIMIT:-240}
+BENCH_LIMIT=${BENCH_LIMIT:-120}
+SERVE_LIMIT=${SERVE_LIMIT:-180}
+stage() { local limit=$1; shift; timeout -k 10 "$limit" "$@"; }
 
 # The binary, or its xz-compressed copy (what is carried: 12 MB against 81), unpacked here.
 if [ ! -x "$BIN" ] && [ -f "$BIN.xz" ]; then
-    "$PYTHON" - "$BIN.xz" "$LOGS/gaussvla" <<'PY'
+    "$PYTHON" - "$BIN.xz" "$WORK/gaussvla" <<'PY'
 import lzma, os, shutil, sys
 with lzma.open(sys.argv[1], "rb") as src, open(sys.argv[2], "wb") as dst:
     shutil.copyfileobj(src, dst)
 os.chmod(sys.argv[2], 0o755)
 PY
-    BIN=$LOGS/gaussvla
+    BIN=$WORK/gaussvla
 fi
 [ -x "$BIN" ] || { echo "device-check.sh: no $BIN (nor $BIN.xz); build it with scripts/build-cuda.sh (docs/gpu.md) and carry dist/" >&2; exit 1; }
 command -v nvidia-smi >/dev/null || { echo "device-check.sh: nvidia-smi not found: no NVIDIA driver here" >&2; exit 1; }
@@ -125,43 +145,49 @@ T0=$(date +%s)
 
 echo "== device check (ops, tiny and paper against the CPU, training)"
 set +e
-"$BIN" device-check --device "$DEVICE" --markdown "$MD/device-check.md" 2>&1 | tee "$LOGS/device-check.log"
+stage $CHECK_LIMIT "$BIN" device-check --device "$DEVICE" --markdown "$MD/device-check.md" 2>&1 | tee "$LOGS/device-check.log"
 CHECK=${PIPESTATUS[0]}
 set -e
 if [ ! -f "$MD/device-check.md" ]; then
-    { echo "The device check stopped before its report (exit $CHECK); the end of its log:"; echo
-      echo '```'; tail -n 30 "$LOGS/device-check.log"; echo '```'; } > "$MD/device-check.md"
+    why="exit $CHECK"
+    [ "$CHECK" = 124 ] && why="stopped at its ${CHECK_LIMIT} s limit"
+    { echo "The device check ended before its report ($why); the rows it finished and the end of its log:"; echo
+      echo '```'; tail -n 60 "$LOGS/device-check.log"; echo '```'; } > "$MD/device-check.md"
 fi
 T1=$(date +%s)
 
 BENCH_FILES=()
 if [ "${QUICK:-0}" != 1 ]; then
     echo "== bench: sampling (batch 1), training (batch 64), the scan"
-    "$BIN" bench --device "$DEVICE" --only sample,train,scan --sample-batch 1 --train-batch 64 --iters 10 \
-        --markdown "$MD/bench-64.md" 2>&1 | tee "$LOGS/bench-64.log" || echo "device-check.sh: bench-64 failed (see its log)" >&2
+    stage $BENCH_LIMIT "$BIN" bench --device "$DEVICE" --only sample,train,scan --sample-batch 1 --train-batch 64 --iters 10 \
+        --markdown "$MD/bench-64.md" 2>&1 | tee "$LOGS/bench-64.log" || echo "device-check.sh: bench-64 failed or hit its ${BENCH_LIMIT} s limit (see its log)" >&2
     BENCH_FILES+=("$MD/bench-64.md")
     echo "== bench: sampling at batch 1 with bf16 weights and activations"
-    "$BIN" bench --device "$DEVICE" --only sample --sample-batch 1 --dtype bf16 --iters 10 \
-        --markdown "$MD/bench-bf16.md" 2>&1 | tee "$LOGS/bench-bf16.log" || echo "device-check.sh: bench-bf16 failed (see its log)" >&2
+    stage $BENCH_LIMIT "$BIN" bench --device "$DEVICE" --only sample --sample-batch 1 --dtype bf16 --iters 10 \
+        --markdown "$MD/bench-bf16.md" 2>&1 | tee "$LOGS/bench-bf16.log" || echo "device-check.sh: bench-bf16 failed or hit its ${BENCH_LIMIT} s limit (see its log)" >&2
     BENCH_FILES+=("$MD/bench-bf16.md")
     echo "== bench: training (batch 256)"
-    "$BIN" bench --device "$DEVICE" --only train --train-batch 256 --iters 5 \
-        --markdown "$MD/bench-256.md" 2>&1 | tee "$LOGS/bench-256.log" || echo "device-check.sh: bench-256 failed (see its log)" >&2
+    stage $BENCH_LIMIT "$BIN" bench --device "$DEVICE" --only train --train-batch 256 --iters 5 \
+        --markdown "$MD/bench-256.md" 2>&1 | tee "$LOGS/bench-256.log" || echo "device-check.sh: bench-256 failed or hit its ${BENCH_LIMIT} s limit (see its log)" >&2
     BENCH_FILES+=("$MD/bench-256.md")
     echo "== bench: training (batch 256) in bf16 mixed precision"
-    "$BIN" bench --device "$DEVICE" --only train --train-batch 256 --dtype bf16 --iters 5 \
-        --markdown "$MD/bench-256-bf16.md" 2>&1 | tee "$LOGS/bench-256-bf16.log" || echo "device-check.sh: bench-256-bf16 failed (see its log)" >&2
+    stage $BENCH_LIMIT "$BIN" bench --device "$DEVICE" --only train --train-batch 256 --dtype bf16 --iters 5 \
+        --markdown "$MD/bench-256-bf16.md" 2>&1 | tee "$LOGS/bench-256-bf16.log" || echo "device-check.sh: bench-256-bf16 failed or hit its ${BENCH_LIMIT} s limit (see its log)" >&2
     BENCH_FILES+=("$MD/bench-256-bf16.md")
     echo "== bench: frozen encoders at their released sizes (random weights)"
-    "$BIN" bench --device "$DEVICE" --only encoders --iters 10 \
-        --markdown "$MD/bench-encoders.md" 2>&1 | tee "$LOGS/bench-encoders.log" || echo "device-check.sh: bench-encoders failed (see its log)" >&2
+    stage $BENCH_LIMIT "$BIN" bench --device "$DEVICE" --only encoders --iters 10 \
+        --markdown "$MD/bench-encoders.md" 2>&1 | tee "$LOGS/bench-encoders.log" || echo "device-check.sh: bench-encoders failed or hit its ${BENCH_LIMIT} s limit (see its log)" >&2
     BENCH_FILES+=("$MD/bench-encoders.md")
     echo "== bench: one control step end to end (two cameras through SigLIP and Depth-Anything-V2 ViT-L, then sampling), bf16"
-    "$BIN" bench --device "$DEVICE" --only e2e --dtype bf16 --iters 10 \
-        --markdown "$MD/bench-e2e.md" 2>&1 | tee "$LOGS/bench-e2e.log" || echo "device-check.sh: bench-e2e failed (see its log)" >&2
+    stage $BENCH_LIMIT "$BIN" bench --device "$DEVICE" --only e2e --dtype bf16 --iters 10 \
+        --markdown "$MD/bench-e2e.md" 2>&1 | tee "$LOGS/bench-e2e.log" || echo "device-check.sh: bench-e2e failed or hit its ${BENCH_LIMIT} s limit (see its log)" >&2
     BENCH_FILES+=("$MD/bench-e2e.md")
     echo "== train on the GPU (tiny, generated data), then a server on the GPU under load"
-    serve_check "$LOGS/serve-run" > "$LOGS/train-serve.log" 2>&1 || echo "device-check.sh: train/serve failed (see its log)" >&2
+    SERVE_DIR=$WORK/serve-run
+    export -f serve_check
+    export BIN DEVICE
+    stage $SERVE_LIMIT bash -c 'serve_check "$1"' _ "$SERVE_DIR" > "$LOGS/train-serve.log" 2>&1 \
+        || echo "device-check.sh: train/serve failed or hit its ${SERVE_LIMIT} s limit (see its log)" >&2
     cat "$LOGS/train-serve.log"
     { echo '```'; grep -E "^== loadtest|^steps|^validation|latency|requests|p50|p99|errors" "$LOGS/train-serve.log" || true; echo '```'; } > "$MD/serve.md"
     BENCH_FILES+=("$MD/serve.md")

@@ -622,6 +622,36 @@ fn device_check_on_the_cpu_passes_and_writes_its_report() {
     assert!(md.contains("training steps on one batch"), "{md}");
 }
 
+/// A case that stops with an error (here an unknown preset; on a GPU, say, a kernel that fails
+/// to launch) is a failed row naming it and the error; the checks after it still run, the
+/// report is still written, and the exit status says the check failed.
+#[test]
+fn device_check_reports_a_broken_case_and_goes_on() {
+    let dir = workdir("device-check-broken");
+    let report = dir.join("check.md");
+    let out = gaussvla(&[
+        "device-check",
+        "--device",
+        "cpu",
+        "--only",
+        "models,train",
+        "--presets",
+        "nope",
+        "--train-steps",
+        "10",
+        "--markdown",
+        report.to_str().unwrap(),
+    ]);
+    let stderr = fails(&out);
+    assert!(stderr.contains("1 of 3 checks failed"), "{stderr}");
+    let md = std::fs::read_to_string(&report).unwrap();
+    assert!(md.contains("| `nope`: stopped with an error: config: unknown preset `nope`"), "{md}");
+    assert!(md.matches("training steps on one batch").count() == 2, "{md}");
+    // Each row is printed as it finishes (a stopped run leaves them in its log).
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.find("`nope`: stopped").unwrap() < stdout.find("training steps").unwrap(), "{stdout}");
+}
+
 /// `--device cuda` in a build without the feature names the feature and the build script;
 /// a malformed device is refused with the accepted forms.
 #[test]
