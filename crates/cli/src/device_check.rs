@@ -321,32 +321,42 @@ fn check_encoders(report: &mut Report, dev: &Device) {
     use gaussvla_encoders::depth_anything::{DepthAnythingConfig, DepthSize};
     use gaussvla_encoders::language::TextConfig;
     use gaussvla_encoders::random;
-    let name = "SigLIP vision tower (SO400M widths, 2 layers), 224²";
-    report.case(name, |r| {
-        let mut siglip = gaussvla_encoders::semantic::so400m_patch14_224();
-        siglip.num_hidden_layers = 2;
-        let (cpu, other) = random::semantic_pair(siglip, dev)?;
-        let pixels = randn(&[1, 3, 224, 224], 50)?;
-        let (want, got) = (cpu.forward(&pixels)?, other.forward(&pixels.to_device(dev)?)?);
-        r.push(Row { check: name.into(), error: rel_error(&got, &want)?, tol: TOL_MODEL });
-        Ok(())
-    });
-    let name = "Depth-Anything-V2 ViT-S, 518²";
-    report.case(name, |r| {
-        let (cpu, other) = random::depth_pair(&DepthAnythingConfig::released(DepthSize::Small, None), dev)?;
-        let pixels = randn(&[1, 3, 518, 518], 51)?;
-        let (want, got) = (cpu.forward(&pixels)?, other.forward(&pixels.to_device(dev)?)?);
-        r.push(Row { check: name.into(), error: rel_error(&got, &want)?, tol: TOL_MODEL });
-        Ok(())
-    });
-    let name = "CLIP ViT-B/32 text tower, 77 tokens";
-    report.case(name, |r| {
-        let (cpu, other) = random::language_pair(TextConfig::vit_base_patch32(), dev)?;
-        let ids: Vec<Vec<u32>> = vec![(0..77).map(|i| (i * 37 % 1000) as u32).collect()];
-        let (want, got) = (cpu.forward(&ids)?, other.forward(&ids)?);
-        r.push(Row { check: name.into(), error: rel_error(&got, &want)?, tol: TOL_MODEL });
-        Ok(())
-    });
+    type Pair<'a> = Box<dyn Fn() -> Result<(Tensor, Tensor)> + 'a>;
+    let cases: [(&str, Pair); 3] = [
+        (
+            "SigLIP vision tower (SO400M widths, 2 layers), 224²",
+            Box::new(|| {
+                let mut siglip = gaussvla_encoders::semantic::so400m_patch14_224();
+                siglip.num_hidden_layers = 2;
+                let (cpu, other) = random::semantic_pair(siglip, dev)?;
+                let pixels = randn(&[1, 3, 224, 224], 50)?;
+                Ok((cpu.forward(&pixels)?, other.forward(&pixels.to_device(dev)?)?))
+            }),
+        ),
+        (
+            "Depth-Anything-V2 ViT-S, 518²",
+            Box::new(|| {
+                let config = DepthAnythingConfig::released(DepthSize::Small, None);
+                let (cpu, other) = random::depth_pair(&config, dev)?;
+                let pixels = randn(&[1, 3, 518, 518], 51)?;
+                Ok((cpu.forward(&pixels)?, other.forward(&pixels.to_device(dev)?)?))
+            }),
+        ),
+        (
+            "CLIP ViT-B/32 text tower, 77 tokens",
+            Box::new(|| {
+                let (cpu, other) = random::language_pair(TextConfig::vit_base_patch32(), dev)?;
+                let ids: Vec<Vec<u32>> = vec![(0..77).map(|i| (i * 37 % 1000) as u32).collect()];
+                Ok((cpu.forward(&ids)?, other.forward(&ids)?))
+            }),
+        ),
+    ];
+    for (name, pair) in cases {
+        report.row(name, || {
+            let (want, got) = pair()?;
+            Ok(Row { check: name.into(), error: rel_error(&got, &want)?, tol: TOL_MODEL })
+        });
+    }
 }
 
 fn check_models(report: &mut Report, dev: &Device, presets: &[String], batch: usize) {
