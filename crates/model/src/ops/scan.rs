@@ -660,28 +660,43 @@ mod tests {
         f(&v[0], &v[1], &v[2], &v[3], &v[4], &v[5], &v[6])
     }
 
-    /// What the GPU would launch (ops/launch.rs), in emulation, against this CPU op: a partial
-    /// block of channels, more than one forward (64) and backward (16) chunk of steps, three
-    /// of the kernels' state bounds (8, 16, 64). (The paper's sizes take minutes in emulation:
-    /// `launch.rs` checks their plans against the launch limits.)
-    #[test]
-    fn cuda_launch_plans_match_the_cpu_op_in_emulation() -> Result<()> {
+    /// The scan's forward and backward plans (ops/launch.rs) for (B, L, D, N), in emulation,
+    /// against this CPU op.
+    fn plans_match_in_emulation((b, l, d, n): (usize, usize, usize, usize)) -> Result<()> {
         use crate::ops::launch;
         use crate::ops::testing::{arity, assert_plan_matches};
-        for (b, l, d, n) in [(2, 70, 150, 5), (1, 20, 40, 16), (1, 17, 33, 40)] {
-            let v: Vec<Tensor> = inputs(b, l, d, n)?.iter().map(|v| v.as_tensor().clone()).collect();
-            let (packed, ad, bc) = pack(&v[0], &v[1], &v[2], &v[3], &v[4], &v[5], &v[6])?;
-            let want = packed.apply_op3_no_bwd(&ad, &bc, &SelectiveScan)?;
-            let dims = (b, l, d, n);
-            assert_plan_matches(&[&packed, &ad, &bc], |i| launch::selective_scan_fwd(arity(i)?, dims), &want)
-                .map_err(|e| candle_core::Error::Msg(format!("forward {dims:?}: {e}")))?;
-            let grad = Tensor::randn(0f32, 1., (b, l, d), &Device::Cpu)?;
-            let packed = super::super::cat_last_no_grad(&[&packed, &grad])?;
-            let want = packed.apply_op3_no_bwd(&ad, &bc, &SelectiveScanBwd)?;
-            assert_plan_matches(&[&packed, &ad, &bc], |i| launch::selective_scan_bwd(arity(i)?, dims), &want)
-                .map_err(|e| candle_core::Error::Msg(format!("backward {dims:?}: {e}")))?;
+        let v: Vec<Tensor> = inputs(b, l, d, n)?.iter().map(|v| v.as_tensor().clone()).collect();
+        let (packed, ad, bc) = pack(&v[0], &v[1], &v[2], &v[3], &v[4], &v[5], &v[6])?;
+        let want = packed.apply_op3_no_bwd(&ad, &bc, &SelectiveScan)?;
+        let dims = (b, l, d, n);
+        assert_plan_matches(&[&packed, &ad, &bc], |i| launch::selective_scan_fwd(arity(i)?, dims), &want)
+            .map_err(|e| candle_core::Error::Msg(format!("forward {dims:?}: {e}")))?;
+        let grad = Tensor::randn(0f32, 1., (b, l, d), &Device::Cpu)?;
+        let packed = super::super::cat_last_no_grad(&[&packed, &grad])?;
+        let want = packed.apply_op3_no_bwd(&ad, &bc, &SelectiveScanBwd)?;
+        assert_plan_matches(&[&packed, &ad, &bc], |i| launch::selective_scan_bwd(arity(i)?, dims), &want)
+            .map_err(|e| candle_core::Error::Msg(format!("backward {dims:?}: {e}")))
+    }
+
+    /// What the GPU would launch, in emulation, against this CPU op: a partial block of
+    /// channels, more than one forward (64) and backward (16) chunk of steps, three of the
+    /// kernels' state bounds (8, 16, 64).
+    #[test]
+    fn cuda_launch_plans_match_the_cpu_op_in_emulation() -> Result<()> {
+        for dims in [(2, 70, 150, 5), (1, 20, 40, 16), (1, 17, 33, 40)] {
+            plans_match_in_emulation(dims)?;
         }
         Ok(())
+    }
+
+    /// The same at the device check's paper size (B=2, L=272, D=1024, N=16): 5 min in
+    /// emulation on 2 cores (a std::thread per CUDA thread), so not run by default (`cargo test
+    /// -p gaussvla-model --lib -- --ignored paper_size`); `launch.rs` checks the paper's
+    /// training sizes against the launch limits in every run.
+    #[test]
+    #[ignore = "minutes in emulation"]
+    fn cuda_launch_plans_match_the_cpu_op_in_emulation_at_paper_size() -> Result<()> {
+        plans_match_in_emulation((2, 272, 1024, 16))
     }
 
     #[test]
