@@ -41,6 +41,13 @@ pub struct Region {
     pub len: usize,
 }
 
+impl Region {
+    /// `len` values of this region's buffer from `offset` into the region.
+    fn sub(self, offset: usize, len: usize) -> Region {
+        Region { buf: self.buf, offset: self.offset + offset, len }
+    }
+}
+
 /// A kernel argument, as its C parameter type: a `float*` into a buffer, an `int`, a
 /// `size_t`, a `float`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -160,19 +167,10 @@ impl Plan {
         Plan { op, ..Default::default() }
     }
 
-    /// A zeroed allocation of `len` values (at least one, as the driver requires).
-    fn alloc(&mut self, len: usize) -> Buf {
+    /// A zeroed allocation of `len` values (at least one, as the driver requires), as a region.
+    fn alloc(&mut self, len: usize) -> Region {
         self.allocs.push(len.max(1));
-        Buf::Alloc(self.allocs.len() - 1)
-    }
-
-    fn region(buf: Buf, offset: usize, len: usize) -> Region {
-        Region { buf, offset, len }
-    }
-
-    fn whole(&self, buf: Buf) -> Region {
-        let Buf::Alloc(i) = buf else { unreachable!("whole() is for allocations") };
-        Region { buf, offset: 0, len: self.allocs[i] }
+        Region { buf: Buf::Alloc(self.allocs.len() - 1), offset: 0, len }
     }
 
     fn kernel(&mut self, module: Module, name: &'static str, launch: Launch, args: Vec<Arg>) {
@@ -349,7 +347,7 @@ pub fn arity<'a, 'b, const N: usize>(inputs: &'b [Input<'a>]) -> Result<&'b [Inp
 /// Input `i`'s values as one region: its tensor must be contiguous (from any offset).
 fn contiguous(inputs: &[Input], i: usize, op: &str) -> Result<Region> {
     match inputs[i].layout.contiguous_offsets() {
-        Some((start, end)) => Ok(Plan::region(Buf::Input(i), start, end - start)),
+        Some((start, end)) => Ok(Region { buf: Buf::Input(i), offset: start, len: end - start }),
         None => {
             bail!("{op}: expects contiguous tensors (input {i} has strides {:?})", inputs[i].layout.stride())
         }
@@ -406,7 +404,6 @@ pub fn selective_scan_fwd(
     let n = batch * len * chans;
     let y = plan.alloc(n);
     let (len_i, chans_i, state_i) = (i32_of(len, "L", OP)?, i32_of(chans, "D", OP)?, i32_of(state, "N", OP)?);
-    let y_all = plan.whole(y);
     plan.kernel(
         Module::Scan,
         scan_kernel(true, nmax),
@@ -415,7 +412,7 @@ pub fn selective_scan_fwd(
             Arg::Ptr(packed),
             Arg::Ptr(ad),
             Arg::Ptr(bc),
-            Arg::Ptr(y_all),
+            Arg::Ptr(y),
             Arg::I32(len_i),
             Arg::I32(chans_i),
             Arg::I32(state_i),
@@ -443,7 +440,6 @@ pub fn selective_scan_bwd(
     let ckpt = plan.alloc(batch * len.div_ceil(SCAN_BWD_CHUNK) * state * chans);
     let (batch_i, len_i, chans_i, state_i) =
         (i32_of(batch, "B", OP)?, i32_of(len, "L", OP)?, i32_of(chans, "D", OP)?, i32_of(state, "N", OP)?);
-    let (out_all, ckpt_all) = (plan.whole(out), plan.whole(ckpt));
     plan.kernel(
         Module::Scan,
         scan_kernel(false, nmax),
@@ -452,8 +448,8 @@ pub fn selective_scan_bwd(
             Arg::Ptr(packed),
             Arg::Ptr(ad),
             Arg::Ptr(bc),
-            Arg::Ptr(out_all),
-            Arg::Ptr(ckpt_all),
+            Arg::Ptr(out),
+            Arg::Ptr(ckpt),
             Arg::I32(batch_i),
             Arg::I32(len_i),
             Arg::I32(chans_i),
@@ -481,7 +477,7 @@ fn conv_input(
     if batch * len * chans > 0 && start + end > storage_len {
         bail!("{op}: the input's layout reaches past its storage ({storage_len} values)");
     }
-    Ok((Plan::region(Buf::Input(0), start, storage_len - start), st[0], st[1]))
+    Ok((Region { buf: Buf::Input(0), offset: start, len: storage_len - start }, st[0], st[1]))
 }
 
 fn conv_width(k: usize, op: &str) -> Result<i32> {
@@ -505,7 +501,6 @@ pub fn causal_conv_fwd(
     let n = batch * len * chans;
     let y = plan.alloc(n);
     let (b_i, l_i, d_i) = (i32_of(batch, "B", OP)?, i32_of(len, "L", OP)?, i32_of(chans, "D", OP)?);
-    let y_all = plan.whole(y);
     plan.kernel(
         Module::Conv,
         "causal_conv_fwd",
@@ -515,7 +510,7 @@ pub fn causal_conv_fwd(
             Arg::Size(bs),
             Arg::Size(rs),
             Arg::Ptr(wb),
-            Arg::Ptr(y_all),
+            Arg::Ptr(y),
             Arg::I32(b_i),
             Arg::I32(l_i),
             Arg::I32(d_i),
@@ -544,7 +539,6 @@ pub fn causal_conv_bwd(
     let out = plan.alloc(total);
     let g_pre = plan.alloc(n);
     let (b_i, l_i, d_i) = (i32_of(batch, "B", OP)?, i32_of(len, "L", OP)?, i32_of(chans, "D", OP)?);
-    let g_pre = Plan::region(g_pre, 0, n);
     let wb_launch = Launch {
         grid: (chans.div_ceil(256) as u32, (batch * len).div_ceil(ROWS_PER_CHUNK).max(1) as u32),
         block: 256,
@@ -561,7 +555,7 @@ pub fn causal_conv_bwd(
             Arg::Ptr(wb),
             Arg::Ptr(g),
             Arg::Ptr(g_pre),
-            Arg::Ptr(Plan::region(out, n, chans * (k + 1))),
+            Arg::Ptr(out.sub(n, chans * (k + 1))),
             Arg::I32(b_i),
             Arg::I32(l_i),
             Arg::I32(d_i),
@@ -576,7 +570,7 @@ pub fn causal_conv_bwd(
         vec![
             Arg::Ptr(wb),
             Arg::Ptr(g_pre),
-            Arg::Ptr(Plan::region(out, 0, n)),
+            Arg::Ptr(out.sub(0, n)),
             Arg::I32(b_i),
             Arg::I32(l_i),
             Arg::I32(d_i),
@@ -609,7 +603,6 @@ pub fn norm_fwd(inputs: &[Input], eps: f32) -> Result<Plan> {
     let dim = w.len;
     let rows = rows_of(&x, inputs[0].layout, dim, op)?;
     let y = plan.alloc(x.len);
-    let y_all = Plan::region(y, 0, x.len);
     let (rows_i, dim_i) = (i32_of(rows, "rows", op)?, i32_of(dim, "dim", op)?);
     if layer {
         let b = contiguous_of(inputs, 2, dim, "bias", op)?;
@@ -617,7 +610,7 @@ pub fn norm_fwd(inputs: &[Input], eps: f32) -> Result<Plan> {
             Arg::Ptr(x),
             Arg::Ptr(w),
             Arg::Ptr(b),
-            Arg::Ptr(y_all),
+            Arg::Ptr(y),
             Arg::I32(rows_i),
             Arg::I32(dim_i),
             Arg::F32(eps),
@@ -625,7 +618,7 @@ pub fn norm_fwd(inputs: &[Input], eps: f32) -> Result<Plan> {
         plan.kernel(Module::Norm, "layer_norm_fwd", warp_rows(rows), args);
     } else {
         let args =
-            vec![Arg::Ptr(x), Arg::Ptr(w), Arg::Ptr(y_all), Arg::I32(rows_i), Arg::I32(dim_i), Arg::F32(eps)];
+            vec![Arg::Ptr(x), Arg::Ptr(w), Arg::Ptr(y), Arg::I32(rows_i), Arg::I32(dim_i), Arg::F32(eps)];
         plan.kernel(Module::Norm, "rms_norm_fwd", warp_rows(rows), args);
     }
     plan.result = Some(x.len);
@@ -645,7 +638,6 @@ pub fn norm_bwd(inputs: &[Input; 3], eps: f32, layer: bool) -> Result<Plan> {
     let total = x.len + if layer { 2 * dim } else { dim };
     let out = plan.alloc(total);
     let stats = plan.alloc(2 * rows);
-    let (out_all, stats_all) = (plan.whole(out), plan.whole(stats));
     let (rows_i, dim_i) = (i32_of(rows, "rows", op)?, i32_of(dim, "dim", op)?);
     let (dx_name, wb_name) = if layer {
         ("layer_norm_bwd_dx", "layer_norm_bwd_wb")
@@ -660,8 +652,8 @@ pub fn norm_bwd(inputs: &[Input; 3], eps: f32, layer: bool) -> Result<Plan> {
             Arg::Ptr(x),
             Arg::Ptr(w),
             Arg::Ptr(g),
-            Arg::Ptr(out_all),
-            Arg::Ptr(stats_all),
+            Arg::Ptr(out),
+            Arg::Ptr(stats),
             Arg::I32(rows_i),
             Arg::I32(dim_i),
             Arg::F32(eps),
@@ -674,8 +666,8 @@ pub fn norm_bwd(inputs: &[Input; 3], eps: f32, layer: bool) -> Result<Plan> {
         vec![
             Arg::Ptr(x),
             Arg::Ptr(g),
-            Arg::Ptr(stats_all),
-            Arg::Ptr(out_all),
+            Arg::Ptr(stats),
+            Arg::Ptr(out),
             Arg::I32(rows_i),
             Arg::I32(dim_i),
             Arg::I32(ROWS_PER_CHUNK as i32),
@@ -697,12 +689,11 @@ pub fn softmax_fwd(inputs: &[Input; 1], dim: usize) -> Result<Plan> {
     }
     let rows = rows_of(&x, inputs[0].layout, dim, OP)?;
     let (rows_i, dim_i) = (i32_of(rows, "rows", OP)?, i32_of(dim, "dim", OP)?);
-    let y_all = Plan::region(y, 0, x.len);
     plan.kernel(
         Module::Softmax,
         "softmax_fwd",
         warp_rows(rows),
-        vec![Arg::Ptr(x), Arg::Ptr(y_all), Arg::I32(rows_i), Arg::I32(dim_i)],
+        vec![Arg::Ptr(x), Arg::Ptr(y), Arg::I32(rows_i), Arg::I32(dim_i)],
     );
     Ok(plan)
 }
@@ -720,12 +711,11 @@ pub fn softmax_bwd(inputs: &[Input; 2], dim: usize) -> Result<Plan> {
     }
     let rows = rows_of(&y, inputs[0].layout, dim, OP)?;
     let (rows_i, dim_i) = (i32_of(rows, "rows", OP)?, i32_of(dim, "dim", OP)?);
-    let dx_all = Plan::region(dx, 0, y.len);
     plan.kernel(
         Module::Softmax,
         "softmax_bwd",
         warp_rows(rows),
-        vec![Arg::Ptr(y), Arg::Ptr(g), Arg::Ptr(dx_all), Arg::I32(rows_i), Arg::I32(dim_i)],
+        vec![Arg::Ptr(y), Arg::Ptr(g), Arg::Ptr(dx), Arg::I32(rows_i), Arg::I32(dim_i)],
     );
     Ok(plan)
 }
@@ -751,17 +741,16 @@ pub fn linear_fwd(inputs: &[Input]) -> Result<Plan> {
     let x = contiguous_of(inputs, 0, rows * in_dim, "x", OP)?;
     let w = contiguous_of(inputs, 1, out_dim * in_dim, "the weight", OP)?;
     let y = plan.alloc(rows * out_dim);
-    let y_all = Plan::region(y, 0, rows * out_dim);
     if bias {
         let b = contiguous_of(inputs, 2, out_dim, "the bias", OP)?;
         plan.kernel(
             Module::Linear,
             "linear_bias_rows",
             elementwise(rows * out_dim),
-            vec![Arg::Ptr(b), Arg::Ptr(y_all), Arg::Size(rows), Arg::I32(out_dim as i32)],
+            vec![Arg::Ptr(b), Arg::Ptr(y), Arg::Size(rows), Arg::I32(out_dim as i32)],
         );
     }
-    plan.gemm_rows((rows, out_dim, in_dim), x, false, w, true, y_all, bias);
+    plan.gemm_rows((rows, out_dim, in_dim), x, false, w, true, y, bias);
     plan.result = Some(rows * out_dim);
     Ok(plan)
 }
@@ -792,18 +781,10 @@ pub fn linear_bwd(inputs: &[Input; 3], input_grad: bool, bias: bool) -> Result<P
     let out = plan.alloc(total);
     if input_grad {
         // ∂x (rows, in) = ∂y (rows, out) · W (out, in)
-        plan.gemm_rows((rows, in_dim, out_dim), g, false, w, false, Plan::region(out, 0, n_dx), false);
+        plan.gemm_rows((rows, in_dim, out_dim), g, false, w, false, out.sub(0, n_dx), false);
     }
     // ∂W (out, in) = ∂yᵀ · x
-    plan.gemm_rows(
-        (out_dim, in_dim, rows),
-        g,
-        true,
-        x,
-        false,
-        Plan::region(out, n_dx, out_dim * in_dim),
-        false,
-    );
+    plan.gemm_rows((out_dim, in_dim, rows), g, true, x, false, out.sub(n_dx, out_dim * in_dim), false);
     if bias {
         plan.kernel(
             Module::Linear,
@@ -811,7 +792,7 @@ pub fn linear_bwd(inputs: &[Input; 3], input_grad: bool, bias: bool) -> Result<P
             column_chunks(out_dim, rows),
             vec![
                 Arg::Ptr(g),
-                Arg::Ptr(Plan::region(out, n_dx + out_dim * in_dim, out_dim)),
+                Arg::Ptr(out.sub(n_dx + out_dim * in_dim, out_dim)),
                 Arg::Size(rows),
                 Arg::I32(out_dim as i32),
                 Arg::I32(ROWS_PER_CHUNK as i32),
@@ -855,8 +836,8 @@ pub fn adamw_update(inputs: &[Input; 4], step: AdamWStep) -> Result<Plan> {
         vec![
             Arg::Ptr(p),
             Arg::Ptr(g),
-            Arg::Ptr(Plan::region(Buf::Input(2), 0, n)),
-            Arg::Ptr(Plan::region(Buf::Input(3), 0, n)),
+            Arg::Ptr(Region { buf: Buf::Input(2), offset: 0, len: n }),
+            Arg::Ptr(Region { buf: Buf::Input(3), offset: 0, len: n }),
             Arg::Size(n),
             Arg::F32(step.lr),
             Arg::F32(step.beta1),
