@@ -10,9 +10,7 @@ use std::process::Command;
 #[test]
 fn cuda_kernels_match_sequential_references_in_emulation() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/cuda_emulation");
-    let compiler = ["c++", "g++", "clang++"]
-        .into_iter()
-        .find(|c| Command::new(c).arg("--version").output().is_ok_and(|o| o.status.success()))
+    let compiler = gaussvla_model::ops::emulation::cxx_compiler()
         .expect("a C++20 compiler (c++, g++ or clang++) is needed to emulate the CUDA kernels");
     let exe = std::env::temp_dir().join(format!("gaussvla-cuda-emulation-{}", std::process::id()));
     let build = Command::new(compiler)

@@ -318,7 +318,8 @@ mod tests {
     #[test]
     fn cuda_launch_plans_match_the_cpu_op_in_emulation() -> Result<()> {
         use crate::ops::launch;
-        use crate::ops::testing::{arity, assert_plan_matches};
+        use crate::ops::launch::arity;
+        use crate::ops::testing::assert_plan_matches;
         let dev = Device::Cpu;
         for (b, l, d, k) in [(3, 21, 6, 4), (2, 150, 40, 1), (1, 9, 300, 3)] {
             let wide = Tensor::randn(0f32, 1., (b, l, d + 5), &dev)?;

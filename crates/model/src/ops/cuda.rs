@@ -148,11 +148,10 @@ fn run_op(
         buffers.push((ptr, len));
     }
     let plan = make(&inputs)?;
-    let mut allocs = run(dev, &plan, &buffers)?;
-    let (Some(len), false) = (plan.result, allocs.is_empty()) else {
-        bail!("{}: the plan has no result", plan.op)
-    };
-    Ok((CudaStorage::wrap_cuda_slice(allocs.swap_remove(0), dev.clone()), len))
+    let Some(len) = plan.result else { bail!("{}: the plan has no result", plan.op) };
+    // `run` checks the plan first: a plan with a result has its first buffer.
+    let result = run(dev, &plan, &buffers)?.swap_remove(0);
+    Ok((CudaStorage::wrap_cuda_slice(result, dev.clone()), len))
 }
 
 /// Scan forward: `inputs` [u | dt | z] (B, L, 3D), `ad` (D, N + 1), `bc` (B, L, 2N) → y (B, L, D).

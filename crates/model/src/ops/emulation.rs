@@ -15,6 +15,14 @@ use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor};
 
 use super::launch::{Arg, Buf, Input, Plan, Region, Step};
 
+/// The system's C++ compiler (`c++`, `g++` or `clang++`, the first that runs), which the
+/// emulations of the kernels are compiled with.
+pub fn cxx_compiler() -> Option<&'static str> {
+    ["c++", "g++", "clang++"]
+        .into_iter()
+        .find(|c| Command::new(c).arg("--version").output().is_ok_and(|o| o.status.success()))
+}
+
 /// The sources the emulator is compiled from (it `#include`s the rest).
 const SOURCES: [&str; 8] = [
     "tests/cuda_emulation/plan.cpp",
@@ -46,9 +54,7 @@ fn emulator() -> Result<&'static Path> {
         if exe.is_file() {
             return Ok(exe);
         }
-        let compiler = ["c++", "g++", "clang++"]
-            .into_iter()
-            .find(|c| Command::new(c).arg("--version").output().is_ok_and(|o| o.status.success()))
+        let compiler = cxx_compiler()
             .ok_or("a C++20 compiler (c++, g++ or clang++) is needed to emulate the CUDA kernels")?;
         let partial = exe.with_extension(format!("{}.tmp", std::process::id()));
         let build = |sanitize: bool| {

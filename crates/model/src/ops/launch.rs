@@ -13,7 +13,7 @@ use candle_core::{bail, Layout, Result};
 
 /// Threads per block of the one-thread-per-channel kernels (the scan's `BLOCK_THREADS`, which
 /// its `__launch_bounds__` and shared-memory reduction assume).
-pub const CHANNEL_BLOCK: u32 = 128;
+const CHANNEL_BLOCK: u32 = 128;
 /// Time steps of B, C staged in shared memory by the scan's forward (`FWD_CHUNK` in scan.cu).
 const SCAN_FWD_CHUNK: usize = 64;
 /// Time steps per recomputed chunk of the scan's backward (`BWD_CHUNK` in scan.cu).

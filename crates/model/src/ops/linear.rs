@@ -238,7 +238,8 @@ mod tests {
     #[test]
     fn cuda_launch_plans_match_the_cpu_op_in_emulation() -> Result<()> {
         use crate::ops::launch;
-        use crate::ops::testing::{arity, assert_plan_matches};
+        use crate::ops::launch::arity;
+        use crate::ops::testing::assert_plan_matches;
         let dev = Device::Cpu;
         for (rows, in_dim, out_dim) in [(37, 19, 23), (300, 8, 5), (1, 6, 4)] {
             let x = Tensor::randn(0f32, 1., (rows, in_dim), &dev)?;

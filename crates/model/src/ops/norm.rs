@@ -333,7 +333,8 @@ mod tests {
     #[test]
     fn cuda_launch_plans_match_the_cpu_ops_in_emulation() -> Result<()> {
         use crate::ops::launch;
-        use crate::ops::testing::{arity, assert_plan_matches};
+        use crate::ops::launch::arity;
+        use crate::ops::testing::assert_plan_matches;
         let dev = Device::Cpu;
         let eps = 1e-5f32;
         for (rows, dim) in [(15, 17), (300, 70), (6, 9)] {

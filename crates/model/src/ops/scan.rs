@@ -664,7 +664,8 @@ mod tests {
     /// against this CPU op.
     fn plans_match_in_emulation((b, l, d, n): (usize, usize, usize, usize)) -> Result<()> {
         use crate::ops::launch;
-        use crate::ops::testing::{arity, assert_plan_matches};
+        use crate::ops::launch::arity;
+        use crate::ops::testing::assert_plan_matches;
         let v: Vec<Tensor> = inputs(b, l, d, n)?.iter().map(|v| v.as_tensor().clone()).collect();
         let (packed, ad, bc) = pack(&v[0], &v[1], &v[2], &v[3], &v[4], &v[5], &v[6])?;
         let want = packed.apply_op3_no_bwd(&ad, &bc, &SelectiveScan)?;

@@ -113,7 +113,8 @@ mod tests {
     #[test]
     fn cuda_launch_plans_match_the_cpu_op_in_emulation() -> Result<()> {
         use crate::ops::launch;
-        use crate::ops::testing::{arity, assert_plan_matches};
+        use crate::ops::launch::arity;
+        use crate::ops::testing::assert_plan_matches;
         let dev = Device::Cpu;
         for shape in [(4, 7, 33), (2, 3, 5), (1, 9, 272)] {
             let x = (Tensor::randn(0f32, 1., shape, &dev)? * 3.)?;

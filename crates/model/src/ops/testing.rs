@@ -2,7 +2,6 @@
 
 use candle_core::{bail, Result, Tensor, Var};
 
-pub use super::launch::arity;
 use super::launch::{Input, Plan};
 
 /// Fails unless max |a − b| ≤ tol · max(1, max |b|).
