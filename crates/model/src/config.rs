@@ -215,25 +215,43 @@ impl GaussVlaConfig {
         }
     }
 
-    /// Parses JSON: unknown fields are rejected by name, missing fields take paper defaults.
+    /// Parses JSON: unknown fields are rejected by name (all of them), a field of the wrong
+    /// type is named with its value, missing fields take paper defaults.
     pub fn from_json_str(text: &str) -> Result<Self> {
-        let cfg: Self = serde_json::from_str(text).map_err(|e| {
-            // serde names unknown fields but not the field of a type error: find it.
-            let field = serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(text)
-                .ok()
-                .and_then(|map| {
-                    map.into_iter().find(|(k, v)| {
-                        let one = serde_json::Value::Object([(k.clone(), v.clone())].into_iter().collect());
-                        serde_json::from_value::<Self>(one).is_err()
-                    })
-                });
-            match field {
-                Some((k, v)) => ModelError::Config(format!("field `{k}` = {v}: {e}")),
-                None => ModelError::Config(e.to_string()),
-            }
-        })?;
+        let fields = serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(text)
+            .map_err(|e| ModelError::Config(format!("expected a JSON object of config fields: {e}")))?;
+        let known = Self::field_names();
+        let unknown: Vec<String> =
+            fields.keys().filter(|k| !known.contains(k)).map(|k| format!("`{k}`")).collect();
+        if !unknown.is_empty() {
+            let plural = if unknown.len() > 1 { "s" } else { "" };
+            return Err(ModelError::Config(format!(
+                "unknown field{plural} {} (known: {})",
+                unknown.join(", "),
+                known.join(", ")
+            )));
+        }
+        // Each field alone, so that every field of the wrong type is named with its value.
+        let mistyped: Vec<String> = fields
+            .iter()
+            .filter_map(|(k, v)| {
+                let one = serde_json::Value::Object([(k.clone(), v.clone())].into_iter().collect());
+                serde_json::from_value::<Self>(one).err().map(|e| format!("field `{k}` = {v}: {e}"))
+            })
+            .collect();
+        if !mistyped.is_empty() {
+            return Err(ModelError::Config(mistyped.join("; ")));
+        }
+        // From the text itself: a field written twice is an error, not the last one wins.
+        let cfg: Self = serde_json::from_str(text).map_err(|e| ModelError::Config(e.to_string()))?;
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// The JSON field names, in alphabetical order.
+    pub fn field_names() -> Vec<String> {
+        let json = serde_json::to_value(Self::paper()).expect("config serialises");
+        json.as_object().expect("config is an object").keys().cloned().collect()
     }
 
     pub fn to_json_string(&self) -> String {
@@ -276,7 +294,7 @@ impl GaussVlaConfig {
         if !map.contains_key(key) {
             return Err(ModelError::Config(format!(
                 "unknown field `{key}` (known: {})",
-                map.keys().cloned().collect::<Vec<_>>().join(", ")
+                Self::field_names().join(", ")
             )));
         }
         let parsed = serde_json::from_str::<serde_json::Value>(value)

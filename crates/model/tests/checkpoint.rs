@@ -190,6 +190,28 @@ fn config_json_missing_fields_take_paper_defaults() {
     assert!(err.contains("field `proprio_dim` = -1"), "{err}");
 }
 
+#[test]
+fn config_json_errors_name_every_bad_field_and_only_those() {
+    let err_of = |text: &str| GaussVlaConfig::from_json_str(text).unwrap_err().to_string();
+    // Every unknown field, whatever their order; no known field is blamed.
+    let err = err_of(r#"{"zeta": 1, "horizon": 4, "alpha_x": 2, "mid": 3}"#);
+    assert!(err.contains("unknown fields `alpha_x`, `mid`, `zeta` (known: action_dim, "), "{err}");
+    assert!(!err.contains("horizon`"), "{err}");
+    // A type error names its own field, not another one before it.
+    let err = err_of(r#"{"aaa": 1, "d_model": "x"}"#);
+    assert!(err.contains("unknown field `aaa` (known:") && !err.contains("`d_model`"), "{err}");
+    let err = err_of(r#"{"action_dim": 7, "d_model": "x", "horizon": -2}"#);
+    assert!(
+        err.contains("field `d_model` = \"x\": invalid type") && err.contains("field `horizon` = -2"),
+        "{err}"
+    );
+    assert!(!err.contains("`action_dim`"), "{err}");
+    // A field written twice, and text that is not an object of fields.
+    assert!(err_of(r#"{"horizon": 4, "horizon": 5}"#).contains("duplicate field `horizon`"));
+    assert!(err_of("[1, 2]").contains("expected a JSON object of config fields"));
+    assert!(err_of(r#"{"horizon": 4"#).contains("expected a JSON object of config fields"));
+}
+
 fn tempdir(tag: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("gaussvla-test-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
