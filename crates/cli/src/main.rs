@@ -155,8 +155,8 @@ enum Command {
     Forward(IoArgs),
     /// Sample actions with the Euler sampler from explicit noise (docs/model.md#deterministic-interface).
     Sample(IoArgs),
-    /// Write synthetic inputs of the right names and shapes for a checkpoint (for trying
-    /// `forward` and `sample` before real encoders are wired in).
+    /// Write synthetic inputs of the right names and shapes for a checkpoint (random features,
+    /// for trying `forward` and `sample` without images; `encode` makes real ones).
     Inputs {
         #[arg(long)]
         checkpoint: PathBuf,
@@ -214,15 +214,16 @@ enum Command {
         #[command(flatten)]
         device: DeviceArg,
     },
-    /// Every CUDA op against its CPU twin, the model on both devices, a short training run and
-    /// the benchmarks (scripts/device-check.sh; docs/gpu.md). Hidden: a tool for the GPU check.
+    /// Every CUDA op against its CPU twin, the encoders and the model on both devices and a
+    /// short training run (scripts/device-check.sh, which then runs `bench`; docs/gpu.md).
+    /// Hidden: a tool for the GPU check.
     #[command(hide = true)]
     DeviceCheck(device_check::DeviceCheckArgs),
     /// Serve a trained checkpoint over openpi's websocket policy protocol.
     Serve(serve::ServeArgs),
     /// Concurrent clients against a server (or one started here): latency percentiles, errors.
     Loadtest(serve::LoadtestArgs),
-    /// LeRobot datasets (v3.0, v2.1).
+    /// LeRobot datasets (v3.0, v2.1, v2.0).
     Dataset {
         #[command(subcommand)]
         command: DatasetCommand,
