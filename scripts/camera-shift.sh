@@ -14,7 +14,7 @@
 #      and the differences between the variants, each with a 95% interval
 #      (python/camera_shift_table.py).
 #
-#   scripts/camera-shift.sh                          # everything, about 2 h on 2 cores
+#   scripts/camera-shift.sh                          # everything, about 75 min on 2 cores (measured: 73)
 #   RUNS=gst,gst-world AUG_RUNS= scripts/camera-shift.sh
 #
 # RUNS, AUG_RUNS: comma-separated VARIANT[-world] names (VARIANT: gst | flat2d); empty runs

@@ -9,7 +9,7 @@
 # Each stage is skipped when its output is complete, so a rerun picks up where one stopped
 # (delete a stage's output to redo it).
 #
-#   scripts/metaworld.sh                          # defaults below, about an hour on 2 cores
+#   scripts/metaworld.sh                          # defaults below, about 23 min on 2 cores (README)
 #   VARIANT=flat2d scripts/metaworld.sh           # the same data, another ablation
 #   PROPRIO=1 scripts/metaworld.sh                # the robot state (hand xyz, gripper) as a token
 #   FRAME=world EVAL_MOVES=1 scripts/metaworld.sh # world-frame Gaussians, evaluated with moved cameras
