@@ -24,6 +24,8 @@ import numpy as np
 from openpi_client import msgpack_numpy
 import websockets.sync.client
 
+from gaussvla_sim.stats import write_text_atomic
+
 
 def metrics(url: str, key: str | None) -> dict:
     req = urllib.request.Request(url + "/metrics", headers={"Authorization": f"Api-Key {key}"} if key else {})
@@ -153,8 +155,7 @@ def main() -> None:
     report["nonfinite_refused"] = m["gaussvla_nonfinite_actions_refused_total"]
     print(json.dumps(report, indent=2, default=str))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(report, f, indent=2, default=str)
+        write_text_atomic(args.out, json.dumps(report, indent=2, default=str) + "\n")
     if not report["actions_still_served"]:
         sys.exit(1)
 

@@ -61,7 +61,7 @@ from gaussvla_sim.metaworld_env import (
     MetaWorldTask,
 )
 from gaussvla_sim.observation import image_key
-from gaussvla_sim.stats import GIF_SCALE, rate_entry, resumable_episodes, write_gif
+from gaussvla_sim.stats import GIF_SCALE, rate_entry, resumable_episodes, write_atomic, write_gif, write_text_atomic
 from gaussvla_sim.tasks import GROUPS, TASKS
 from plot_mt50 import covers_all_groups, draw_chart, markdown_table, run_row
 
@@ -119,8 +119,8 @@ def write_move_image(path: Path, sim: MetaWorldTask, seed: int, moves) -> Path:
         rows.append(np.concatenate([rgb[c] for c in sim.cameras], axis=1))
     pair = np.concatenate(rows, axis=0)
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(pair).resize((pair.shape[1] * GIF_SCALE, pair.shape[0] * GIF_SCALE), Image.NEAREST).save(path)
-    return path
+    image = Image.fromarray(pair).resize((pair.shape[1] * GIF_SCALE, pair.shape[0] * GIF_SCALE), Image.NEAREST)
+    return write_atomic(path, image.save)
 
 
 def summarise(episodes: list[dict], tasks: list[str]) -> tuple[dict, dict, dict]:
@@ -168,7 +168,7 @@ def write_results(out: Path, args: argparse.Namespace, metadata: dict, episodes:
         },
         "episodes": episodes,
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    write_text_atomic(out / "results.json", json.dumps(results, indent=2) + "\n")
 
     def row(name: str, group: str, r: dict) -> str:
         lo, hi = r["ci95"]
@@ -184,7 +184,7 @@ def write_results(out: Path, args: argparse.Namespace, metadata: dict, episodes:
     lines += [row(t, r["group"], r) for t, r in per_task.items()]
     lines += [row(f"**{g}**", g, r) for g, r in per_group.items()]
     lines.append(row("**overall**", "all", overall))
-    (out / "results.md").write_text("\n".join(lines) + "\n")
+    write_text_atomic(out / "results.md", "\n".join(lines) + "\n")
     return results
 
 
@@ -202,7 +202,7 @@ def write_chart(out: Path, results: dict, label: str) -> Path | None:
     try:
         row = run_row(results)
         path = draw_chart([(label, row)], out / "mt50.png")
-        (out / "mt50.md").write_text(markdown_table([(label, row)]) + "\n")
+        write_text_atomic(out / "mt50.md", markdown_table([(label, row)]) + "\n")
         return path
     except Exception as e:  # the results are written; a chart problem must not fail the run
         print(f"warning: could not draw {out / 'mt50.png'}: {e}", file=sys.stderr)

@@ -32,7 +32,7 @@ import numpy as np
 
 from gaussvla_sim.cli import check_steps_and_tasks
 from gaussvla_sim.metaworld_env import MAX_PATH_LENGTH, MetaWorldTask
-from gaussvla_sim.stats import wilson_interval
+from gaussvla_sim.stats import wilson_interval, write_text_atomic
 from gaussvla_sim.tasks import GROUPS, TASKS
 
 
@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"of these, still failing within {args.extend_to} steps on some seed: {', '.join(still) or 'none'}")
     print(f"{len(args.tasks)} tasks x {len(seeds)} seeds in {wall:.1f} s")
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        write_text_atomic(args.json, json.dumps(results, indent=2) + "\n")
     return 0
 
 

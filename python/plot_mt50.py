@@ -32,6 +32,7 @@ from pathlib import Path
 
 from PIL import Image, ImageDraw, ImageFont
 
+from gaussvla_sim.stats import write_atomic, write_text_atomic
 from gaussvla_sim.tasks import GROUPS as TASK_GROUPS
 from gaussvla_sim.tasks import tasks_of_group
 
@@ -216,8 +217,7 @@ def draw_chart(runs: list[tuple[str, dict]], out: Path, size: tuple[int, int] = 
     draw.text(((left + right - tw) / 2, bottom + round(36 * scale)), text, font=f_axis, fill="black")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    image.save(out)
-    return out
+    return write_atomic(out, image.save)
 
 
 def covers_all_groups(results: dict) -> bool:
@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     draw_chart(runs, args.out, size)
     table = markdown_table(runs)
     if args.md:
-        args.md.write_text(table + "\n")
+        write_text_atomic(args.md, table + "\n")
     print(table)
     print(f"\nwrote {args.out}")
     return 0

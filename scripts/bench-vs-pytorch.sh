@@ -2,7 +2,9 @@
 # gaussvla against the PyTorch eager peer (python/bench/peer.py), side by side in one run on
 # this machine: GEMM rates of every backend, sampling at batch 1 and 2, a training step at
 # batch 8, and whole-process `sample` at batch 2 (process start, checkpoint load, sampling,
-# output) for both. Writes a markdown report (default runs/bench-vs-pytorch.md).
+# output) for both. Writes a markdown report (default runs/bench-vs-pytorch.md) once every step
+# has run (REPORT.tmp until then); the peer's stderr goes to a log beside it (REPORT with
+# -peer.log for .md).
 #
 #   scripts/bench-vs-pytorch.sh [REPORT]        # ≈ 6 min on 2 cores
 #
@@ -20,8 +22,9 @@ THREADS=$(nproc)
 
 [ -x "$BIN" ] || { echo "bench-vs-pytorch: $BIN not found; cargo build --release -p gaussvla-cli" >&2; exit 1; }
 [ -x "$PY" ] || { echo "bench-vs-pytorch: $PY not found; run python/setup.sh --bench" >&2; exit 1; }
+PEER_LOG=${REPORT%.md}-peer.log
 work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
+trap 'rm -rf "$work" "$REPORT.tmp"' EXIT
 mkdir -p "$(dirname "$REPORT")"
 
 median() { sort -g | awk '{v[NR]=$1} END {if (NR%2) print v[(NR+1)/2]; else print (v[NR/2]+v[NR/2+1])/2}'; }
@@ -35,16 +38,16 @@ wall() { local s e; s=$(date +%s%N); "$@" >/dev/null 2>&1; e=$(date +%s%N); echo
   echo
   echo "## gaussvla bench (paper configuration)"
   echo
-} > "$REPORT"
+} > "$REPORT.tmp"
 
 echo "== gaussvla bench: GEMM, sampling at batch 1, training step at batch 8"
 "$BIN" bench --only gemm,sample,train --iters "$ITERS" --markdown "$work/b1.md" >/dev/null
-cat "$work/b1.md" >> "$REPORT"
+cat "$work/b1.md" >> "$REPORT.tmp"
 echo "== gaussvla bench: sampling at batch 2"
 "$BIN" bench --only sample --sample-batch 2 --iters "$ITERS" --markdown "$work/b2.md" >/dev/null
-sed -n '/### Sampling/,$p' "$work/b2.md" >> "$REPORT"
+sed -n '/### Sampling/,$p' "$work/b2.md" >> "$REPORT.tmp"
 
-echo "== peer.py bench (chunked scan, the default) and with the sequential scan"
+echo "== peer.py bench (chunked scan, the default) and with the sequential scan (stderr: $PEER_LOG)"
 {
   echo "## PyTorch eager peer (python/bench/peer.py bench)"
   echo
@@ -52,7 +55,7 @@ echo "== peer.py bench (chunked scan, the default) and with the sequential scan"
   echo
   "$PY" python/bench/peer.py bench --preset paper --threads "$THREADS" --iters "$ITERS" --sample-batch 1,2 --train-batch 8 --scan sequential | sed -n '/^| /p'
   echo
-} >> "$REPORT" 2>&1
+} >> "$REPORT.tmp" 2> "$PEER_LOG"
 
 echo "== whole-process sample at batch 2 ($ROUNDS rounds each)"
 "$BIN" init --preset paper --out "$work/ckpt" >/dev/null
@@ -74,5 +77,6 @@ ours=$(median < "$work/ours"); peer=$(median < "$work/peer"); peer_seq=$(median 
   echo "| gaussvla sample | $(paste -sd' ' "$work/ours") | $ours | |"
   echo "| peer.py sample (chunked scan) | $(paste -sd' ' "$work/peer") | $peer | $(echo "scale=2; $peer / $ours" | bc)× |"
   echo "| peer.py sample (sequential scan) | $(paste -sd' ' "$work/peer_seq") | $peer_seq | $(echo "scale=2; $peer_seq / $ours" | bc)× |"
-} >> "$REPORT"
+} >> "$REPORT.tmp"
+mv "$REPORT.tmp" "$REPORT"
 echo "wrote $REPORT"

@@ -120,14 +120,14 @@ fi
 EVAL=$RUN/eval
 [[ $EVAL_MOVES == 0 ]] || EVAL=$RUN/eval-moved
 stage "serving $RUN on 127.0.0.1:$PORT and evaluating $EVAL_EPISODES episodes per task → $EVAL"
-evaluated() {  # results of this checkpoint with these settings
+evaluated() {  # complete results of this checkpoint with these settings (not a stopped run's)
   [[ -f $EVAL/results.json && $RUN/latest -ot $EVAL/results.json ]] && PYTHONPATH=python $PY -c '
-import json, sys
+import sys
+from gaussvla_sim.stats import finished_results
 from gaussvla_sim.tasks import resolve_tasks
-s = json.load(open(sys.argv[1]))["settings"]
-sys.exit(not (s["tasks"] == resolve_tasks(sys.argv[2]) and s["episodes_per_task"] == int(sys.argv[3])
-              and s["max_steps"] == int(sys.argv[4]) and s["replan_every"] == int(sys.argv[5])
-              and s.get("moved_cameras", False) == (sys.argv[6] == "1")))' \
+sys.exit(not finished_results(sys.argv[1], {
+    "tasks": resolve_tasks(sys.argv[2]), "episodes_per_task": int(sys.argv[3]), "max_steps": int(sys.argv[4]),
+    "replan_every": int(sys.argv[5]), "moved_cameras": sys.argv[6] == "1"}))' \
     "$EVAL/results.json" "$TASKS" "$EVAL_EPISODES" "$MAX_STEPS" "$REPLAN" "$EVAL_MOVES"
 }
 if evaluated; then

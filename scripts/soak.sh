@@ -44,7 +44,8 @@ echo "== $CLIENTS clients for $DURATION_S s"
 $BIN loadtest --checkpoint "$RUN" --url "ws://127.0.0.1:$PORT" --clients "$CLIENTS" \
   --requests 1000000000 --duration-s "$DURATION_S" --sample-metrics-s "$SAMPLE_S" \
   --out "$OUT/loadtest.json" --plot "$OUT/latency.png" --window-s 30
-curl -sf -H "Authorization: Api-Key $GAUSSVLA_API_KEY" "http://127.0.0.1:$PORT/metrics" > "$OUT/metrics.txt"
+curl -sf -H "Authorization: Api-Key $GAUSSVLA_API_KEY" "http://127.0.0.1:$PORT/metrics" > "$OUT/metrics.txt.tmp"
+mv "$OUT/metrics.txt.tmp" "$OUT/metrics.txt"
 
 kill -INT $server
 wait $server || true

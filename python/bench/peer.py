@@ -842,12 +842,17 @@ def read_inputs(path: str, cfg: Config, need: tuple) -> dict:
     missing = [n for n in required if n not in inputs]
     if missing:
         raise ValueError(f"inputs: missing {', '.join(missing)}")
+    unread = [n for n in ("proprio", "extrinsics") if n in inputs and n not in required]
+    if unread:
+        raise ValueError(f"inputs: {', '.join(unread)} given, but this configuration does not read them")
     b = inputs["semantic"].shape[0]
     t, m, p = cfg.t_obs, cfg.num_cameras, cfg.patches
     if inputs["intrinsics"].dim() == 3:
         inputs["intrinsics"] = inputs["intrinsics"].expand(b, -1, -1, -1)
     if inputs["language"].dim() == 1:
         inputs["language"] = inputs["language"].expand(b, -1)
+    if "extrinsics" in inputs and inputs["extrinsics"].dim() == 3:
+        inputs["extrinsics"] = inputs["extrinsics"].expand(b, -1, -1, -1)
     shapes = {"semantic": (b, t, m, p, cfg.d_sem), "depth": (b, t, m, p), "intrinsics": (b, m, 3, 3),
               "language": (b, cfg.d_lang), "proprio": (b, cfg.proprio_dim), "extrinsics": (b, m, 4, 4),
               "tau": (b,), "z_tau": (b, cfg.horizon, cfg.action_dim), "actions": (b, cfg.horizon, cfg.action_dim),

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
+from typing import Callable
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -36,8 +38,6 @@ def write_gif(path, frames, fps: float) -> None:
     `fps` control steps per second; the last frame lasts a second, and a frame shorter than
     MIN_GIF_FRAME_MS gives way to the next, which inherits its time. Pillow is imported here,
     so that the client-only install needs it only for GIFs."""
-    from pathlib import Path
-
     from PIL import Image
 
     images, durations = [], []
@@ -52,17 +52,40 @@ def write_gif(path, frames, fps: float) -> None:
     pil = [Image.fromarray(i).resize((i.shape[1] * GIF_SCALE, i.shape[0] * GIF_SCALE), Image.NEAREST) for i in images]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    pil[0].save(path, save_all=True, append_images=pil[1:], duration=[round(d) for d in durations], loop=0)
+    write_atomic(path, lambda tmp: pil[0].save(tmp, format="GIF", save_all=True, append_images=pil[1:],
+                                               duration=[round(d) for d in durations], loop=0))
+
+
+def write_atomic(path, write: Callable[[Path], object]) -> Path:
+    """Makes `path` by `write(tmp)` and a rename of `tmp`, a temporary file beside it (its name
+    holds the pid, so that two writers do not clash, and ends in `path`'s extension, so that
+    Pillow infers the format). If `write` raises, `tmp` is removed and `path` left as it was."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
 
 
 def write_text_atomic(path, text: str) -> None:
-    """Writes `text` to `path` through a temporary file beside it, then renames it into place."""
-    from pathlib import Path
+    """Writes `text` to `path` through a temporary file beside it (write_atomic)."""
+    write_atomic(path, lambda tmp: tmp.write_text(text))
 
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+
+def finished_results(path, expected: dict) -> bool:
+    """Whether the evaluator's results file `path` is complete (not a stopped run's) and its
+    settings equal `expected` (a setting it lacks counts as False, e.g. an older file's
+    moved_cameras). Unreadable or torn files are not finished."""
+    try:
+        results = json.loads(Path(path).read_text())
+        settings = results["settings"]
+        return results.get("complete") is True and all(settings.get(k, False) == v for k, v in expected.items())
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
 
 
 # Settings of an evaluator that do not change what an episode does: a resumed run may differ in

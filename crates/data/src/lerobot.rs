@@ -172,6 +172,20 @@ impl DatasetInfo {
                 .and_then(|s| s.as_array())
                 .and_then(|s| s.iter().map(|d| d.as_u64().map(|d| d as usize)).collect::<Option<Vec<_>>>())
                 .ok_or_else(|| err(&path, format!("feature `{name}` has no integer `shape`")))?;
+            // Bounded, so that sizes computed from it cannot overflow (2^32 values per frame is
+            // past any image or vector a dataset stores), and not empty.
+            match shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)) {
+                Some(0) => {
+                    return Err(err(&path, format!("feature `{name}`: `shape` {shape:?} holds no values")))
+                }
+                Some(n) if n <= 1 << 32 => {}
+                _ => {
+                    return Err(err(
+                        &path,
+                        format!("feature `{name}`: `shape` {shape:?} holds more than 2^32 values per frame"),
+                    ))
+                }
+            }
             let is_depth_map = f.pointer("/info/is_depth_map").and_then(|b| b.as_bool()).unwrap_or(false);
             let names = f
                 .get("names")
@@ -315,8 +329,29 @@ fn read_tasks_v30(path: &Path) -> Result<Vec<String>> {
             tasks.push((*i, text));
         }
     }
-    tasks.sort();
-    Ok(tasks.into_iter().map(|(_, t)| t).collect())
+    tasks_by_index(path, tasks)
+}
+
+/// The task table from its (`task_index`, text) rows in any order: position k holds the text of
+/// task k. The indices must be 0, 1, …, N − 1, each once (as LeRobot writes them): a frame's
+/// `task_index` is looked up by position, so a gap or a repeat would give frames another task's
+/// instruction.
+fn tasks_by_index(path: &Path, mut rows: Vec<(i64, String)>) -> Result<Vec<String>> {
+    rows.sort_by_key(|(i, _)| *i);
+    for (k, (i, _)) in rows.iter().enumerate() {
+        if *i != k as i64 {
+            let problem = if k > 0 && rows[k - 1].0 == *i {
+                format!("`task_index` {i} appears twice")
+            } else {
+                format!("`task_index` {k} is missing (the next is {i})")
+            };
+            return Err(err(
+                path,
+                format!("{problem}: the {} tasks must be numbered 0 to {}", rows.len(), rows.len() - 1),
+            ));
+        }
+    }
+    Ok(rows.into_iter().map(|(_, t)| t).collect())
 }
 
 fn int_column(batch: &RecordBatch, name: &str, path: &Path) -> Result<Vec<i64>> {
@@ -483,15 +518,25 @@ impl LeRobotDataset {
         }
         let tasks_path = root.join("meta/tasks.jsonl");
         let tasks = match std::fs::read_to_string(&tasks_path) {
-            Ok(t) => t
-                .lines()
-                .filter(|l| !l.trim().is_empty())
-                .map(|l| {
-                    let v: serde_json::Value =
-                        serde_json::from_str(l).map_err(|e| err(&tasks_path, e.to_string()))?;
-                    Ok(v.get("task").and_then(|t| t.as_str()).unwrap_or_default().to_string())
-                })
-                .collect::<Result<Vec<_>>>()?,
+            Ok(t) => {
+                let rows = t
+                    .lines()
+                    .enumerate()
+                    .filter(|(_, l)| !l.trim().is_empty())
+                    .map(|(n, l)| {
+                        let line = |m: String| err(&tasks_path, format!("line {}: {m}", n + 1));
+                        let v: serde_json::Value =
+                            serde_json::from_str(l).map_err(|e| line(e.to_string()))?;
+                        let index = v.get("task_index").and_then(|i| i.as_i64());
+                        let text = v.get("task").and_then(|t| t.as_str());
+                        match (index, text) {
+                            (Some(i), Some(t)) => Ok((i, t.to_string())),
+                            _ => Err(line("expected {\"task_index\": integer, \"task\": text}".into())),
+                        }
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                tasks_by_index(&tasks_path, rows)?
+            }
             Err(_) => Vec::new(),
         };
         Ok((episodes, data, tasks))

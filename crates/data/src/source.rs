@@ -249,7 +249,19 @@ impl SampleSource {
         let semantic = SemanticKind::of_cameras(&spec.cameras).map_err(config_err)?;
         let task_of_frame = dataset.read_task_index()?;
         let texts: Vec<String> = if dataset.tasks.is_empty() {
+            // Without a task table, tasks are named by index: one embedding per index up to the
+            // largest, which the frame count bounds (a corrupt index must not size the table).
             let n = task_of_frame.iter().max().map_or(0, |t| t + 1);
+            if n > task_of_frame.len() {
+                return Err(DataError::Stats {
+                    file: dataset.root.display().to_string(),
+                    message: format!(
+                        "`task_index` reaches {} with {} frames and no task table (meta/tasks.*)",
+                        n - 1,
+                        task_of_frame.len()
+                    ),
+                });
+            }
             (0..n).map(|t| format!("task {t}")).collect()
         } else {
             dataset.tasks.clone()
@@ -487,6 +499,7 @@ fn read_normalized(
 
 /// Statistics of a feature: the dataset's `meta/stats.json` when it has them, else one pass.
 fn feature_stats(dataset: &LeRobotDataset, feature: &str, actions: &[f32]) -> Result<FeatureStats> {
+    let dim = dataset.feature(feature)?.width();
     let path = dataset.root.join("meta/stats.json");
     if path.is_file() {
         let text = std::fs::read_to_string(&path)
@@ -494,10 +507,20 @@ fn feature_stats(dataset: &LeRobotDataset, feature: &str, actions: &[f32]) -> Re
         let value: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| DataError::Stats { file: path.display().to_string(), message: e.to_string() })?;
         if value.get(feature).is_some() {
-            return FeatureStats::from_lerobot(&value, feature, &path.display().to_string());
+            let stats = FeatureStats::from_lerobot(&value, feature, &path.display().to_string())?;
+            if stats.mean.len() != dim {
+                return Err(DataError::Stats {
+                    file: path.display().to_string(),
+                    message: format!(
+                        "`{feature}` has statistics of {} dimensions, but the feature has {dim} (meta/info.json): \
+                         stale statistics? Delete meta/stats.json to have them computed from the data",
+                        stats.mean.len()
+                    ),
+                });
+            }
+            return Ok(stats);
         }
     }
-    let dim = dataset.feature(feature)?.width();
     let mut acc = StatsAccumulator::new(dim);
     for row in actions.chunks(dim) {
         acc.push(row);

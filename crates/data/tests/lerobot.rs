@@ -2,7 +2,7 @@
 //! malformation caught with an error naming the file, the episode and the field.
 
 use gaussvla_data::synthetic::{
-    action, all_frames, frame_columns, state, write_parquet, write_v21, write_v30, ACTION_DIM,
+    action, all_frames, frame_columns, ints, state, write_parquet, write_v21, write_v30, ACTION_DIM,
 };
 use gaussvla_data::{LeRobotDataset, Version};
 
@@ -32,6 +32,52 @@ fn a_v21_dataset_reads_back_exactly() {
     assert_eq!(ds.info.version, Version::V21);
     assert_eq!(ds.read_feature("action").unwrap(), expected_actions());
     assert_eq!(ds.tasks, vec!["pick up the cube".to_string()]);
+}
+
+#[test]
+fn tasks_are_looked_up_by_their_task_index_not_their_row() {
+    // v2.1: tasks.jsonl in any line order.
+    let root = write_v21("tasks-order");
+    let tasks = root.join("meta/tasks.jsonl");
+    std::fs::write(
+        &tasks,
+        "{\"task_index\": 1, \"task\": \"open the drawer\"}\n{\"task_index\": 0, \"task\": \"pick\"}\n",
+    )
+    .unwrap();
+    assert_eq!(
+        LeRobotDataset::open(&root).unwrap().tasks,
+        vec!["pick".to_string(), "open the drawer".into()]
+    );
+    // A gap, a repeat and a line without its index are refused, naming the file and the line.
+    for (text, expected) in [
+        (
+            "{\"task_index\": 0, \"task\": \"a\"}\n{\"task_index\": 2, \"task\": \"b\"}\n",
+            "`task_index` 1 is missing (the next is 2)",
+        ),
+        (
+            "{\"task_index\": 0, \"task\": \"a\"}\n{\"task_index\": 0, \"task\": \"b\"}\n",
+            "`task_index` 0 appears twice",
+        ),
+        (
+            "{\"task_index\": 0, \"task\": \"a\"}\n{\"task\": \"b\"}\n",
+            "line 2: expected {\"task_index\": integer",
+        ),
+    ] {
+        std::fs::write(&tasks, text).unwrap();
+        let e = LeRobotDataset::open(&root).unwrap_err().to_string();
+        assert!(e.contains("tasks.jsonl") && e.contains(expected), "{e}");
+    }
+    // v3.0: rows in any order; a gap is refused.
+    let root = write_v30("tasks-v30", [(0, 5), (5, 8)], |_| {});
+    let texts = |t: &[&str]| -> arrow_array::ArrayRef {
+        std::sync::Arc::new(arrow_array::StringArray::from(t.to_vec()))
+    };
+    let path = root.join("meta/tasks.parquet");
+    write_parquet(&path, vec![("task_index", ints(vec![1, 0])), ("task", texts(&["second", "first"]))]);
+    assert_eq!(LeRobotDataset::open(&root).unwrap().tasks, vec!["first".to_string(), "second".into()]);
+    write_parquet(&path, vec![("task_index", ints(vec![0, 2])), ("task", texts(&["a", "b"]))]);
+    let e = LeRobotDataset::open(&root).unwrap_err().to_string();
+    assert!(e.contains("tasks.parquet") && e.contains("`task_index` 1 is missing"), "{e}");
 }
 
 #[test]

@@ -263,6 +263,57 @@ fn bad_images_and_configs_are_named() {
 }
 
 #[test]
+fn stale_statistics_and_oversized_shapes_are_refused() {
+    let root = generated("stale-stats", "v3.0", 56);
+    let stats = root.join("meta/stats.json");
+    // Statistics of another width than the feature (3 action dimensions), or of none.
+    for mean in ["[0.0, 0.0]", "[]"] {
+        let text = format!(
+            r#"{{"action": {{"mean": {mean}, "std": {mean}, "min": {mean}, "max": {mean}, "count": [24]}}}}"#
+        );
+        std::fs::write(&stats, text).unwrap();
+        let e = SampleSource::open(&spec(root.clone()), shape()).err().unwrap().to_string();
+        assert!(
+            e.contains("stats.json") && e.contains("but the feature has 3") && e.contains("stale"),
+            "{e}"
+        );
+    }
+    std::fs::remove_file(&stats).unwrap();
+    assert!(SampleSource::open(&spec(root.clone()), shape()).is_ok());
+    // A shape whose product overflows.
+    let info_path = root.join("meta/info.json");
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    for (bad, expected) in [
+        (serde_json::json!([4294967296u64, 4294967296u64]), "holds more than 2^32 values per frame"),
+        (serde_json::json!([0]), "`shape` [0] holds no values"),
+    ] {
+        let mut edited = info.clone();
+        edited["features"]["action"]["shape"] = bad;
+        std::fs::write(&info_path, edited.to_string()).unwrap();
+        let e = SampleSource::open(&spec(root.clone()), shape()).err().unwrap().to_string();
+        assert!(e.contains("info.json") && e.contains(expected), "{e}");
+    }
+    // Without a task table, a corrupt `task_index` may not size the table of task embeddings.
+    let root = generated("huge-task-index", "v3.0", 56);
+    std::fs::remove_file(root.join("meta/tasks.parquet")).unwrap();
+    let frames = SampleSource::open(&spec(root.clone()), shape())
+        .unwrap()
+        .episodes()
+        .iter()
+        .map(|e| e.to - e.from)
+        .sum();
+    let mut index = vec![0i64; frames];
+    index[1] = 1 << 40;
+    replace_column(&root, "task_index", generate::int_column(index));
+    let e = SampleSource::open(&spec(root), shape()).err().unwrap().to_string();
+    assert!(
+        e.contains(&format!("`task_index` reaches {} with {frames} frames and no task table", 1u64 << 40)),
+        "{e}"
+    );
+}
+
+#[test]
 fn undecodable_image_bytes_are_named() {
     let root = fresh("corrupt");
     generate::write_dataset(&root, &GenerateSpec { episodes: 2, frames: 3, ..Default::default() }).unwrap();
