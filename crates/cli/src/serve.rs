@@ -105,7 +105,7 @@ struct Limits {
     #[arg(long, default_value_t = 64)]
     max_connections: usize,
     /// Seconds a reply may wait for a client that does not read before it is dropped.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = seconds)]
     write_timeout_s: f64,
 }
 
@@ -113,7 +113,6 @@ impl Limits {
     fn config(&self, log_connections: bool, api_key: Option<String>) -> Result<ServerConfig> {
         anyhow::ensure!(self.max_message_mb > 0.0, "--max-message-mb must be positive");
         anyhow::ensure!(self.max_batch >= 1, "--max-batch must be at least 1");
-        anyhow::ensure!(self.write_timeout_s > 0.0, "--write-timeout-s must be positive");
         Ok(ServerConfig {
             max_message_bytes: (self.max_message_mb * 1048576.0) as usize,
             max_batch: self.max_batch,
@@ -125,6 +124,20 @@ impl Limits {
         })
     }
 }
+
+/// A duration option in seconds: finite, positive and at most a year (what `Duration` holds
+/// with room to spare).
+fn seconds(text: &str) -> std::result::Result<f64, String> {
+    let s: f64 = text.parse().map_err(|e| format!("{e}"))?;
+    if s.is_finite() && s > 0.0 && s <= 365.0 * 86400.0 {
+        Ok(s)
+    } else {
+        Err(format!("{text} s: expected a positive number of seconds, at most a year"))
+    }
+}
+
+/// Largest side of the load test's images (a 4K frame is 3840 wide).
+const MAX_IMAGE_SIDE: usize = 8192;
 
 fn address(host: &str, port: u16) -> Result<SocketAddr> {
     (host, port)
@@ -216,7 +229,7 @@ pub struct LoadtestArgs {
     #[arg(long, default_value_t = 200)]
     requests: usize,
     /// Seconds after which no request starts.
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = 60.0, value_parser = seconds)]
     duration_s: f64,
     /// Side of the images sent (default: the model's image size).
     #[arg(long)]
@@ -227,7 +240,7 @@ pub struct LoadtestArgs {
     #[arg(long, env = "GAUSSVLA_API_KEY", hide_env_values = true)]
     api_key: Option<String>,
     /// Sample the server's /metrics (resident memory) every this many seconds: a soak test.
-    #[arg(long)]
+    #[arg(long, value_parser = seconds)]
     sample_metrics_s: Option<f64>,
     /// Write the report as JSON.
     #[arg(long)]
@@ -236,7 +249,7 @@ pub struct LoadtestArgs {
     #[arg(long)]
     plot: Option<PathBuf>,
     /// Width of the plot's latency windows, in seconds.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = seconds)]
     window_s: f64,
 }
 
@@ -246,6 +259,10 @@ pub fn loadtest(args: LoadtestArgs) -> Result<()> {
     let policy = ServedPolicy::load_on(&args.checkpoint, 0, None, None, &device)?;
     let policy = if args.cuda_graph { policy.with_cuda_graphs()? } else { policy };
     let size = args.image_size.unwrap_or(policy.config.image_size);
+    anyhow::ensure!(
+        (1..=MAX_IMAGE_SIDE).contains(&size),
+        "--image-size {size}: expected 1 to {MAX_IMAGE_SIDE} pixels"
+    );
     let mut request = Vec::new();
     rmpv::encode::write_value(&mut request, &policy.observation.example_request(size, "load test", 0))?;
     let key = api_key(args.api_key.as_ref())?;
@@ -265,10 +282,6 @@ pub fn loadtest(args: LoadtestArgs) -> Result<()> {
         args.duration_s,
         request.len() / 1024
     );
-    if let Some(s) = args.sample_metrics_s {
-        anyhow::ensure!(s > 0.0, "--sample-metrics-s must be positive");
-    }
-    anyhow::ensure!(args.window_s > 0.0, "--window-s must be positive");
     let report = loadtest::run_blocking(LoadSpec {
         api_key: key,
         sample_every: args.sample_metrics_s.map(Duration::from_secs_f64),

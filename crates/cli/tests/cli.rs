@@ -295,8 +295,18 @@ fn generate_then_train_the_example_config_and_resume() {
     assert!(first.contains("steps 0..3"), "{first}");
     let again = fails(&gaussvla(&["train", "--config", cfg]));
     assert!(again.contains("pass --resume"), "{again}");
-    let resumed = ok(&gaussvla(&["train", "--config", cfg, "--resume"]));
+    // Resumed from the config's directory by a relative path: the paths resolve to the same
+    // files, and the run's copy of the config names them absolutely (so that `serve` and
+    // `probe` find them from the checkpoint wherever they run).
+    let resumed = Command::new(env!("CARGO_BIN_EXE_gaussvla"))
+        .current_dir(&dir)
+        .args(["train", "--config", "train.toml", "--resume"])
+        .output()
+        .unwrap();
+    let resumed = ok(&resumed);
     assert!(resumed.contains("steps 3..6") && resumed.contains("sampled-chunk MSE"), "{resumed}");
+    let copy = std::fs::read_to_string(dir.join("run/train_config.toml")).unwrap();
+    assert!(copy.contains(&format!("root = \"{}\"", data.display())), "{copy}");
     for f in ["metrics.jsonl", "loss.png", "latest", "checkpoints/step-0000006/model.safetensors"] {
         assert!(dir.join("run").join(f).is_file(), "{f}");
     }
@@ -376,6 +386,22 @@ fn generate_then_train_the_example_config_and_resume() {
     assert!(e.contains("reachable from other machines") && e.contains("--insecure"), "{e}");
     let e = fails(&gaussvla(&["serve", "--checkpoint", dir.join("nothing").to_str().unwrap()]));
     assert!(e.contains("neither a checkpoint (config.json) nor a training run"), "{e}");
+    // Durations that are not a positive, finite number of seconds are refused by name.
+    for (command, option, value) in [
+        ("serve", "--write-timeout-s", "1e300"),
+        ("loadtest", "--duration-s", "-1"),
+        ("loadtest", "--duration-s", "nan"),
+        ("loadtest", "--sample-metrics-s", "inf"),
+        ("loadtest", "--window-s", "0"),
+    ] {
+        let e = fails(&gaussvla(&[command, "--checkpoint", run, &format!("{option}={value}")]));
+        assert!(
+            e.contains(&format!("'{option} <")) && e.contains("expected a positive number of seconds"),
+            "{e}"
+        );
+    }
+    let e = fails(&gaussvla(&["loadtest", "--checkpoint", run, "--image-size", "100000"]));
+    assert!(e.contains("--image-size 100000: expected 1 to 8192 pixels"), "{e}");
 }
 
 #[test]

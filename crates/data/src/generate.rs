@@ -330,7 +330,9 @@ pub fn camera_pose(camera: usize, episode: usize) -> [f32; 16] {
 pub const CAMERAS: [&str; 2] = ["observation.images.top", "observation.images.side"];
 pub const DEPTHS: [&str; 2] = ["observation.images.top_depth", "observation.images.side_depth"];
 
-/// Writes the dataset under `root` (which must not exist or be empty).
+/// Writes the dataset under `root` (which must not exist or be empty). It is written whole into
+/// a temporary directory beside `root`, then renamed into place: a run that stops midway
+/// leaves no `root` that looks like a dataset (scripts take `meta/info.json` as "made").
 pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
     if spec.episodes == 0 || spec.frames == 0 || spec.image_size < 8 {
         return Err(DataError::Config(
@@ -340,6 +342,24 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
     if root.exists() && std::fs::read_dir(root).map_err(io(root))?.next().is_some() {
         return Err(DataError::Config(format!("{}: exists and is not empty", root.display())));
     }
+    let name = root
+        .file_name()
+        .ok_or_else(|| DataError::Config(format!("{}: not a directory name", root.display())))?;
+    let tmp = root.with_file_name(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let written = write_dataset_into(&tmp, spec).and_then(|()| {
+        if root.exists() {
+            std::fs::remove_dir(root).map_err(io(root))?;
+        }
+        std::fs::rename(&tmp, root).map_err(io(root))
+    });
+    if written.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    written
+}
+
+fn write_dataset_into(root: &Path, spec: &GenerateSpec) -> Result<()> {
     let layout = spec.layout;
     let (version, v30) = layout.version(&spec.version)?;
     if !layout.is_ours() && (spec.video || spec.semantic.is_some() || spec.tiff_depth) {

@@ -115,6 +115,23 @@ fn wrong_widths_missing_features_and_bad_ranges_are_named() {
     assert!(e.contains("is image, not numeric"), "{e}");
     let e = ds.read_image_bytes("action").unwrap_err().to_string();
     assert!(e.contains("feature `action` is float32, expected an `image` feature"), "{e}");
+    // Written whole beside its place, then renamed: nothing of the temporary directory is left,
+    // an empty directory is filled and a non-empty one refused untouched.
+    let parent = images.parent().unwrap();
+    let leftovers: Vec<_> = std::fs::read_dir(parent)
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.starts_with(&format!(".{}.tmp-", images.file_name().unwrap().to_string_lossy())))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+    let empty = images.with_file_name(format!("{}-empty", images.file_name().unwrap().to_string_lossy()));
+    let _ = std::fs::remove_dir_all(&empty);
+    std::fs::create_dir_all(&empty).unwrap();
+    gaussvla_data::generate::write_dataset(&empty, &spec).unwrap();
+    assert!(LeRobotDataset::open(&empty).is_ok());
+    let e = gaussvla_data::generate::write_dataset(&empty, &spec).unwrap_err().to_string();
+    assert!(e.contains("exists and is not empty"), "{e}");
+    assert!(LeRobotDataset::open(&empty).is_ok());
 
     // The episode table says 8 frames but one episode's file lacks its last frame.
     let root = write_v21("short");

@@ -18,6 +18,7 @@ use candle_nn::{
 use serde::Deserialize;
 
 use crate::error::{EncoderError, Result};
+use crate::processor::MAX_IMAGE_SIDE;
 use crate::resample::resize_bicubic_torch;
 
 fn default_mlp_ratio() -> f64 {
@@ -67,6 +68,9 @@ pub struct Dinov2Config {
     #[serde(default = "default_true")]
     pub apply_layernorm: bool,
 }
+
+/// The largest up- or downsampling factor of a reassemble layer (the released models use 4 and 1/2).
+pub const MAX_REASSEMBLE_FACTOR: f64 = 16.0;
 
 fn default_reassemble_factors() -> Vec<f64> {
     vec![4.0, 2.0, 1.0, 0.5]
@@ -184,18 +188,63 @@ impl DepthAnythingConfig {
             ));
         }
         crate::error::check_heads(b.hidden_size, b.num_attention_heads, "backbone_config.")?;
+        if !(b.mlp_ratio.is_finite() && b.mlp_ratio > 0.0 && b.hidden_size as f64 * b.mlp_ratio >= 1.0) {
+            return Err(format!(
+                "`backbone_config.mlp_ratio` is {}; expected a positive ratio of the MLP width to hidden_size \
+                 (4 in the released models)",
+                b.mlp_ratio
+            ));
+        }
+        crate::error::check_eps(b.layer_norm_eps, "backbone_config.layer_norm_eps")?;
+        if self.patch_size == 0 {
+            return Err(
+                "`patch_size` is 0; expected a positive patch size (14 in the released models)".into()
+            );
+        }
         if b.patch_size != self.patch_size {
             return Err(format!(
                 "patch_size {} differs from backbone_config.patch_size {}",
                 self.patch_size, b.patch_size
             ));
         }
-        let n = self.neck_hidden_sizes.len();
-        if n == 0 || self.reassemble_factors.len() != n || self.stage_layers()?.len() != n {
+        if b.image_size < b.patch_size || b.image_size > MAX_IMAGE_SIDE {
             return Err(format!(
-                "neck_hidden_sizes ({n}), reassemble_factors ({}) and the backbone's out_indices must have one entry per stage",
-                self.reassemble_factors.len()
+                "`backbone_config.image_size` is {}; expected {}..={MAX_IMAGE_SIDE}, at least one patch \
+                 (patch_size {}) and at most the largest image side supported (518 in the released models)",
+                b.image_size, b.patch_size, b.patch_size
             ));
+        }
+        let n = self.neck_hidden_sizes.len();
+        let layers = self.stage_layers()?;
+        if n == 0 || self.reassemble_factors.len() != n || layers.len() != n {
+            return Err(format!(
+                "neck_hidden_sizes ({n}), reassemble_factors ({}) and the backbone's out_indices ({}) must have \
+                 one entry per stage",
+                self.reassemble_factors.len(),
+                layers.len()
+            ));
+        }
+        if let Some((i, _)) = self.neck_hidden_sizes.iter().enumerate().find(|(_, &c)| c == 0) {
+            return Err(format!(
+                "`neck_hidden_sizes[{i}]` is 0; expected a positive channel count (48, 96, 192, 384 in the \
+                 released small model)"
+            ));
+        }
+        for (i, &f) in self.reassemble_factors.iter().enumerate() {
+            let whole = f.fract() == 0.0;
+            let ok = f.is_finite()
+                && if f > 1.0 {
+                    whole && f <= MAX_REASSEMBLE_FACTOR
+                } else {
+                    f >= 1.0 / MAX_REASSEMBLE_FACTOR
+                };
+            if !ok {
+                return Err(format!(
+                    "`reassemble_factors[{i}]` is {f}; expected a positive factor, a whole number up to \
+                     {MAX_REASSEMBLE_FACTOR} when upsampling or at least 1/{MAX_REASSEMBLE_FACTOR} when \
+                     downsampling (4, 2, 1, 0.5 in the released models)"
+                ));
+            }
         }
         if self.reassemble_hidden_size != b.hidden_size {
             return Err(format!(
@@ -203,9 +252,22 @@ impl DepthAnythingConfig {
                 self.reassemble_hidden_size, b.hidden_size
             ));
         }
+        if self.fusion_hidden_size < 2 {
+            return Err(format!(
+                "`fusion_hidden_size` is {}; expected at least 2, the head halves it (64 in the released \
+                 small model)",
+                self.fusion_hidden_size
+            ));
+        }
+        if self.head_hidden_size == 0 {
+            return Err(
+                "`head_hidden_size` is 0; expected a positive channel count (32 in the released models)"
+                    .into(),
+            );
+        }
         match (self.depth_estimation_type.as_str(), self.max_depth) {
             ("relative", _) => {}
-            ("metric", Some(d)) if d > 0.0 => {}
+            ("metric", Some(d)) if d > 0.0 && d.is_finite() => {}
             ("metric", _) => return Err("a metric model needs a positive `max_depth`".into()),
             (other, _) => {
                 return Err(format!("depth_estimation_type `{other}` must be `relative` or `metric`"))
@@ -227,7 +289,7 @@ impl DepthAnythingConfig {
                 .map(|s| {
                     s.strip_prefix("stage")
                         .and_then(|n| n.parse().ok())
-                        .ok_or(format!("out_features entry `{s}`"))
+                        .ok_or(format!("`backbone_config.out_features` entry `{s}` is not `stageN`"))
                 })
                 .collect::<std::result::Result<_, _>>()?,
             (None, None) => return Err("backbone_config needs out_indices or out_features".into()),
@@ -352,7 +414,13 @@ impl Backbone {
     /// it is the same square grid.
     fn positions(&self, gh: usize, gw: usize) -> candle_core::Result<Tensor> {
         let (n1, d) = self.position_embeddings.dims2()?;
-        let grid = ((n1 - 1) as f64).sqrt().round() as usize;
+        let grid = (n1.saturating_sub(1) as f64).sqrt().round() as usize;
+        if grid == 0 || grid * grid + 1 != n1 || gh == 0 || gw == 0 {
+            return Err(candle_core::Error::Msg(format!(
+                "cannot interpolate {n1} position embeddings (a class token and a square grid) to a \
+                 {gh}×{gw} grid"
+            )));
+        }
         if gh * gw == n1 - 1 && gh == gw {
             return Ok(self.position_embeddings.clone());
         }
@@ -542,6 +610,12 @@ impl DepthAnything {
     pub fn forward(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
         let (b, _, h, w) = pixels.dims4()?;
         let (gh, gw) = (h / self.patch_size, w / self.patch_size);
+        if gh == 0 || gw == 0 {
+            return Err(candle_core::Error::Msg(format!(
+                "pixel values of {h}×{w} are smaller than one {p}×{p} patch",
+                p = self.patch_size
+            )));
+        }
         let stages = self.backbone.forward(pixels)?;
         let mut features = Vec::with_capacity(stages.len());
         for ((tokens, layer), conv) in stages.iter().zip(&self.reassemble).zip(&self.convs) {
@@ -781,5 +855,44 @@ mod tests {
         cfg.depth_estimation_type = "metric".into();
         assert!(cfg.validate().unwrap_err().contains("max_depth"));
         assert!(DepthAnythingConfig::parse("{}").unwrap_err().contains("not a Depth-Anything config"));
+    }
+
+    #[test]
+    fn fields_used_as_divisors_strides_or_sizes_are_bounded() {
+        let check = |edit: &dyn Fn(&mut DepthAnythingConfig), want: &str| {
+            let mut cfg = DepthAnythingConfig::released(DepthSize::Small, None);
+            edit(&mut cfg);
+            let err = cfg.validate().unwrap_err();
+            assert!(err.contains(want), "{want}: {err}");
+        };
+        check(
+            &|c| {
+                c.patch_size = 0;
+                c.backbone_config.patch_size = 0;
+            },
+            "`patch_size` is 0",
+        );
+        for f in [-0.5, 0.0, 1e-300, f64::NAN, f64::INFINITY, 1.5, 32.0] {
+            check(&|c| c.reassemble_factors[3] = f, &format!("`reassemble_factors[3]` is {f}"));
+        }
+        check(
+            &|c| c.backbone_config.image_size = 13,
+            "`backbone_config.image_size` is 13; expected 14..=4096",
+        );
+        check(&|c| c.backbone_config.image_size = 5000, "`backbone_config.image_size` is 5000");
+        check(&|c| c.neck_hidden_sizes[0] = 0, "`neck_hidden_sizes[0]` is 0");
+        check(&|c| c.fusion_hidden_size = 1, "`fusion_hidden_size` is 1");
+        check(&|c| c.head_hidden_size = 0, "`head_hidden_size` is 0");
+        check(&|c| c.backbone_config.mlp_ratio = f64::NAN, "`backbone_config.mlp_ratio` is NaN");
+        check(&|c| c.backbone_config.layer_norm_eps = -1.0, "`backbone_config.layer_norm_eps` is -1");
+        let mut cfg = DepthAnythingConfig::released(DepthSize::Small, None);
+        cfg.depth_estimation_type = "metric".into();
+        cfg.max_depth = Some(f64::INFINITY);
+        assert!(cfg.validate().unwrap_err().contains("max_depth"));
+        // The bounds keep what the released models and sensible variants use.
+        let mut cfg = DepthAnythingConfig::released(DepthSize::Large, None);
+        cfg.reassemble_factors = vec![16.0, 2.0, 1.0, 1.0 / 16.0];
+        cfg.backbone_config.image_size = 14;
+        cfg.validate().unwrap();
     }
 }

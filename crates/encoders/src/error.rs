@@ -35,10 +35,29 @@ pub(crate) fn parse_file<T>(
 
 /// `hidden` split into `heads` equal heads, or why not.
 pub(crate) fn check_heads(hidden: usize, heads: usize, prefix: &str) -> std::result::Result<(), String> {
+    if hidden == 0 {
+        return Err(format!("`{prefix}hidden_size` is 0; expected a positive width"));
+    }
     if heads == 0 || !hidden.is_multiple_of(heads) {
         return Err(format!(
             "{prefix}hidden_size {hidden} is not a multiple of {prefix}num_attention_heads {heads}"
         ));
+    }
+    Ok(())
+}
+
+/// A layer norm's epsilon: finite and positive, or why not.
+pub(crate) fn check_eps(eps: f64, field: &str) -> std::result::Result<(), String> {
+    if !(eps.is_finite() && eps > 0.0) {
+        return Err(format!("`{field}` is {eps}; expected a small positive epsilon such as 1e-6"));
+    }
+    Ok(())
+}
+
+/// A count that must be at least 1 (layers, widths, vocabulary entries), or why not.
+pub(crate) fn check_positive(value: usize, field: &str, example: &str) -> std::result::Result<(), String> {
+    if value == 0 {
+        return Err(format!("`{field}` is 0; expected a positive value ({example})"));
     }
     Ok(())
 }

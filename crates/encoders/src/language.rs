@@ -29,6 +29,14 @@ fn default_eos() -> u32 {
     2
 }
 
+/// The longest prompt a config may ask for, in tokens (CLIP's is 77): every prompt is padded
+/// to `max_position_embeddings`, so it sizes each prompt's attention.
+pub const MAX_TEXT_POSITIONS: usize = 4096;
+/// The start and end tokens.
+const MIN_TEXT_POSITIONS: usize = 2;
+/// Token ids are u32.
+const MAX_VOCAB: u64 = 1 << 32;
+
 /// The text fields of a CLIP `config.json` (`text_config` of a full model, or the top level of
 /// a text-only one; `projection_dim` from either).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -75,8 +83,16 @@ impl TextConfig {
         let mut cfg: Self =
             serde_json::from_value(section.clone()).map_err(|e| format!("text config: {e}"))?;
         if let Some(p) = json.get("projection_dim").and_then(|p| p.as_u64()) {
-            cfg.projection_dim = Some(p as usize);
+            cfg.projection_dim = Some(usize::try_from(p).unwrap_or(usize::MAX));
         }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The checks of [`TextConfig::parse`]: every size the tower divides by or allocates from is
+    /// in range.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let cfg = self;
         if cfg.hidden_act != "quick_gelu" {
             return Err(format!(
                 "hidden_act `{}` is not supported (candle's CLIP text model has quick_gelu)",
@@ -90,10 +106,30 @@ impl TextConfig {
             ));
         }
         crate::error::check_heads(cfg.hidden_size, cfg.num_attention_heads, "")?;
-        if cfg.projection_dim.is_none() {
-            return Err("no `projection_dim`: the checkpoint needs a text projection".into());
+        crate::error::check_positive(cfg.vocab_size, "vocab_size", "49408 for CLIP")?;
+        if cfg.vocab_size as u64 > MAX_VOCAB {
+            return Err(format!(
+                "`vocab_size` is {}; expected at most {MAX_VOCAB} (token ids are u32; 49408 for CLIP)",
+                cfg.vocab_size
+            ));
         }
-        Ok(cfg)
+        crate::error::check_positive(cfg.intermediate_size, "intermediate_size", "2048 for CLIP ViT-B/32")?;
+        crate::error::check_positive(cfg.num_hidden_layers, "num_hidden_layers", "12 for CLIP ViT-B/32")?;
+        if !(MIN_TEXT_POSITIONS..=MAX_TEXT_POSITIONS).contains(&cfg.max_position_embeddings) {
+            return Err(format!(
+                "`max_position_embeddings` is {}; expected {MIN_TEXT_POSITIONS}..={MAX_TEXT_POSITIONS} \
+                 tokens, room for the start and end tokens (77 for CLIP)",
+                cfg.max_position_embeddings
+            ));
+        }
+        match cfg.projection_dim {
+            None => return Err("no `projection_dim`: the checkpoint needs a text projection".into()),
+            Some(0) => {
+                return Err("`projection_dim` is 0; expected a positive width (512 for CLIP ViT-B/32)".into())
+            }
+            Some(_) => {}
+        }
+        Ok(())
     }
 
     fn candle(&self) -> ClipTextConfig {
@@ -168,6 +204,7 @@ impl LanguageEncoder {
         pad: &str,
         vb: VarBuilder,
     ) -> Result<Self> {
+        config.validate().map_err(|e| EncoderError::Checkpoint(format!("text config: {e}")))?;
         let token = |t: &str| {
             tokenizer
                 .token_to_id(t)

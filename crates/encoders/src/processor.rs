@@ -11,6 +11,11 @@ use serde::Deserialize;
 use crate::error::{EncoderError, Result};
 use crate::resample::{resize_u8, Filter};
 
+/// The largest image side a processor or model config may ask for, in pixels (the released
+/// checkpoints take 224 to 896): a config beyond it is malformed, not a request to allocate
+/// gigabytes per image.
+pub const MAX_IMAGE_SIDE: usize = 4096;
+
 /// An RGB image, interleaved HWC u8, as datasets, simulators and cameras give them.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RgbImage {
@@ -21,10 +26,11 @@ pub struct RgbImage {
 
 impl RgbImage {
     pub fn new(width: usize, height: usize, pixels: Vec<u8>) -> Result<Self> {
-        if width == 0 || height == 0 || pixels.len() != width * height * 3 {
+        let needed = width.checked_mul(height).and_then(|n| n.checked_mul(3));
+        if width == 0 || height == 0 || needed != Some(pixels.len()) {
             return Err(EncoderError::Input(format!(
                 "an RGB image of {width}×{height} needs {} bytes (HWC u8), got {}",
-                width * height * 3,
+                needed.map_or_else(|| "more than usize::MAX".to_string(), |n| n.to_string()),
                 pixels.len()
             )));
         }
@@ -166,17 +172,27 @@ impl ImageProcessor {
                     ),
                     _ => return Err("`size` must give `height` and `width`".into()),
                 };
-            if width == 0 || height == 0 {
-                return Err(format!("`size` must be positive, is {width}×{height}"));
+            for (field, side) in [("size.height", height), ("size.width", width)] {
+                if side == 0 || side > MAX_IMAGE_SIDE {
+                    return Err(format!(
+                        "`{field}` is {side}; expected 1..={MAX_IMAGE_SIDE} pixels (224 for SigLIP, 518 for \
+                         Depth-Anything-V2)"
+                    ));
+                }
+            }
+            if let Some(m) = raw.ensure_multiple_of {
+                if m == 0 || m > MAX_IMAGE_SIDE {
+                    return Err(format!(
+                        "`ensure_multiple_of` is {m}; expected 1..={MAX_IMAGE_SIDE} pixels (14, the patch \
+                         size, for Depth-Anything-V2)"
+                    ));
+                }
             }
             Some(match (raw.keep_aspect_ratio, raw.ensure_multiple_of) {
                 (false, None) | (false, Some(1)) => ResizeRule::Fixed { width, height },
-                (keep_aspect_ratio, multiple) => ResizeRule::Dpt {
-                    width,
-                    height,
-                    keep_aspect_ratio,
-                    multiple: multiple.unwrap_or(1).max(1),
-                },
+                (keep_aspect_ratio, multiple) => {
+                    ResizeRule::Dpt { width, height, keep_aspect_ratio, multiple: multiple.unwrap_or(1) }
+                }
             })
         } else {
             None
@@ -185,7 +201,10 @@ impl ImageProcessor {
             let three = |v: Option<Vec<f64>>, name: &str| -> std::result::Result<[f32; 3], String> {
                 let v = v.ok_or_else(|| format!("`do_normalize` without `{name}`"))?;
                 match v.as_slice() {
-                    [a, b, c] => Ok([*a as f32, *b as f32, *c as f32]),
+                    [a, b, c] if v.iter().all(|x| (*x as f32).is_finite()) => {
+                        Ok([*a as f32, *b as f32, *c as f32])
+                    }
+                    [_, _, _] => Err(format!("`{name}` must hold finite values, is {v:?}")),
                     _ => Err(format!("`{name}` must hold 3 values (RGB), holds {}", v.len())),
                 }
             };
@@ -197,6 +216,12 @@ impl ImageProcessor {
         } else {
             None
         };
+        if raw.do_rescale && !(raw.rescale_factor.is_finite() && raw.rescale_factor > 0.0) {
+            return Err(format!(
+                "`rescale_factor` is {}; expected a positive factor (1/255 = 0.00392156862745098)",
+                raw.rescale_factor
+            ));
+        }
         Ok(Self { resize, filter, rescale: raw.do_rescale.then_some(raw.rescale_factor), mean_std })
     }
 
@@ -258,7 +283,7 @@ impl ImageProcessor {
 /// transformers' `constrain_to_multiple_of` (no bounds), with Python's `round` (half to even);
 /// never below one multiple.
 fn constrain_to_multiple(value: f64, multiple: usize) -> usize {
-    let m = multiple as f64;
+    let m = multiple.max(1) as f64;
     ((value / m).round_ties_even() * m).max(m) as usize
 }
 
@@ -302,6 +327,30 @@ mod tests {
         .unwrap_err()
         .contains("image_mean"));
         assert!(ImageProcessor::parse("[]").unwrap_err().contains("not a processor config"));
+        // The DPT config with the fields of `extra` replaced.
+        let with = |extra: &str| {
+            let mut json: serde_json::Value = serde_json::from_str(dpt).unwrap();
+            let extra: serde_json::Value = serde_json::from_str(&format!("{{{extra}}}")).unwrap();
+            for (k, v) in extra.as_object().unwrap() {
+                json[k] = v.clone();
+            }
+            ImageProcessor::parse(&json.to_string())
+        };
+        assert_eq!(with(r#""ensure_multiple_of": 14"#).unwrap(), ImageProcessor::depth_anything(518));
+        for (extra, want) in [
+            (r#""size": {"height": 200000, "width": 518}"#, "`size.height` is 200000; expected 1..=4096"),
+            (r#""size": {"height": 518, "width": 0}"#, "`size.width` is 0; expected 1..=4096"),
+            (r#""ensure_multiple_of": 0"#, "`ensure_multiple_of` is 0; expected 1..=4096"),
+            (r#""ensure_multiple_of": 1000000"#, "`ensure_multiple_of` is 1000000"),
+            (r#""rescale_factor": -1"#, "`rescale_factor` is -1"),
+        ] {
+            let err = with(extra).unwrap_err();
+            assert!(err.contains(want), "{extra}: {err}");
+        }
+        assert_eq!(
+            with(r#""size": {"height": 4096, "width": 4096}"#).unwrap().output_size(4096, 4096),
+            (4102, 4102)
+        );
     }
 
     #[test]
@@ -314,5 +363,9 @@ mod tests {
         assert_eq!(&v.values[4..8], &[1.0; 4]);
         assert!((v.values[8] - (-0.6)).abs() < 1e-6);
         assert!(RgbImage::new(2, 2, vec![0; 5]).is_err());
+        assert!(RgbImage::new(usize::MAX, 2, vec![])
+            .unwrap_err()
+            .to_string()
+            .contains("more than usize::MAX"));
     }
 }

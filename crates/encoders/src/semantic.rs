@@ -8,7 +8,7 @@ use candle_transformers::models::siglip;
 
 use crate::error::{in_checkpoint, parse_file, EncoderError, Result};
 use crate::hub::{locate, ModelFiles};
-use crate::processor::{ImageProcessor, RgbImage};
+use crate::processor::{ImageProcessor, RgbImage, MAX_IMAGE_SIDE};
 use crate::weights::mmap_var_builder;
 
 /// The paper's semantic encoder.
@@ -42,14 +42,36 @@ pub fn parse_vision_config(text: &str) -> std::result::Result<siglip::VisionConf
     }
     let cfg: siglip::VisionConfig =
         serde_json::from_value(vision.clone()).map_err(|e| format!("vision config: {e}"))?;
+    check_vision_config(&cfg)?;
+    Ok(cfg)
+}
+
+/// The checks of [`parse_vision_config`]: every size the tower divides by, strides with or
+/// allocates from is in range.
+pub fn check_vision_config(cfg: &siglip::VisionConfig) -> std::result::Result<(), String> {
     crate::error::check_heads(cfg.hidden_size, cfg.num_attention_heads, "")?;
-    if cfg.patch_size == 0 || !cfg.image_size.is_multiple_of(cfg.patch_size) {
+    crate::error::check_positive(cfg.intermediate_size, "intermediate_size", "4304 for SO400M")?;
+    crate::error::check_positive(cfg.num_hidden_layers, "num_hidden_layers", "27 for SO400M")?;
+    crate::error::check_eps(cfg.layer_norm_eps, "layer_norm_eps")?;
+    if cfg.num_channels != 3 {
+        return Err(format!("`num_channels` is {}; expected 3 (RGB images)", cfg.num_channels));
+    }
+    if cfg.patch_size == 0 {
+        return Err("`patch_size` is 0; expected a positive patch size (14 for SO400M)".into());
+    }
+    if cfg.image_size == 0 || cfg.image_size > MAX_IMAGE_SIDE {
+        return Err(format!(
+            "`image_size` is {}; expected 1..={MAX_IMAGE_SIDE} pixels (224 for SO400M)",
+            cfg.image_size
+        ));
+    }
+    if !cfg.image_size.is_multiple_of(cfg.patch_size) {
         return Err(format!(
             "image_size {} is not a multiple of patch_size {}",
             cfg.image_size, cfg.patch_size
         ));
     }
-    Ok(cfg)
+    Ok(())
 }
 
 impl SemanticEncoder {
@@ -76,6 +98,7 @@ impl SemanticEncoder {
     /// vision-only ones saved by transformers 4) or the tower's tensors at the root (vision-only
     /// ones saved by transformers 5).
     pub fn new(config: siglip::VisionConfig, processor: ImageProcessor, vb: VarBuilder) -> Result<Self> {
+        check_vision_config(&config).map_err(|e| EncoderError::Checkpoint(format!("vision config: {e}")))?;
         let (device, dtype) = (vb.device().clone(), vb.dtype());
         let root =
             if vb.contains_tensor("vision_model.post_layernorm.weight") { vb.pp("vision_model") } else { vb };

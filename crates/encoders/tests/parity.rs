@@ -265,3 +265,236 @@ fn the_released_configs_parse_to_the_released_architectures() {
         assert_eq!(parsed, released, "{file}");
     }
 }
+
+/// A copy of fixture `dir` in a fresh temporary directory, with the JSON of `file` changed by
+/// `edit`.
+fn mutated(dir: &str, file: &str, tag: &str, edit: impl FnOnce(&mut serde_json::Value)) -> PathBuf {
+    let to = std::env::temp_dir().join(format!("gaussvla-bad-{tag}-{}", std::process::id()));
+    if to.exists() {
+        std::fs::remove_dir_all(&to).unwrap();
+    }
+    copy_dir(&fixtures().join(dir), &to);
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(to.join(file)).unwrap()).unwrap();
+    edit(&mut json);
+    std::fs::write(to.join(file), json.to_string()).unwrap();
+    to
+}
+
+/// Loads the fixture `dir` with `file` edited and returns the error, which must name the file
+/// and hold each of `wants`.
+fn load_error(dir: &str, file: &str, tag: &str, edit: impl FnOnce(&mut serde_json::Value), wants: &[&str]) {
+    let path = mutated(dir, file, tag, edit);
+    let files = ModelFiles { name: tag.into(), dir: path.clone(), file: None };
+    let err = if dir.starts_with("depth") {
+        DepthEncoder::load(path.to_str().unwrap(), DType::F32, &Device::Cpu).err().map(|e| e.to_string())
+    } else if dir == "clip" {
+        LanguageEncoder::from_files(&files, DType::F32, &Device::Cpu).err().map(|e| e.to_string())
+    } else {
+        SemanticEncoder::from_files(&files, DType::F32, &Device::Cpu).err().map(|e| e.to_string())
+    };
+    std::fs::remove_dir_all(&path).unwrap();
+    let err = err.unwrap_or_else(|| panic!("{tag}: a bad {file} loaded"));
+    let named = path.join(file).display().to_string();
+    assert!(err.contains(&named), "{tag}: the error does not name {named}: {err}");
+    for want in wants {
+        assert!(err.contains(want), "{tag}: the error does not say {want:?}: {err}");
+    }
+}
+
+const DEPTH: &str = "depth-anything-v2-relative-hf";
+
+#[test]
+fn depth_configs_with_zero_patch_sizes_say_so() {
+    load_error(
+        DEPTH,
+        "config.json",
+        "patch0",
+        |c| {
+            c["patch_size"] = 0.into();
+            c["backbone_config"]["patch_size"] = 0.into();
+        },
+        &["`patch_size` is 0", "14 in the released models"],
+    );
+    load_error(
+        DEPTH,
+        "config.json",
+        "backbone-patch0",
+        |c| c["backbone_config"]["patch_size"] = 0.into(),
+        &["backbone_config.patch_size 0"],
+    );
+}
+
+#[test]
+fn depth_configs_with_bad_reassemble_factors_say_which() {
+    for (i, factor, tag) in [
+        (3, serde_json::json!(-0.5), "rf-negative"),
+        (3, serde_json::json!(1e-300), "rf-tiny"),
+        (3, serde_json::json!(0), "rf-zero"),
+        (0, serde_json::json!(2.5), "rf-fraction"),
+        (0, serde_json::json!(1000), "rf-huge"),
+    ] {
+        let field = format!("`reassemble_factors[{i}]` is {}", factor.as_f64().unwrap());
+        load_error(
+            DEPTH,
+            "config.json",
+            tag,
+            |c| c["reassemble_factors"][i] = factor,
+            &[&field, "expected a positive factor", "4, 2, 1, 0.5 in the released models"],
+        );
+    }
+}
+
+#[test]
+fn depth_configs_with_images_smaller_than_a_patch_or_huge_say_so() {
+    for (size, tag) in [(13, "img13"), (0, "img0"), (200_000, "img-huge")] {
+        let field = format!("`backbone_config.image_size` is {size}; expected 14..=4096");
+        load_error(
+            DEPTH,
+            "config.json",
+            tag,
+            |c| c["backbone_config"]["image_size"] = size.into(),
+            &[&field],
+        );
+    }
+}
+
+#[test]
+fn depth_configs_with_zero_or_mismatched_widths_say_which_field() {
+    type Edit = fn(&mut serde_json::Value);
+    let cases: [(&str, Edit, &str); 10] = [
+        ("neck0", |c| c["neck_hidden_sizes"][2] = 0.into(), "`neck_hidden_sizes[2]` is 0"),
+        (
+            "neck-len",
+            |c| {
+                c["neck_hidden_sizes"].as_array_mut().unwrap().pop();
+            },
+            "neck_hidden_sizes (3), reassemble_factors (4) and the backbone's out_indices (4)",
+        ),
+        ("fusion1", |c| c["fusion_hidden_size"] = 1.into(), "`fusion_hidden_size` is 1; expected at least 2"),
+        ("headh0", |c| c["head_hidden_size"] = 0.into(), "`head_hidden_size` is 0"),
+        ("hidden0", |c| c["backbone_config"]["hidden_size"] = 0.into(), "`backbone_config.hidden_size` is 0"),
+        (
+            "heads3",
+            |c| c["backbone_config"]["num_attention_heads"] = 3.into(),
+            "backbone_config.hidden_size 32 is not a multiple of backbone_config.num_attention_heads 3",
+        ),
+        (
+            "heads0",
+            |c| c["backbone_config"]["num_attention_heads"] = 0.into(),
+            "backbone_config.num_attention_heads 0",
+        ),
+        ("mlp", |c| c["backbone_config"]["mlp_ratio"] = (-1.0).into(), "`backbone_config.mlp_ratio` is -1"),
+        (
+            "eps",
+            |c| c["backbone_config"]["layer_norm_eps"] = 0.into(),
+            "`backbone_config.layer_norm_eps` is 0",
+        ),
+        (
+            "stage-range",
+            |c| c["backbone_config"]["out_indices"] = serde_json::json!([1, 2, 3, 5]),
+            "backbone stage 5 is outside layers 1..=4",
+        ),
+    ];
+    for (tag, edit, want) in cases {
+        load_error(DEPTH, "config.json", tag, edit, &[want]);
+    }
+}
+
+#[test]
+fn depth_processors_asking_for_huge_images_say_so() {
+    load_error(
+        DEPTH,
+        "preprocessor_config.json",
+        "pp-size",
+        |c| c["size"] = serde_json::json!({"height": 200_000, "width": 200_000}),
+        &["`size.height` is 200000; expected 1..=4096 pixels"],
+    );
+    load_error(
+        DEPTH,
+        "preprocessor_config.json",
+        "pp-multiple",
+        |c| c["ensure_multiple_of"] = 1_000_000_000u64.into(),
+        &["`ensure_multiple_of` is 1000000000; expected 1..=4096"],
+    );
+    load_error(
+        DEPTH,
+        "preprocessor_config.json",
+        "pp-multiple0",
+        |c| c["ensure_multiple_of"] = 0.into(),
+        &["`ensure_multiple_of` is 0"],
+    );
+}
+
+#[test]
+fn depth_pixels_smaller_than_a_patch_are_an_error() {
+    let encoder =
+        DepthEncoder::load(fixtures().join(DEPTH).to_str().unwrap(), DType::F32, &Device::Cpu).unwrap();
+    let tiny = Tensor::zeros((1, 3, 10, 10), DType::F32, &Device::Cpu).unwrap();
+    let err = encoder.forward(&tiny).err().unwrap().to_string();
+    assert!(err.contains("smaller than one 14×14 patch"), "{err}");
+}
+
+#[test]
+fn siglip_configs_with_zero_or_huge_sizes_say_which_field() {
+    type Edit = fn(&mut serde_json::Value);
+    let cases: [(&str, &str, Edit, &str); 7] = [
+        ("siglip", "sg-img0", |c| c["vision_config"]["image_size"] = 0.into(), "`image_size` is 0"),
+        ("siglip-vision", "sgv-img0", |c| c["image_size"] = 0.into(), "`image_size` is 0"),
+        (
+            "siglip-vision",
+            "sgv-img-huge",
+            |c| c["image_size"] = 200_000.into(),
+            "`image_size` is 200000; expected 1..=4096",
+        ),
+        ("siglip-vision", "sgv-patch0", |c| c["patch_size"] = 0.into(), "`patch_size` is 0"),
+        ("siglip-vision", "sgv-hidden0", |c| c["hidden_size"] = 0.into(), "`hidden_size` is 0"),
+        (
+            "siglip-vision",
+            "sgv-channels",
+            |c| c["num_channels"] = 4.into(),
+            "`num_channels` is 4; expected 3",
+        ),
+        ("siglip-vision", "sgv-mlp0", |c| c["intermediate_size"] = 0.into(), "`intermediate_size` is 0"),
+    ];
+    for (dir, tag, edit, want) in cases {
+        load_error(dir, "config.json", tag, edit, &[want]);
+    }
+    load_error(
+        "siglip",
+        "preprocessor_config.json",
+        "sg-pp-size",
+        |c| c["size"] = serde_json::json!({"height": 224, "width": 100_000}),
+        &["`size.width` is 100000"],
+    );
+}
+
+#[test]
+fn clip_configs_with_zero_or_huge_sizes_say_which_field() {
+    type Edit = fn(&mut serde_json::Value);
+    let cases: [(&str, Edit, &str); 8] = [
+        ("cl-vocab0", |c| c["text_config"]["vocab_size"] = 0.into(), "`vocab_size` is 0"),
+        (
+            "cl-pos0",
+            |c| c["text_config"]["max_position_embeddings"] = 0.into(),
+            "`max_position_embeddings` is 0; expected 2..=4096",
+        ),
+        (
+            "cl-pos-huge",
+            |c| c["text_config"]["max_position_embeddings"] = 1_000_000_000u64.into(),
+            "`max_position_embeddings` is 1000000000",
+        ),
+        ("cl-hidden0", |c| c["text_config"]["hidden_size"] = 0.into(), "`hidden_size` is 0"),
+        (
+            "cl-heads",
+            |c| c["text_config"]["num_attention_heads"] = 5.into(),
+            "hidden_size 32 is not a multiple of num_attention_heads 5",
+        ),
+        ("cl-mlp0", |c| c["text_config"]["intermediate_size"] = 0.into(), "`intermediate_size` is 0"),
+        ("cl-layers0", |c| c["text_config"]["num_hidden_layers"] = 0.into(), "`num_hidden_layers` is 0"),
+        ("cl-proj0", |c| c["projection_dim"] = 0.into(), "`projection_dim` is 0"),
+    ];
+    for (tag, edit, want) in cases {
+        load_error("clip", "config.json", tag, edit, &[want]);
+    }
+}

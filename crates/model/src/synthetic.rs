@@ -20,10 +20,21 @@ fn normal(n: usize, rng: &mut StdRng) -> Vec<f32> {
     (0..n).map(|_| StandardNormal.sample(rng)).collect()
 }
 
+/// Most values the largest synthetic input (`semantic`) may hold: 2^31 f32, 8 GiB.
+pub const MAX_SYNTHETIC_VALUES: usize = 1 << 31;
+
 /// Random inputs for `batch` samples, reproducible from `seed`.
 pub fn random_inputs(cfg: &GaussVlaConfig, batch: usize, seed: u64, device: &Device) -> Result<PolicyInputs> {
     let mut rng = StdRng::seed_from_u64(seed);
     let (t, m, p) = (cfg.t_obs, cfg.num_cameras, cfg.num_patches());
+    let semantic_values = [batch, t, m, p, cfg.d_sem].iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+    if semantic_values.is_none_or(|n| n > MAX_SYNTHETIC_VALUES) {
+        candle_core::bail!(
+            "synthetic inputs of batch {batch}: `semantic` ({batch}, {t}, {m}, {p}, {}) would hold more than \
+             2^31 values",
+            cfg.d_sem
+        );
+    }
     let semantic = Tensor::from_vec(
         normal(batch * t * m * p * cfg.d_sem, &mut rng),
         (batch, t, m, p, cfg.d_sem),
@@ -64,4 +75,22 @@ pub fn random_inputs(cfg: &GaussVlaConfig, batch: usize, seed: u64, device: &Dev
 pub fn random_normal(shape: &[usize], seed: u64, device: &Device) -> Result<Tensor> {
     let mut rng = StdRng::seed_from_u64(seed);
     Tensor::from_vec(normal(shape.iter().product(), &mut rng), shape, device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn inputs_too_large_to_hold_are_refused_not_allocated() {
+        let cfg = GaussVlaConfig::tiny();
+        assert!(random_inputs(&cfg, 2, 0, &Device::Cpu).is_ok());
+        for batch in [100_000_000, usize::MAX] {
+            let e = random_inputs(&cfg, batch, 0, &Device::Cpu).err().unwrap().to_string();
+            assert!(
+                e.contains(&format!("synthetic inputs of batch {batch}")) && e.contains("more than 2^31"),
+                "{e}"
+            );
+        }
+    }
 }

@@ -95,15 +95,20 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
     sorted[rank - 1]
 }
 
+/// Most windows [`LoadReport::windows`] divides a run into.
+pub const MAX_WINDOWS: usize = 10_000;
+
 impl LoadReport {
     /// The `q`-quantile of the latencies (nearest rank).
     pub fn percentile_ms(&self, q: f64) -> f64 {
         quantile(&self.latencies_ms, q)
     }
 
-    /// Percentiles per window of `width_s` seconds (windows without replies are left out).
+    /// Percentiles per window of `width_s` seconds (windows without replies are left out; at
+    /// most `MAX_WINDOWS` of them: a narrower width is widened to that count).
     pub fn windows(&self, width_s: f64) -> Vec<Window> {
-        let count = (self.wall_s / width_s).ceil().max(1.0) as usize;
+        let width_s = width_s.max(self.wall_s / MAX_WINDOWS as f64);
+        let count = ((self.wall_s / width_s).ceil() as usize).clamp(1, MAX_WINDOWS);
         let mut bins = vec![Vec::new(); count];
         for &(t, ms) in &self.timeline {
             bins[((t / width_s) as usize).min(count - 1)].push(ms);
@@ -314,4 +319,26 @@ pub fn run_blocking(spec: LoadSpec) -> Result<LoadReport, ServeError> {
         .build()
         .map_err(|e| ServeError(format!("tokio runtime: {e}")))?;
     Ok(runtime.block_on(run(spec)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn windows_are_bounded_in_number_whatever_the_width() {
+        let report = LoadReport {
+            timeline: vec![(0.5, 10.0), (1.5, 20.0), (2.5, 30.0), (59.0, 40.0)],
+            wall_s: 60.0,
+            ..LoadReport::default()
+        };
+        let w = report.windows(1.0);
+        assert_eq!(w.iter().map(|w| w.replies).collect::<Vec<_>>(), vec![1, 1, 1, 1]);
+        assert_eq!((w[0].end_s, w[3].end_s, w[3].p50_ms), (1.0, 60.0, 40.0));
+        // A width of 1e-300 s would ask for 6e301 bins: it is widened to MAX_WINDOWS of them.
+        let narrow = report.windows(1e-300);
+        assert_eq!(narrow.len(), 4);
+        assert!((narrow[3].end_s - 59.0).abs() <= 60.0 / MAX_WINDOWS as f64, "{narrow:?}");
+        assert_eq!(report.windows(1e9).iter().map(|w| w.replies).sum::<usize>(), 4);
+    }
 }

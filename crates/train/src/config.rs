@@ -171,7 +171,14 @@ impl TrainConfig {
         let file = path.display().to_string();
         let text = std::fs::read_to_string(path)
             .map_err(|e| ConfigError { file: file.clone(), message: e.to_string() })?;
-        Self::from_toml(&text, &file, path.parent().unwrap_or(Path::new(".")))
+        // Paths resolve against the config's directory made absolute, so that the copy a run
+        // saves beside its checkpoints still points at the same files from anywhere.
+        let dir = path.parent().unwrap_or(Path::new(""));
+        let base = match std::env::current_dir() {
+            Ok(cwd) if dir.is_relative() => cwd.join(dir),
+            _ => dir.to_path_buf(),
+        };
+        Self::from_toml(&text, &file, &base)
     }
 
     pub fn to_toml(&self) -> String {
@@ -216,6 +223,12 @@ impl TrainConfig {
         for (name, v) in positive {
             if !(v > 0.0 && v.is_finite()) {
                 return Err(format!("train.{name} = {v} must be positive"));
+            }
+        }
+        // Threads and batches in flight: far above what a machine has cores for.
+        for (name, v) in [("workers", t.workers), ("prefetch", t.prefetch)] {
+            if v > 256 {
+                return Err(format!("train.{name} = {v}: at most 256"));
             }
         }
         if !(t.weight_decay >= 0.0 && t.grad_clip >= 0.0) {
@@ -312,6 +325,9 @@ mod tests {
         let bad = MINIMAL.replacen("[data]", "[train]\nlr = -1.0\n[data]", 1);
         let e = TrainConfig::from_toml(&bad, "t.toml", Path::new(".")).unwrap_err().to_string();
         assert!(e.contains("train.lr = -1 must be positive"), "{e}");
+        let bad = MINIMAL.replacen("[data]", "[train]\nworkers = 100000\n[data]", 1);
+        let e = TrainConfig::from_toml(&bad, "t.toml", Path::new(".")).unwrap_err().to_string();
+        assert!(e.contains("train.workers = 100000: at most 256"), "{e}");
         let bad = MINIMAL.replacen("[data]", "[train]\nbatch = 3\n[data]", 1);
         let e = TrainConfig::from_toml(&bad, "t.toml", Path::new(".")).unwrap_err().to_string();
         assert!(e.contains("unknown field `batch`"), "{e}");

@@ -304,7 +304,13 @@ impl Trainer {
         let state = read_tensors(&path, device).map_err(to_candle)?;
         trainer.optimizer.import_state(&state, &path.display().to_string())?;
         if let Some(decay) = state.get("ema_decay") {
-            let decay = decay.to_vec1::<f64>()?[0];
+            let decay = match decay.flatten_all()?.to_vec1::<f64>()?[..] {
+                [d] if (0.0..1.0).contains(&d) => d,
+                ref other => candle_core::bail!(
+                    "{}: `ema_decay` should be one number in [0, 1), holds {other:?}",
+                    path.display()
+                ),
+            };
             let mut ema = Ema::new(decay, &trainer.weights()?)?;
             ema.import(&state, &path.display().to_string())?;
             trainer.ema = Some(ema);

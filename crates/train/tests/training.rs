@@ -153,11 +153,27 @@ fn a_resumed_run_repeats_the_uninterrupted_one_exactly() -> Result<()> {
     gaussvla_model::checkpoint::Checkpoint::load(&dir, &dev).expect("loadable model checkpoint");
     // A damaged training state is an error naming the file and tensor.
     let state = dir.join(gaussvla_train::TRAINING_STATE_FILE);
-    let mut tensors = candle_core::safetensors::load(&state, &dev)?;
+    let good = candle_core::safetensors::load(&state, &dev)?;
+    let mut tensors = good.clone();
     tensors.remove("m.velocity_head.weight");
     candle_core::safetensors::save(&tensors, &state)?;
     let err = Trainer::resume(&dir, opt, schedule, 2, 24, &dev).err().expect("should fail").to_string();
     assert!(err.contains("training_state.safetensors") && err.contains("m.velocity_head.weight"), "{err}");
+    // So is an EMA decay that is not one number in [0, 1).
+    for decay in [
+        Tensor::zeros(0, candle_core::DType::F64, &dev)?,
+        Tensor::new(&[0.9f64, 0.9], &dev)?,
+        Tensor::new(&[1.5f64], &dev)?,
+    ] {
+        let mut tensors = good.clone();
+        tensors.insert("ema_decay".into(), decay);
+        candle_core::safetensors::save(&tensors, &state)?;
+        let err = Trainer::resume(&dir, opt, schedule, 2, 24, &dev).err().expect("should fail").to_string();
+        assert!(
+            err.contains("training_state.safetensors: `ema_decay` should be one number in [0, 1)"),
+            "{err}"
+        );
+    }
     Ok(())
 }
 
