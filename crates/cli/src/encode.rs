@@ -83,9 +83,8 @@ pub fn parse_intrinsics(text: &str, width: usize, height: usize) -> Result<Mat3>
         [a, b, c, d, e, f, g, h, i] => [[*a, *b, *c], [*d, *e, *f], [*g, *h, *i]],
         _ => bail!("--intrinsics `{text}`: {} numbers; expected 4 (fx,fy,cx,cy) or 9", v.len()),
     };
-    if !(k[0][0] > 0.0 && k[1][1] > 0.0) || v.iter().any(|x| !x.is_finite()) {
-        bail!("--intrinsics `{text}`: focal lengths must be positive and every value finite");
-    }
+    gaussvla_data::camera::check_intrinsics(&format!("--intrinsics {text}"), &k, width, height)
+        .map_err(anyhow::Error::msg)?;
     Ok(k)
 }
 
@@ -159,4 +158,28 @@ pub fn run(args: EncodeArgs, device: &Device) -> Result<()> {
     names.sort();
     println!("wrote {}: {}", args.out.display(), names.join(", "));
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_intrinsics;
+
+    #[test]
+    fn intrinsics_options_are_those_of_a_camera() {
+        let k = parse_intrinsics("615.2,615.0,320.1,240.3", 640, 480).unwrap();
+        assert_eq!(k, [[615.2, 0.0, 320.1], [0.0, 615.0, 240.3], [0.0, 0.0, 1.0]]);
+        assert!((parse_intrinsics("fovy=45", 640, 480).unwrap()[1][1] - 579.4).abs() < 0.1);
+        for (text, expected) in [
+            ("-615,615,320,240", "focal lengths"),
+            ("615,0,320,0,615,240,0,0.5,1", "last row must be (0, 0, 1)"),
+            ("615,615,9000,240", "principal point"),
+            ("615,615,nan,240", "non-finite"),
+            ("615,615,320", "3 numbers; expected 4"),
+            ("fovy=180", "fovy must lie in (0, 180)"),
+        ] {
+            let e = parse_intrinsics(text, 640, 480).unwrap_err().to_string();
+            assert!(e.contains(&format!("--intrinsics {text}")) || e.contains(&format!("`{text}`")), "{e}");
+            assert!(e.contains(expected), "{text}: {e}");
+        }
+    }
 }

@@ -84,6 +84,31 @@ pub fn intrinsics_from_fovy(fovy_deg: f64, width: usize, height: usize) -> Mat3 
     [[f, 0.0, width as f64 / 2.0], [0.0, f, height as f64 / 2.0], [0.0, 0.0, 1.0]]
 }
 
+/// A pinhole K of a `width` × `height` image within physical ranges: finite, last row
+/// (0, 0, 1), focal lengths from 0.005 to 200 image sides (fields of view from about 180° down
+/// to 0.3°), skew below the focal length, principal point within one side of the image.
+pub fn check_intrinsics(key: &str, k: &Mat3, width: usize, height: usize) -> Result<(), String> {
+    let side = width.max(height).max(1) as f64;
+    let [[fx, skew, cx], [zero_x, fy, cy], last] = *k;
+    let problem = if k.iter().flatten().any(|v| !v.is_finite()) {
+        Some("it holds a non-finite value".to_string())
+    } else if zero_x != 0.0 || last != [0.0, 0.0, 1.0] {
+        Some("its last row must be (0, 0, 1) and K[1][0] zero".to_string())
+    } else if [fx, fy].iter().any(|&f| !(0.005 * side..=200.0 * side).contains(&f)) {
+        Some(format!("focal lengths {fx} and {fy} px must be within 0.005 … 200 × {side} px"))
+    } else if skew.abs() >= fx {
+        Some(format!("the skew {skew} must be smaller than fx = {fx}"))
+    } else if !(-side..=2.0 * side).contains(&cx) || !(-side..=2.0 * side).contains(&cy) {
+        Some(format!("the principal point ({cx}, {cy}) lies more than one side outside the image"))
+    } else {
+        None
+    };
+    match problem {
+        Some(p) => Err(format!("`{key}`: not a camera's intrinsics for a {width}×{height} image: {p}")),
+        None => Ok(()),
+    }
+}
+
 /// K of the image resized from `width` × `height` to `size` × `size`.
 pub fn resize_intrinsics(k: &Mat3, width: usize, height: usize, size: usize) -> Mat3 {
     let (sx, sy) = (size as f64 / width as f64, size as f64 / height as f64);
@@ -450,6 +475,29 @@ pub fn patch_centre_depth(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn intrinsics_outside_physical_ranges_are_refused() {
+        let k = intrinsics_from_fovy(60.0, 640, 480);
+        assert!(check_intrinsics("k", &k, 640, 480).is_ok());
+        let with = |f: &dyn Fn(&mut Mat3)| {
+            let mut bad = k;
+            f(&mut bad);
+            check_intrinsics("k", &bad, 640, 480).unwrap_err()
+        };
+        assert!(with(&|k| k[0][0] = f64::NAN).contains("non-finite"));
+        assert!(with(&|k| k[0][0] = -400.0).contains("focal lengths"));
+        assert!(with(&|k| k[1][1] = 1e38).contains("focal lengths"));
+        assert!(with(&|k| k[0][0] = 1.0).contains("within 0.005 … 200 × 640 px"));
+        assert!(with(&|k| k[2][2] = 0.0).contains("last row"));
+        assert!(with(&|k| k[1][0] = 3.0).contains("last row"));
+        assert!(with(&|k| k[0][1] = 1e4).contains("skew"));
+        assert!(with(&|k| k[0][2] = 5000.0).contains("principal point"));
+        assert!(with(&|k| k[1][2] = -700.0).contains("principal point"));
+        // Wide and narrow lenses within range pass.
+        assert!(check_intrinsics("k", &intrinsics_from_fovy(170.0, 640, 480), 640, 480).is_ok());
+        assert!(check_intrinsics("k", &intrinsics_from_fovy(1.0, 640, 480), 640, 480).is_ok());
+    }
 
     fn project(k: &Mat3, p: [f64; 3]) -> (f64, f64) {
         let q: Vec<f64> = (0..3).map(|i| (0..3).map(|j| k[i][j] * p[j]).sum()).collect();

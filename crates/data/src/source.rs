@@ -15,8 +15,8 @@ use image::{ImageBuffer, Luma};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{
-    decode_depth, decode_rgb, intrinsics_from_fovy, pose_problem, prepare_rgb, sample_patch_depth,
-    CameraSpec, IntrinsicsSource, Mat3, PoseSource, TrainedCamera, TrainedCameras,
+    check_intrinsics, decode_depth, decode_rgb, intrinsics_from_fovy, pose_problem, prepare_rgb,
+    sample_patch_depth, CameraSpec, IntrinsicsSource, Mat3, PoseSource, TrainedCamera, TrainedCameras,
 };
 use crate::chunks::{ChunkPlan, Episode};
 use crate::error::{DataError, Result};
@@ -584,7 +584,11 @@ fn load_camera(
     let to_model = |k: &Mat3| cam.model_intrinsics(k, width, height, shape.image_size);
     let intrinsics = match cam.intrinsics_source(&what).map_err(config_err)? {
         IntrinsicsSource::Fovy(f) => vec![to_model(&intrinsics_from_fovy(f, width, height))],
-        IntrinsicsSource::Fixed(k) => vec![to_model(&k)],
+        IntrinsicsSource::Fixed(k) => {
+            check_intrinsics("intrinsics", &k, width, height)
+                .map_err(|e| config_err(format!("{what}: {e}")))?;
+            vec![to_model(&k)]
+        }
         IntrinsicsSource::Feature(name) => {
             let f = dataset.feature(&name)?;
             if f.width() != 9 {
@@ -596,13 +600,15 @@ fn load_camera(
             let values = dataset.read_feature(&name)?;
             values
                 .chunks(9)
-                .map(|k| {
-                    to_model(
-                        &[[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]
-                            .map(|r| r.map(f64::from)),
-                    )
+                .enumerate()
+                .map(|(frame, k)| {
+                    let k = [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]
+                        .map(|r| r.map(f64::from));
+                    check_intrinsics(&name, &k, width, height)
+                        .map_err(|e| stats_err(format!("{what}, frame {frame}: {e}")))?;
+                    Ok(to_model(&k))
                 })
-                .collect()
+                .collect::<Result<_>>()?
         }
     };
     for (i, k) in intrinsics.iter().enumerate() {

@@ -239,6 +239,23 @@ fn bad_images_and_configs_are_named() {
         "{e}"
     );
 
+    // Fixed intrinsics are those of a camera: positive focal lengths, last row (0, 0, 1).
+    let mut s = spec(root.clone());
+    s.cameras[1].fovy_deg = None;
+    s.cameras[1].intrinsics = Some([[-40.0, 0.0, 28.0], [0.0, 40.0, 28.0], [0.0, 0.0, 1.0]]);
+    let e = SampleSource::open(&s, shape()).err().unwrap().to_string();
+    assert!(
+        e.contains("data.cameras[1]")
+            && e.contains("`intrinsics`: not a camera's intrinsics")
+            && e.contains("focal lengths"),
+        "{e}"
+    );
+    s.cameras[1].intrinsics = Some([[40.0, 0.0, 28.0], [0.0, 40.0, 28.0], [0.0, 0.5, 1.0]]);
+    let e = SampleSource::open(&s, shape()).err().unwrap().to_string();
+    assert!(e.contains("its last row must be (0, 0, 1)"), "{e}");
+    s.cameras[1].intrinsics = Some([[40.0, 0.0, 28.0], [0.0, 40.0, 28.0], [0.0, 0.0, 1.0]]);
+    assert!(SampleSource::open(&s, shape()).is_ok());
+
     let mut s = spec(root.clone());
     s.cameras[0].depth = Some(CAMERAS[1].into());
     let e = SampleSource::open(&s, shape()).err().unwrap().to_string();

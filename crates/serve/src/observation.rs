@@ -15,8 +15,8 @@ use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 
 use gaussvla_data::camera::{
-    depth_map, intrinsics_from_fovy, pose_problem, prepare_rgb, sample_patch_depth, CameraSpec,
-    IntrinsicsSource, Mat3, PoseSource, TrainedCameras,
+    check_intrinsics, depth_map, intrinsics_from_fovy, pose_problem, prepare_rgb, sample_patch_depth,
+    CameraSpec, IntrinsicsSource, Mat3, PoseSource, TrainedCameras,
 };
 use gaussvla_data::language::hashed_text_embedding;
 use gaussvla_data::source::{SampleShape, SemanticKind};
@@ -581,31 +581,6 @@ fn check_prompt(text: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// A pinhole K of a `width` × `height` image within physical ranges: finite, last row
-/// (0, 0, 1), focal lengths from 0.005 to 200 image sides (fields of view from about 180° down
-/// to 0.3°), skew below the focal length, principal point within one side of the image.
-pub fn check_intrinsics(key: &str, k: &Mat3, width: usize, height: usize) -> Result<(), String> {
-    let side = width.max(height).max(1) as f64;
-    let [[fx, skew, cx], [zero_x, fy, cy], last] = *k;
-    let problem = if k.iter().flatten().any(|v| !v.is_finite()) {
-        Some("it holds a non-finite value".to_string())
-    } else if zero_x != 0.0 || last != [0.0, 0.0, 1.0] {
-        Some("its last row must be (0, 0, 1) and K[1][0] zero".to_string())
-    } else if [fx, fy].iter().any(|&f| !(0.005 * side..=200.0 * side).contains(&f)) {
-        Some(format!("focal lengths {fx} and {fy} px must be within 0.005 … 200 × {side} px"))
-    } else if skew.abs() >= fx {
-        Some(format!("the skew {skew} must be smaller than fx = {fx}"))
-    } else if !(-side..=2.0 * side).contains(&cx) || !(-side..=2.0 * side).contains(&cy) {
-        Some(format!("the principal point ({cx}, {cy}) lies more than one side outside the image"))
-    } else {
-        None
-    };
-    match problem {
-        Some(p) => Err(format!("`{key}`: not a camera's intrinsics for a {width}×{height} image: {p}")),
-        None => Ok(()),
-    }
-}
-
 /// A camera-to-world pose: float (4, 4) or (16,), checked by [`pose_problem`].
 fn camera_pose(key: &str, a: &NdArray) -> Result<Vec<f32>, String> {
     if !a.dtype.is_float() || !(a.shape == [4, 4] || a.shape == [16]) {
@@ -779,29 +754,6 @@ mod tests {
         assert_eq!(cache.bytes, before);
         assert!(check_prompt(&"é".repeat(MAX_PROMPT_BYTES / 2)).is_ok());
         assert!(check_prompt(&"é".repeat(MAX_PROMPT_BYTES / 2 + 1)).unwrap_err().contains("2050 bytes"));
-    }
-
-    #[test]
-    fn intrinsics_outside_physical_ranges_are_refused() {
-        let k = intrinsics_from_fovy(60.0, 640, 480);
-        assert!(check_intrinsics("k", &k, 640, 480).is_ok());
-        let with = |f: &dyn Fn(&mut Mat3)| {
-            let mut bad = k;
-            f(&mut bad);
-            check_intrinsics("k", &bad, 640, 480).unwrap_err()
-        };
-        assert!(with(&|k| k[0][0] = f64::NAN).contains("non-finite"));
-        assert!(with(&|k| k[0][0] = -400.0).contains("focal lengths"));
-        assert!(with(&|k| k[1][1] = 1e38).contains("focal lengths"));
-        assert!(with(&|k| k[0][0] = 1.0).contains("within 0.005 … 200 × 640 px"));
-        assert!(with(&|k| k[2][2] = 0.0).contains("last row"));
-        assert!(with(&|k| k[1][0] = 3.0).contains("last row"));
-        assert!(with(&|k| k[0][1] = 1e4).contains("skew"));
-        assert!(with(&|k| k[0][2] = 5000.0).contains("principal point"));
-        assert!(with(&|k| k[1][2] = -700.0).contains("principal point"));
-        // Wide and narrow lenses within range pass.
-        assert!(check_intrinsics("k", &intrinsics_from_fovy(170.0, 640, 480), 640, 480).is_ok());
-        assert!(check_intrinsics("k", &intrinsics_from_fovy(1.0, 640, 480), 640, 480).is_ok());
     }
 
     fn world_shape() -> SampleShape {
