@@ -96,8 +96,8 @@ impl EncoderOverrides {
 
 #[derive(clap::Args)]
 struct Limits {
-    /// Largest request frame, in MiB.
-    #[arg(long, default_value_t = 16.0)]
+    /// Largest request frame, in MiB (at most 4096).
+    #[arg(long, default_value_t = 16.0, value_parser = mebibytes)]
     max_message_mb: f64,
     /// Most requests answered by one forward pass.
     #[arg(long, default_value_t = 8)]
@@ -111,7 +111,6 @@ struct Limits {
 
 impl Limits {
     fn config(&self, log_connections: bool, api_key: Option<String>) -> Result<ServerConfig> {
-        anyhow::ensure!(self.max_message_mb > 0.0, "--max-message-mb must be positive");
         anyhow::ensure!(self.max_batch >= 1, "--max-batch must be at least 1");
         Ok(ServerConfig {
             max_message_bytes: (self.max_message_mb * 1048576.0) as usize,
@@ -133,6 +132,16 @@ fn seconds(text: &str) -> std::result::Result<f64, String> {
         Ok(s)
     } else {
         Err(format!("{text} s: expected a positive number of seconds, at most a year"))
+    }
+}
+
+/// A size option in MiB: finite, positive and at most 4 GiB (a request frame past that is no
+/// observation).
+fn mebibytes(text: &str) -> std::result::Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(mb) if mb.is_finite() && mb > 0.0 && mb <= 4096.0 => Ok(mb),
+        Ok(_) => Err(format!("{text} MiB: expected a positive size, at most 4096 MiB")),
+        Err(e) => Err(e.to_string()),
     }
 }
 

@@ -400,6 +400,13 @@ fn generate_then_train_the_example_config_and_resume() {
             "{e}"
         );
     }
+    for value in ["inf", "nan", "0", "5000"] {
+        let e = fails(&gaussvla(&["serve", "--checkpoint", run, &format!("--max-message-mb={value}")]));
+        assert!(
+            e.contains("'--max-message-mb <") && e.contains("expected a positive size, at most 4096 MiB"),
+            "{e}"
+        );
+    }
     let e = fails(&gaussvla(&["loadtest", "--checkpoint", run, "--image-size", "100000"]));
     assert!(e.contains("--image-size 100000: expected 1 to 8192 pixels"), "{e}");
 }

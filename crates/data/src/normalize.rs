@@ -65,12 +65,33 @@ impl FeatureStats {
                     format!("`{feature}.{name}` has {} values, `{feature}.mean` has {d}", v.len()),
                 ));
             }
-            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-                return Err(stats_err(file, format!("`{feature}.{name}[{i}]` is not finite")));
+            // Finite as the f32 the normaliser computes with, not only as f64.
+            if let Some(i) = v.iter().position(|x| !(*x as f32).is_finite()) {
+                return Err(stats_err(
+                    file,
+                    format!("`{feature}.{name}[{i}]` = {:e} is not a finite f32", v[i]),
+                ));
             }
         }
         if let Some(i) = self.std.iter().position(|s| *s < 0.0) {
             return Err(stats_err(file, format!("`{feature}.std[{i}]` is negative")));
+        }
+        // A range the wrong way round would flip the sign of that dimension.
+        let ranges = [
+            ("min", "max", Some(&self.min), Some(&self.max)),
+            ("q01", "q99", self.q01.as_ref(), self.q99.as_ref()),
+        ];
+        for (lo_name, hi_name, lo, hi) in ranges {
+            let (Some(lo), Some(hi)) = (lo, hi) else { continue };
+            if let Some(i) = lo.iter().zip(hi).position(|(l, h)| l > h) {
+                return Err(stats_err(
+                    file,
+                    format!(
+                        "`{feature}.{lo_name}[{i}]` = {} is above `{feature}.{hi_name}[{i}]` = {}",
+                        lo[i], hi[i]
+                    ),
+                ));
+            }
         }
         Ok(())
     }
@@ -487,6 +508,21 @@ mod tests {
         assert!(e.contains("meta/stats.json") && e.contains("`observation.state.std` has 1 values"), "{e}");
         let e = FeatureStats::from_lerobot(&json, "observation.velocity", "meta/stats.json").unwrap_err();
         assert!(e.to_string().contains("no statistics for feature `observation.velocity`"));
+        // Ranges the wrong way round, and values no f32 holds.
+        let bad = |edit: &str| {
+            let text =
+                format!(r#"{{"a": {{"mean": [0.0], "std": [1.0], "min": [-1], "max": [1], {edit}}}}}"#);
+            let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+            FeatureStats::from_lerobot(&json, "a", "stats.json").unwrap_err().to_string()
+        };
+        let e = bad(r#""q01": [0.5], "q99": [-0.5]"#);
+        assert!(e.contains("`a.q01[0]` = 0.5 is above `a.q99[0]` = -0.5"), "{e}");
+        let json: serde_json::Value =
+            serde_json::from_str(r#"{"a": {"mean": [0.0], "std": [1.0], "min": [2], "max": [1]}}"#).unwrap();
+        let e = FeatureStats::from_lerobot(&json, "a", "stats.json").unwrap_err().to_string();
+        assert!(e.contains("`a.min[0]` = 2 is above `a.max[0]` = 1"), "{e}");
+        let e = bad(r#""q01": [-1e39], "q99": [1]"#);
+        assert!(e.contains("`a.q01[0]` = -1e39 is not a finite f32"), "{e}");
     }
 
     #[test]

@@ -255,9 +255,14 @@ fn inference_loop(
 
 async fn accept_loop(listener: TcpListener, shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
     let mut tasks = tokio::task::JoinSet::new();
+    // Sockets held at once, clients and those still sending their request head: beyond it a
+    // new socket is closed at once, so that idle sockets cannot exhaust the file descriptors.
+    let max_sockets = 2 * shared.config.max_connections.max(1) + 16;
+    let mut accept_error_logged: Option<std::time::Instant> = None;
     loop {
         tokio::select! {
             accepted = listener.accept() => match accepted {
+                Ok((stream, _)) if tasks.len() >= max_sockets => drop(stream),
                 Ok((stream, peer)) => {
                     let _ = stream.set_nodelay(true);
                     if let Some(bytes) = shared.config.send_buffer_bytes {
@@ -266,7 +271,11 @@ async fn accept_loop(listener: TcpListener, shared: Arc<Shared>, mut stop: watch
                     tasks.spawn(connection(stream, peer, shared.clone(), stop.clone()));
                 }
                 Err(e) => {
-                    eprintln!("serve: accept failed: {e}");
+                    // Once a minute at most: under descriptor exhaustion this repeats every 50 ms.
+                    if accept_error_logged.is_none_or(|t| t.elapsed() > Duration::from_secs(60)) {
+                        eprintln!("serve: accept failed: {e} (repeats are not logged for a minute)");
+                        accept_error_logged = Some(std::time::Instant::now());
+                    }
                     tokio::time::sleep(Duration::from_millis(50)).await;
                 }
             },
@@ -283,6 +292,9 @@ async fn stopped(stop: &mut watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await.map(|_| ());
 }
 
+/// Largest HTTP request head read.
+const MAX_HEAD_BYTES: usize = 16 << 10;
+
 /// The HTTP request head and any bytes read past it.
 async fn read_request_head(stream: &mut TcpStream) -> std::io::Result<(Vec<u8>, Vec<u8>)> {
     let mut buf = Vec::with_capacity(1024);
@@ -292,15 +304,31 @@ async fn read_request_head(stream: &mut TcpStream) -> std::io::Result<(Vec<u8>, 
         if n == 0 {
             return Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, "closed before the request"));
         }
+        let scanned = buf.len().saturating_sub(3);
         buf.extend_from_slice(&chunk[..n]);
-        if let Some(end) = buf.windows(4).position(|w| w == b"\r\n\r\n") {
-            let rest = buf.split_off(end + 4);
-            return Ok((buf, rest));
+        match head_end(&buf, scanned) {
+            Some(end) if end <= MAX_HEAD_BYTES => {
+                let rest = buf.split_off(end);
+                return Ok((buf, rest));
+            }
+            _ => {}
         }
-        if buf.len() > 16 << 10 {
+        if buf.len() > MAX_HEAD_BYTES {
             return Err(std::io::Error::new(std::io::ErrorKind::InvalidData, "request head over 16 KiB"));
         }
     }
+}
+
+/// Where the head ends (past its blank line) from byte `from` on: lines end in CRLF or, as
+/// httparse also accepts and `printf … | nc` health checks send, a bare LF.
+fn head_end(buf: &[u8], from: usize) -> Option<usize> {
+    (from..buf.len()).find_map(|i| {
+        let tail = &buf[i..];
+        [&b"\r\n\r\n"[..], b"\n\r\n", b"\n\n"]
+            .iter()
+            .find(|end| tail.starts_with(end))
+            .map(|end| i + end.len())
+    })
 }
 
 async fn http_reply(stream: &mut TcpStream, status: &str, body: &str) {
@@ -345,10 +373,29 @@ fn authorized(header: Option<&str>, key: &str) -> bool {
 fn parse_head(head: &[u8], api_key: Option<&str>) -> Upgrade {
     let mut headers = [httparse::EMPTY_HEADER; 64];
     let mut req = httparse::Request::new(&mut headers);
-    if !matches!(req.parse(head), Ok(httparse::Status::Complete(_))) {
-        return Upgrade::Refuse { status: "400 Bad Request", body: "malformed HTTP request\n".into() };
+    match req.parse(head) {
+        Ok(httparse::Status::Complete(_)) => {}
+        Err(httparse::Error::TooManyHeaders) => {
+            return Upgrade::Refuse {
+                status: "431 Request Header Fields Too Large",
+                body: "more than 64 headers\n".into(),
+            }
+        }
+        Ok(httparse::Status::Partial) => {
+            return Upgrade::Refuse {
+                status: "400 Bad Request",
+                body: "malformed HTTP request: incomplete head\n".into(),
+            }
+        }
+        Err(e) => {
+            return Upgrade::Refuse {
+                status: "400 Bad Request",
+                body: format!("malformed HTTP request: {e}\n"),
+            }
+        }
     }
-    let path = req.path.unwrap_or("/");
+    // The query string, if any, does not choose the endpoint.
+    let path = req.path.unwrap_or("/").split('?').next().unwrap_or("/");
     if req.method != Some("GET") {
         return Upgrade::Refuse { status: "405 Method Not Allowed", body: "only GET\n".into() };
     }
@@ -394,13 +441,20 @@ async fn connection(
     stop: watch::Receiver<bool>,
 ) {
     let cfg = &shared.config;
-    let head = match tokio::time::timeout(cfg.handshake_timeout, read_request_head(&mut stream)).await {
-        Ok(Ok((head, rest))) => Some((head, rest)),
-        Ok(Err(_)) | Err(_) => None,
-    };
-    let Some((head, rest)) = head else {
-        http_reply(&mut stream, "408 Request Timeout", "no complete HTTP request\n").await;
-        return;
+    let (head, rest) = match tokio::time::timeout(cfg.handshake_timeout, read_request_head(&mut stream)).await
+    {
+        Ok(Ok(head_and_rest)) => head_and_rest,
+        Ok(Err(e)) if e.kind() == std::io::ErrorKind::InvalidData => {
+            return http_reply(
+                &mut stream,
+                "431 Request Header Fields Too Large",
+                "request head over 16 KiB\n",
+            )
+            .await;
+        }
+        Ok(Err(_)) | Err(_) => {
+            return http_reply(&mut stream, "408 Request Timeout", "no complete HTTP request\n").await;
+        }
     };
     let accept_key = match parse_head(&head, cfg.api_key.as_deref()) {
         Upgrade::Health => return http_reply(&mut stream, "200 OK", "OK\n").await,
@@ -441,7 +495,7 @@ async fn connection(
     let ws_config = WebSocketConfig::default()
         .max_message_size(Some(cfg.max_message_bytes))
         .max_frame_size(Some(cfg.max_message_bytes))
-        .max_write_buffer_size(4 * cfg.max_message_bytes.max(1 << 20));
+        .max_write_buffer_size(cfg.max_message_bytes.max(1 << 20).saturating_mul(4));
     let ws = WebSocketStream::from_partially_read(stream, rest, Role::Server, Some(ws_config)).await;
     shared.stats.connections.fetch_add(1, Ordering::Relaxed);
     shared.stats.open_connections.fetch_add(1, Ordering::Relaxed);

@@ -498,6 +498,40 @@ fn health_and_plain_http_answers() {
     assert!(plain.starts_with("HTTP/1.1 426") && plain.contains("openpi-client"), "{plain}");
     assert!(get("POST / HTTP/1.1\r\nHost: x\r\n\r\n").starts_with("HTTP/1.1 405"));
     assert!(get("\x16\x03\x01garbage\r\n\r\n").starts_with("HTTP/1.1 400"));
+    // Bare-LF heads (`printf … | nc`), query strings, oversized heads and too many headers.
+    let started = std::time::Instant::now();
+    assert!(get("GET /healthz HTTP/1.1\nHost: x\n\n").starts_with("HTTP/1.1 200 OK"));
+    assert!(started.elapsed() < Duration::from_secs(5), "answered at once, not after the handshake timeout");
+    assert!(get("GET /healthz?probe=1 HTTP/1.1\r\n\r\n").starts_with("HTTP/1.1 200 OK"));
+    assert!(get("GET /metrics?x=1 HTTP/1.1\r\n\r\n").contains("gaussvla_"));
+    let long = format!("GET / HTTP/1.1\r\nX-Long: {}\r\n\r\n", "a".repeat(16 << 10));
+    let reply = get(&long);
+    assert!(reply.starts_with("HTTP/1.1 431"), "{reply}");
+    let many: String = (0..70).map(|i| format!("X-{i}: y\r\n")).collect();
+    let reply = get(&format!("GET / HTTP/1.1\r\n{many}\r\n"));
+    assert!(reply.starts_with("HTTP/1.1 431") && reply.contains("more than 64 headers"), "{reply}");
+    handle.shutdown().unwrap();
+}
+
+#[test]
+fn idle_sockets_are_bounded_and_the_server_recovers() {
+    // max_connections 1: at most 2·1 + 16 = 18 sockets are held; the next one is closed at once.
+    let handle = server(ServerConfig { max_connections: 1, ..Default::default() });
+    let idle: Vec<_> = (0..18).map(|_| std::net::TcpStream::connect(handle.addr).unwrap()).collect();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut extra = std::net::TcpStream::connect(handle.addr).unwrap();
+    extra.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let _ = extra.write_all(b"GET /healthz HTTP/1.1\r\n\r\n");
+    let mut reply = Vec::new();
+    let read = extra.read_to_end(&mut reply);
+    assert!(read.is_err() || reply.is_empty(), "closed without an answer: {read:?} {reply:?}");
+    drop(idle);
+    std::thread::sleep(Duration::from_millis(300));
+    let mut s = std::net::TcpStream::connect(handle.addr).unwrap();
+    s.write_all(b"GET /healthz HTTP/1.1\r\n\r\n").unwrap();
+    let mut reply = String::new();
+    s.read_to_string(&mut reply).unwrap();
+    assert!(reply.starts_with("HTTP/1.1 200 OK"), "{reply}");
     handle.shutdown().unwrap();
 }
 
