@@ -81,7 +81,16 @@ pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, ServeError> {
     if latest.is_file() {
         let name =
             std::fs::read_to_string(&latest).map_err(|e| ServeError(format!("{}: {e}", latest.display())))?;
-        let dir = path.join("checkpoints").join(name.trim());
+        let name = name.trim();
+        // One directory name under checkpoints/: not a path that leads elsewhere.
+        let mut parts = Path::new(name).components();
+        if !matches!((parts.next(), parts.next()), (Some(std::path::Component::Normal(_)), None)) {
+            return Err(ServeError(format!(
+                "{}: `{name}` is not the name of a checkpoint directory under checkpoints/",
+                latest.display()
+            )));
+        }
+        let dir = path.join("checkpoints").join(name);
         if dir.join(CONFIG_FILE).is_file() {
             return Ok(dir);
         }

@@ -894,3 +894,17 @@ fn robot_client_drives_a_fake_lerobot_robot() {
     assert!(report["faults"]["server_disconnects"].as_u64().unwrap() >= 1);
     handle.shutdown().unwrap();
 }
+
+#[test]
+fn latest_names_a_checkpoint_of_its_own_run_only() {
+    let (run, _) = trained_run();
+    let dir = std::env::temp_dir().join(format!("gaussvla-serve-latest-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let elsewhere = resolve_checkpoint(&run).unwrap();
+    for name in [elsewhere.display().to_string(), "../other/step-0000001".into(), "".into(), "a/b".into()] {
+        std::fs::write(dir.join("latest"), &name).unwrap();
+        let e = resolve_checkpoint(&dir).unwrap_err().to_string();
+        assert!(e.contains("is not the name of a checkpoint directory under checkpoints/"), "{name}: {e}");
+    }
+}
