@@ -571,7 +571,7 @@ fn readable(v: f32) -> String {
 }
 
 /// An instruction the server accepts: at most [`MAX_PROMPT_BYTES`].
-fn check_prompt(text: &str) -> Result<(), String> {
+pub(crate) fn check_prompt(text: &str) -> Result<(), String> {
     if text.len() > MAX_PROMPT_BYTES {
         return Err(format!(
             "the instruction is {} bytes long; at most {MAX_PROMPT_BYTES} are accepted (CLIP reads 77 tokens)",

@@ -194,6 +194,10 @@ impl ServedPolicy {
             }),
             None => None,
         };
+        if let Some(prompt) = &default_prompt {
+            crate::observation::check_prompt(prompt)
+                .map_err(|e| ServeError(format!("the default prompt: {e}")))?;
+        }
         let observation =
             ObservationSpec::new(train.data.cameras.clone(), shape, semantic, default_prompt, frozen)
                 .and_then(|spec| spec.with_state(state))

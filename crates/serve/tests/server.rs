@@ -908,3 +908,10 @@ fn latest_names_a_checkpoint_of_its_own_run_only() {
         assert!(e.contains("is not the name of a checkpoint directory under checkpoints/"), "{name}: {e}");
     }
 }
+
+#[test]
+fn an_overlong_default_prompt_is_blamed_on_itself() {
+    let (run, _) = trained_run();
+    let e = ServedPolicy::load(&run, 0, Some("x".repeat(5000))).err().unwrap().to_string();
+    assert!(e.starts_with("the default prompt: ") && !e.contains("train_config.toml"), "{e}");
+}
