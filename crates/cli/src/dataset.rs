@@ -62,7 +62,12 @@ pub fn check(path: &Path) -> Result<String> {
     // (dtype, features checked, what each check covered)
     let mut checked = [
         ("image", 0, info.total_frames, "frames: headers decodable"),
-        ("video", 0, ds.episodes.episodes().len(), "episodes decode at their last frame"),
+        (
+            "video",
+            0,
+            ds.episodes.episodes().len(),
+            "episodes decode at their last frame, every frame's timestamp checked",
+        ),
     ];
     for (name, f) in info.features.iter().filter(|(_, f)| f.is_visual()) {
         gaussvla_data::source::check_visual(&ds, name)?;

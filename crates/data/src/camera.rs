@@ -305,9 +305,24 @@ pub fn prepare_rgb(mut img: RgbImage, flip: Flip, size: usize) -> PreparedImage 
     PreparedImage { pixels, stored_size }
 }
 
+/// The farthest depth, in metres, a depth map may hold: past any distance a robot's camera
+/// measures. Depth beyond it is a unit error (millimetres read as metres: a `depth_scale` left at
+/// 1.0) or corruption; training refuses it in the patch depths it samples, and the server in
+/// every pixel of a request.
+pub const MAX_DEPTH_M: f32 = 1000.0;
+
+/// A depth map in metres.
+pub type DepthImage = ImageBuffer<Luma<f32>, Vec<f32>>;
+
 /// Decodes a depth map (8- or 16-bit grey PNG or TIFF, or float TIFF) into metres with `scale`
 /// per stored unit.
 pub fn decode_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, Vec<f32>>, String> {
+    decode_depth_units(bytes, scale).map(|(depth, _)| depth)
+}
+
+/// [`decode_depth`], and whether the stored samples were integers (units that `scale` turns
+/// into metres, e.g. 16-bit millimetres) rather than floats.
+pub fn decode_depth_units(bytes: &[u8], scale: f64) -> Result<(DepthImage, bool), String> {
     if is_tiff(bytes) {
         return decode_tiff_depth(bytes, scale);
     }
@@ -323,7 +338,30 @@ pub fn decode_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, V
             ))
         }
     };
-    depth_map(w, h, values)
+    Ok((depth_map(w, h, values)?, true))
+}
+
+/// Checks depths in metres (the patch depths sampled from a depth map) against the physical
+/// range 0 … [`MAX_DEPTH_M`]. `integer` says whether the map stored integer units, which `scale`
+/// (the camera's `depth_scale`) turned into metres: a 16-bit millimetre map read with the
+/// default scale of 1.0 gives depths of hundreds to thousands of metres, and the error says so.
+pub fn check_depth_range(depths: &[f32], integer: bool, scale: f64) -> Result<(), String> {
+    let Some((i, d)) = depths.iter().enumerate().find(|(_, d)| !(0.0..=MAX_DEPTH_M).contains(*d)) else {
+        return Ok(());
+    };
+    let hint = if integer && scale == 1.0 {
+        "the depth image stores integer units and `depth_scale` is 1 (metres per unit): for 16-bit \
+         millimetres set `depth_scale = 0.001` for this camera in the data config"
+            .to_string()
+    } else if integer {
+        format!("check the camera's `depth_scale` ({scale} m per stored unit)")
+    } else {
+        format!("the depth image stores floats, read as metres times `depth_scale` ({scale}); check it")
+    };
+    Err(format!(
+        "patch {i} has depth {d} m, outside 0 … {MAX_DEPTH_M} m (no camera measures that far; the server \
+         refuses such depth): {hint}"
+    ))
 }
 
 fn is_tiff(bytes: &[u8]) -> bool {
@@ -344,17 +382,18 @@ pub fn encoded_dimensions(bytes: &[u8]) -> Option<(u32, u32)> {
     image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().ok()?.into_dimensions().ok()
 }
 
-/// A single-channel TIFF (u8, u16, f32 or f64 samples) in metres.
-fn decode_tiff_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, Vec<f32>>, String> {
+/// A single-channel TIFF (u8, u16, f32 or f64 samples) in metres, and whether its samples are
+/// integers.
+fn decode_tiff_depth(bytes: &[u8], scale: f64) -> Result<(DepthImage, bool), String> {
     use tiff::decoder::{Decoder, DecodingResult};
     let bad = |e: tiff::TiffError| format!("undecodable depth TIFF: {e}");
     let mut decoder = Decoder::new(std::io::Cursor::new(bytes)).map_err(bad)?;
     let (w, h) = decoder.dimensions().map_err(bad)?;
-    let values: Vec<f32> = match decoder.read_image().map_err(bad)? {
-        DecodingResult::U8(v) => v.into_iter().map(|x| (x as f64 * scale) as f32).collect(),
-        DecodingResult::U16(v) => v.into_iter().map(|x| (x as f64 * scale) as f32).collect(),
-        DecodingResult::F32(v) => v.into_iter().map(|x| (x as f64 * scale) as f32).collect(),
-        DecodingResult::F64(v) => v.into_iter().map(|x| (x * scale) as f32).collect(),
+    let (values, integer): (Vec<f32>, bool) = match decoder.read_image().map_err(bad)? {
+        DecodingResult::U8(v) => (v.into_iter().map(|x| (x as f64 * scale) as f32).collect(), true),
+        DecodingResult::U16(v) => (v.into_iter().map(|x| (x as f64 * scale) as f32).collect(), true),
+        DecodingResult::F32(v) => (v.into_iter().map(|x| (x as f64 * scale) as f32).collect(), false),
+        DecodingResult::F64(v) => (v.into_iter().map(|x| (x * scale) as f32).collect(), false),
         _ => return Err("depth TIFF must hold u8, u16, f32 or f64 samples".into()),
     };
     if values.len() != (w * h) as usize {
@@ -363,7 +402,7 @@ fn decode_tiff_depth(bytes: &[u8], scale: f64) -> Result<ImageBuffer<Luma<f32>, 
             values.len()
         ));
     }
-    depth_map(w, h, values)
+    Ok((depth_map(w, h, values)?, integer))
 }
 
 /// Whether a sensor depth value is a measurement: finite and positive (RGB-D cameras and
@@ -641,6 +680,31 @@ mod tests {
         let mut png = Vec::new();
         rgb.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
         assert!(decode_depth(&png, 1.0).unwrap_err().contains("single-channel"));
+    }
+
+    #[test]
+    fn depth_beyond_the_physical_range_is_refused_with_the_unit_hint() {
+        assert!(check_depth_range(&[0.5, 1.2, MAX_DEPTH_M], true, 0.001).is_ok());
+        // 16-bit millimetres read as metres.
+        let e = check_depth_range(&[1.2, 1200.0], true, 1.0).unwrap_err();
+        assert!(e.contains("patch 1 has depth 1200 m") && e.contains("depth_scale = 0.001"), "{e}");
+        let e = check_depth_range(&[5000.0], true, 0.01).unwrap_err();
+        assert!(e.contains("0 … 1000 m") && e.contains("(0.01 m per stored unit)"), "{e}");
+        assert!(!e.contains("0.001"), "{e}");
+        let e = check_depth_range(&[f32::NAN], false, 1.0).unwrap_err();
+        assert!(e.contains("stores floats"), "{e}");
+        assert!(check_depth_range(&[-1.0], false, 1.0).is_err());
+        // Whether the stored samples were integers comes with the decoded map.
+        let img: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(1, 1, vec![1500]).unwrap();
+        let mut png = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        assert!(decode_depth_units(&png, 1.0).unwrap().1);
+        let mut tif = std::io::Cursor::new(Vec::new());
+        tiff::encoder::TiffEncoder::new(&mut tif)
+            .unwrap()
+            .write_image::<tiff::encoder::colortype::Gray32Float>(1, 1, &[1.5])
+            .unwrap();
+        assert!(!decode_depth_units(tif.get_ref(), 1.0).unwrap().1);
     }
 
     #[test]

@@ -102,6 +102,8 @@ pub struct LeRobotDataset {
     pub tasks: Vec<String>,
     /// The data files holding the frames, each once.
     data_files: Vec<PathBuf>,
+    /// The data file of each episode (by episode index), as the episode index lists it.
+    episode_files: BTreeMap<u64, PathBuf>,
 }
 
 fn err(file: &Path, message: impl Into<String>) -> DataError {
@@ -317,17 +319,25 @@ fn read_tasks_v30(path: &Path) -> Result<Vec<String>> {
     let mut columns = vec!["task_index"];
     columns.extend(text_column);
     let mut tasks = Vec::new();
+    let mut first_row = 0;
     for batch in read_batches(path, &columns)? {
-        let index = int_column(&batch, "task_index", path)?;
+        let index = int_column(&batch, "task_index", path, first_row)?;
         let texts = text_column.and_then(|c| batch.column_by_name(c)).and_then(|c| {
-            c.as_any()
-                .downcast_ref::<arrow_array::StringArray>()
-                .map(|s| (0..s.len()).map(|i| s.value(i).to_string()).collect::<Vec<_>>())
+            c.as_any().downcast_ref::<arrow_array::StringArray>().map(|s| {
+                (0..s.len()).map(|i| s.is_valid(i).then(|| s.value(i).to_string())).collect::<Vec<_>>()
+            })
         });
         for (row, i) in index.iter().enumerate() {
-            let text = texts.as_ref().map_or_else(|| format!("task {i}"), |t| t[row].clone());
+            let text = match texts.as_ref().map(|t| t[row].clone()) {
+                None => format!("task {i}"),
+                Some(Some(text)) => text,
+                Some(None) => {
+                    return Err(err(path, format!("row {}: task {i} has a null text", first_row + row)))
+                }
+            };
             tasks.push((*i, text));
         }
+        first_row += batch.num_rows();
     }
     tasks_by_index(path, tasks)
 }
@@ -354,40 +364,156 @@ fn tasks_by_index(path: &Path, mut rows: Vec<(i64, String)>) -> Result<Vec<Strin
     Ok(rows.into_iter().map(|(_, t)| t).collect())
 }
 
-fn int_column(batch: &RecordBatch, name: &str, path: &Path) -> Result<Vec<i64>> {
+/// The int64 column `name` of a batch (nulls kept).
+fn int_array<'a>(batch: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a Int64Array> {
     let col = batch.column_by_name(name).ok_or_else(|| err(path, format!("missing column `{name}`")))?;
-    let ints = col
-        .as_any()
+    col.as_any()
         .downcast_ref::<Int64Array>()
-        .ok_or_else(|| err(path, format!("column `{name}` must be int64, is {:?}", col.data_type())))?;
-    Ok(ints.values().to_vec())
+        .ok_or_else(|| err(path, format!("column `{name}` must be int64, is {:?}", col.data_type())))
 }
 
-/// The float values of a numeric feature column (scalars, fixed-size lists or lists), row-major.
-fn float_rows(col: &dyn Array) -> Option<(Vec<f32>, Vec<usize>)> {
-    fn floats(a: &dyn Array) -> Option<Vec<f32>> {
-        if let Some(f) = a.as_any().downcast_ref::<Float32Array>() {
-            return Some(f.values().to_vec());
-        }
-        a.as_any().downcast_ref::<Float64Array>().map(|f| f.values().iter().map(|v| *v as f32).collect())
+/// The int64 column `name` of a batch whose first row is row `first_row` of the file; a null
+/// is refused, naming the row.
+fn int_column(batch: &RecordBatch, name: &str, path: &Path, first_row: usize) -> Result<Vec<i64>> {
+    let ints = int_array(batch, name, path)?;
+    match (0..ints.len()).find(|&r| ints.is_null(r)) {
+        Some(r) => Err(err(path, format!("row {}: column `{name}` is null", first_row + r))),
+        None => Ok(ints.values().to_vec()),
     }
+}
+
+/// Value `r` of an int64 column; `None` when null.
+fn int_at(ints: &Int64Array, r: usize) -> Option<i64> {
+    (r < ints.len() && ints.is_valid(r)).then(|| ints.value(r))
+}
+
+/// The float values of a numeric column (float32 or float64, null-aware).
+enum Floats<'a> {
+    F32(&'a Float32Array),
+    F64(&'a Float64Array),
+}
+
+impl Floats<'_> {
+    fn of(a: &dyn Array) -> Option<Floats<'_>> {
+        if let Some(f) = a.as_any().downcast_ref::<Float32Array>() {
+            return Some(Floats::F32(f));
+        }
+        a.as_any().downcast_ref::<Float64Array>().map(Floats::F64)
+    }
+
+    /// Value `i`; `None` when null (or past the end).
+    fn get(&self, i: usize) -> Option<f64> {
+        match self {
+            Floats::F32(f) => (i < f.len() && f.is_valid(i)).then(|| f64::from(f.value(i))),
+            Floats::F64(f) => (i < f.len() && f.is_valid(i)).then(|| f.value(i)),
+        }
+    }
+
+    /// Values `range` as one row, or the position (within the row) of a null.
+    fn row<T>(
+        &self,
+        range: std::ops::Range<usize>,
+        conv: fn(f64) -> T,
+    ) -> std::result::Result<Vec<T>, String> {
+        let start = range.start;
+        range.map(|i| self.get(i).map(conv).ok_or_else(|| format!("value {} is null", i - start))).collect()
+    }
+}
+
+/// A null row of a numeric column.
+const NULL_ROW: &str = "null (no value)";
+
+/// Each row's values of a numeric column, or what is wrong with the row.
+type FloatRows<T> = Vec<std::result::Result<Vec<T>, String>>;
+
+/// Each row's float values of a numeric feature column (scalars, fixed-size lists or lists of
+/// float32 or float64, as f32), or what is wrong with the row: null, or holding a null value.
+/// `None` when the column does not hold floats.
+fn float_rows(col: &dyn Array) -> Option<FloatRows<f32>> {
+    float_rows_as(col, |v| v as f32)
+}
+
+/// [`float_rows`] with each value turned by `conv` (from f64, exact for float32 columns).
+fn float_rows_as<T>(col: &dyn Array, conv: fn(f64) -> T) -> Option<FloatRows<T>> {
     if let Some(l) = col.as_any().downcast_ref::<FixedSizeListArray>() {
-        let w = l.value_length() as usize;
-        let values = floats(l.values().as_ref())?;
-        let offset = l.offset() * w;
-        return Some((values[offset..offset + l.len() * w].to_vec(), vec![w; l.len()]));
+        let w = l.value_length().max(0) as usize;
+        let values = Floats::of(l.values().as_ref())?;
+        return Some(
+            (0..l.len())
+                .map(|r| match l.is_null(r) {
+                    true => Err(NULL_ROW.to_string()),
+                    false => {
+                        let start = l.value_offset_at(r);
+                        values.row(start..start + w, conv)
+                    }
+                })
+                .collect(),
+        );
+    }
+    fn list_rows<O: arrow_array::OffsetSizeTrait, T>(
+        l: &arrow_array::GenericListArray<O>,
+        conv: fn(f64) -> T,
+    ) -> Option<FloatRows<T>> {
+        let values = Floats::of(l.values().as_ref())?;
+        let offsets = l.value_offsets();
+        Some(
+            (0..l.len())
+                .map(|r| match l.is_null(r) {
+                    true => Err(NULL_ROW.to_string()),
+                    false => {
+                        let (a, b) = (offsets[r].as_usize(), offsets[r + 1].as_usize());
+                        values.row(a..b.max(a), conv)
+                    }
+                })
+                .collect(),
+        )
     }
     if let Some(l) = col.as_any().downcast_ref::<ListArray>() {
-        let values = floats(l.values().as_ref())?;
-        let offsets = l.value_offsets();
-        let widths = offsets.windows(2).map(|w| (w[1] - w[0]) as usize).collect();
-        let (a, b) = (offsets[0] as usize, offsets[offsets.len() - 1] as usize);
-        return Some((values[a..b].to_vec(), widths));
+        return list_rows(l, conv);
     }
-    floats(col).map(|v| {
-        let n = v.len();
-        (v, vec![1; n])
-    })
+    if let Some(l) = col.as_any().downcast_ref::<arrow_array::LargeListArray>() {
+        return list_rows(l, conv);
+    }
+    let values = Floats::of(col)?;
+    Some(
+        (0..col.len())
+            .map(|r| values.get(r).map(|v| vec![conv(v)]).ok_or_else(|| NULL_ROW.to_string()))
+            .collect(),
+    )
+}
+
+/// The `episode_index` and the int64 `columns` of each row of a v3.0 episode-table batch whose
+/// first row is row `first_row` of the file: nulls and negative values are refused, naming the
+/// row or its episode and the column.
+fn episode_rows(
+    batch: &RecordBatch,
+    columns: &[&str],
+    path: &Path,
+    first_row: usize,
+) -> Result<Vec<(u64, Vec<usize>)>> {
+    let index = int_array(batch, "episode_index", path)?;
+    let arrays = columns.iter().map(|c| int_array(batch, c, path)).collect::<Result<Vec<_>>>()?;
+    (0..batch.num_rows())
+        .map(|r| {
+            let row = first_row + r;
+            let episode = match int_at(index, r) {
+                Some(e) => u64::try_from(e)
+                    .map_err(|_| err(path, format!("row {row}: `episode_index` {e} is negative")))?,
+                None => return Err(err(path, format!("row {row}: column `episode_index` is null"))),
+            };
+            let values = columns
+                .iter()
+                .zip(&arrays)
+                .map(|(c, a)| match int_at(a, r) {
+                    Some(v) => usize::try_from(v).map_err(|_| {
+                        err(path, format!("episode {episode}: `{c}` is {v}, must be 0 or more"))
+                    }),
+                    None => Err(err(path, format!("episode {episode}: column `{c}` is null"))),
+                })
+                .collect::<Result<Vec<_>>>()?;
+            Ok((episode, values))
+        })
+        .collect()
 }
 
 impl LeRobotDataset {
@@ -409,10 +535,12 @@ impl LeRobotDataset {
                 ),
             ));
         }
+        // `episodes` and `data_files` are parallel: each episode's data file.
+        let episode_files = episodes.iter().map(|e| e.index).zip(data_files.iter().cloned()).collect();
         let index = EpisodeIndex::new(episodes, info.total_frames)?;
         data_files.sort();
         data_files.dedup();
-        Ok(Self { root: root.to_path_buf(), info, episodes: index, tasks, data_files })
+        Ok(Self { root: root.to_path_buf(), info, episodes: index, tasks, data_files, episode_files })
     }
 
     /// The parquet files of a v3.0 episode table.
@@ -439,40 +567,34 @@ impl LeRobotDataset {
 
     fn episodes_v30(root: &Path, info: &DatasetInfo) -> Result<(Vec<Episode>, Vec<PathBuf>, Vec<String>)> {
         let files = Self::episode_files_v30(root)?;
-        let cols = [
-            "episode_index",
-            "length",
-            "dataset_from_index",
-            "dataset_to_index",
-            "data/chunk_index",
-            "data/file_index",
-        ];
+        let cols =
+            ["length", "dataset_from_index", "dataset_to_index", "data/chunk_index", "data/file_index"];
         let mut episodes = Vec::new();
         let mut data = Vec::new();
         for f in &files {
-            for batch in read_batches(f, &cols)? {
-                let c: Vec<Vec<i64>> =
-                    cols.iter().map(|n| int_column(&batch, n, f)).collect::<Result<_>>()?;
-                // One row per episode: the columns of `cols`, in order.
-                for r in (0..batch.num_rows()).map(|r| c.iter().map(|col| col[r]).collect::<Vec<i64>>()) {
-                    let (from, to) = (r[2] as usize, r[3] as usize);
-                    if r[1] as usize != to.saturating_sub(from) {
+            let mut first_row = 0;
+            let mut columns = vec!["episode_index"];
+            columns.extend(cols);
+            for batch in read_batches(f, &columns)? {
+                // One row per episode: its index and the columns of `cols`, in order.
+                for (index, r) in episode_rows(&batch, &cols, f, first_row)? {
+                    let (from, to) = (r[1], r[2]);
+                    if r[0] != to.saturating_sub(from) {
                         return Err(err(
                             f,
                             format!(
-                                "episode {}: `length` {} disagrees with index range {from}..{to}",
-                                r[0], r[1]
+                                "episode {index}: `length` {} disagrees with index range {from}..{to}",
+                                r[0]
                             ),
                         ));
                     }
-                    let episode = Episode { index: r[0] as u64, from, to };
-                    let file = root.join(fill_template(
-                        &info.data_path,
-                        &[("chunk_index", r[4] as usize), ("file_index", r[5] as usize)],
-                    ));
+                    let episode = Episode { index, from, to };
+                    let file = root
+                        .join(fill_template(&info.data_path, &[("chunk_index", r[3]), ("file_index", r[4])]));
                     episodes.push(episode);
                     data.push(file);
                 }
+                first_row += batch.num_rows();
             }
         }
         let tasks_path = root.join("meta/tasks.parquet");
@@ -555,20 +677,22 @@ impl LeRobotDataset {
         }
         let width = feature.width();
         let rows = self.read_rows(name, |_, col| {
-            let (values, widths) = float_rows(col)
+            let rows = float_rows(col)
                 .ok_or_else(|| format!("column `{name}` must hold floats, is {:?}", col.data_type()))?;
-            let mut offset = 0;
-            Ok(widths
-                .iter()
-                .map(|w| {
-                    let row = &values[offset..offset + w];
-                    offset += w;
-                    if *w != width {
-                        return Err(format!("{w} values, expected {width} (shape {:?})", feature.shape));
+            Ok(rows
+                .into_iter()
+                .map(|row| {
+                    let row = row?;
+                    if row.len() != width {
+                        return Err(format!(
+                            "{} values, expected {width} (shape {:?})",
+                            row.len(),
+                            feature.shape
+                        ));
                     }
                     match row.iter().position(|v| !v.is_finite()) {
                         Some(i) => Err(format!("value {i} is {}", row[i])),
-                        None => Ok(row.to_vec()),
+                        None => Ok(row),
                     }
                 })
                 .collect())
@@ -584,12 +708,11 @@ impl LeRobotDataset {
                 .as_any()
                 .downcast_ref::<Int64Array>()
                 .ok_or_else(|| format!("column `task_index` must be int64, is {:?}", col.data_type()))?;
-            Ok(ints
-                .values()
-                .iter()
-                .map(|&t| match usize::try_from(t) {
-                    Ok(t) if tasks == 0 || t < tasks => Ok(t),
-                    _ => Err(format!("`task_index` {t} is not one of the {tasks} tasks")),
+            Ok((0..ints.len())
+                .map(|r| match int_at(ints, r).map(usize::try_from) {
+                    None => Err("null (no task)".to_string()),
+                    Some(Ok(t)) if tasks == 0 || t < tasks => Ok(t),
+                    _ => Err(format!("`task_index` {} is not one of the {tasks} tasks", ints.value(r))),
                 })
                 .collect())
         })
@@ -681,6 +804,12 @@ impl LeRobotDataset {
         Err(unreadable(&"no image bytes"))
     }
 
+    /// The data file holding episode `episode`'s frames (the dataset's directory for an episode
+    /// it does not list), to name in errors about its frames.
+    pub fn data_file_of(&self, episode: u64) -> &Path {
+        self.episode_files.get(&episode).map_or(&self.root, PathBuf::as_path)
+    }
+
     /// Bytes of the data parquet files on disk.
     pub fn data_bytes(&self) -> u64 {
         self.data_files.iter().filter_map(|f| std::fs::metadata(f).ok()).map(|m| m.len()).sum()
@@ -701,27 +830,46 @@ impl LeRobotDataset {
                 let file = format!("videos/{key}/file_index");
                 let from = format!("videos/{key}/from_timestamp");
                 for f in Self::episode_files_v30(&self.root)? {
+                    let mut first_row = 0;
                     for batch in read_batches(&f, &["episode_index", &chunk, &file, &from])? {
-                        let (e, c, i) = (
-                            int_column(&batch, "episode_index", &f)?,
-                            int_column(&batch, &chunk, &f)?,
-                            int_column(&batch, &file, &f)?,
-                        );
+                        let rows = episode_rows(&batch, &[&chunk, &file], &f, first_row)?;
+                        first_row += batch.num_rows();
                         let col = batch
                             .column_by_name(&from)
                             .ok_or_else(|| err(&f, format!("missing column `{from}`")))?;
-                        let (starts, _) = float_rows(col.as_ref()).ok_or_else(|| {
-                            err(&f, format!("column `{from}` must hold floats, is {:?}", col.data_type()))
-                        })?;
-                        for r in 0..batch.num_rows() {
+                        let starts = float_rows_as(col.as_ref(), |v| v)
+                            .filter(|s| s.len() == rows.len())
+                            .ok_or_else(|| {
+                                err(
+                                    &f,
+                                    format!(
+                                        "column `{from}` must hold one time in seconds (float) per episode, is {:?}",
+                                        col.data_type()
+                                    ),
+                                )
+                            })?;
+                        for ((e, c), start) in rows.into_iter().zip(starts) {
+                            let at = |m: String| err(&f, format!("episode {e}: column `{from}`: {m}"));
+                            let start = match start.map_err(at)?[..] {
+                                [t] if t.is_finite() && t >= 0.0 => t,
+                                [t] => {
+                                    return Err(at(format!("{t} is not a time in the file (finite, ≥ 0 s)")))
+                                }
+                                ref v => {
+                                    return Err(at(format!(
+                                        "{} values, expected one time in seconds",
+                                        v.len()
+                                    )))
+                                }
+                            };
                             let path = self.root.join(fill_template(
                                 &template,
-                                &[("chunk_index", c[r] as usize), ("file_index", i[r] as usize)],
+                                &[("chunk_index", c[0]), ("file_index", c[1])],
                             ));
-                            out.insert(
-                                e[r] as u64,
-                                VideoSegment { file: path, from_timestamp: starts[r] as f64 },
-                            );
+                            let segment = VideoSegment { file: path, from_timestamp: start };
+                            if out.insert(e, segment).is_some() {
+                                return Err(err(&f, format!("episode {e} is listed twice")));
+                            }
                         }
                     }
                 }
@@ -777,15 +925,23 @@ impl LeRobotDataset {
             let mut first_row = 0;
             for batch in read_batches(file, &[name, "index", "episode_index"])? {
                 let at = RowLocation { file: file_index, row: first_row };
-                first_row += batch.num_rows();
-                let index = int_column(&batch, "index", file)?;
-                let episode_index = int_column(&batch, "episode_index", file)?;
+                let index = int_column(&batch, "index", file, first_row)?;
+                let episode_index = int_array(&batch, "episode_index", file)?;
                 let col = batch
                     .column_by_name(name)
                     .ok_or_else(|| err(file, format!("missing column `{name}`")))?;
                 let values = extract(at, col.as_ref()).map_err(|m| err(file, m))?;
                 for (r, value) in values.into_iter().enumerate() {
-                    let (frame, ep) = (index[r], episode_index[r]);
+                    let frame = index[r];
+                    let ep = int_at(episode_index, r).ok_or_else(|| {
+                        err(
+                            file,
+                            format!(
+                                "row {}, frame {frame}, field `{name}`: `episode_index` is null",
+                                first_row + r
+                            ),
+                        )
+                    })?;
                     let at = format!("episode {ep}, frame {frame}, field `{name}`");
                     let value = value.map_err(|m| err(file, format!("{at}: {m}")))?;
                     let frame = usize::try_from(frame)
@@ -807,6 +963,7 @@ impl LeRobotDataset {
                         return Err(err(file, format!("{at}: frame {frame} is stored twice")));
                     }
                 }
+                first_row += batch.num_rows();
             }
         }
         out.into_iter()

@@ -15,8 +15,9 @@ use image::{ImageBuffer, Luma};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{
-    check_intrinsics, decode_depth, decode_rgb, intrinsics_from_fovy, pose_problem, prepare_rgb,
-    sample_patch_depth, CameraSpec, IntrinsicsSource, Mat3, PoseSource, TrainedCamera, TrainedCameras,
+    check_depth_range, check_intrinsics, decode_depth, decode_depth_units, decode_rgb, intrinsics_from_fovy,
+    pose_problem, prepare_rgb, sample_patch_depth, CameraSpec, IntrinsicsSource, Mat3, PoseSource,
+    TrainedCamera, TrainedCameras,
 };
 use crate::chunks::{ChunkPlan, Episode};
 use crate::error::{DataError, Result};
@@ -332,7 +333,7 @@ impl SampleSource {
 
     fn field_err(&self, episode: Episode, frame: usize, field: &str, message: String) -> DataError {
         DataError::Stats {
-            file: self.dataset.root.display().to_string(),
+            file: self.dataset.data_file_of(episode.index).display().to_string(),
             message: format!("episode {}, frame {frame}, field `{field}`: {message}", episode.index),
         }
     }
@@ -343,9 +344,12 @@ impl SampleSource {
             Stream::Images(bytes) => decode_rgb(&bytes.get(&self.dataset, frame)?)
                 .map_err(|m| self.field_err(episode, frame, &cam.spec.image, m)),
             #[cfg(feature = "video")]
-            Stream::Video { segments, timestamps } => {
-                decode_video_frame(&segments[&episode.index], timestamps[frame], self.dataset.info.fps)
-            }
+            Stream::Video { segments, timestamps } => decode_video_frame(
+                &segments[&episode.index],
+                timestamps[frame],
+                self.dataset.info.fps,
+                (episode, frame, &cam.spec.image),
+            ),
             Stream::Features(_) => Err(config_err(format!(
                 "camera `{}` gives precomputed `semantic` features, not images",
                 cam.spec.image
@@ -428,13 +432,8 @@ impl SampleSource {
                         prepare_rgb(self.camera_image(cam, episode, frame)?, cam.spec.flip, size).pixels,
                     ),
                 }
-                match self.sensor_depth(cam, episode, frame)? {
-                    Some(mut d) => {
-                        let field = cam.spec.depth.as_deref().unwrap_or_default();
-                        let patch_depth = sample_patch_depth(&mut d, cam.spec.flip, size, s.patch_size)
-                            .map_err(|m| self.field_err(episode, frame, field, m))?;
-                        depth.extend(patch_depth);
-                    }
+                match &cam.depth {
+                    Some(store) => depth.extend(patch_depth(&self.dataset, store, &cam.spec, frame, s)?),
                     None => depth.extend(std::iter::repeat_n(1.0, p)),
                 }
             }
@@ -571,7 +570,13 @@ fn load_camera(
             if !f.is_depth_map {
                 return Err(stats_err(format!("{what}: depth feature `{d}` is not marked `is_depth_map`")));
             }
-            Some(read_images(dataset, d, (width, height), lazy)?)
+            let store = read_images(dataset, d, (width, height), lazy)?;
+            // One frame per episode sampled as training samples it, its depths range-checked
+            // (a `depth_scale` wrong by 1000× fails here, before training).
+            for e in dataset.episodes.episodes() {
+                patch_depth(dataset, &store, cam, e.from, shape)?;
+            }
+            Some(store)
         }
         None if shape.needs_depth => {
             return Err(config_err(format!(
@@ -654,38 +659,120 @@ fn load_camera(
     Ok(CameraData { spec: cam.clone(), stream, depth, intrinsics, poses, stored_size: (width, height) })
 }
 
-/// Decodes the frame at `timestamp` (within its episode) of an episode's video segment.
+/// Depth in metres at the patch centres of a camera's depth map at global frame `frame`, as the
+/// model reads it (after the camera's flip), checked to lie within 0 … [`MAX_DEPTH_M`] m; errors
+/// name the episode, frame and field.
+///
+/// [`MAX_DEPTH_M`]: crate::camera::MAX_DEPTH_M
+fn patch_depth(
+    dataset: &LeRobotDataset,
+    store: &ImageStore,
+    cam: &CameraSpec,
+    frame: usize,
+    shape: &SampleShape,
+) -> Result<Vec<f32>> {
+    let field = cam.depth.as_deref().unwrap_or_default();
+    let episode = dataset.episodes.episode_of(frame).map_or(0, |e| e.index);
+    let at = |m: String| DataError::Stats {
+        file: dataset.data_file_of(episode).display().to_string(),
+        message: format!("episode {episode}, frame {frame}, field `{field}`: {m}"),
+    };
+    let (mut depth, integer) =
+        decode_depth_units(&store.get(dataset, frame)?, cam.depth_scale).map_err(at)?;
+    let patches = sample_patch_depth(&mut depth, cam.flip, shape.image_size, shape.patch_size).map_err(at)?;
+    check_depth_range(&patches, integer, cam.depth_scale).map_err(at)?;
+    Ok(patches)
+}
+
+/// How far (seconds) a decoded video frame may lie from the time asked for: a quarter of the
+/// frame interval.
+#[cfg(feature = "video")]
+fn video_tolerance_s(fps: f64) -> f64 {
+    0.25 / fps
+}
+
+/// Decodes the frame at `timestamp` (within its episode) of an episode's video segment, for
+/// global frame `frame` of `episode` and video feature `feature`, which errors name with the file.
 #[cfg(feature = "video")]
 fn decode_video_frame(
     segment: &crate::lerobot::VideoSegment,
     timestamp: f32,
     fps: f64,
+    (episode, frame, feature): (Episode, usize, &str),
 ) -> Result<image::RgbImage> {
     let at = segment.from_timestamp + timestamp as f64;
-    let frames = crate::video::decode_frames(&segment.file, &[at], 0.25 / fps)?;
+    let named = |message: String| DataError::Stats {
+        file: segment.file.display().to_string(),
+        message: format!("episode {}, frame {frame}, field `{feature}`: {message}", episode.index),
+    };
+    let frames = crate::video::decode_frames(&segment.file, &[at], video_tolerance_s(fps)).map_err(|e| {
+        // A video error's message begins with the file, which `file` names already.
+        let message = e.to_string();
+        let file = format!("{}: ", segment.file.display());
+        named(message.strip_prefix(&file).map_or(message.clone(), str::to_string))
+    })?;
     let raw = frames.frames.into_iter().next().unwrap_or_default();
-    image::RgbImage::from_raw(frames.width as u32, frames.height as u32, raw).ok_or_else(|| {
-        DataError::Stats {
-            file: segment.file.display().to_string(),
-            message: format!("decoded frame at {at} s has an inconsistent size"),
-        }
-    })
+    image::RgbImage::from_raw(frames.width as u32, frames.height as u32, raw)
+        .ok_or_else(|| named(format!("decoded frame at {at} s has an inconsistent size")))
 }
 
-/// A video camera stream, checked: every episode's segment decodes at its last frame, at the
+/// What is wrong with the `timestamp` of frame `k` of an episode (seconds within it) for
+/// decoding its video frame, given the previous frame's: frame k lies at k / fps in the
+/// episode's segment, and the decoder finds it within [`video_tolerance_s`]. A negative,
+/// out-of-order or far-off timestamp would decode another frame than the row's (another
+/// episode's, in a shared file) or fail in the middle of training.
+#[cfg(feature = "video")]
+fn timestamp_problem(k: usize, ts: f32, previous: Option<f32>, fps: f64) -> Option<String> {
+    let (expected, tolerance) = (k as f64 / fps, video_tolerance_s(fps));
+    if !ts.is_finite() || ts < 0.0 {
+        Some(format!("timestamp {ts} s is not a time within the episode (finite, ≥ 0 s)"))
+    } else if let Some(p) = previous.filter(|p| ts < *p) {
+        Some(format!("timestamp {ts} s is before the previous frame's ({p} s)"))
+    } else if (ts as f64 - expected).abs() > tolerance {
+        Some(format!(
+            "timestamp {ts} s, but frame {k} of the episode is at {expected} s at {fps} fps (within {tolerance} \
+             s): a dropped or repeated frame, another frame rate, or a corrupted timestamp"
+        ))
+    } else {
+        None
+    }
+}
+
+/// A video camera stream, checked: every frame's timestamp is its frame's time in the episode's
+/// segment ([`timestamp_problem`]), and every episode's segment decodes at its last frame, at the
 /// size `info.json` gives (a missing, truncated or mis-sized file fails here, before training).
 #[cfg(feature = "video")]
 fn video_stream(dataset: &LeRobotDataset, feature: &str, expected: (usize, usize)) -> Result<Stream> {
     let segments = dataset.video_segments(feature)?;
     let timestamps = dataset.read_feature("timestamp")?;
     let fps = dataset.info.fps;
+    if timestamps.len() != dataset.info.total_frames {
+        return Err(DataError::Stats {
+            file: dataset.root.join("meta/info.json").display().to_string(),
+            message: format!(
+                "feature `timestamp` must hold one value per frame (shape [1]), for video `{feature}`"
+            ),
+        });
+    }
+    for e in dataset.episodes.episodes() {
+        for (k, frame) in (e.from..e.to).enumerate() {
+            let previous = (k > 0).then(|| timestamps[frame - 1]);
+            if let Some(problem) = timestamp_problem(k, timestamps[frame], previous, fps) {
+                return Err(DataError::Stats {
+                    file: dataset.data_file_of(e.index).display().to_string(),
+                    message: format!(
+                        "episode {}, frame {frame}, field `timestamp`: {problem} (video `{feature}` is decoded at \
+                         each frame's timestamp)",
+                        e.index
+                    ),
+                });
+            }
+        }
+    }
     for e in dataset.episodes.episodes() {
         let seg = &segments[&e.index];
         let last = timestamps[e.to - 1];
-        let img = decode_video_frame(seg, last, fps).map_err(|err| DataError::Stats {
-            file: seg.file.display().to_string(),
-            message: format!("episode {}, frame {}, field `{feature}`: {err}", e.index, e.to - 1),
-        })?;
+        let img = decode_video_frame(seg, last, fps, (*e, e.to - 1, feature))?;
         if (img.width() as usize, img.height() as usize) != expected {
             return Err(DataError::Stats {
                 file: seg.file.display().to_string(),
@@ -724,8 +811,9 @@ fn feature_size(dataset: &LeRobotDataset, feature: &str) -> Result<(usize, usize
     Ok((w, h))
 }
 
-/// Checks an image or video feature as training does: every image's header, or every
-/// episode's video segment decoded at its last frame, at the size `info.json` gives.
+/// Checks an image or video feature as training does: every image's header, or every frame's
+/// timestamp and every episode's video segment decoded at its last frame, at the size
+/// `info.json` gives.
 pub fn check_visual(dataset: &LeRobotDataset, feature: &str) -> Result<()> {
     let size = feature_size(dataset, feature)?;
     match dataset.feature(feature)?.dtype.as_str() {

@@ -177,3 +177,110 @@ fn truncated_files_and_bad_metadata_are_named() {
     let e = LeRobotDataset::open(&root).unwrap_err().to_string();
     assert!(e.contains("`total_episodes` is 3 but 2 episodes are listed"), "{e}");
 }
+
+/// A v3.0 dataset whose data file has column `name` replaced by `column`.
+fn with_data_column(tag: &str, name: &str, column: arrow_array::ArrayRef) -> std::path::PathBuf {
+    let root = write_v30(tag, [(0, 5), (5, 8)], |_| {});
+    let frames = all_frames();
+    let mut columns = frame_columns(&frames, frames.iter().map(|f| action(f.0)).collect());
+    columns.iter_mut().filter(|c| c.0 == name).for_each(|c| c.1 = column.clone());
+    write_parquet(&root.join("data/chunk-000/file-000.parquet"), columns);
+    root
+}
+
+/// An `action` column (fixed-size lists of f32) whose rows and values may be null.
+fn nullable_actions(rows: Vec<Option<Vec<Option<f32>>>>) -> arrow_array::ArrayRef {
+    use arrow_array::builder::{FixedSizeListBuilder, Float32Builder};
+    let mut b = FixedSizeListBuilder::new(Float32Builder::new(), ACTION_DIM as i32);
+    for row in rows {
+        match row {
+            Some(values) => {
+                values.into_iter().for_each(|v| b.values().append_option(v));
+                b.append(true);
+            }
+            None => {
+                (0..ACTION_DIM).for_each(|_| b.values().append_null());
+                b.append(false);
+            }
+        }
+    }
+    std::sync::Arc::new(b.finish())
+}
+
+#[test]
+fn nulls_are_refused_naming_file_episode_frame_and_field() {
+    let rows = || -> Vec<Option<Vec<Option<f32>>>> {
+        (0..8).map(|f| Some(action(f).into_iter().map(Some).collect())).collect()
+    };
+    // A null row, and a null value in a row, of a fixed-size list feature.
+    let mut null_row = rows();
+    null_row[6] = None;
+    let mut null_value = rows();
+    null_value[2].as_mut().unwrap()[1] = None;
+    for (tag, actions, expected) in [
+        ("null-row", null_row, "episode 1, frame 6, field `action`: null (no value)"),
+        ("null-value", null_value, "episode 0, frame 2, field `action`: value 1 is null"),
+    ] {
+        let root = with_data_column(tag, "action", nullable_actions(actions));
+        let e = LeRobotDataset::open(&root).unwrap().read_feature("action").unwrap_err().to_string();
+        assert!(e.contains("file-000.parquet") && e.contains(expected), "{e}");
+    }
+    // The same in a variable-length list column, and in a scalar one.
+    let list = arrow_array::ListArray::from_iter_primitive::<arrow_array::types::Float64Type, _, _>(
+        (0..8).map(|f| {
+            Some(action(f).into_iter().enumerate().map(move |(d, v)| (f != 4 || d != 2).then_some(v as f64)))
+        }),
+    );
+    let root = with_data_column("null-list-value", "action", std::sync::Arc::new(list));
+    let e = LeRobotDataset::open(&root).unwrap().read_feature("action").unwrap_err().to_string();
+    assert!(e.contains("episode 0, frame 4, field `action`: value 2 is null"), "{e}");
+    let timestamps =
+        arrow_array::Float32Array::from((0..8).map(|f| (f != 7).then_some(0.1)).collect::<Vec<_>>());
+    let root = with_data_column("null-scalar", "timestamp", std::sync::Arc::new(timestamps));
+    let e = LeRobotDataset::open(&root).unwrap().read_feature("timestamp").unwrap_err().to_string();
+    assert!(e.contains("episode 1, frame 7, field `timestamp`: null (no value)"), "{e}");
+
+    // Null integers: a task index, an episode index, a frame index.
+    let nulls = |at: usize, value: i64| -> arrow_array::ArrayRef {
+        std::sync::Arc::new(arrow_array::Int64Array::from(
+            (0..8).map(|f| (f != at).then_some(if value < 0 { f as i64 } else { value })).collect::<Vec<_>>(),
+        ))
+    };
+    let root = with_data_column("null-task", "task_index", nulls(5, 0));
+    let e = LeRobotDataset::open(&root).unwrap().read_task_index().unwrap_err().to_string();
+    assert!(
+        e.contains("file-000.parquet") && e.contains("episode 1, frame 5, field `task_index`: null"),
+        "{e}"
+    );
+    let episode_of = arrow_array::Int64Array::from(
+        all_frames().iter().map(|f| (f.0 != 3).then_some(f.1 as i64)).collect::<Vec<_>>(),
+    );
+    let root = with_data_column("null-episode", "episode_index", std::sync::Arc::new(episode_of));
+    let e = LeRobotDataset::open(&root).unwrap().read_feature("action").unwrap_err().to_string();
+    assert!(e.contains("row 3, frame 3, field `action`: `episode_index` is null"), "{e}");
+    let root = with_data_column("null-index", "index", nulls(2, -1));
+    let e = LeRobotDataset::open(&root).unwrap().read_feature("action").unwrap_err().to_string();
+    assert!(e.contains("file-000.parquet") && e.contains("row 2: column `index` is null"), "{e}");
+
+    // In the episode table: a null, a negative value.
+    let root = write_v30("null-episode-table", [(0, 5), (5, 8)], |_| {});
+    let table = |chunk: Vec<Option<i64>>| {
+        vec![
+            ("episode_index", ints(vec![0, 1])),
+            ("length", ints(vec![5, 3])),
+            ("dataset_from_index", ints(vec![0, 5])),
+            ("dataset_to_index", ints(vec![5, 8])),
+            ("data/chunk_index", std::sync::Arc::new(arrow_array::Int64Array::from(chunk)) as _),
+            ("data/file_index", ints(vec![0, 0])),
+        ]
+    };
+    let episodes = root.join("meta/episodes/chunk-000/file-000.parquet");
+    for (chunk, expected) in [
+        (vec![Some(0), None], "episode 1: column `data/chunk_index` is null"),
+        (vec![Some(-1), Some(0)], "episode 0: `data/chunk_index` is -1, must be 0 or more"),
+    ] {
+        write_parquet(&episodes, table(chunk));
+        let e = LeRobotDataset::open(&root).unwrap_err().to_string();
+        assert!(e.contains("meta/episodes/chunk-000/file-000.parquet") && e.contains(expected), "{e}");
+    }
+}

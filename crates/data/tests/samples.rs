@@ -10,8 +10,10 @@ use gaussvla_data::generate::{
     self, GenerateSpec, CAMERAS, DEPTHS, FOVY_DEG, POSES, SQUARE_DEPTH, TABLE_DEPTH,
 };
 use gaussvla_data::loader::{build_batch, BatchOrder, Loader};
-use gaussvla_data::source::{frames_of, split_episodes, DataSpec, SampleShape, SampleSource, SemanticKind};
-use gaussvla_data::NormMode;
+use gaussvla_data::source::{
+    check_visual, frames_of, split_episodes, DataSpec, SampleShape, SampleSource, SemanticKind,
+};
+use gaussvla_data::{LeRobotDataset, NormMode};
 
 fn fresh(tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("gaussvla-samples-{tag}-{}", std::process::id()));
@@ -349,7 +351,12 @@ fn undecodable_image_bytes_are_named() {
 
 /// Rewrites the v3.0 data file of `root` with column `name` replaced by `column`.
 fn replace_column(root: &std::path::Path, name: &str, column: arrow_array::ArrayRef) {
-    let file = root.join("data/chunk-000/file-000.parquet");
+    replace_column_in(&root.join("data/chunk-000/file-000.parquet"), name, column)
+}
+
+/// Rewrites the parquet file `file` with column `name` replaced by `column`.
+fn replace_column_in(file: &std::path::Path, name: &str, column: arrow_array::ArrayRef) {
+    let file = file.to_path_buf();
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
         std::fs::File::open(&file).unwrap(),
     )
@@ -485,4 +492,188 @@ fn video_cameras_decode_to_the_frames_png_stores() {
         let e = SampleSource::open(&spec(video_root), shape()).err().unwrap().to_string();
         assert!(e.contains("not found") || e.contains("No such file"), "{e}");
     }
+}
+
+/// A generated v3.0 video dataset (3 episodes of 6 to 8 frames, 64 px).
+fn generated_video(tag: &str) -> PathBuf {
+    let root = fresh(tag);
+    let gen = GenerateSpec { episodes: 3, frames: 8, image_size: 64, video: true, ..Default::default() };
+    generate::write_dataset(&root, &gen).unwrap();
+    root
+}
+
+#[test]
+fn every_video_timestamp_is_checked_and_decode_errors_name_the_frame() {
+    let root = generated_video("video-timestamps");
+    let data = root.join("data/chunk-000/file-000.parquet");
+    let original = std::fs::read(&data).unwrap();
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let timestamps = ds.read_feature("timestamp").unwrap();
+    let first = ds.episodes.episodes()[0];
+    assert!(first.len() >= 6);
+    let mid = first.from + 3;
+    let with = |edit: &dyn Fn(&mut Vec<f32>)| {
+        let mut edited = timestamps.clone();
+        edit(&mut edited);
+        edited
+    };
+    let cases = [
+        // Mid-episode: far past the episode's segment, negative, out of order.
+        ("huge", with(&|t| t[mid] = 1e9), "timestamp 1000000000 s, but frame 3 of the episode is at 0.3 s"),
+        ("negative", with(&|t| t[mid] = -5.0), "timestamp -5 s is not a time within the episode"),
+        ("backwards", with(&|t| t[mid] = 0.1), "timestamp 0.1 s is before the previous frame's (0.2 s)"),
+        // A dropped frame: the rest of the episode one frame late (its last frame would decode
+        // the next episode's first, in the shared file).
+        (
+            "drift",
+            with(&|t| (mid..first.to).for_each(|f| t[f] = (f - first.from + 1) as f32 / 10.0)),
+            "timestamp 0.4 s, but frame 3 of the episode is at 0.3 s at 10 fps (within 0.025 s)",
+        ),
+    ];
+    for (what, edited, expected) in cases {
+        replace_column(&root, "timestamp", Arc::new(arrow_array::Float32Array::from(edited)));
+        let at = format!("{}: episode 0, frame {mid}, field `timestamp`: {expected}", data.display());
+        let e = SampleSource::open(&spec(root.clone()), shape()).err().unwrap().to_string();
+        assert!(e.contains(&at) && e.contains("video `observation.images.top`"), "{what}: {e}");
+        // `dataset check` runs the same check.
+        let ds = LeRobotDataset::open(&root).unwrap();
+        let e = check_visual(&ds, CAMERAS[0]).unwrap_err().to_string();
+        assert!(e.contains(&at), "{what}: {e}");
+    }
+    std::fs::write(&data, &original).unwrap();
+
+    // A decode that fails while sampling names the file, episode, frame and field.
+    let source = SampleSource::open(&spec(root.clone()), SampleShape { t_obs: 1, ..shape() }).unwrap();
+    let video = root.join("videos/observation.images.top/chunk-000/file-000.mp4");
+    std::fs::remove_file(&video).unwrap();
+    let last = *source.episodes().last().unwrap();
+    let e = source.sample(last.from + 2).err().unwrap().to_string();
+    assert!(
+        e.contains(&video.display().to_string())
+            && e.contains(&format!(
+                "episode {}, frame {}, field `observation.images.top`: ",
+                last.index,
+                last.from + 2
+            ))
+            && e.contains("video file not found")
+            && e.matches(&video.display().to_string()).count() == 1,
+        "{e}"
+    );
+}
+
+#[test]
+fn malformed_video_segment_columns_are_errors_naming_file_episode_and_column() {
+    let root = generated_video("video-segments");
+    let episodes = root.join("meta/episodes/chunk-000/file-000.parquet");
+    let original = std::fs::read(&episodes).unwrap();
+    let from = "videos/observation.images.top/from_timestamp";
+    let chunk = "videos/observation.images.top/chunk_index";
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let starts: Vec<f64> = ds.episodes.episodes().iter().map(|e| e.from as f64 / 10.0).collect();
+    let with = |k: usize, v: Option<f64>| -> arrow_array::ArrayRef {
+        let mut s: Vec<Option<f64>> = starts.iter().copied().map(Some).collect();
+        s[k] = v;
+        Arc::new(arrow_array::Float64Array::from(s))
+    };
+    let empty_lists = arrow_array::ListArray::from_iter_primitive::<arrow_array::types::Float64Type, _, _>(
+        (0..3).map(|_| Some(Vec::<Option<f64>>::new())),
+    );
+    let cases: Vec<(&str, arrow_array::ArrayRef, String)> = vec![
+        // list<double> of empty lists (read as starts[r] past the end before).
+        (
+            from,
+            Arc::new(empty_lists),
+            format!("episode 0: column `{from}`: 0 values, expected one time in seconds"),
+        ),
+        (from, with(1, None), format!("episode 1: column `{from}`: null (no value)")),
+        (from, with(0, Some(f64::NAN)), format!("episode 0: column `{from}`: NaN is not a time in the file")),
+        (
+            from,
+            with(2, Some(-1e18)),
+            format!("episode 2: column `{from}`: -1000000000000000000 is not a time"),
+        ),
+        (
+            from,
+            Arc::new(arrow_array::StringArray::from(vec!["0", "1", "2"])),
+            format!("column `{from}` must hold one time in seconds (float) per episode, is Utf8"),
+        ),
+        (
+            chunk,
+            Arc::new(arrow_array::Int64Array::from(vec![Some(0), None, Some(0)])),
+            format!("episode 1: column `{chunk}` is null"),
+        ),
+        (
+            chunk,
+            generate::int_column(vec![-1, 0, 0]),
+            format!("episode 0: `{chunk}` is -1, must be 0 or more"),
+        ),
+        (
+            chunk,
+            Arc::new(arrow_array::Int32Array::from(vec![0, 0, 0])),
+            format!("column `{chunk}` must be int64"),
+        ),
+    ];
+    for (name, column, expected) in cases {
+        replace_column_in(&episodes, name, column);
+        let e = SampleSource::open(&spec(root.clone()), shape()).err().unwrap().to_string();
+        assert!(e.contains(&episodes.display().to_string()) && e.contains(&expected), "{e}");
+        std::fs::write(&episodes, &original).unwrap();
+    }
+    assert!(SampleSource::open(&spec(root), shape()).is_ok());
+}
+
+#[test]
+fn depth_beyond_1000_m_is_refused_suggesting_the_depth_scale() {
+    // 16-bit millimetres with `depth_scale` left at 1.0: the table reads as 1200 m.
+    let root = generated("depth-scale", "v3.0", 56);
+    let mut s = spec(root.clone());
+    for cam in &mut s.cameras {
+        cam.depth_scale = 1.0;
+    }
+    let e = SampleSource::open(&s, shape()).err().unwrap().to_string();
+    assert!(
+        e.contains("episode 0, frame 0, field `observation.images.top_depth`: patch ")
+            && e.contains("outside 0 … 1000 m")
+            && e.contains("set `depth_scale = 0.001`"),
+        "{e}"
+    );
+    assert_eq!(gaussvla_data::camera::MAX_DEPTH_M, 1000.0);
+    // Float metres scaled wrongly: refused, without the millimetre hint.
+    let root = fresh("depth-scale-tiff");
+    let gen = GenerateSpec { episodes: 3, frames: 6, tiff_depth: true, ..Default::default() };
+    generate::write_dataset(&root, &gen).unwrap();
+    let mut s = spec(root.clone());
+    s.cameras[1].depth_scale = 1000.0;
+    let e = SampleSource::open(&s, shape()).err().unwrap().to_string();
+    assert!(
+        e.contains("field `observation.images.side_depth`: patch ")
+            && e.contains("stores floats")
+            && !e.contains("0.001"),
+        "{e}"
+    );
+    // A far depth mid-episode (past the frame checked when the source opens) fails its sample.
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let mut depths = ds.read_image_bytes(DEPTHS[0]).unwrap();
+    let bad = ds.episodes.episodes()[1].from + 2;
+    let mut far = std::io::Cursor::new(Vec::new());
+    tiff::encoder::TiffEncoder::new(&mut far)
+        .unwrap()
+        .write_image::<tiff::encoder::colortype::Gray32Float>(56, 56, &vec![5000.0; 56 * 56])
+        .unwrap();
+    depths[bad] = far.into_inner();
+    replace_column(&root, DEPTHS[0], generate::image_column(&depths));
+    let mut s = spec(root.clone());
+    for cam in &mut s.cameras {
+        cam.depth_scale = 1.0;
+    }
+    let source = SampleSource::open(&s, SampleShape { t_obs: 1, ..shape() }).unwrap();
+    assert!(source.sample(bad - 1).is_ok());
+    let e = source.sample(bad).err().unwrap().to_string();
+    assert!(
+        e.starts_with(&root.join("data/chunk-000/file-000.parquet").display().to_string())
+            && e.contains(&format!(
+                "episode 1, frame {bad}, field `observation.images.top_depth`: patch 0 has depth 5000 m"
+            )),
+        "{e}"
+    );
 }

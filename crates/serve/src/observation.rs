@@ -36,9 +36,8 @@ pub const MAX_IMAGE_SIDE: usize = 4096;
 pub const MAX_PROMPT_BYTES: usize = 2048;
 /// Bytes of instruction texts and embeddings the cache keeps; the oldest go first.
 pub const PROMPT_CACHE_BYTES: usize = 8 << 20;
-/// Farthest depth accepted, in metres (sensors reach tens of metres, simulators' far planes about
-/// a hundred); beyond it a value is a corrupted reading, not a distance.
-pub const MAX_DEPTH_M: f32 = 1000.0;
+/// Farthest depth accepted, in metres: the training pipeline's bound.
+pub use gaussvla_data::camera::MAX_DEPTH_M;
 /// Largest magnitude of a precomputed semantic feature.
 pub const MAX_FEATURE_ABS: f32 = 1e6;
 /// Largest magnitude of a robot-state value (joint angles, positions in metres, grippers).

@@ -901,7 +901,7 @@ fn latest_names_a_checkpoint_of_its_own_run_only() {
     let dir = std::env::temp_dir().join(format!("gaussvla-serve-latest-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    let elsewhere = resolve_checkpoint(&run).unwrap();
+    let elsewhere = resolve_checkpoint(run).unwrap();
     for name in [elsewhere.display().to_string(), "../other/step-0000001".into(), "".into(), "a/b".into()] {
         std::fs::write(dir.join("latest"), &name).unwrap();
         let e = resolve_checkpoint(&dir).unwrap_err().to_string();
@@ -912,6 +912,6 @@ fn latest_names_a_checkpoint_of_its_own_run_only() {
 #[test]
 fn an_overlong_default_prompt_is_blamed_on_itself() {
     let (run, _) = trained_run();
-    let e = ServedPolicy::load(&run, 0, Some("x".repeat(5000))).err().unwrap().to_string();
+    let e = ServedPolicy::load(run, 0, Some("x".repeat(5000))).err().unwrap().to_string();
     assert!(e.starts_with("the default prompt: ") && !e.contains("train_config.toml"), "{e}");
 }

@@ -139,6 +139,13 @@ impl AdamW {
         let mut moments = Vec::with_capacity(self.params.len());
         for (name, var) in &self.params {
             let (m, v) = (get(&format!("m.{name}"), var.shape())?, get(&format!("v.{name}"), var.shape())?);
+            // A second moment is a running mean of squares: a negative one would make √v̂ NaN.
+            if let Some(i) = v.iter().position(|x| *x < 0.0) {
+                candle_core::bail!(
+                    "{file}: tensor `v.{name}` holds a negative second moment ({}) at flat index {i}",
+                    v[i]
+                );
+            }
             moments.push(Moments::from_host(var, m, v)?);
         }
         self.moments = moments;
@@ -300,7 +307,8 @@ impl InplaceOp2 for CudaUpdate<'_> {
     }
 }
 
-/// The values of `state[key]`, which must exist with `shape`; errors name the file and key.
+/// The values of `state[key]`, which must exist with `shape` and be finite (as f32); errors
+/// name the file and key.
 pub(crate) fn state_values(
     state: &std::collections::HashMap<String, Tensor>,
     key: &str,
@@ -312,7 +320,14 @@ pub(crate) fn state_values(
     if t.shape() != shape {
         candle_core::bail!("{file}: tensor `{key}` has shape {:?}, expected {:?}", t.dims(), shape.dims());
     }
-    t.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()
+    let values = t.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        candle_core::bail!(
+            "{file}: tensor `{key}` holds a non-finite value ({}) at flat index {i}",
+            values[i]
+        );
+    }
+    Ok(values)
 }
 
 #[cfg(test)]

@@ -2,33 +2,50 @@
 //! every frame of every camera through SigLIP and Depth-Anything-V2 (or the camera's depth
 //! sensor), every task's instruction through CLIP, written episode by episode so that an
 //! interrupted build resumes where it stopped.
+//!
+//! A cache is reused only under its manifest (`cache.json`): one that records other encoders,
+//! cameras, shapes or another dataset — another path, or the same path whose content
+//! ([`DatasetContent`]) changed since the cache was built — is refused, naming the file; so is a
+//! manifest that exists but cannot be read or parsed, and shards with no manifest beside them.
+//! Nothing is deleted: the message says to delete the cache directory (it is then rebuilt) or
+//! to set `train.feature_cache` to another one.
 
 use std::io::IsTerminal;
 use std::path::Path;
 use std::time::Instant;
 
-use gaussvla_data::feature_cache::{self, shard_path, CacheManifest, FeatureCache};
+use gaussvla_data::feature_cache::{self, shard_path, CacheManifest, DatasetContent, FeatureCache};
 use gaussvla_data::source::{DataSpec, SampleSource};
+use gaussvla_data::LeRobotDataset;
 use gaussvla_encoders::pipeline::{FrozenEncoders, PolicyShape};
 use gaussvla_encoders::EncoderSpec;
 
 use crate::run::{RunError, RunResult};
 
-/// The manifest a cache of `data` under these encoders, for a policy of `shape`, must have.
-pub fn manifest(spec: &EncoderSpec, data: &DataSpec, shape: &PolicyShape) -> CacheManifest {
-    CacheManifest {
+/// The manifest a cache of `data` (opened as `dataset`) under these encoders, for a policy of
+/// `shape`, must have.
+pub fn manifest(
+    spec: &EncoderSpec,
+    data: &DataSpec,
+    dataset: &LeRobotDataset,
+    shape: &PolicyShape,
+) -> RunResult<CacheManifest> {
+    Ok(CacheManifest {
         encoders: serde_json::to_value(spec).expect("an encoder spec serialises"),
         dataset: data.root.clone(),
+        dataset_content: Some(DatasetContent::of(dataset)?),
         cameras: serde_json::to_value(&data.cameras).expect("cameras serialise"),
         num_patches: (shape.image_size / shape.patch_size).pow(2),
         d_sem: shape.d_sem,
         d_lang: shape.d_lang,
-    }
+    })
 }
 
 /// Opens the cache at `dir`, first encoding the episodes that have no shard yet (and the
 /// instructions, if they are not cached). `load` gives the encoders, called only when there is
-/// something to encode: a complete cache opens without them.
+/// something to encode: a complete cache opens without them. A manifest that does not match
+/// `expected`, cannot be read or parsed, or is missing beside existing shards is refused (see
+/// the module's documentation), before anything is encoded or written.
 pub fn build_cache(
     source: &SampleSource,
     load: impl FnOnce() -> RunResult<FrozenEncoders>,
@@ -37,16 +54,31 @@ pub fn build_cache(
     progress: bool,
 ) -> RunResult<FeatureCache> {
     let io = |e: std::io::Error| RunError(format!("{}: {e}", dir.display()));
-    let has_manifest = match feature_cache::read_manifest(dir) {
+    let manifest_path = dir.join(feature_cache::MANIFEST_FILE);
+    let has_manifest = match feature_cache::read_manifest(dir)? {
         Some(found) if &found != expected => {
             return Err(RunError(format!(
-                "{}: this feature cache was made from other encoders, data or cameras ({}); delete it or set \
+                "{}: this feature cache does not fit this run: it was made from {} ({}); delete it or set \
                  train.feature_cache to another directory",
                 dir.display(),
-                dir.join(feature_cache::MANIFEST_FILE).display()
+                Some(found.differences(expected).join(", "))
+                    .filter(|d| !d.is_empty())
+                    .unwrap_or_else(|| "other settings".into()),
+                manifest_path.display()
             )))
         }
-        found => found.is_some(),
+        Some(_) => true,
+        // The manifest is written before the first shard: shards without one are of unknown
+        // origin (a manifest deleted by hand), not to be claimed for these encoders.
+        None if feature_cache::has_shards(dir)? => {
+            return Err(RunError(format!(
+                "{}: holds feature shards but no {} saying what made them; delete the directory (it is \
+                 rebuilt) or set train.feature_cache to another directory",
+                dir.display(),
+                feature_cache::MANIFEST_FILE
+            )))
+        }
+        None => false,
     };
     let (m, p, d) = (source.shape.num_cameras, expected.num_patches, expected.d_sem);
     let todo: Vec<_> =

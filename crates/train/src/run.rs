@@ -8,8 +8,15 @@
 //! - `loss.png` — training and validation curves;
 //! - `checkpoints/step-NNNNNNN/` — model checkpoint (config.json, model.safetensors, and
 //!   semantic_encoder.safetensors when the patch encoder is trained), normalization.json,
-//!   training_state.safetensors, train_config.toml;
+//!   training_state.safetensors, train_config.toml, episodes.json (the episode split);
 //! - `latest` — the name of the newest complete checkpoint.
+//!
+//! A checkpoint is written only of finite weights: an update that made any weight (or EMA
+//! weight) NaN or infinite stops the run with an error naming the step and the tensor, and
+//! `latest` stays on the last good checkpoint. A resumed run must see the dataset the run
+//! started on: the normalisation statistics recomputed from it must match the checkpoint's
+//! normalization.json (to float rounding), and its episodes and split the checkpoint's
+//! episodes.json; otherwise the resume is refused.
 
 use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
@@ -19,8 +26,9 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use gaussvla_data::camera::CAMERAS_FILE;
 use gaussvla_data::loader::{build_batch, Batch, BatchOrder, Loader};
-use gaussvla_data::normalize::NORMALIZATION_FILE;
+use gaussvla_data::normalize::{Normalization, NORMALIZATION_FILE};
 use gaussvla_data::source::{frames_of, split_episodes, SampleShape, SampleSource, SemanticKind};
+use gaussvla_data::Episode;
 use gaussvla_encoders::pipeline::PolicyShape;
 use gaussvla_model::checkpoint::{sync_dir, write_text_atomic, Checkpoint};
 use gaussvla_model::failpoint;
@@ -91,6 +99,41 @@ pub const METRICS_FILE: &str = "metrics.jsonl";
 pub const PLOT_FILE: &str = "loss.png";
 pub const CONFIG_COPY: &str = "train_config.toml";
 pub const LATEST_FILE: &str = "latest";
+/// The episode split of a checkpoint's run (what a resumed run must find again).
+pub const EPISODES_FILE: &str = "episodes.json";
+
+/// `episodes.json`: the dataset's episodes as the run split them.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeSplit {
+    pub total_episodes: usize,
+    pub total_frames: usize,
+    /// Indices of the training episodes.
+    pub train: Vec<u64>,
+    /// Indices of the held-out (validation) episodes.
+    pub val: Vec<u64>,
+}
+
+impl EpisodeSplit {
+    pub fn new(source: &SampleSource, train: &[Episode], val: &[Episode]) -> Self {
+        Self {
+            total_episodes: source.episodes().len(),
+            total_frames: source.episodes().iter().map(Episode::len).sum(),
+            train: train.iter().map(|e| e.index).collect(),
+            val: val.iter().map(|e| e.index).collect(),
+        }
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "{} episodes of {} frames in all, {} for training and {} held out",
+            self.total_episodes,
+            self.total_frames,
+            self.train.len(),
+            self.val.len()
+        )
+    }
+}
 
 /// The sample shapes a model config needs.
 pub fn sample_shape(cfg: &GaussVlaConfig) -> SampleShape {
@@ -132,7 +175,7 @@ pub fn open_source(
     }
     let mut source = SampleSource::open(&cfg.data, shape)?;
     source.shape.needs_depth = sample_shape(model_cfg).needs_depth;
-    let expected = crate::features::manifest(spec, &cfg.data, &policy);
+    let expected = crate::features::manifest(spec, &cfg.data, &source.dataset, &policy)?;
     let load = || -> RunResult<gaussvla_encoders::FrozenEncoders> {
         // The frozen encoders run where the model does (`--device`).
         let device = opts.device.clone().unwrap_or(Device::Cpu);
@@ -334,9 +377,11 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
             _ => {}
         }
     }
+    let split = EpisodeSplit::new(&source, &train_eps, &val_eps);
     let (mut trainer, metrics_text) = if resume {
         let name = std::fs::read_to_string(&latest_path).map_err(io_err(&latest_path))?;
         let dir = checkpoints.join(name.trim());
+        check_same_dataset(&dir, &cfg.data.root, &source.normalization, &split)?;
         let trainer = Trainer::resume(&dir, optimizer, schedule, steps_per_epoch, t.seed, &device)
             .map_err(|e| RunError(format!("{}: {e}", dir.display())))?
             .with_precision(t.precision);
@@ -466,8 +511,8 @@ pub fn run(cfg: &TrainConfig, opts: &RunOptions) -> RunResult<RunSummary> {
             plot_metrics(&out_dir, &output.text)?;
         }
         if done % t.checkpoint_every == 0 || done == end {
-            last_checkpoint =
-                Some(save_checkpoint(&trainer, &source, &checkpoints, &latest_path, done, &config_text)?);
+            let to = CheckpointTarget { checkpoints: &checkpoints, latest: &latest_path, split: &split };
+            last_checkpoint = Some(save_checkpoint(&trainer, &source, &to, done, &config_text)?);
         }
         if let Some(b) = &bar {
             b.inc(1);
@@ -511,17 +556,123 @@ fn remove_stale_checkpoints(checkpoints: &Path) {
     }
 }
 
+/// Float rounding, and no more, between statistics recomputed from the same data.
+fn same_stat(a: f64, b: f64) -> bool {
+    a == b || (a - b).abs() <= 1e-6 * a.abs().max(b.abs()) + 1e-9
+}
+
+/// The first difference between the normalisation a run started with (`saved`) and the one
+/// recomputed now, in words.
+fn normalization_difference(saved: &Normalization, now: &Normalization) -> Option<String> {
+    let names = |n: &Normalization| n.features.keys().cloned().collect::<Vec<_>>();
+    if names(saved) != names(now) {
+        return Some(format!("features {:?} then, {:?} now", names(saved), names(now)));
+    }
+    for (feature, was) in &saved.features {
+        let is = &now.features[feature];
+        if was.mode != is.mode {
+            return Some(format!("`{feature}` normalised by {:?} then, {:?} now", was.mode, is.mode));
+        }
+        let (a, b) = (&was.stats, &is.stats);
+        if a.count != b.count {
+            return Some(format!("`{feature}.count` was {}, is now {}", a.count, b.count));
+        }
+        let fields = [
+            ("mean", Some(&a.mean), Some(&b.mean)),
+            ("std", Some(&a.std), Some(&b.std)),
+            ("min", Some(&a.min), Some(&b.min)),
+            ("max", Some(&a.max), Some(&b.max)),
+            ("q01", a.q01.as_ref(), b.q01.as_ref()),
+            ("q99", a.q99.as_ref(), b.q99.as_ref()),
+        ];
+        for (field, x, y) in fields {
+            match (x, y) {
+                (None, None) => {}
+                (Some(x), Some(y)) if x.len() == y.len() => {
+                    if let Some(i) = x.iter().zip(y).position(|(p, q)| !same_stat(*p, *q)) {
+                        return Some(format!("`{feature}.{field}[{i}]` was {}, is now {}", x[i], y[i]));
+                    }
+                }
+                (x, y) => {
+                    let len = |v: Option<&Vec<f64>>| v.map_or(0, Vec::len);
+                    return Some(format!("`{feature}.{field}` had {} values, has {} now", len(x), len(y)));
+                }
+            }
+        }
+    }
+    None
+}
+
+/// Refuses to resume the checkpoint at `dir` on a dataset other than the one its run started
+/// on: the recomputed normalisation against its normalization.json, and the episodes and split
+/// against its episodes.json (checkpoints of older runs have none).
+fn check_same_dataset(dir: &Path, root: &Path, now: &Normalization, split: &EpisodeSplit) -> RunResult<()> {
+    let changed = |file: &Path, what: String| {
+        RunError(format!(
+            "{}: the dataset {} changed since the run started ({what}); a resumed run must train on the \
+             same data — restore it, or start a new train.output_dir",
+            file.display(),
+            root.display()
+        ))
+    };
+    let norm_path = dir.join(NORMALIZATION_FILE);
+    let saved = Normalization::load(&norm_path)?;
+    if let Some(what) = normalization_difference(&saved, now) {
+        return Err(changed(&norm_path, format!("normalisation: {what}")));
+    }
+    let split_path = dir.join(EPISODES_FILE);
+    let text = match std::fs::read_to_string(&split_path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io_err(&split_path)(e)),
+    };
+    let saved: EpisodeSplit = serde_json::from_str(&text)
+        .map_err(|e| RunError(format!("{}: not a valid episode split: {e}", split_path.display())))?;
+    if &saved != split {
+        let what = if (saved.total_episodes, saved.total_frames) != (split.total_episodes, split.total_frames)
+        {
+            format!("{} then, {} now", saved.describe(), split.describe())
+        } else {
+            "the same number of episodes and frames, split into other training and held-out episodes".into()
+        };
+        return Err(changed(&split_path, what));
+    }
+    Ok(())
+}
+
+/// Where checkpoints go.
+struct CheckpointTarget<'a> {
+    /// The `checkpoints` directory.
+    checkpoints: &'a Path,
+    /// The `latest` file.
+    latest: &'a Path,
+    /// The run's episode split, saved beside every checkpoint.
+    split: &'a EpisodeSplit,
+}
+
 /// Writes `checkpoints/step-N` through a temporary directory, flushed to the disk and renamed
 /// into place, then `latest`. A crash at any point leaves `latest` naming a complete checkpoint
-/// (`tests/crash.rs` in the CLI crate kills a run at each step of this).
+/// (`tests/crash.rs` in the CLI crate kills a run at each step of this). Weights that are not
+/// all finite (a diverged update) are refused before anything is written, so `latest` keeps
+/// naming the last good checkpoint.
 fn save_checkpoint(
     trainer: &Trainer,
     source: &SampleSource,
-    checkpoints: &Path,
-    latest: &Path,
+    to: &CheckpointTarget<'_>,
     step: u64,
     config_text: &str,
 ) -> RunResult<PathBuf> {
+    let (checkpoints, latest) = (to.checkpoints, to.latest);
+    if let Some(tensor) = trainer.non_finite_tensor()? {
+        let kept = match std::fs::read_to_string(latest) {
+            Ok(name) => format!("{} still names {}", latest.display(), name.trim()),
+            Err(_) => "there is no earlier checkpoint".to_string(),
+        };
+        return Err(RunError(format!(
+            "step {step}: the training diverged — tensor `{tensor}` holds NaN or infinite values after the \
+             update; no checkpoint of step {step} was written and {kept} — lower train.lr?"
+        )));
+    }
     let name = format!("step-{step:07}");
     let dir = checkpoints.join(&name);
     let tmp = checkpoints.join(format!(".{name}.tmp-{}", std::process::id()));
@@ -530,6 +681,8 @@ fn save_checkpoint(
     trainer.save(&tmp)?;
     source.normalization.save(&tmp.join(NORMALIZATION_FILE))?;
     source.trained_cameras().save(&tmp.join(CAMERAS_FILE))?;
+    let split = serde_json::to_string_pretty(to.split).expect("an episode split serialises") + "\n";
+    write_text_atomic(&tmp.join(EPISODES_FILE), &split)?;
     write_text_atomic(&tmp.join(CONFIG_COPY), config_text)?;
     sync_dir(&tmp).map_err(io_err(&tmp))?;
     failpoint::hit("checkpoint:before-rename");
@@ -570,5 +723,40 @@ mod tests {
         let e = metrics_upto(&path, 4).unwrap_err().to_string();
         assert!(e.contains("metrics.jsonl: line 2"), "{e}");
         assert_eq!(metrics_upto(&dir.join("none.jsonl"), 4).unwrap(), "");
+    }
+
+    #[test]
+    fn normalisations_differ_beyond_float_rounding_only() {
+        use gaussvla_data::{FeatureStats, NormMode};
+        let stats = |mean: f64, count: u64| FeatureStats {
+            mean: vec![mean, 0.0],
+            std: vec![1.0, 2.0],
+            min: vec![-3.0, -4.0],
+            max: vec![3.0, 4.0],
+            q01: None,
+            q99: None,
+            count,
+        };
+        let of = |mode: NormMode, stats: FeatureStats| {
+            let mut n = Normalization::new();
+            n.insert("action", mode, stats).unwrap();
+            n
+        };
+        let saved = of(NormMode::MeanStd, stats(0.25, 100));
+        assert_eq!(normalization_difference(&saved, &saved), None);
+        // Rounding of a sum in another order: the same statistics.
+        let rounded = of(NormMode::MeanStd, stats(0.25 * (1.0 + 1e-12), 100));
+        assert_eq!(normalization_difference(&saved, &rounded), None);
+        let moved = of(NormMode::MeanStd, stats(0.2501, 100));
+        let d = normalization_difference(&saved, &moved).unwrap();
+        assert!(d.contains("`action.mean[0]` was 0.25, is now 0.2501"), "{d}");
+        let d = normalization_difference(&saved, &of(NormMode::MeanStd, stats(0.25, 120))).unwrap();
+        assert!(d.contains("`action.count` was 100, is now 120"), "{d}");
+        let d = normalization_difference(&saved, &of(NormMode::MinMax, stats(0.25, 100))).unwrap();
+        assert!(d.contains("MeanStd then, MinMax now"), "{d}");
+        let mut more = saved.clone();
+        more.insert("observation.state", NormMode::MeanStd, stats(0.0, 100)).unwrap();
+        let d = normalization_difference(&saved, &more).unwrap();
+        assert!(d.contains("observation.state"), "{d}");
     }
 }

@@ -18,7 +18,7 @@ use crate::ema::Ema;
 use crate::schedule::LrSchedule;
 use candle_core::backprop::GradStore;
 use gaussvla_model::checkpoint::{self, Checkpoint};
-use gaussvla_model::interface::read_tensors;
+use gaussvla_model::interface::{read_tensors, InputReader};
 use std::path::Path;
 
 /// What feeds the semantic stream of a batch.
@@ -165,13 +165,48 @@ pub fn initial_encoder_weights(
     })
 }
 
+/// The tensors of `semantic_encoder.safetensors`, as f32, each checked finite as the model
+/// checkpoint's are (a NaN or an infinity is an error naming the file and tensor; the check is
+/// the model crate's `InputReader`'s).
+fn read_encoder_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let raw = read_tensors(path, device).map_err(to_candle)?;
+    let reader = InputReader::new(path, &raw);
+    let mut names: Vec<&String> = raw.keys().collect();
+    names.sort();
+    names
+        .into_iter()
+        .map(|name| Ok((name.clone(), reader.tensor(name, raw[name].dims()).map_err(to_candle)?)))
+        .collect()
+}
+
+/// The first, in the order given, of `tensors` that holds a NaN or an infinity: one reduction
+/// per tensor where it lives (x·0 is 0 for a finite x and NaN otherwise) and one read back of
+/// all the sums together.
+pub fn first_non_finite<'a>(
+    tensors: impl IntoIterator<Item = (&'a str, &'a Tensor)>,
+) -> Result<Option<String>> {
+    let (names, sums): (Vec<&str>, Vec<Tensor>) = tensors
+        .into_iter()
+        .map(|(name, t)| {
+            Ok((name, t.detach().affine(0.0, 0.0)?.sum_all()?.to_dtype(DType::F32)?.reshape(1)?))
+        })
+        .collect::<Result<Vec<_>>>()?
+        .into_iter()
+        .unzip();
+    if sums.is_empty() {
+        return Ok(None);
+    }
+    let flags = Tensor::cat(&sums, 0)?.to_device(&Device::Cpu)?.to_vec1::<f32>()?;
+    Ok(flags.iter().position(|v| !v.is_finite()).map(|i| names[i].to_string()))
+}
+
 /// The patch encoder saved in a checkpoint directory, if it has one.
 pub fn load_encoder(dir: &Path, cfg: &GaussVlaConfig, device: &Device) -> Result<Option<PatchEncoder>> {
     let path = dir.join(SEMANTIC_ENCODER_FILE);
     if !path.is_file() {
         return Ok(None);
     }
-    let tensors = read_tensors(&path, device).map_err(to_candle)?;
+    let tensors = read_encoder_tensors(&path, device)?;
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
     PatchEncoder::new(cfg, vb.pp(patch_encoder::PREFIX))
         .map(Some)
@@ -263,9 +298,31 @@ impl Trainer {
         self.ema.as_ref()
     }
 
+    /// The first weight (by name), then the first EMA weight (as `ema.NAME`), that holds a NaN
+    /// or an infinity: what a diverged update leaves. One reduction per tensor.
+    pub fn non_finite_tensor(&self) -> Result<Option<String>> {
+        let params = self.optimizer.params().iter().map(|(n, v)| (n.as_str(), v.as_tensor()));
+        if let Some(name) = first_non_finite(params)? {
+            return Ok(Some(name));
+        }
+        let Some(ema) = &self.ema else { return Ok(None) };
+        let weights = ema.weights(&self.device)?;
+        let mut names: Vec<&String> = weights.keys().collect();
+        names.sort();
+        Ok(first_non_finite(names.into_iter().map(|n| (n.as_str(), &weights[n])))?
+            .map(|n| format!("ema.{n}")))
+    }
+
     /// Writes a resumable training checkpoint: the weights and config (a loadable model
     /// checkpoint) plus the optimizer state, step and EMA, each file written atomically.
+    /// Weights (or EMA weights) that are not all finite are refused before anything is written.
     pub fn save(&self, dir: &Path) -> Result<()> {
+        if let Some(name) = self.non_finite_tensor()? {
+            candle_core::bail!(
+                "{}: not saving a checkpoint whose tensor `{name}` holds NaN or infinite values",
+                dir.display()
+            );
+        }
         let (encoder, policy): (HashMap<_, _>, HashMap<_, _>) =
             self.weights()?.into_iter().partition(|(n, _)| is_encoder_weight(n));
         checkpoint::save(dir, self.model.config(), &policy, DType::F32).map_err(to_candle)?;
@@ -296,7 +353,7 @@ impl Trainer {
         let mut weights = ckpt.weights;
         let encoder_path = dir.join(SEMANTIC_ENCODER_FILE);
         if encoder_path.is_file() {
-            weights.extend(read_tensors(&encoder_path, device).map_err(to_candle)?);
+            weights.extend(read_encoder_tensors(&encoder_path, device)?);
         }
         let mut trainer =
             Self::new(&ckpt.config, &weights, optimizer, schedule, steps_per_epoch, seed, device)?;

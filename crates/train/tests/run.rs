@@ -8,7 +8,12 @@ use std::path::{Path, PathBuf};
 use gaussvla_data::generate::{self, GenerateSpec};
 use gaussvla_train::config::TrainConfig;
 use gaussvla_train::probe::{probe, ProbeOptions, ProbeTarget};
-use gaussvla_train::run::{run, RunOptions, LATEST_FILE, METRICS_FILE, PLOT_FILE};
+use gaussvla_train::run::{
+    open_source, run, RunOptions, EPISODES_FILE, LATEST_FILE, METRICS_FILE, PLOT_FILE,
+};
+
+#[path = "support/tiny_encoders.rs"]
+mod tiny_encoders;
 
 fn fresh(tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("gaussvla-run-{tag}-{}", std::process::id()));
@@ -209,4 +214,197 @@ fn precomputed_semantic_features_feed_the_same_policy() {
     bad.train.output_dir = dir.join("bad");
     let e = run(&bad, &RunOptions { quiet: true, ..Default::default() }).unwrap_err().to_string();
     assert!(e.contains("feature `action` has shape [3], expected [16, 32] (P, d_sem)"), "{e}");
+}
+
+fn quiet() -> RunOptions {
+    RunOptions { quiet: true, ..Default::default() }
+}
+
+/// The directories under `run/checkpoints`, sorted.
+fn checkpoint_dirs(run: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(run.join("checkpoints"))
+        .map(|d| d.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect())
+        .unwrap_or_default();
+    names.sort();
+    names
+}
+
+/// A diverging update (a huge learning rate) stops the run with an error naming the step and
+/// a tensor before its weights are saved: no checkpoint of NaN weights, `latest` left on the
+/// last good checkpoint, and no success reported when the bad update is the final step's.
+#[test]
+fn a_diverging_run_saves_no_checkpoint_and_keeps_latest_on_the_last_good_one() {
+    let dir = fresh("diverge");
+    let spec = GenerateSpec { episodes: 4, frames: 6, image_size: 56, ..Default::default() };
+    generate::write_dataset(&dir.join("dataset"), &spec).unwrap();
+    let train = |lr: &str, steps: u64| {
+        format!(
+            "steps = {steps}\nbatch_size = 4\nlr = {lr}\nwarmup_steps = 0\nweight_decay = 0.0\nlog_every = 1\n\
+             val_every = 100\ncheckpoint_every = 1\nema_decay = 0.9\nseed = 3"
+        )
+    };
+
+    // The final (and only) step diverges: an error, not a success, and nothing saved.
+    let mut last = config(&dir, &train("1e300", 1));
+    last.train.output_dir = dir.join("last");
+    let e = run(&last, &quiet()).unwrap_err().to_string();
+    assert!(e.contains("step 1:") && e.contains("NaN or infinite") && e.contains("lower train.lr"), "{e}");
+    assert!(e.contains("no earlier checkpoint"), "{e}");
+    assert!(!dir.join("last").join(LATEST_FILE).exists());
+    assert!(checkpoint_dirs(&dir.join("last")).is_empty(), "{:?}", checkpoint_dirs(&dir.join("last")));
+
+    // Two good steps (checkpoints 1 and 2), then the learning rate explodes at step 3 (the
+    // config copy is swapped so that the run resumes under it).
+    let good = config(&dir, &train("1e-3", 4));
+    run(&good, &RunOptions { stop_after: Some(2), ..quiet() }).unwrap();
+    let out = dir.join("run");
+    let huge = config(&dir, &train("1e300", 4));
+    std::fs::write(out.join("train_config.toml"), huge.to_toml()).unwrap();
+    let e = run(&huge, &RunOptions { resume: true, ..quiet() }).unwrap_err().to_string();
+    assert!(e.contains("step 3:") && e.contains("tensor `") && e.contains("NaN or infinite"), "{e}");
+    assert!(e.contains("still names step-0000002"), "{e}");
+    assert_eq!(std::fs::read_to_string(out.join(LATEST_FILE)).unwrap().trim(), "step-0000002");
+    assert_eq!(checkpoint_dirs(&out), ["step-0000001", "step-0000002"]);
+    // The last good checkpoint loads, and the good run resumes from it.
+    gaussvla_model::checkpoint::Checkpoint::load(
+        &out.join("checkpoints/step-0000002"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    std::fs::write(out.join("train_config.toml"), good.to_toml()).unwrap();
+    let resumed = run(&good, &RunOptions { resume: true, ..quiet() }).unwrap();
+    assert_eq!((resumed.first_step, resumed.last_step), (2, 4));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `--resume` on a dataset regenerated since the run started is refused: the normalisation
+/// recomputed from it differs from the checkpoint's, or its episode split from the one the run
+/// trained on. The dataset as it was resumes.
+#[test]
+fn resuming_on_a_changed_dataset_is_refused() {
+    let dir = fresh("changed");
+    let data = dir.join("dataset");
+    let spec = GenerateSpec { episodes: 6, frames: 6, image_size: 56, ..Default::default() };
+    generate::write_dataset(&data, &spec).unwrap();
+    let cfg = config(
+        &dir,
+        "steps = 4\nbatch_size = 4\nlr = 1e-3\nwarmup_steps = 0\nlog_every = 1\nval_every = 100\n\
+         checkpoint_every = 2\nseed = 3",
+    );
+    run(&cfg, &RunOptions { stop_after: Some(2), ..quiet() }).unwrap();
+    let ckpt = dir.join("run/checkpoints/step-0000002");
+    let split: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ckpt.join(EPISODES_FILE)).unwrap()).unwrap();
+    assert_eq!(split["total_episodes"], 6);
+    assert_eq!(split["val"].as_array().unwrap().len() + split["train"].as_array().unwrap().len(), 6);
+
+    // Regenerated at the same root with more episodes: the statistics differ.
+    std::fs::remove_dir_all(&data).unwrap();
+    generate::write_dataset(&data, &GenerateSpec { episodes: 9, ..spec.clone() }).unwrap();
+    let e = run(&cfg, &RunOptions { resume: true, ..quiet() }).unwrap_err().to_string();
+    assert!(
+        e.contains("normalization.json") && e.contains("changed since the run started") && e.contains("new"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read_to_string(dir.join("run").join(LATEST_FILE)).unwrap().trim(), "step-0000002");
+
+    // The dataset as it was, but another split on record: refused, naming episodes.json.
+    std::fs::remove_dir_all(&data).unwrap();
+    generate::write_dataset(&data, &spec).unwrap();
+    let saved = std::fs::read_to_string(ckpt.join(EPISODES_FILE)).unwrap();
+    let mut other = split.clone();
+    let (train, val) = (other["train"].clone(), other["val"].clone());
+    let mut all: Vec<u64> = train
+        .as_array()
+        .unwrap()
+        .iter()
+        .chain(val.as_array().unwrap())
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    all.sort();
+    let n_val = val.as_array().unwrap().len();
+    other["val"] = serde_json::json!(all[..n_val]);
+    other["train"] = serde_json::json!(all[n_val..]);
+    assert_ne!(other, split, "another split");
+    std::fs::write(ckpt.join(EPISODES_FILE), other.to_string()).unwrap();
+    let e = run(&cfg, &RunOptions { resume: true, ..quiet() }).unwrap_err().to_string();
+    assert!(e.contains(EPISODES_FILE) && e.contains("other training and held-out episodes"), "{e}");
+    std::fs::write(ckpt.join(EPISODES_FILE), "{\"total_episodes\": 6").unwrap();
+    let e = run(&cfg, &RunOptions { resume: true, ..quiet() }).unwrap_err().to_string();
+    assert!(e.contains(EPISODES_FILE) && e.contains("not a valid episode split"), "{e}");
+
+    // The recorded split, and the dataset it was made from: the run resumes.
+    std::fs::write(ckpt.join(EPISODES_FILE), saved).unwrap();
+    let resumed = run(&cfg, &RunOptions { resume: true, ..quiet() }).unwrap();
+    assert_eq!((resumed.first_step, resumed.last_step), (2, 4));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The feature cache's manifest guards its shards: one that cannot be parsed is an error naming
+/// it (the shards are neither reused nor rewritten), so are shards without one, and a dataset
+/// regenerated at the same path is told from the one the cache was built of. A non-finite value
+/// in a shard is named with the shard, episode and frame where it is read.
+#[test]
+fn the_feature_cache_refuses_a_damaged_manifest_a_changed_dataset_and_nan_shards() {
+    use gaussvla_data::feature_cache::{shard_path, MANIFEST_FILE};
+    let dir = fresh("cache");
+    let data = dir.join("dataset");
+    let spec = GenerateSpec { episodes: 4, frames: 5, image_size: 40, seed: 2, ..Default::default() };
+    generate::write_dataset(&data, &spec).unwrap();
+    let cfg = tiny_encoders::config(&dir, "depth-anything-v2-metric-hf");
+    let model_cfg = cfg.model_config().unwrap();
+    let opts = quiet();
+    let source = open_source(&cfg, &model_cfg, &opts).unwrap();
+    let episodes = source.episodes().to_vec();
+    drop(source);
+    let cache = cfg.train.feature_cache.clone();
+    let manifest = cache.join(MANIFEST_FILE);
+    let good = std::fs::read_to_string(&manifest).unwrap();
+    assert!(good.contains("dataset_content") && good.contains("total_frames"), "{good}");
+    let shard = shard_path(&cache, episodes[1].index);
+    let shard_bytes = std::fs::read(&shard).unwrap();
+
+    // Truncated: an error naming cache.json; nothing reused, rewritten or deleted.
+    let truncated = &good[..good.len() / 2];
+    std::fs::write(&manifest, truncated).unwrap();
+    let e = open_source(&cfg, &model_cfg, &opts).err().unwrap().to_string();
+    assert!(e.contains(MANIFEST_FILE) && e.contains("delete the cache directory"), "{e}");
+    assert_eq!(std::fs::read_to_string(&manifest).unwrap(), truncated);
+    assert_eq!(std::fs::read(&shard).unwrap(), shard_bytes);
+    // Deleted: the shards beside no manifest are refused as well.
+    std::fs::remove_file(&manifest).unwrap();
+    let e = open_source(&cfg, &model_cfg, &opts).err().unwrap().to_string();
+    assert!(e.contains("holds feature shards but no cache.json"), "{e}");
+    assert!(!manifest.exists());
+    std::fs::write(&manifest, &good).unwrap();
+    open_source(&cfg, &model_cfg, &opts).unwrap();
+
+    // A NaN in a shard: named where the frame is read, not as a NaN loss.
+    let mut tensors = candle_core::safetensors::load(&shard, &candle_core::Device::Cpu).unwrap();
+    let semantic = tensors.get_mut("semantic").unwrap();
+    let mut values =
+        semantic.flatten_all().unwrap().to_dtype(candle_core::DType::F32).unwrap().to_vec1::<f32>().unwrap();
+    let per_frame = values.len() / episodes[1].len();
+    values[2 * per_frame + 7] = f32::NAN;
+    *semantic = candle_core::Tensor::from_vec(values, semantic.shape(), &candle_core::Device::Cpu)
+        .unwrap()
+        .to_dtype(candle_core::DType::F16)
+        .unwrap();
+    candle_core::safetensors::save(&tensors, &shard).unwrap();
+    let source = open_source(&cfg, &model_cfg, &opts).unwrap();
+    assert!(source.sample(episodes[1].from + 1).is_ok());
+    let e = source.sample(episodes[1].from + 2).err().unwrap().to_string();
+    let name = shard.file_name().unwrap().to_string_lossy().into_owned();
+    assert!(e.contains(&name) && e.contains(&format!("episode {}, frame 2", episodes[1].index)), "{e}");
+    drop(source);
+    std::fs::write(&shard, &shard_bytes).unwrap();
+
+    // The dataset regenerated at the same path (another seed: the same episodes and frames):
+    // the cache is refused, the change named.
+    std::fs::remove_dir_all(&data).unwrap();
+    generate::write_dataset(&data, &GenerateSpec { seed: 3, ..spec }).unwrap();
+    let e = open_source(&cfg, &model_cfg, &opts).err().unwrap().to_string();
+    assert!(e.contains(MANIFEST_FILE) && e.contains("the dataset as it was"), "{e}");
+    assert_eq!(std::fs::read_to_string(&manifest).unwrap(), good, "the manifest is left as it was");
+    std::fs::remove_dir_all(&dir).unwrap();
 }

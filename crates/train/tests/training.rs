@@ -275,3 +275,115 @@ fn bf16_mixed_precision_matches_f32_gradients_and_trains() -> Result<()> {
     }
     Ok(())
 }
+
+/// Replaces tensor `name` of the safetensors file `path` by `f(tensor)`.
+fn poison(path: &std::path::Path, name: &str, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<()> {
+    let mut tensors = candle_core::safetensors::load(path, &Device::Cpu)?;
+    let t = tensors.get_mut(name).unwrap_or_else(|| panic!("{}: no tensor `{name}`", path.display()));
+    *t = f(t)?;
+    candle_core::safetensors::save(&tensors, path)
+}
+
+/// One value of a tensor set to `v` (the others kept).
+fn with_value(t: &Tensor, v: f32) -> Result<Tensor> {
+    let mut values = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+    let last = values.len() - 1;
+    values[last] = v;
+    Tensor::from_vec(values, t.shape(), t.device())?.to_dtype(t.dtype())
+}
+
+/// Non-finite values that would surface only as a NaN loss are refused where they are read,
+/// naming the file and tensor: AdamW moments (and negative second moments) and EMA weights of
+/// training_state.safetensors, and the weights of semantic_encoder.safetensors (as those of
+/// model.safetensors are); and a trainer whose weights are not finite saves nothing.
+#[test]
+fn non_finite_training_state_and_encoder_weights_are_refused_by_name() -> Result<()> {
+    use gaussvla_train::{load_encoder, SEMANTIC_ENCODER_FILE, TRAINING_STATE_FILE};
+    let cfg = GaussVlaConfig::tiny();
+    let dev = Device::Cpu;
+    let mut weights = initial_weights(&cfg, 51, &dev)?;
+    weights.extend(gaussvla_train::initial_encoder_weights(&cfg, 52, &dev)?);
+    let schedule = LrSchedule { peak: 1e-3, warmup_steps: 1, total_steps: 4, floor_fraction: 0.1 };
+    let opt = AdamWConfig::default();
+    let mut trainer = Trainer::new(&cfg, &weights, opt, schedule, 1, 53, &dev)?.with_ema(0.9)?;
+    let batch = pixel_batch(&cfg, &dev)?;
+    trainer.step(&batch)?;
+    assert_eq!(trainer.non_finite_tensor()?, None);
+
+    let dir = std::env::temp_dir().join(format!("gaussvla-nonfinite-state-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    trainer.save(&dir)?;
+    let state = dir.join(TRAINING_STATE_FILE);
+    let encoder = dir.join(SEMANTIC_ENCODER_FILE);
+    let (state_bytes, encoder_bytes) = (std::fs::read(&state)?, std::fs::read(&encoder)?);
+    let resume = || Trainer::resume(&dir, opt, schedule, 1, 53, &dev).err().expect("should fail").to_string();
+    Trainer::resume(&dir, opt, schedule, 1, 53, &dev).expect("the saved checkpoint resumes");
+
+    let cases: [(&str, f32, &str); 5] = [
+        ("m.velocity_head.weight", f32::NAN, "non-finite value (NaN)"),
+        ("m.velocity_head.weight", f32::INFINITY, "non-finite value (inf)"),
+        ("v.velocity_head.weight", f32::NEG_INFINITY, "non-finite value (-inf)"),
+        ("v.velocity_head.weight", -1e-3, "negative second moment"),
+        ("ema.velocity_head.weight", f32::NAN, "non-finite value (NaN)"),
+    ];
+    for (name, value, what) in cases {
+        std::fs::write(&state, &state_bytes)?;
+        poison(&state, name, |t| with_value(t, value))?;
+        let err = resume();
+        assert!(
+            err.contains(TRAINING_STATE_FILE) && err.contains(&format!("`{name}`")) && err.contains(what),
+            "{name} = {value}: {err}"
+        );
+    }
+    std::fs::write(&state, &state_bytes)?;
+
+    // The patch encoder's weights are checked as the model's are, by resume and by serving's
+    // load_encoder.
+    let encoder_weight = {
+        let tensors = candle_core::safetensors::load(&encoder, &dev)?;
+        let mut names: Vec<String> = tensors.into_keys().collect();
+        names.sort();
+        names.remove(0)
+    };
+    for value in [f32::NAN, f32::INFINITY] {
+        std::fs::write(&encoder, &encoder_bytes)?;
+        poison(&encoder, &encoder_weight, |t| with_value(t, value))?;
+        let err = resume();
+        assert!(err.contains(SEMANTIC_ENCODER_FILE) && err.contains(&format!("`{encoder_weight}`")), "{err}");
+        assert!(err.contains("non-finite"), "{err}");
+        let err = load_encoder(&dir, &cfg, &dev).expect_err("should fail").to_string();
+        assert!(err.contains(SEMANTIC_ENCODER_FILE) && err.contains(&format!("`{encoder_weight}`")), "{err}");
+    }
+    std::fs::write(&encoder, &encoder_bytes)?;
+    assert!(load_encoder(&dir, &cfg, &dev)?.is_some());
+
+    // A huge learning rate makes the weights infinite: the trainer names one and saves nothing.
+    let huge = LrSchedule { peak: 1e300, ..schedule };
+    let mut diverged = Trainer::new(&cfg, &weights, opt, huge, 1, 53, &dev)?;
+    diverged.step(&batch)?;
+    let bad = diverged.non_finite_tensor()?.expect("a non-finite weight");
+    assert!(weights.contains_key(&bad), "{bad}");
+    let target = dir.join("diverged");
+    let err = diverged.save(&target).expect_err("should refuse").to_string();
+    assert!(err.contains(&format!("`{bad}`")) && err.contains("NaN or infinite"), "{err}");
+    assert!(!target.exists(), "nothing of the refused checkpoint is written");
+    std::fs::remove_dir_all(&dir).unwrap();
+    Ok(())
+}
+
+/// The finiteness check of checkpoint time: one reduction per tensor, any float dtype; huge
+/// finite values pass.
+#[test]
+fn first_non_finite_names_the_first_bad_tensor() -> Result<()> {
+    use gaussvla_train::trainer::first_non_finite;
+    let dev = Device::Cpu;
+    let fine = Tensor::new(&[1e38f32, -3e38, 0.0], &dev)?;
+    let nan = Tensor::new(&[1f32, f32::NAN], &dev)?;
+    let inf = Tensor::new(&[f32::NEG_INFINITY, 1.0], &dev)?.to_dtype(DType::BF16)?;
+    let empty = Tensor::zeros(0, DType::F32, &dev)?;
+    assert_eq!(first_non_finite([("a", &fine), ("e", &empty)])?, None);
+    assert_eq!(first_non_finite(std::iter::empty())?, None);
+    assert_eq!(first_non_finite([("a", &fine), ("b", &inf), ("c", &nan)])?.as_deref(), Some("b"));
+    assert_eq!(first_non_finite([("c", &nan), ("b", &inf)])?.as_deref(), Some("c"));
+    Ok(())
+}
