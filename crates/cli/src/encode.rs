@@ -6,7 +6,9 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
-use gaussvla_data::camera::{decode_depth, intrinsics_from_fovy, resize_intrinsics, Mat3};
+use gaussvla_data::camera::{
+    check_depth_range, decode_depth_units, intrinsics_from_fovy, resize_intrinsics, Mat3,
+};
 use gaussvla_encoders::pipeline::{EncoderSpec, FrozenEncoders, SensorDepth};
 use gaussvla_encoders::RgbImage;
 use gaussvla_model::checkpoint;
@@ -104,13 +106,16 @@ pub fn run(args: EncodeArgs, device: &Device) -> Result<()> {
         .iter()
         .map(|p| RgbImage::read(p).map_err(anyhow::Error::from))
         .collect::<Result<Vec<_>>>()?;
+    // (path, whether it stores integer units) of each camera's depth image, for the range check.
+    let mut sensor_units: Vec<Option<(String, bool)>> = vec![None; m];
     let sensor = (0..m)
         .map(|i| match args.depth_images.get(i).map(String::as_str) {
             None | Some("-") => Ok(None),
             Some(path) => {
                 let bytes = std::fs::read(path).with_context(|| format!("reading {path}"))?;
-                let map =
-                    decode_depth(&bytes, args.depth_scale).map_err(|e| anyhow::anyhow!("{path}: {e}"))?;
+                let (map, integer) = decode_depth_units(&bytes, args.depth_scale)
+                    .map_err(|e| anyhow::anyhow!("{path}: {e}"))?;
+                sensor_units[i] = Some((path.to_string(), integer));
                 Ok(Some(SensorDepth {
                     width: map.width() as usize,
                     height: map.height() as usize,
@@ -144,6 +149,13 @@ pub fn run(args: EncodeArgs, device: &Device) -> Result<()> {
     let features = encoders.encode_frame(&images, &sensor)?;
     let language = encoders.encode_prompt(&args.prompt)?;
     let p = (shape.image_size / shape.patch_size).pow(2);
+    // Sensor depth within the physical range training and the server accept.
+    for (camera, units) in sensor_units.iter().enumerate() {
+        if let Some((path, integer)) = units {
+            check_depth_range(&features.depth[camera * p..(camera + 1) * p], *integer, args.depth_scale)
+                .map_err(|e| anyhow::anyhow!("{path}: {e}"))?;
+        }
+    }
     let tensors: HashMap<String, Tensor> = [
         ("semantic", Tensor::from_vec(features.semantic, (1, 1, m, p, shape.d_sem), device)?),
         ("depth", Tensor::from_vec(features.depth, (1, 1, m, p), device)?),

@@ -456,6 +456,29 @@ fn encode_feeds_sample_and_missing_weights_say_how_to_fetch() {
     // K of camera 1 given for its 64×64 image, scaled to the 32×32 encoder image.
     let k: Vec<f32> = tensors["intrinsics"].flatten_all().unwrap().to_vec1().unwrap();
     assert_eq!(&k[9..], &[20.0, 0.0, 16.0, 0.0, 20.0, 16.0, 0.0, 0.0, 1.0]);
+    // The same millimetres read as metres: beyond the 1000 m that training and the server accept.
+    let e = fails(&gaussvla(&[
+        "encode",
+        "--images",
+        &f("images/a.png"),
+        "--prompt",
+        "pick",
+        "--intrinsics",
+        "fovy=60",
+        "--depth-images",
+        &depth_png.display().to_string(),
+        "--depth-scale",
+        "1",
+        "--semantic-encoder",
+        &f("siglip"),
+        "--depth-encoder",
+        "none",
+        "--language-encoder",
+        &f("clip"),
+        "--out",
+        &features_s,
+    ]));
+    assert!(e.contains("depth.png") && e.contains("depth_scale = 0.001"), "{e}");
 
     // A policy of the encoders' shapes samples from them.
     let ckpt = dir.join("ckpt").display().to_string();

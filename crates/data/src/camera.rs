@@ -351,7 +351,8 @@ pub fn check_depth_range(depths: &[f32], integer: bool, scale: f64) -> Result<()
     };
     let hint = if integer && scale == 1.0 {
         "the depth image stores integer units and `depth_scale` is 1 (metres per unit): for 16-bit \
-         millimetres set `depth_scale = 0.001` for this camera in the data config"
+         millimetres set `depth_scale = 0.001` (the camera's field in the data config; `encode \
+         --depth-scale 0.001`)"
             .to_string()
     } else if integer {
         format!("check the camera's `depth_scale` ({scale} m per stored unit)")
