@@ -10,7 +10,8 @@ Each tick (--rate-hz, 15 by default) reads the robot, sends the server the keys 
 lists (images, depth from the cameras, the joint vector, the task), and commands the next action
 of the current chunk through the safety rules: joint limits (--limits, else the robot's own
 ranges), a maximum change per step (--max-step, else the robot config's max_relative_target),
-hold on a stale chunk (--stale-timeout-s), a server error or a dropped connection. Ctrl-C holds
+a tracking bound (--max-lead, 4 × the step by default: a command leads the measured position by
+no more), a start pose within the limits (else it refuses to start), hold on a stale chunk (--stale-timeout-s), a server error or a dropped connection. Ctrl-C holds
 the arm and closes the robot with torque kept on (--release-on-exit lets it go limp). See
 docs/robot.md.
 """
@@ -18,17 +19,18 @@ docs/robot.md.
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from gaussvla_robot.chunking import ChunkSchedule  # noqa: E402
-from gaussvla_robot.loop import ControlLoop  # noqa: E402
+from gaussvla_robot.loop import MAX_RATE_HZ, MAX_STALE_TIMEOUT_S, ControlLoop  # noqa: E402
 from gaussvla_robot.observation import ObservationMapper  # noqa: E402
 from gaussvla_robot.policy_worker import PolicyWorker  # noqa: E402
 from gaussvla_robot.robot_api import hold_position_and_close, motor_keys  # noqa: E402
-from gaussvla_robot.safety import SafetyLimits, limits_from_robot, max_step_from_robot  # noqa: E402
+from gaussvla_robot.safety import SafetyLimits, UnsafeStart, limits_from_robot, max_step_from_robot  # noqa: E402
 
 
 def make_robot(args, rest: list):
@@ -65,7 +67,7 @@ def make_robot(args, rest: list):
 
 def build(args, robot, connect):
     """The worker, mapper, limits, schedule and loop for `robot` (connected)."""
-    worker = PolicyWorker(connect)
+    worker = PolicyWorker(connect, reconnect_s=0.2)
     metadata = worker.start()
     joints = args.action_keys.split(",") if args.action_keys else motor_keys(robot)
     if len(joints) != metadata["action_dim"]:
@@ -79,13 +81,42 @@ def build(args, robot, connect):
     max_step = args.max_step if args.max_step is not None else max_step_from_robot(robot)
     if max_step is None:
         raise SystemExit("run_robot.py: the robot's config sets no max_relative_target: give --max-step")
-    safety = SafetyLimits.build(joints, limits, max_step)
+    try:
+        safety = SafetyLimits.build(joints, limits, max_step, args.max_lead)
+    except ValueError as e:
+        raise SystemExit(f"run_robot.py: {e}")
+    # The loop checks the start pose again on its first tick; this names it before anything starts.
+    try:
+        safety.check_start(mapper.joints(robot.get_observation()))
+    except UnsafeStart as e:
+        raise SystemExit(f"run_robot.py: refusing to start: {e}")
     horizon = metadata["action_horizon"]
     execute = args.replan_every or min(horizon, 10 if args.mode == "sync" else max(1, horizon // 2))
     schedule = ChunkSchedule(args.mode, execute, horizon, blend=not args.no_blend)
-    loop = ControlLoop(robot, worker, mapper, safety, schedule, args.rate_hz, args.stale_timeout_s,
-                       dry_run=args.dry_run, log_path=args.log)
+    try:
+        loop = ControlLoop(robot, worker, mapper, safety, schedule, args.rate_hz, args.stale_timeout_s,
+                           dry_run=args.dry_run, log_path=args.log)
+    except ValueError as e:
+        raise SystemExit(f"run_robot.py: {e}")
     return worker, metadata, loop
+
+
+def bounded_float(lo: float, hi: float | None = None, lo_open: bool = True):
+    """An argparse type: a finite float above `lo` (or at least it) and at most `hi`."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}")
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be finite, not {text}")
+        if (v <= lo if lo_open else v < lo) or (hi is not None and v > hi):
+            span = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]" if hi is not None else f"> {lo:g}"
+            raise argparse.ArgumentTypeError(f"must be in {span}, not {text}")
+        return v
+
+    return parse
 
 
 def parser() -> argparse.ArgumentParser:
@@ -94,14 +125,20 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--port", type=int, default=8000)
     ap.add_argument("--api-key", default=None, help="the server's key (default: GAUSSVLA_API_KEY)")
     ap.add_argument("--task", default="", help="the instruction sent as `prompt`")
-    ap.add_argument("--rate-hz", type=float, default=15.0)
+    ap.add_argument("--rate-hz", type=bounded_float(0.0, MAX_RATE_HZ), default=15.0,
+                    help=f"the control rate, in (0, {MAX_RATE_HZ:g}]")
     ap.add_argument("--mode", choices=["sync", "async"], default="async")
     ap.add_argument("--replan-every", type=int, default=None,
                     help="actions executed per chunk (sync), or left when the next is requested (async)")
     ap.add_argument("--no-blend", action="store_true", help="async: switch to a new chunk without a crossfade")
-    ap.add_argument("--stale-timeout-s", type=float, default=1.0,
-                    help="no action whose observation is older than this is executed; the arm holds")
-    ap.add_argument("--max-step", type=float, default=None, help="largest change of a joint command per step")
+    ap.add_argument("--stale-timeout-s", type=bounded_float(0.0, MAX_STALE_TIMEOUT_S), default=1.0,
+                    help="no action whose observation is older than this is executed; the arm holds "
+                         f"(more than k / rate, at most {MAX_STALE_TIMEOUT_S:g})")
+    ap.add_argument("--max-step", type=bounded_float(0.0), default=None,
+                    help="largest change of a joint command per step (finite, positive, within each joint's range)")
+    ap.add_argument("--max-lead", type=bounded_float(0.0), default=None,
+                    help="largest lead of a command over the measured position, every joint, gripper included "
+                         "(default 4 × the max step)")
     ap.add_argument("--limits", default=None, help="JSON {action key: [lower, upper]}")
     ap.add_argument("--action-keys", default=None, help="the robot's action keys in the policy's order (comma-separated)")
     ap.add_argument("--map", action="append", default=[], help="SERVER_KEY=ROBOT_KEY for observation keys")

@@ -9,11 +9,21 @@ import time
 
 import numpy as np
 
+# The metadata a reconnected server must share with the first one: the same policy, or the
+# chunks would be of another robot, horizon or model.
+METADATA_KEYS = ("action_dim", "action_horizon", "checkpoint", "observation_keys")
+
+
+def metadata_changes(first: dict, now: dict) -> list:
+    """The METADATA_KEYS whose values differ between `first` and `now` (where either has them)."""
+    return [k for k in METADATA_KEYS if (k in first or k in now) and first.get(k) != now.get(k)]
+
 
 class PolicyWorker:
-    """Runs one request at a time through openpi-client; reconnects with backoff."""
+    """Runs one request at a time through openpi-client; reconnects with backoff, and refuses a
+    reconnected server whose metadata (METADATA_KEYS) differs from the first one's."""
 
-    def __init__(self, connect, reconnect_s: float = 1.0):
+    def __init__(self, connect, reconnect_s: float = 0.2):
         """`connect()` returns an object with `infer(obs) -> dict` and
         `get_server_metadata()` (openpi-client's `WebsocketClientPolicy`)."""
         self._connect = connect
@@ -23,6 +33,8 @@ class PolicyWorker:
         self._policy = None
         self.errors = 0
         self.disconnects = 0
+        self.metadata_mismatches = 0
+        self.metadata = None
         self.last_error = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="gaussvla-policy", daemon=True)
@@ -32,6 +44,7 @@ class PolicyWorker:
         """Connects (raising if the server cannot be reached) and returns its metadata."""
         self._policy = self._connect()
         metadata = self._policy.get_server_metadata()
+        self.metadata = metadata
         self._thread.start()
         return metadata
 
@@ -66,6 +79,16 @@ class PolicyWorker:
         except OSError:
             pass
 
+    @staticmethod
+    def _close(policy) -> None:
+        ws = getattr(policy, "_ws", None)
+        sock = getattr(ws, "socket", None)
+        try:
+            if sock is not None:
+                sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
     def stop(self) -> None:
         self._stop.set()
         self.abandon()
@@ -78,7 +101,17 @@ class PolicyWorker:
                 continue
             try:
                 if self._policy is None:
-                    self._policy = self._connect()
+                    policy = self._connect()
+                    changed = metadata_changes(self.metadata or {}, policy.get_server_metadata() or {})
+                    if changed:
+                        self.metadata_mismatches += 1
+                        self.last_error = (f"the reconnected server is not the one started with: its {', '.join(changed)} "
+                                           "changed; refusing its chunks")
+                        self._close(policy)
+                        self._results.put(("error", step, self.last_error))
+                        self._stop.wait(self._reconnect_s)
+                        continue
+                    self._policy = policy
                 reply = self._policy.infer(obs)
                 self._results.put((np.asarray(reply["actions"], dtype=np.float64), step, time.monotonic() - sent))
             except RuntimeError as e:  # the server's error text frame

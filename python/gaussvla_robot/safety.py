@@ -9,21 +9,41 @@ class UnsafeAction(ValueError):
     """An action that must not be executed (non-finite, wrong size)."""
 
 
+class UnsafeStart(ValueError):
+    """The arm is not where the loop may start from (its measured pose outside the limits)."""
+
+
+# How far (as a fraction of a joint's range) the measured start pose may lie outside the limits.
+START_TOLERANCE = 0.01
+# The default of how far a command may lead the measured position, in steps of max_step.
+DEFAULT_LEAD_STEPS = 4.0
+
+
 @dataclass
 class SafetyLimits:
     """Joint limits and the largest change of a command from one control step to the next, in
-    the robot's units (LeRobot's: degrees or −100…100 for SO-101 joints, 0…100 for its gripper)."""
+    the robot's units (LeRobot's: degrees or −100…100 for SO-101 joints, 0…100 for its gripper),
+    and the tracking bound: how far a command may lead the measured position (`max_lead`)."""
 
     names: list
     lower: np.ndarray
     upper: np.ndarray
     max_step: np.ndarray
+    max_lead: np.ndarray = None
     clipped_limit: int = 0
     clipped_step: int = 0
+    clipped_lead: int = 0
     refused: int = 0
 
+    @staticmethod
+    def _per_joint(names, value, what) -> np.ndarray:
+        if isinstance(value, dict):
+            return np.array([float(value.get(n, np.nan)) for n in names])
+        return np.full(len(names), float(value))
+
     @classmethod
-    def build(cls, names, limits: dict, max_step) -> "SafetyLimits":
+    def build(cls, names, limits: dict, max_step, max_lead=None) -> "SafetyLimits":
+        """`max_lead` (one value or one per joint) defaults to DEFAULT_LEAD_STEPS × max_step."""
         missing = [n for n in names if n not in limits]
         if missing:
             raise ValueError(f"no joint limits for {missing}: give them in --limits JSON ({{name: [lower, upper]}})")
@@ -31,13 +51,29 @@ class SafetyLimits:
         upper = np.array([float(limits[n][1]) for n in names])
         if not (np.isfinite(lower).all() and np.isfinite(upper).all() and (lower < upper).all()):
             raise ValueError(f"joint limits must be finite with lower < upper: {limits}")
-        if isinstance(max_step, dict):
-            step = np.array([float(max_step.get(n, np.nan)) for n in names])
-        else:
-            step = np.full(len(names), float(max_step))
+        step = cls._per_joint(names, max_step, "max_step")
         if not (np.isfinite(step).all() and (step > 0).all()):
-            raise ValueError(f"the maximum change per step must be positive for every joint: {max_step}")
-        return cls(list(names), lower, upper, step)
+            raise ValueError(f"the maximum change per step must be finite and positive for every joint: {max_step}")
+        span = upper - lower
+        wide = [f"{n} ({s:g} > {r:g})" for n, s, r in zip(names, step, span) if s > r]
+        if wide:
+            raise ValueError(f"the maximum change per step exceeds the joint's whole limit range: {', '.join(wide)}")
+        lead = DEFAULT_LEAD_STEPS * step if max_lead is None else cls._per_joint(names, max_lead, "max_lead")
+        if not (np.isfinite(lead).all() and (lead > 0).all()):
+            raise ValueError(f"the maximum lead of a command over the measured position must be finite and "
+                             f"positive for every joint: {max_lead}")
+        return cls(list(names), lower, upper, step, lead)
+
+    def check_start(self, measured: np.ndarray) -> None:
+        """Refuses a measured pose outside the limits (by more than START_TOLERANCE of the range):
+        holding there would move the arm into the limits by itself."""
+        m = np.asarray(measured, dtype=np.float64)
+        tol = START_TOLERANCE * (self.upper - self.lower)
+        bad = [f"{n} at {v:g} (limits [{lo:g}, {hi:g}])" for n, v, lo, hi, t in
+               zip(self.names, m, self.lower, self.upper, tol) if not (lo - t <= v <= hi + t)]
+        if bad:
+            raise UnsafeStart(f"the arm's measured pose is outside the joint limits: {'; '.join(bad)}; move it "
+                              "inside them (or widen --limits) before starting")
 
     def check(self, action: np.ndarray) -> np.ndarray:
         """Refuses what cannot be executed at all."""
@@ -50,20 +86,31 @@ class SafetyLimits:
             raise UnsafeAction(f"a non-finite action {a.tolist()}")
         return a
 
-    def apply(self, action: np.ndarray, last: np.ndarray) -> np.ndarray:
-        """`action` clipped into the joint limits, then to within `max_step` of `last` (the
-        previous command), counting each clip."""
+    def apply(self, action: np.ndarray, last: np.ndarray, measured: np.ndarray = None) -> np.ndarray:
+        """`action` clipped into the joint limits, then to within `max_lead` of `measured` (the
+        arm's measured position: a blocked joint's command does not run away), then to within
+        `max_step` of `last` (the previous command; this one always holds, so where the lead
+        and step bounds disagree the command moves toward the arm at max_step), counting each
+        clip."""
         a = self.check(action)
         within = np.clip(a, self.lower, self.upper)
         self.clipped_limit += int((within != a).any())
-        if last is None:
-            return within
-        stepped = np.clip(within, last - self.max_step, last + self.max_step)
-        self.clipped_step += int((stepped != within).any())
-        return stepped
+        out = within
+        if measured is not None and self.max_lead is not None:
+            m = np.asarray(measured, dtype=np.float64)
+            led = np.clip(out, m - self.max_lead, m + self.max_lead)
+            self.clipped_lead += int((led != out).any())
+            out = led
+        if last is not None:
+            stepped = np.clip(out, last - self.max_step, last + self.max_step)
+            self.clipped_step += int((stepped != out).any())
+            out = stepped
+        # `last` lies within the limits, so this keeps the step bound.
+        return np.clip(out, self.lower, self.upper)
 
     def stats(self) -> dict:
-        return {"clipped_limit": self.clipped_limit, "clipped_step": self.clipped_step, "refused": self.refused}
+        return {"clipped_limit": self.clipped_limit, "clipped_step": self.clipped_step,
+                "clipped_lead": self.clipped_lead, "refused": self.refused}
 
 
 def limits_from_robot(robot) -> dict:

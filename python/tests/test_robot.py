@@ -81,7 +81,7 @@ class TickWorker:
         self.in_flight = False
 
 
-def make_loop(make, mode="sync", execute=4, delay=1, max_step=1000.0, rate=10.0, stale=2.0, dry_run=False,
+def make_loop(make, mode="sync", execute=4, delay=1, max_step=200.0, rate=10.0, stale=2.0, dry_run=False,
               robot=None, blend=True):
     clock = Clock()
     robot = robot or FakeRobot(FakeRobotConfig())
@@ -105,7 +105,7 @@ class SafetyTest(unittest.TestCase):
         s = SafetyLimits.build(JOINTS, {"j0.pos": (-1, 1), "j1.pos": (0, 10), "j2.pos": (-5, 5)}, {"j0.pos": 0.5, "j1.pos": 2, "j2.pos": 1})
         out = s.apply(np.array([3.0, 5.0, -9.0]), last=np.array([0.0, 4.0, 0.0]))
         np.testing.assert_allclose(out, [0.5, 5.0, -1.0])
-        self.assertEqual(s.stats(), {"clipped_limit": 1, "clipped_step": 1, "refused": 0})
+        self.assertEqual(s.stats(), {"clipped_limit": 1, "clipped_step": 1, "clipped_lead": 0, "refused": 0})
         np.testing.assert_allclose(s.apply(np.array([0.2, 3.0, 0.0]), last=np.array([0.0, 4.0, 0.0])), [0.2, 3.0, 0.0])
         with self.assertRaises(UnsafeAction):
             s.apply(np.array([np.nan, 0, 0]), last=None)
@@ -221,8 +221,8 @@ class FaultTest(unittest.TestCase):
         self.assertGreaterEqual(loop.stats["abandoned_requests"], 1)
         self.assertGreater(loop.stats["held_waiting"] + loop.stats["held_stale"], 20)
         self.assertGreaterEqual(loop.stats["held_stale"], 1)
-        # Holding is commanding the measured position: no jump.
-        self.assertTrue((np.abs(np.diff(cmds)) <= 1000).all())
+        # Holding repeats a latched target (the last command): no jump.
+        self.assertTrue((np.abs(np.diff(cmds)) <= 200).all())
 
     def test_server_errors_and_nonfinite_chunks_hold_and_are_counted(self):
         replies = ["bad request: refused", np.full((8, 3), np.nan), constant_chunks(2), "refused: the policy produced a non-finite action"]
