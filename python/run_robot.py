@@ -70,6 +70,12 @@ def build(args, robot, connect):
     worker = PolicyWorker(connect, reconnect_s=0.2)
     metadata = worker.start()
     joints = args.action_keys.split(",") if args.action_keys else motor_keys(robot)
+    # Positions only: holding a velocity key (a mobile base's `x.vel`) at its measured value
+    # would keep the base driving.
+    not_positions = [j for j in joints if not j.endswith(".pos")]
+    if not_positions:
+        raise SystemExit(f"run_robot.py: the client commands joint positions only; {not_positions} are not "
+                         "(`*.pos`); name the position keys with --action-keys")
     if len(joints) != metadata["action_dim"]:
         raise SystemExit(
             f"run_robot.py: the policy's actions have {metadata['action_dim']} dimensions, the robot's action keys "

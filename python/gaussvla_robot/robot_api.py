@@ -72,17 +72,31 @@ def motor_keys(robot) -> list:
 
 def hold_position_and_close(robot, release: bool = False) -> None:
     """Closes the robot without letting the arm fall: LeRobot's `disconnect()` disables the
-    motors' torque by default (SO-101: `disable_torque_on_disconnect`), so where the robot has a
-    motor bus, it is closed with torque kept on unless `release`."""
-    bus = getattr(robot, "bus", None)
-    if bus is not None and hasattr(bus, "disconnect") and not release:
+    motors' torque by default (SO-101: `disable_torque_on_disconnect`), so every motor bus — the
+    robot's own and those of its parts (a bimanual robot's `left_arm` and `right_arm`) — is
+    closed with torque kept on unless `release`. A mobile base is stopped first (`stop_base`)."""
+    stop_base = getattr(robot, "stop_base", None)
+    if callable(stop_base):
         try:
-            bus.disconnect(disable_torque=False)
-        finally:
-            for cam in getattr(robot, "cameras", {}).values():
+            stop_base()
+        except Exception:
+            pass
+    parts = [robot] + [v for v in getattr(robot, "__dict__", {}).values()
+                       if v is not robot and getattr(v, "bus", None) is not None]
+    buses = [p.bus for p in parts if hasattr(getattr(p, "bus", None), "disconnect")]
+    if not buses or release:
+        robot.disconnect()
+        return
+    try:
+        for bus in buses:
+            try:
+                bus.disconnect(disable_torque=False)
+            except Exception:
+                pass
+    finally:
+        for part in parts:
+            for cam in getattr(part, "cameras", {}).values():
                 try:
                     cam.disconnect()
                 except Exception:
                     pass
-        return
-    robot.disconnect()

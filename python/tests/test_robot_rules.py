@@ -146,6 +146,43 @@ class StartTest(unittest.TestCase):
         worker.stop()
         self.assertEqual(loop.limits.max_lead.tolist(), [20.0] * 3)
         self.assertEqual(worker._reconnect_s, 0.2)
+        # Velocity keys (a mobile base's) are refused: holding one at its measured value drives on.
+        Args.action_keys = "j0.pos,j1.pos,x.vel"
+        with self.assertRaisesRegex(SystemExit, r"joint positions only; \['x.vel'\]"):
+            run_robot.build(Args, robot, Policy)
+
+    def test_closing_keeps_torque_on_every_bus_and_stops_a_base(self):
+        from gaussvla_robot.robot_api import hold_position_and_close
+
+        calls = []
+
+        class Bus:
+            def __init__(self, name):
+                self.name = name
+
+            def disconnect(self, disable_torque=True):
+                calls.append((self.name, "torque off" if disable_torque else "torque kept"))
+
+        class Arm:
+            def __init__(self, name):
+                self.bus = Bus(name)
+                self.cameras = {}
+
+        class Bimanual:
+            def __init__(self):
+                self.left_arm, self.right_arm, self.cameras = Arm("left"), Arm("right"), {}
+
+            def stop_base(self):
+                calls.append(("base", "stopped"))
+
+            def disconnect(self):
+                calls.append(("robot", "disconnect: torque off"))
+
+        hold_position_and_close(Bimanual())
+        self.assertEqual(calls, [("base", "stopped"), ("left", "torque kept"), ("right", "torque kept")])
+        calls.clear()
+        hold_position_and_close(Bimanual(), release=True)
+        self.assertEqual(calls, [("base", "stopped"), ("robot", "disconnect: torque off")])
 
 
 class CommandLineTest(unittest.TestCase):
