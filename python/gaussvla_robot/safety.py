@@ -113,9 +113,23 @@ class SafetyLimits:
                 "clipped_lead": self.clipped_lead, "refused": self.refused}
 
 
+def calibrated_degrees(bus, name: str):
+    """The ±range in degrees of a `DEGREES`-mode motor from its calibration, as LeRobot's
+    `MotorsBus._normalize` maps it ((raw − mid)·360/(resolution − 1), mid the middle of the
+    calibrated range_min…range_max); None without a calibration or resolution."""
+    try:
+        cal = bus.calibration[name]
+        resolution = bus.model_resolution_table[bus.motors[name].model]
+        half = (cal.range_max - cal.range_min) / 2 * 360.0 / (resolution - 1)
+    except (AttributeError, KeyError, TypeError, ZeroDivisionError):
+        return None
+    return (-half, half) if 0 < half <= 180.0 else None
+
+
 def limits_from_robot(robot) -> dict:
     """Joint limits the robot declares: a `joint_limits` attribute (or its config's), else the
-    ranges of LeRobot's motor normalisation modes (−100…100, 0…100; degrees: ±180)."""
+    ranges of LeRobot's motor normalisation modes (−100…100, 0…100; degrees: the calibrated
+    range, ±180 without a calibration)."""
     for source in (robot, getattr(robot, "config", None)):
         limits = getattr(source, "joint_limits", None)
         if limits:
@@ -130,7 +144,7 @@ def limits_from_robot(robot) -> dict:
         elif "0_100" in mode:
             limits[f"{name}.pos"] = (0.0, 100.0)
         elif "DEGREES" in mode:
-            limits[f"{name}.pos"] = (-180.0, 180.0)
+            limits[f"{name}.pos"] = calibrated_degrees(bus, name) or (-180.0, 180.0)
     return limits
 
 

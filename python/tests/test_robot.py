@@ -141,6 +141,16 @@ class SafetyTest(unittest.TestCase):
         limits = limits_from_robot(So101Like())
         self.assertEqual(limits, {"shoulder_pan.pos": (-100.0, 100.0), "gripper.pos": (0.0, 100.0), "wrist_roll.pos": (-180.0, 180.0)})
         self.assertEqual(max_step_from_robot(So101Like()), {"gripper.pos": 3.0})
+        # Calibrated, a degrees-mode joint gets its calibrated range (as LeRobot normalises it:
+        # (raw − mid)·360/4095 for the STS3215's 4096 steps), not ±180.
+        from types import SimpleNamespace
+
+        Motor.model = "sts3215"
+        Bus.calibration = {"wrist_roll": SimpleNamespace(range_min=1000, range_max=3048)}
+        Bus.model_resolution_table = {"sts3215": 4096}
+        lo, hi = limits_from_robot(So101Like())["wrist_roll.pos"]
+        self.assertAlmostEqual(hi, 1024 * 360 / 4095)
+        self.assertAlmostEqual(lo, -hi)
 
 
 class ChunkingTest(unittest.TestCase):
