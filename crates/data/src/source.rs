@@ -332,10 +332,7 @@ impl SampleSource {
     }
 
     fn field_err(&self, episode: Episode, frame: usize, field: &str, message: String) -> DataError {
-        DataError::Stats {
-            file: self.dataset.data_file_of(episode.index).display().to_string(),
-            message: format!("episode {}, frame {frame}, field `{field}`: {message}", episode.index),
-        }
+        frame_err(&self.dataset, episode.index, frame, field, message)
     }
 
     /// The stored image of a camera at global frame `frame` (before its flip).
@@ -659,6 +656,20 @@ fn load_camera(
     Ok(CameraData { spec: cam.clone(), stream, depth, intrinsics, poses, stored_size: (width, height) })
 }
 
+/// An error at global frame `frame` of `episode`, naming the episode's data file and `field`.
+fn frame_err(
+    dataset: &LeRobotDataset,
+    episode: u64,
+    frame: usize,
+    field: &str,
+    message: String,
+) -> DataError {
+    DataError::Stats {
+        file: dataset.data_file_of(episode).display().to_string(),
+        message: format!("episode {episode}, frame {frame}, field `{field}`: {message}"),
+    }
+}
+
 /// Depth in metres at the patch centres of a camera's depth map at global frame `frame`, as the
 /// model reads it (after the camera's flip), checked to lie within 0 … [`MAX_DEPTH_M`] m; errors
 /// name the episode, frame and field.
@@ -673,10 +684,7 @@ fn patch_depth(
 ) -> Result<Vec<f32>> {
     let field = cam.depth.as_deref().unwrap_or_default();
     let episode = dataset.episodes.episode_of(frame).map_or(0, |e| e.index);
-    let at = |m: String| DataError::Stats {
-        file: dataset.data_file_of(episode).display().to_string(),
-        message: format!("episode {episode}, frame {frame}, field `{field}`: {m}"),
-    };
+    let at = |m: String| frame_err(dataset, episode, frame, field, m);
     let (mut depth, integer) =
         decode_depth_units(&store.get(dataset, frame)?, cam.depth_scale).map_err(at)?;
     let patches = sample_patch_depth(&mut depth, cam.flip, shape.image_size, shape.patch_size).map_err(at)?;
@@ -758,14 +766,8 @@ fn video_stream(dataset: &LeRobotDataset, feature: &str, expected: (usize, usize
         for (k, frame) in (e.from..e.to).enumerate() {
             let previous = (k > 0).then(|| timestamps[frame - 1]);
             if let Some(problem) = timestamp_problem(k, timestamps[frame], previous, fps) {
-                return Err(DataError::Stats {
-                    file: dataset.data_file_of(e.index).display().to_string(),
-                    message: format!(
-                        "episode {}, frame {frame}, field `timestamp`: {problem} (video `{feature}` is decoded at \
-                         each frame's timestamp)",
-                        e.index
-                    ),
-                });
+                let why = format!("{problem} (video `{feature}` is decoded at each frame's timestamp)");
+                return Err(frame_err(dataset, e.index, frame, "timestamp", why));
             }
         }
     }

@@ -678,7 +678,7 @@ fn save_checkpoint(
     let tmp = checkpoints.join(format!(".{name}.tmp-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
-    trainer.save(&tmp)?;
+    trainer.write(&tmp)?; // finite: checked above
     source.normalization.save(&tmp.join(NORMALIZATION_FILE))?;
     source.trained_cameras().save(&tmp.join(CAMERAS_FILE))?;
     let split = serde_json::to_string_pretty(to.split).expect("an episode split serialises") + "\n";

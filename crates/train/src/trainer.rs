@@ -323,6 +323,12 @@ impl Trainer {
                 dir.display()
             );
         }
+        self.write(dir)
+    }
+
+    /// [`Self::save`] without its finiteness check, for a caller that has made it
+    /// ([`Self::non_finite_tensor`]).
+    pub(crate) fn write(&self, dir: &Path) -> Result<()> {
         let (encoder, policy): (HashMap<_, _>, HashMap<_, _>) =
             self.weights()?.into_iter().partition(|(n, _)| is_encoder_weight(n));
         checkpoint::save(dir, self.model.config(), &policy, DType::F32).map_err(to_candle)?;
