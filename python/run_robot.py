@@ -11,7 +11,8 @@ lists (images, depth from the cameras, the joint vector, the task), and commands
 of the current chunk through the safety rules: joint limits (--limits, else the robot's own
 ranges), a maximum change per step (--max-step, else the robot config's max_relative_target),
 a tracking bound (--max-lead, 4 × the step by default: a command leads the measured position by
-no more), a start pose within the limits (else it refuses to start), hold on a stale chunk (--stale-timeout-s), a server error or a dropped connection. Ctrl-C holds
+no more), a start pose within the limits (else it refuses to start), hold on a stale chunk
+(--stale-timeout-s), a server error or a dropped connection. Ctrl-C holds
 the arm and closes the robot with torque kept on (--release-on-exit lets it go limp). See
 docs/robot.md.
 """

@@ -36,7 +36,8 @@ class SafetyLimits:
     refused: int = 0
 
     @staticmethod
-    def _per_joint(names, value, what) -> np.ndarray:
+    def _per_joint(names, value) -> np.ndarray:
+        """One value per joint of `names`: `value`, or its entry of a {name: value} dict (NaN if missing)."""
         if isinstance(value, dict):
             return np.array([float(value.get(n, np.nan)) for n in names])
         return np.full(len(names), float(value))
@@ -51,14 +52,14 @@ class SafetyLimits:
         upper = np.array([float(limits[n][1]) for n in names])
         if not (np.isfinite(lower).all() and np.isfinite(upper).all() and (lower < upper).all()):
             raise ValueError(f"joint limits must be finite with lower < upper: {limits}")
-        step = cls._per_joint(names, max_step, "max_step")
+        step = cls._per_joint(names, max_step)
         if not (np.isfinite(step).all() and (step > 0).all()):
             raise ValueError(f"the maximum change per step must be finite and positive for every joint: {max_step}")
         span = upper - lower
         wide = [f"{n} ({s:g} > {r:g})" for n, s, r in zip(names, step, span) if s > r]
         if wide:
             raise ValueError(f"the maximum change per step exceeds the joint's whole limit range: {', '.join(wide)}")
-        lead = DEFAULT_LEAD_STEPS * step if max_lead is None else cls._per_joint(names, max_lead, "max_lead")
+        lead = DEFAULT_LEAD_STEPS * step if max_lead is None else cls._per_joint(names, max_lead)
         if not (np.isfinite(lead).all() and (lead > 0).all()):
             raise ValueError(f"the maximum lead of a command over the measured position must be finite and "
                              f"positive for every joint: {max_lead}")
