@@ -6,9 +6,11 @@
 
     python python/run_robot.py --fake --dry-run --duration-s 5     # no hardware: a fake robot
 
-Each tick (--rate-hz, 15 by default) reads the robot, sends the server the keys its metadata
-lists (images, depth from the cameras, the joint vector, the task), and commands the next action
-of the current chunk through the safety rules: joint limits (--limits, else the robot's own
+Each tick (--rate-hz: by default the fps of the policy's training data, which the server's
+metadata gives; a faster rate is refused) reads the robot, sends the server the keys its
+metadata lists (images, depth from the cameras, the joint vector, the task), and commands the
+next action of the current chunk, each value to the robot key of its name (the metadata's
+`action_names`), through the safety rules: joint limits (--limits, else the robot's own
 ranges), a maximum change per step (--max-step, else the robot config's max_relative_target),
 a tracking bound (--max-lead, 4 × the step by default: a command leads the measured position by
 no more), a start pose within the limits (else it refuses to start), hold on a stale chunk
@@ -27,6 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from gaussvla_robot.chunking import ChunkSchedule  # noqa: E402
+from gaussvla_robot.contract import DEFAULT_RATE_HZ, ContractError, action_keys, check_state, control_rate  # noqa: E402
 from gaussvla_robot.loop import MAX_RATE_HZ, MAX_STALE_TIMEOUT_S, ControlLoop  # noqa: E402
 from gaussvla_robot.observation import ObservationMapper  # noqa: E402
 from gaussvla_robot.policy_worker import PolicyWorker  # noqa: E402
@@ -70,7 +73,12 @@ def build(args, robot, connect):
     """The worker, mapper, limits, schedule and loop for `robot` (connected)."""
     worker = PolicyWorker(connect, reconnect_s=0.2)
     metadata = worker.start()
-    joints = args.action_keys.split(",") if args.action_keys else motor_keys(robot)
+    try:
+        # The policy's action values onto the robot's keys by name, at the training data's rate.
+        joints, notes = action_keys(metadata, motor_keys(robot), args.action_keys.split(",") if args.action_keys else None)
+        rate_hz, rate_notes = control_rate(metadata, args.rate_hz, MAX_RATE_HZ)
+    except ContractError as e:
+        raise SystemExit(f"run_robot.py: {e}")
     # Positions only: holding a velocity key (a mobile base's `x.vel`) at its measured value
     # would keep the base driving.
     not_positions = [j for j in joints if not j.endswith(".pos")]
@@ -82,6 +90,12 @@ def build(args, robot, connect):
             f"run_robot.py: the policy's actions have {metadata['action_dim']} dimensions, the robot's action keys "
             f"{joints} {len(joints)}; name them in order with --action-keys"
         )
+    try:
+        check_state(metadata, joints)
+    except ContractError as e:
+        raise SystemExit(f"run_robot.py: {e}")
+    for note in notes + rate_notes:
+        print(f"run_robot: {note}", flush=True)
     overrides = dict(m.split("=", 1) for m in args.map)
     mapper = ObservationMapper(metadata, robot, args.task, joints, overrides)
     limits = json.loads(Path(args.limits).read_text()) if args.limits else limits_from_robot(robot)
@@ -101,7 +115,7 @@ def build(args, robot, connect):
     execute = args.replan_every or min(horizon, 10 if args.mode == "sync" else max(1, horizon // 2))
     schedule = ChunkSchedule(args.mode, execute, horizon, blend=not args.no_blend)
     try:
-        loop = ControlLoop(robot, worker, mapper, safety, schedule, args.rate_hz, args.stale_timeout_s,
+        loop = ControlLoop(robot, worker, mapper, safety, schedule, rate_hz, args.stale_timeout_s,
                            dry_run=args.dry_run, log_path=args.log)
     except ValueError as e:
         raise SystemExit(f"run_robot.py: {e}")
@@ -132,8 +146,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--port", type=int, default=8000)
     ap.add_argument("--api-key", default=None, help="the server's key (default: GAUSSVLA_API_KEY)")
     ap.add_argument("--task", default="", help="the instruction sent as `prompt`")
-    ap.add_argument("--rate-hz", type=bounded_float(0.0, MAX_RATE_HZ), default=15.0,
-                    help=f"the control rate, in (0, {MAX_RATE_HZ:g}]")
+    ap.add_argument("--rate-hz", type=bounded_float(0.0, MAX_RATE_HZ), default=None,
+                    help=f"the control rate, in (0, {MAX_RATE_HZ:g}]; default: the fps of the policy's training data "
+                         f"(the server's metadata; {DEFAULT_RATE_HZ:g} when it gives none); a faster rate is refused")
     ap.add_argument("--mode", choices=["sync", "async"], default="async")
     ap.add_argument("--replan-every", type=int, default=None,
                     help="actions executed per chunk (sync), or left when the next is requested (async)")
@@ -147,7 +162,9 @@ def parser() -> argparse.ArgumentParser:
                     help="largest lead of a command over the measured position, every joint, gripper included "
                          "(default 4 × the max step)")
     ap.add_argument("--limits", default=None, help="JSON {action key: [lower, upper]}")
-    ap.add_argument("--action-keys", default=None, help="the robot's action keys in the policy's order (comma-separated)")
+    ap.add_argument("--action-keys", default=None,
+                    help="the robot's action keys in the policy's order (comma-separated); default: the policy's "
+                         "action names when the server gives them, else the robot's own order")
     ap.add_argument("--map", action="append", default=[], help="SERVER_KEY=ROBOT_KEY for observation keys")
     ap.add_argument("--dry-run", action="store_true", help="log the actions, move nothing")
     ap.add_argument("--log", default=None, help="append one JSON line per control step")
@@ -174,7 +191,7 @@ def main(argv=None) -> int:
     try:
         worker, metadata, loop = build(args, robot, connect)
         print(f"run_robot: {metadata.get('checkpoint')} → {robot}: {loop.schedule.mode}, "
-              f"{loop.schedule.execute} of {metadata['action_horizon']} actions per chunk at {args.rate_hz} Hz"
+              f"{loop.schedule.execute} of {metadata['action_horizon']} actions per chunk at {loop.rate_hz:g} Hz"
               + (" (dry run: nothing moves)" if args.dry_run else ""), flush=True)
         summary = loop.run(steps=args.steps, duration_s=args.duration_s)
         worker.stop()

@@ -1,5 +1,6 @@
 """The robot client's rules added after an audit: latched holds, the start-pose check, bounded
-options, the tracking bound, chunk length and server metadata, skipped ticks, driver errors.
+options, the tracking bound, chunk length and server metadata, skipped ticks, driver errors,
+action values mapped by name and the rate of the training data.
 Built on test_robot's fakes (a fake clock, a tick-driven worker, the fake robot)."""
 
 import contextlib
@@ -16,6 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import run_robot  # noqa: E402
 from gaussvla_robot.chunking import ChunkSchedule  # noqa: E402
+from gaussvla_robot.contract import ContractError, action_keys, control_rate  # noqa: E402
 from gaussvla_robot.fake import FakeRobot, FakeRobotConfig  # noqa: E402
 from gaussvla_robot.loop import ControlLoop  # noqa: E402
 from gaussvla_robot.observation import ObservationMapper  # noqa: E402
@@ -142,7 +144,8 @@ class StartTest(unittest.TestCase):
         with self.assertRaisesRegex(SystemExit, "refusing to start.*j1.pos at 55"):
             run_robot.build(Args, robot, Policy)
         robot.position = np.zeros(3)
-        worker, _, loop = run_robot.build(Args, robot, Policy)
+        with contextlib.redirect_stdout(io.StringIO()):
+            worker, _, loop = run_robot.build(Args, robot, Policy)
         worker.stop()
         self.assertEqual(loop.limits.max_lead.tolist(), [20.0] * 3)
         self.assertEqual(worker._reconnect_s, 0.2)
@@ -183,6 +186,101 @@ class StartTest(unittest.TestCase):
         calls.clear()
         hold_position_and_close(Bimanual(), release=True)
         self.assertEqual(calls, [("base", "stopped"), ("robot", "disconnect: torque off")])
+
+
+def build_args(**overrides):
+    """run_robot's parsed options for build(), dry run, with `overrides`."""
+    args = run_robot.parser().parse_args(["--dry-run", "--max-step", "5"])
+    for k, v in overrides.items():
+        setattr(args, k, v)
+    return args
+
+
+def policy_of(metadata, chunk=None):
+    class Policy:
+        def get_server_metadata(self):
+            return dict(metadata)
+
+        def infer(self, obs):
+            return {"actions": np.array(chunk if chunk is not None else np.zeros((8, 3)))}
+
+    return Policy
+
+
+class ContractTest(unittest.TestCase):
+    """The metadata's `action_names`, `state_names` and `fps` (a checkpoint's dataset.json)."""
+
+    def test_each_action_value_goes_to_the_robot_key_of_its_name(self):
+        names = ["j0.pos", "j1.pos", "j2.pos"]
+        meta = dict(METADATA, action_names=names, fps=50.0)
+        # The robot lists its motors in another order: each joint still gets its own value.
+        robot = FakeRobot(FakeRobotConfig(joints=("j2.pos", "j0.pos", "j1.pos")))
+        robot.connect()
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            worker, _, loop = run_robot.build(build_args(dry_run=False), robot,
+                                              policy_of(meta, [[1.0, 2.0, 3.0]] * 8))
+        self.assertIn("commanding them in the policy's order", out.getvalue())
+        self.assertEqual(loop.mapper.joint_keys, names)
+        loop.run(steps=20)
+        worker.stop()
+        last = robot.sent[-1][1]
+        self.assertEqual((last["j0.pos"], last["j1.pos"], last["j2.pos"]), (1.0, 2.0, 3.0))
+        self.assertEqual(robot.position.tolist(), [3.0, 1.0, 2.0])  # in the robot's order: j2, j0, j1
+
+    def test_names_the_robot_lacks_or_keys_left_uncommanded_are_refused(self):
+        robot_keys = ["j0.pos", "j1.pos", "j2.pos"]
+        with self.assertRaisesRegex(ContractError, r"the robot has no \['wrist.pos'\].*--action-keys"):
+            action_keys(dict(METADATA, action_names=["j0.pos", "j1.pos", "wrist.pos"]), robot_keys)
+        with self.assertRaisesRegex(ContractError, r"nothing would command its \['j2.pos'\]"):
+            action_keys(dict(METADATA, action_dim=2, action_names=["j0.pos", "j1.pos"]), robot_keys)
+        # --action-keys pairs other names with the robot's keys, and says how.
+        keys, notes = action_keys(dict(METADATA, action_names=["a", "b", "c"]), robot_keys, ["j1.pos", "j0.pos", "j2.pos"])
+        self.assertEqual(keys, ["j1.pos", "j0.pos", "j2.pos"])
+        self.assertIn("a → j1.pos, b → j0.pos, c → j2.pos", notes[0])
+        with self.assertRaisesRegex(ContractError, r"\['j0.pos'\] more than once"):
+            action_keys(METADATA, robot_keys, ["j0.pos", "j0.pos", "j2.pos"])
+        # An older checkpoint names nothing: the robot's order, with a note to check it.
+        keys, notes = action_keys(METADATA, robot_keys)
+        self.assertEqual(keys, robot_keys)
+        self.assertIn("names no action values", notes[0])
+        # Through build(): refused before anything moves.
+        robot = FakeRobot(FakeRobotConfig())
+        robot.connect()
+        with self.assertRaisesRegex(SystemExit, "the robot has no"):
+            run_robot.build(build_args(), robot, policy_of(dict(METADATA, action_names=["x", "y", "z"])))
+        self.assertEqual(robot.sent, [])
+
+    def test_the_state_sent_must_be_the_state_trained_on(self):
+        robot = FakeRobot(FakeRobotConfig())
+        robot.connect()
+        meta = dict(METADATA, proprio_dim=3, action_names=["j0.pos", "j1.pos", "j2.pos"])
+        with self.assertRaisesRegex(SystemExit, r"robot state is \['j0.vel', 'j1.vel', 'j2.vel'\]"):
+            run_robot.build(build_args(), robot, policy_of(dict(meta, state_names=["j0.vel", "j1.vel", "j2.vel"])))
+        with contextlib.redirect_stdout(io.StringIO()):
+            worker, _, _ = run_robot.build(build_args(), robot, policy_of(dict(meta, state_names=meta["action_names"])))
+        worker.stop()
+
+    def test_the_rate_is_the_training_fps_and_faster_is_refused(self):
+        meta = dict(METADATA, fps=10.0)
+        self.assertEqual(control_rate(meta, None, 100.0), (10.0, []))
+        self.assertEqual(control_rate(meta, 10.05, 100.0)[0], 10.05)  # within 1 %
+        with self.assertRaisesRegex(ContractError, r"--rate-hz 20 is faster than the 10 fps.*2× faster"):
+            control_rate(meta, 20.0, 100.0)
+        rate, notes = control_rate(meta, 5.0, 100.0)
+        self.assertEqual(rate, 5.0)
+        self.assertIn("2× slower than demonstrated", notes[0])
+        with self.assertRaisesRegex(ContractError, "above the client's 100 Hz"):
+            control_rate(dict(METADATA, fps=200.0), None, 100.0)
+        self.assertEqual(control_rate(METADATA, None, 100.0)[0], 15.0)
+        robot = FakeRobot(FakeRobotConfig())
+        robot.connect()
+        with contextlib.redirect_stdout(io.StringIO()):
+            worker, _, loop = run_robot.build(build_args(), robot, policy_of(meta))
+        worker.stop()
+        self.assertEqual(loop.rate_hz, 10.0)
+        with self.assertRaisesRegex(SystemExit, "faster than the 10 fps"):
+            run_robot.build(build_args(rate_hz=30.0), robot, policy_of(meta))
 
 
 class CommandLineTest(unittest.TestCase):

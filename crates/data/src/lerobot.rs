@@ -29,7 +29,9 @@ pub enum Version {
 pub struct FeatureInfo {
     pub dtype: String,
     pub shape: Vec<usize>,
-    /// Axis names (`["height", "width", "channel"]`), when `info.json` gives them.
+    /// Axis names (`["height", "width", "channel"]`) or value names (`["shoulder_pan.pos", …]`),
+    /// when `info.json` gives them (as a list, or as a one-key object `{"motors": [...]}`, as
+    /// LeRobot's v2.0 sets do).
     pub names: Vec<String>,
     pub is_depth_map: bool,
 }
@@ -42,6 +44,19 @@ impl FeatureInfo {
 
     pub fn is_visual(&self) -> bool {
         matches!(self.dtype.as_str(), "image" | "video")
+    }
+
+    /// The names of a vector feature's values in order, when `info.json` names each of them
+    /// once (LeRobot's motor names, `["shoulder_pan.pos", …]`); `None` when it gives no names,
+    /// fewer or more than the values, or one twice (openpi's LIBERO set names its 8-D state
+    /// `["state"]`).
+    pub fn value_names(&self) -> Option<Vec<String>> {
+        let unique = self.names.iter().collect::<std::collections::BTreeSet<_>>().len() == self.names.len();
+        (self.shape.len() == 1
+            && self.names.len() == self.width()
+            && unique
+            && self.names.iter().all(|n| !n.is_empty()))
+        .then(|| self.names.clone())
     }
 }
 
@@ -84,6 +99,8 @@ pub struct DatasetInfo {
     /// `codebase_version` as `info.json` gives it (`v2.0` reads as [`Version::V21`]).
     pub codebase_version: String,
     pub fps: f64,
+    /// `robot_type` (`so101_follower`), when `info.json` gives one.
+    pub robot_type: Option<String>,
     pub total_frames: usize,
     pub total_episodes: usize,
     pub chunks_size: usize,
@@ -189,10 +206,16 @@ impl DatasetInfo {
                 }
             }
             let is_depth_map = f.pointer("/info/is_depth_map").and_then(|b| b.as_bool()).unwrap_or(false);
-            let names = f
-                .get("names")
-                .and_then(|n| n.as_array())
-                .map(|n| n.iter().filter_map(|x| x.as_str().map(str::to_string)).collect())
+            let names = match f.get("names") {
+                Some(serde_json::Value::Object(o)) if o.len() == 1 => {
+                    o.values().next().and_then(|n| n.as_array())
+                }
+                Some(n) => n.as_array(),
+                None => None,
+            };
+            // Only a list of strings names anything (a list with a non-string names nothing).
+            let names = names
+                .and_then(|n| n.iter().map(|x| x.as_str().map(str::to_string)).collect::<Option<Vec<_>>>())
                 .unwrap_or_default();
             features
                 .insert(name.clone(), FeatureInfo { dtype: dtype.to_string(), shape, names, is_depth_map });
@@ -201,6 +224,11 @@ impl DatasetInfo {
             version,
             codebase_version: codebase_version.unwrap_or_default().to_string(),
             fps,
+            robot_type: v
+                .get("robot_type")
+                .and_then(|r| r.as_str())
+                .filter(|r| !r.is_empty())
+                .map(str::to_string),
             total_frames: usize_field(&v, "total_frames", &path)?,
             total_episodes: usize_field(&v, "total_episodes", &path)?,
             chunks_size: usize_field(&v, "chunks_size", &path)?.max(1),

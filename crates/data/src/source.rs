@@ -23,7 +23,7 @@ use crate::chunks::{ChunkPlan, Episode};
 use crate::error::{DataError, Result};
 use crate::feature_cache::FeatureCache;
 use crate::language::hashed_text_embedding;
-use crate::lerobot::LeRobotDataset;
+use crate::lerobot::{FeatureInfo, LeRobotDataset};
 use crate::normalize::{FeatureStats, NormMode, Normalization, StatsAccumulator};
 
 /// The `[data]` section of a training config.
@@ -65,6 +65,86 @@ fn default_norm() -> NormMode {
 }
 fn default_val_fraction() -> f64 {
     0.1
+}
+
+/// `dataset.json` of a checkpoint: what a client driving a robot needs to know of the data the
+/// policy learned from — the frame rate its actions were recorded at (one action per frame), the
+/// robot, and the names of the action and state values in order (LeRobot's motor names), so
+/// that a client can map them onto a robot's keys by name and run at the trained rate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainedDataset {
+    /// `fps` of `meta/info.json`.
+    pub fps: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot_type: Option<String>,
+    pub action: TrainedFeature,
+    /// The robot-state feature, when the model reads one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<TrainedFeature>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainedFeature {
+    /// The feature (`action`, `observation.state`).
+    pub key: String,
+    /// The name of each value, when `info.json` names each once ([`FeatureInfo::value_names`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub names: Option<Vec<String>>,
+}
+
+pub const DATASET_FILE: &str = "dataset.json";
+
+impl TrainedDataset {
+    /// Writes `path` atomically.
+    pub fn save(&self, path: &std::path::Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self).expect("a dataset record serialises") + "\n";
+        crate::files::write_atomic(path, text.as_bytes())
+    }
+
+    /// Reads `path` and checks it against the model's `action_dim` and `proprio_dim`; errors
+    /// name the file and the field.
+    pub fn load(
+        path: &std::path::Path,
+        action_dim: usize,
+        proprio_dim: usize,
+    ) -> std::result::Result<Self, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let record: Self = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        if !(record.fps.is_finite() && record.fps > 0.0) {
+            return Err(format!("{}: `fps` must be a positive number, is {}", path.display(), record.fps));
+        }
+        let check = |field: &str, feature: &TrainedFeature, dim: usize| match &feature.names {
+            Some(names) if names.len() != dim => Err(format!(
+                "{}: `{field}.names` has {} names, the model's {field} has {dim} values",
+                path.display(),
+                names.len()
+            )),
+            Some(names) if names.iter().collect::<std::collections::BTreeSet<_>>().len() != names.len() => {
+                Err(format!("{}: `{field}.names` names a value twice: {names:?}", path.display()))
+            }
+            _ => Ok(()),
+        };
+        check("action", &record.action, action_dim)?;
+        match (&record.state, proprio_dim) {
+            (Some(state), dim) if dim > 0 => check("state", state, dim)?,
+            (None, 0) => {}
+            (Some(_), _) => {
+                return Err(format!(
+                    "{}: names a `state`, but the model reads none (proprio_dim = 0)",
+                    path.display()
+                ))
+            }
+            (None, dim) => {
+                return Err(format!(
+                    "{}: names no `state`, but the model reads one (proprio_dim = {dim})",
+                    path.display()
+                ))
+            }
+        }
+        Ok(record)
+    }
 }
 
 /// What the model needs to know about the shapes of a sample.
@@ -175,6 +255,9 @@ pub struct SampleSource {
     task_embeddings: Vec<Vec<f32>>,
     /// Frozen-encoder outputs to read instead of `cameras`' streams.
     cache: Option<FeatureCache>,
+    /// The action and robot-state features the data config reads.
+    action_key: String,
+    state_key: Option<String>,
 }
 
 /// One frame as the cameras saw it, each flipped upright as the model sees it: the images for
@@ -283,6 +366,8 @@ impl SampleSource {
             task_texts,
             task_embeddings,
             cache: None,
+            action_key: spec.action.clone(),
+            state_key: spec.state.clone(),
         })
     }
 
@@ -383,6 +468,21 @@ impl SampleSource {
             })
             .collect();
         TrainedCameras { cameras }
+    }
+
+    /// The checkpoint's `dataset.json`: the frame rate, the robot, and the action's and state's
+    /// value names.
+    pub fn trained_dataset(&self) -> TrainedDataset {
+        let feature = |key: &str| TrainedFeature {
+            key: key.to_string(),
+            names: self.dataset.info.features.get(key).and_then(FeatureInfo::value_names),
+        };
+        TrainedDataset {
+            fps: self.dataset.info.fps,
+            robot_type: self.dataset.info.robot_type.clone(),
+            action: feature(&self.action_key),
+            state: self.state_key.as_deref().map(feature),
+        }
     }
 
     pub fn episodes(&self) -> &[Episode] {

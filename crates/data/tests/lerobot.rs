@@ -284,3 +284,70 @@ fn nulls_are_refused_naming_file_episode_frame_and_field() {
         assert!(e.contains("meta/episodes/chunk-000/file-000.parquet") && e.contains(expected), "{e}");
     }
 }
+
+#[test]
+fn value_names_and_the_robot_are_read_from_info_json() {
+    use gaussvla_data::source::{TrainedDataset, TrainedFeature};
+    use gaussvla_data::synthetic::STATE_DIM;
+    use serde_json::json;
+    let root = write_v30("names", [(0, 5), (5, 8)], |_| {});
+    let info = root.join("meta/info.json");
+    let text = std::fs::read_to_string(&info).unwrap();
+    let names: Vec<String> = (0..ACTION_DIM).map(|i| format!("j{i}.pos")).collect();
+    let open_with = |action_names: serde_json::Value, state_names: serde_json::Value| {
+        let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["robot_type"] = json!("so101_follower");
+        v["features"]["action"]["names"] = action_names;
+        v["features"]["observation.state"]["names"] = state_names;
+        std::fs::write(&info, v.to_string()).unwrap();
+        LeRobotDataset::open(&root).unwrap()
+    };
+    // A list (LeRobot v3.0) and a one-key object (v2.0's `{"motors": [...]}`).
+    let ds = open_with(json!(names), json!({ "motors": names[..STATE_DIM] }));
+    assert_eq!(ds.info.robot_type.as_deref(), Some("so101_follower"));
+    assert_eq!(ds.info.features["action"].value_names(), Some(names.clone()));
+    assert_eq!(ds.info.features["observation.state"].value_names(), Some(names[..STATE_DIM].to_vec()));
+    // What does not name each value once names none: too few (openpi's `["state"]`), a name
+    // twice, a non-string, no names.
+    for bad in [
+        json!(["actions"]),
+        json!(["a", "a", "b"]),
+        json!(["a", 1, "b"]),
+        json!(null),
+        json!({"a": [], "b": []}),
+    ] {
+        let ds = open_with(bad.clone(), json!(null));
+        assert_eq!(ds.info.features["action"].value_names(), None, "{bad}");
+    }
+
+    // A checkpoint's dataset.json, checked against the model's widths.
+    let dir = std::env::temp_dir().join(format!("gaussvla-dataset-json-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("dataset.json");
+    let record = TrainedDataset {
+        fps: 15.0,
+        robot_type: Some("so101_follower".into()),
+        action: TrainedFeature { key: "action".into(), names: Some(names.clone()) },
+        state: Some(TrainedFeature { key: "observation.state".into(), names: None }),
+    };
+    record.save(&path).unwrap();
+    assert_eq!(TrainedDataset::load(&path, ACTION_DIM, STATE_DIM).unwrap(), record);
+    for (dims, expected) in [
+        ((ACTION_DIM + 1, STATE_DIM), "`action.names` has 3 names, the model's action has 4 values"),
+        ((ACTION_DIM, 0), "names a `state`, but the model reads none (proprio_dim = 0)"),
+    ] {
+        let e = TrainedDataset::load(&path, dims.0, dims.1).unwrap_err();
+        assert!(e.starts_with(&path.display().to_string()) && e.contains(expected), "{e}");
+    }
+    let edited = |edit: &dyn Fn(&mut serde_json::Value)| {
+        let mut v = serde_json::to_value(&record).unwrap();
+        edit(&mut v);
+        std::fs::write(&path, v.to_string()).unwrap();
+        TrainedDataset::load(&path, ACTION_DIM, STATE_DIM).unwrap_err()
+    };
+    assert!(edited(&|v| v["fps"] = json!(0.0)).contains("`fps` must be a positive number, is 0"));
+    assert!(edited(&|v| v["action"]["names"] = json!(["a", "a", "b"]))
+        .contains("`action.names` names a value twice"));
+    assert!(edited(&|v| v["speed"] = json!(1)).contains("unknown field `speed`"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

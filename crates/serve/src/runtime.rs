@@ -9,7 +9,7 @@ use std::sync::Arc;
 use candle_core::{Device, Tensor};
 use gaussvla_data::camera::{TrainedCameras, CAMERAS_FILE};
 use gaussvla_data::normalize::{Normalization, NORMALIZATION_FILE};
-use gaussvla_data::source::SemanticKind;
+use gaussvla_data::source::{SemanticKind, TrainedDataset, DATASET_FILE};
 use gaussvla_data::Normalizer;
 use gaussvla_encoders::pipeline::{EncoderSpec, FrozenEncoders, PolicyShape};
 use gaussvla_model::checkpoint::{Checkpoint, CONFIG_FILE};
@@ -62,6 +62,9 @@ pub struct ServedPolicy {
     pub observation: Arc<ObservationSpec>,
     /// The dataset's action feature (for the metadata).
     pub action_feature: String,
+    /// The checkpoint's `dataset.json` (frame rate, robot, value names); checkpoints from
+    /// before it was written have none.
+    pub trained_dataset: Option<TrainedDataset>,
     model: GaussVla,
     encoder: Option<PatchEncoder>,
     normalizer: Normalizer,
@@ -211,6 +214,28 @@ impl ServedPolicy {
             false => observation,
         };
         let observation = Arc::new(observation);
+        let dataset_path = dir.join(DATASET_FILE);
+        let trained_dataset = match dataset_path.is_file() {
+            true => Some(
+                TrainedDataset::load(&dataset_path, config.action_dim, config.proprio_dim)
+                    .map_err(ServeError)?,
+            ),
+            false => None,
+        };
+        if let Some(d) = &trained_dataset {
+            if d.action.key != train.data.action
+                || d.state.as_ref().map(|s| &s.key) != train.data.state.as_ref()
+            {
+                return Err(ServeError(format!(
+                    "{}: names the features `{}`/{:?}, its {CONFIG_COPY} reads `{}`/{:?}",
+                    dataset_path.display(),
+                    d.action.key,
+                    d.state.as_ref().map(|s| &s.key),
+                    train.data.action,
+                    train.data.state
+                )));
+            }
+        }
         let normalizer = normalization
             .normalizer(&train.data.action)
             .map_err(|e| ServeError(format!("{}: {e}", norm_path.display())))?;
@@ -228,6 +253,7 @@ impl ServedPolicy {
             config,
             observation,
             action_feature: train.data.action,
+            trained_dataset,
             model,
             encoder,
             graphs: None,
@@ -363,7 +389,7 @@ impl ServedPolicy {
             .into_iter()
             .map(|k| (Value::from(k.key.as_str()), k.to_value()))
             .collect();
-        Value::Map(vec![
+        let mut metadata = Value::Map(vec![
             (Value::from("server"), Value::from("gaussvla")),
             (Value::from("version"), Value::from(env!("CARGO_PKG_VERSION"))),
             (Value::from("checkpoint"), Value::from(self.dir.display().to_string())),
@@ -379,6 +405,23 @@ impl ServedPolicy {
             (Value::from("proprio_dim"), Value::from(cfg.proprio_dim as u64)),
             (Value::from("euler_steps"), Value::from(cfg.euler_steps as u64)),
             (Value::from("max_message_bytes"), Value::from(max_message_bytes as u64)),
-        ])
+        ]);
+        // What a robot client maps by name and runs at (docs/serving.md#metadata).
+        if let (Value::Map(entries), Some(d)) = (&mut metadata, &self.trained_dataset) {
+            let names = |n: &Option<Vec<String>>| {
+                n.as_ref().map(|n| Value::Array(n.iter().map(|x| Value::from(x.as_str())).collect()))
+            };
+            entries.push((Value::from("fps"), Value::from(d.fps)));
+            if let Some(robot) = &d.robot_type {
+                entries.push((Value::from("robot_type"), Value::from(robot.as_str())));
+            }
+            if let Some(n) = names(&d.action.names) {
+                entries.push((Value::from("action_names"), n));
+            }
+            if let Some(n) = d.state.as_ref().and_then(|s| names(&s.names)) {
+                entries.push((Value::from("state_names"), n));
+            }
+        }
+        metadata
     }
 }

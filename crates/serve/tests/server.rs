@@ -296,6 +296,23 @@ fn a_model_with_proprioception_reads_the_state_the_request_carries() {
     let policy = ServedPolicy::load(&run_dir, SEED, None).unwrap();
     let keys = policy.observation.expected_keys();
     assert!(keys.iter().any(|k| k.key == STATE && k.shape == [2] && k.required), "{keys:?}");
+    // The metadata gives the data's frame rate, robot and value names (the checkpoint's
+    // dataset.json), which a robot client maps by and runs at.
+    let metadata = policy.metadata(1 << 20).to_string().replace(' ', "");
+    for part in [
+        "\"fps\":10",
+        "\"robot_type\":\"generated\"",
+        "\"action_names\":[\"x\",\"y\",\"colour\"]",
+        "\"state_names\":[\"x\",\"y\"]",
+    ] {
+        assert!(metadata.contains(part), "{part} not in {metadata}");
+    }
+    let dataset_json = resolve_checkpoint(&run_dir).unwrap().join("dataset.json");
+    let written = std::fs::read_to_string(&dataset_json).unwrap();
+    std::fs::write(&dataset_json, written.replace("\"colour\"", "\"x\"")).unwrap();
+    let e = ServedPolicy::load(&run_dir, SEED, None).err().unwrap().to_string();
+    assert!(e.contains("dataset.json: `action.names` names a value twice"), "{e}");
+    std::fs::write(&dataset_json, written).unwrap();
     let handle = server_of(&run_dir, ServerConfig::default());
     let root = cfg.data.root.clone();
     let request = |state: Option<Value>| {

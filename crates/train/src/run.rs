@@ -8,7 +8,9 @@
 //! - `loss.png` — training and validation curves;
 //! - `checkpoints/step-NNNNNNN/` — model checkpoint (config.json, model.safetensors, and
 //!   semantic_encoder.safetensors when the patch encoder is trained), normalization.json,
-//!   training_state.safetensors, train_config.toml, episodes.json (the episode split);
+//!   training_state.safetensors, train_config.toml, episodes.json (the episode split),
+//!   cameras.json (the trained image sizes), dataset.json (the frame rate, the robot and the
+//!   action's and state's value names, for clients that drive a robot);
 //! - `latest` — the name of the newest complete checkpoint.
 //!
 //! A checkpoint is written only of finite weights: an update that made any weight (or EMA
@@ -27,7 +29,9 @@ use candle_core::{Device, Tensor};
 use gaussvla_data::camera::CAMERAS_FILE;
 use gaussvla_data::loader::{build_batch, Batch, BatchOrder, Loader};
 use gaussvla_data::normalize::{Normalization, NORMALIZATION_FILE};
-use gaussvla_data::source::{frames_of, split_episodes, SampleShape, SampleSource, SemanticKind};
+use gaussvla_data::source::{
+    frames_of, split_episodes, SampleShape, SampleSource, SemanticKind, DATASET_FILE,
+};
 use gaussvla_data::Episode;
 use gaussvla_encoders::pipeline::PolicyShape;
 use gaussvla_model::checkpoint::{sync_dir, write_text_atomic, Checkpoint};
@@ -681,6 +685,7 @@ fn save_checkpoint(
     trainer.write(&tmp)?; // finite: checked above
     source.normalization.save(&tmp.join(NORMALIZATION_FILE))?;
     source.trained_cameras().save(&tmp.join(CAMERAS_FILE))?;
+    source.trained_dataset().save(&tmp.join(DATASET_FILE))?;
     let split = serde_json::to_string_pretty(to.split).expect("an episode split serialises") + "\n";
     write_text_atomic(&tmp.join(EPISODES_FILE), &split)?;
     write_text_atomic(&tmp.join(CONFIG_COPY), config_text)?;
