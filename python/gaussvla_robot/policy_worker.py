@@ -10,8 +10,10 @@ import time
 import numpy as np
 
 # The metadata a reconnected server must share with the first one: the same policy, or the
-# chunks would be of another robot, horizon or model.
-METADATA_KEYS = ("action_dim", "action_horizon", "checkpoint", "observation_keys")
+# chunks would be of another robot, horizon or model (the names and the rate the client mapped
+# its keys by and runs at included).
+METADATA_KEYS = ("action_dim", "action_horizon", "checkpoint", "observation_keys", "action_names", "state_names",
+                 "fps")
 
 
 def metadata_changes(first: dict, now: dict) -> list:

@@ -415,6 +415,11 @@ class ChunkTest(unittest.TestCase):
         self.assertIn("action_horizon, checkpoint", w.last_error if w.metadata_mismatches else "")
         self.assertEqual(w.metadata_mismatches, 1)
         self.assertEqual(replies[3], (10, 6))  # the same server back: used again
+        # The names the client mapped its keys by, and the rate it runs at, must not change either.
+        from gaussvla_robot.policy_worker import metadata_changes
+
+        named = dict(first, action_names=["a", "b"], fps=15.0)
+        self.assertEqual(metadata_changes(named, dict(named, action_names=["b", "a"], fps=30.0)), ["action_names", "fps"])
 
 
 class TimingTest(unittest.TestCase):
