@@ -22,12 +22,13 @@ pub fn check(path: &Path) -> Result<String> {
     let version = &info.codebase_version;
     writeln!(
         out,
-        "LeRobot dataset {version} at {}: {} episodes, {} frames, {} fps, {} tasks",
+        "LeRobot dataset {version} at {}: {} episodes, {} frames, {} fps, {} tasks{}",
         path.display(),
         ds.episodes.episodes().len(),
         info.total_frames,
         info.fps,
-        ds.tasks.len()
+        ds.tasks.len(),
+        info.robot_type.as_ref().map(|r| format!(", robot {r}")).unwrap_or_default()
     )?;
     let lengths: Vec<usize> = ds.episodes.episodes().iter().map(|e| e.len()).collect();
     let (min, max) = (lengths.iter().min().copied().unwrap_or(0), lengths.iter().max().copied().unwrap_or(0));
@@ -41,7 +42,9 @@ pub fn check(path: &Path) -> Result<String> {
     writeln!(out, "\nfeatures:")?;
     for (name, f) in &info.features {
         let depth = if f.is_depth_map { " (depth map)" } else { "" };
-        writeln!(out, "  {name:<32} {:<8} {:?}{depth}", f.dtype, f.shape)?;
+        // A vector's value names: what a robot client maps the policy's actions by.
+        let names = f.value_names().map(|n| format!(" {}", n.join(", "))).unwrap_or_default();
+        writeln!(out, "  {name:<32} {:<8} {:?}{depth}{names}", f.dtype, f.shape)?;
     }
     writeln!(out, "\nstatistics (one pass over the data files):")?;
     for (name, f) in &info.features {

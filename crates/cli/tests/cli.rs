@@ -275,7 +275,9 @@ fn generate_then_train_the_example_config_and_resume() {
     assert!(
         check.contains("observation.images.top")
             && check.contains("images: 4 × ")
-            && check.contains("frames: headers decodable"),
+            && check.contains("frames: headers decodable")
+            && check.contains(", robot generated")
+            && check.contains("[3] x, y, colour"),
         "{check}"
     );
     // The example config, shortened and pointed at this directory.
