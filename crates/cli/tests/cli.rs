@@ -277,7 +277,7 @@ fn generate_then_train_the_example_config_and_resume() {
             && check.contains("images: 4 × ")
             && check.contains("frames: headers decodable")
             && check.contains(", robot generated")
-            && check.contains("[3] x, y, colour"),
+            && check.contains("[3] j0.pos, j1.pos, j2.pos"),
         "{check}"
     );
     // The example config, shortened and pointed at this directory.

@@ -398,7 +398,12 @@ fn write_dataset_into(root: &Path, spec: &GenerateSpec) -> Result<()> {
     };
     let vector = |width: usize, names: serde_json::Value| serde_json::json!({"dtype": "float32", "shape": [width], "names": names});
     let (state_names, action_names) = match layout {
-        Layout::Gaussvla => (serde_json::json!(["x", "y"]), serde_json::json!(["x", "y", "colour"])),
+        // The action (the square's x, y and colour) is named as the three joints of
+        // `python/run_robot.py --fake`'s robot, whose keys the client maps the actions onto by
+        // name: the generated set stands for that robot's recordings.
+        Layout::Gaussvla => {
+            (serde_json::json!(["x", "y"]), serde_json::json!(["j0.pos", "j1.pos", "j2.pos"]))
+        }
         _ => (serde_json::json!(["state"]), serde_json::json!(["actions"])),
     };
     let mut features = serde_json::json!({

@@ -302,14 +302,14 @@ fn a_model_with_proprioception_reads_the_state_the_request_carries() {
     for part in [
         "\"fps\":10",
         "\"robot_type\":\"generated\"",
-        "\"action_names\":[\"x\",\"y\",\"colour\"]",
+        "\"action_names\":[\"j0.pos\",\"j1.pos\",\"j2.pos\"]",
         "\"state_names\":[\"x\",\"y\"]",
     ] {
         assert!(metadata.contains(part), "{part} not in {metadata}");
     }
     let dataset_json = resolve_checkpoint(&run_dir).unwrap().join("dataset.json");
     let written = std::fs::read_to_string(&dataset_json).unwrap();
-    std::fs::write(&dataset_json, written.replace("\"colour\"", "\"x\"")).unwrap();
+    std::fs::write(&dataset_json, written.replace("\"j2.pos\"", "\"j0.pos\"")).unwrap();
     let e = ServedPolicy::load(&run_dir, SEED, None).err().unwrap().to_string();
     assert!(e.contains("dataset.json: `action.names` names a value twice"), "{e}");
     std::fs::write(&dataset_json, written).unwrap();
