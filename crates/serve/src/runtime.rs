@@ -406,7 +406,7 @@ impl ServedPolicy {
             (Value::from("euler_steps"), Value::from(cfg.euler_steps as u64)),
             (Value::from("max_message_bytes"), Value::from(max_message_bytes as u64)),
         ]);
-        // What a robot client maps by name and runs at (docs/serving.md#metadata).
+        // What a robot client maps by name and runs at (docs/serving.md#protocol).
         if let (Value::Map(entries), Some(d)) = (&mut metadata, &self.trained_dataset) {
             let names = |n: &Option<Vec<String>>| {
                 n.as_ref().map(|n| Value::Array(n.iter().map(|x| Value::from(x.as_str())).collect()))
