@@ -108,6 +108,48 @@ pub fn test_encoder() -> Option<&'static str> {
 /// Decodes the frames whose presentation timestamps (seconds) are nearest to each of `timestamps`
 /// (sorted ascending), from the video stream of `path`; each must lie within `tolerance_s` of a frame.
 pub fn decode_frames(path: &Path, timestamps: &[f64], tolerance_s: f64) -> Result<VideoFrames, VideoError> {
+    decode_as(path, timestamps, tolerance_s, Output::Rgb)
+}
+
+/// 12-bit codes (0 … 4095, row-major) of single-channel frames: a LeRobot depth video's
+/// quantised depth (HEVC Main 12, `gray12le`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CodeFrames {
+    pub width: usize,
+    pub height: usize,
+    pub frames: Vec<Vec<u16>>,
+}
+
+/// [`decode_frames`] for a 12-bit video (a LeRobot depth video): the luma plane's codes as
+/// stored, without conversion (a conversion to 16 bits would rescale them). A video of another
+/// pixel format is refused, naming it.
+pub fn decode_codes(path: &Path, timestamps: &[f64], tolerance_s: f64) -> Result<CodeFrames, VideoError> {
+    let VideoFrames { width, height, frames } = decode_as(path, timestamps, tolerance_s, Output::Codes12)?;
+    let frames = frames
+        .iter()
+        .map(|b| b.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect())
+        .collect();
+    Ok(CodeFrames { width, height, frames })
+}
+
+/// What a decode returns per frame: RGB bytes, or the 12-bit codes of plane 0 as
+/// little-endian u16 bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Output {
+    Rgb,
+    Codes12,
+}
+
+/// The decoded pixel formats whose plane 0 holds 12-bit codes (little-endian u16).
+const CODE12_FORMATS: [Pixel; 4] =
+    [Pixel::GRAY12LE, Pixel::YUV420P12LE, Pixel::YUV422P12LE, Pixel::YUV444P12LE];
+
+fn decode_as(
+    path: &Path,
+    timestamps: &[f64],
+    tolerance_s: f64,
+    output: Output,
+) -> Result<VideoFrames, VideoError> {
     let name = path.display().to_string();
     ensure_init(&name)?;
     let invalid = |reason: String| VideoError::InvalidInput { path: name.clone(), reason };
@@ -132,7 +174,7 @@ pub fn decode_frames(path: &Path, timestamps: &[f64], tolerance_s: f64) -> Resul
         (stream.index(), stream.parameters(), stream.time_base(), fps)
     };
     let decoder_codec = find_decoder(params.id(), &name)?;
-    let mut pass = Pass { input: &mut input, index, params, decoder_codec, time_base, path: &name };
+    let mut pass = Pass { input: &mut input, index, params, decoder_codec, time_base, path: &name, output };
     if timestamps.is_empty() {
         let decoder = pass.open_decoder()?;
         let (width, height) = (decoder.width() as usize, decoder.height() as usize);
@@ -182,6 +224,7 @@ struct Pass<'a> {
     decoder_codec: ff::Codec,
     time_base: Rational,
     path: &'a str,
+    output: Output,
 }
 
 /// A failed pass, with the time of the first frame it decoded (to detect a bad seek).
@@ -223,7 +266,7 @@ impl Pass<'_> {
             None => self.input.seek(i64::MIN, ..),
         };
         let mut decoder = self.open_decoder().map_err(missed)?;
-        let mut matcher = Matcher::new(timestamps, tolerance_s, self.path);
+        let mut matcher = Matcher::new(timestamps, tolerance_s, self.path, self.output);
         let mut packet = Packet::empty();
         let mut eof = false;
         while !matcher.done() {
@@ -291,14 +334,16 @@ struct Matcher<'a> {
     rgb: frame::Video,
     size: Option<(usize, usize)>,
     frames: Vec<Vec<u8>>,
+    output: Output,
 }
 
 impl<'a> Matcher<'a> {
-    fn new(timestamps: &'a [f64], tolerance_s: f64, path: &'a str) -> Self {
+    fn new(timestamps: &'a [f64], tolerance_s: f64, path: &'a str, output: Output) -> Self {
         Matcher {
             timestamps,
             tolerance_s,
             path,
+            output,
             next: 0,
             cur: frame::Video::empty(),
             prev: frame::Video::empty(),
@@ -356,7 +401,10 @@ impl<'a> Matcher<'a> {
         let bytes = match &self.last {
             Some((lt, bytes)) if *lt == t => bytes.clone(),
             _ => {
-                let bytes = self.convert_rgb(use_prev)?;
+                let bytes = match self.output {
+                    Output::Rgb => self.convert_rgb(use_prev)?,
+                    Output::Codes12 => self.codes12(use_prev)?,
+                };
                 self.last = Some((t, bytes.clone()));
                 bytes
             }
@@ -366,7 +414,9 @@ impl<'a> Matcher<'a> {
         Ok(())
     }
 
-    fn convert_rgb(&mut self, use_prev: bool) -> Result<Vec<u8>, VideoError> {
+    /// The width, height and format of the frame taken, checked: not empty, and of the size of
+    /// the frames before it.
+    fn checked_frame(&mut self, use_prev: bool) -> Result<(u32, u32, Pixel), VideoError> {
         let src = if use_prev { &self.prev } else { &self.cur };
         let (w, h, fmt) = (src.width(), src.height(), src.format());
         let corrupt = |reason: String| VideoError::Corrupt { path: self.path.to_string(), reason };
@@ -379,6 +429,32 @@ impl<'a> Matcher<'a> {
             }
             _ => self.size = Some((w as usize, h as usize)),
         }
+        Ok((w, h, fmt))
+    }
+
+    /// Plane 0 of a 12-bit frame, row by row, as little-endian u16 bytes.
+    fn codes12(&mut self, use_prev: bool) -> Result<Vec<u8>, VideoError> {
+        let (w, h, fmt) = self.checked_frame(use_prev)?;
+        if !CODE12_FORMATS.contains(&fmt) {
+            return Err(VideoError::Corrupt {
+                path: self.path.to_string(),
+                reason: format!(
+                    "decoded {fmt:?} frames; a depth video holds 12-bit codes (gray12le, as LeRobot records depth)"
+                ),
+            });
+        }
+        let src = if use_prev { &self.prev } else { &self.cur };
+        let (row, stride, data) = (w as usize * 2, src.stride(0), src.data(0));
+        let mut out = Vec::with_capacity(row * h as usize);
+        for y in 0..h as usize {
+            out.extend_from_slice(&data[y * stride..y * stride + row]);
+        }
+        Ok(out)
+    }
+
+    fn convert_rgb(&mut self, use_prev: bool) -> Result<Vec<u8>, VideoError> {
+        let (w, h, fmt) = self.checked_frame(use_prev)?;
+        let corrupt = |reason: String| VideoError::Corrupt { path: self.path.to_string(), reason };
         let stale = self.scaler.as_ref().is_none_or(|s| {
             let i = s.input();
             (i.format, i.width, i.height) != (fmt, w, h)
@@ -434,11 +510,63 @@ pub fn encode_video(
     let encoder_codec = ff::encoder::find_by_name(codec)
         .filter(|c| c.is_encoder() && c.medium() == MediaType::Video)
         .ok_or_else(|| VideoError::EncoderUnavailable { path: name.clone(), codec: codec.to_string() })?;
+    write_atomic(path, width, height, fps, Frames::Rgb(frames), encoder_codec)
+}
+
+/// Writes an mp4 of 12-bit codes (0 … 4095, row-major per frame) in `gray12le`, losslessly, as
+/// LeRobot (0.6 and later) records a depth camera: HEVC Main 12 through `libx265` with
+/// `lossless=1` (the codec named; see [`encode_video`] for the file handling). For tests and
+/// generated datasets.
+pub fn encode_codes(
+    path: &Path,
+    width: usize,
+    height: usize,
+    fps: u32,
+    frames: &[Vec<u16>],
+    codec: &str,
+) -> Result<(), VideoError> {
+    let name = path.display().to_string();
+    ensure_init(&name)?;
+    let invalid = |reason: String| VideoError::InvalidInput { path: name.clone(), reason };
+    if width == 0 || height == 0 || width > 16384 || height > 16384 || fps == 0 {
+        return Err(invalid(format!("frame size {width}x{height} at {fps} fps is out of range")));
+    }
+    if let Some((i, f)) = frames.iter().enumerate().find(|(_, f)| f.len() != width * height) {
+        return Err(invalid(format!("frame {i} has {} codes, expected {width}x{height}", f.len())));
+    }
+    if let Some(c) = frames.iter().flatten().find(|c| **c > 4095) {
+        return Err(invalid(format!("code {c} does not fit in 12 bits")));
+    }
+    let encoder_codec = ff::encoder::find_by_name(codec)
+        .filter(|c| c.is_encoder() && c.medium() == MediaType::Video)
+        .ok_or_else(|| VideoError::EncoderUnavailable { path: name.clone(), codec: codec.to_string() })?;
+    write_atomic(path, width, height, fps, Frames::Codes12(frames), encoder_codec)
+}
+
+/// What [`write_mp4`] encodes.
+#[derive(Clone, Copy)]
+enum Frames<'a> {
+    /// RGB HWC u8, encoded as yuv420p.
+    Rgb(&'a [Vec<u8>]),
+    /// 12-bit codes, encoded losslessly as gray12le.
+    Codes12(&'a [Vec<u16>]),
+}
+
+/// Writes `<name>.<pid>.tmp.mp4` beside `path`, then renames it into place.
+fn write_atomic(
+    path: &Path,
+    width: usize,
+    height: usize,
+    fps: u32,
+    frames: Frames<'_>,
+    encoder_codec: ff::Codec,
+) -> Result<(), VideoError> {
+    let name = path.display().to_string();
+    let codec = encoder_codec.name().to_string();
     let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let tmp: PathBuf = path.with_file_name(format!("{file_name}.{}.tmp.mp4", std::process::id()));
-    let result = write_mp4(&tmp, width as u32, height as u32, fps, frames, encoder_codec).map_err(|e| {
-        VideoError::Encode { path: name.clone(), codec: codec.to_string(), reason: e.to_string() }
-    });
+    let result = write_mp4(&tmp, width as u32, height as u32, fps, frames, encoder_codec)
+        .map_err(|e| VideoError::Encode { path: name.clone(), codec, reason: e.to_string() });
     let result = result
         .and_then(|()| std::fs::rename(&tmp, path).map_err(|error| VideoError::Io { path: name, error }));
     if result.is_err() {
@@ -455,16 +583,17 @@ fn write_mp4(
     width: u32,
     height: u32,
     fps: u32,
-    frames: &[Vec<u8>],
+    frames: Frames<'_>,
     encoder_codec: ff::Codec,
 ) -> Result<(), ff::Error> {
     let mut output = format::output_as(tmp, "mp4")?;
+    let codes = matches!(frames, Frames::Codes12(_));
     let global_header = output.format().flags().contains(format::Flags::GLOBAL_HEADER);
     let time_base = Rational::new(1, fps as i32);
     let mut enc = codec::context::Context::new_with_codec(encoder_codec).encoder().video()?;
     enc.set_width(width);
     enc.set_height(height);
-    enc.set_format(Pixel::YUV420P);
+    enc.set_format(if codes { Pixel::GRAY12LE } else { Pixel::YUV420P });
     enc.set_time_base(time_base);
     enc.set_frame_rate(Some(Rational::new(fps as i32, 1)));
     enc.set_gop(2);
@@ -494,6 +623,10 @@ fn write_mp4(
             options.set("crf", "12");
             options.set("preset", "veryfast");
         }
+        "libx265" if codes => {
+            options.set("preset", "veryfast");
+            options.set("x265-params", "lossless=1:log-level=error");
+        }
         "libx265" => {
             options.set("crf", "12");
             options.set("preset", "veryfast");
@@ -517,11 +650,7 @@ fn write_mp4(
     output.write_header()?;
     let stream_time_base = output.stream(stream_index).map_or(time_base, |s| s.time_base());
 
-    let mut scaler =
-        Scaler::get(Pixel::RGB24, width, height, Pixel::YUV420P, width, height, ScaleFlags::BILINEAR)?;
-    let mut rgb = frame::Video::new(Pixel::RGB24, width, height);
     let mut packet = Packet::empty();
-    let row = width as usize * 3;
     let mut drain = |enc: &mut ff::encoder::Video, output: &mut format::context::Output| loop {
         match enc.receive_packet(&mut packet) {
             Ok(()) => {
@@ -534,18 +663,49 @@ fn write_mp4(
             Err(e) => return Err(e),
         }
     };
-    for (i, pixels) in frames.iter().enumerate() {
-        let stride = rgb.stride(0);
-        let data = rgb.data_mut(0);
-        for (y, src) in pixels.chunks_exact(row).enumerate() {
-            data[y * stride..y * stride + row].copy_from_slice(src);
+    match frames {
+        Frames::Rgb(frames) => {
+            let mut scaler = Scaler::get(
+                Pixel::RGB24,
+                width,
+                height,
+                Pixel::YUV420P,
+                width,
+                height,
+                ScaleFlags::BILINEAR,
+            )?;
+            let mut rgb = frame::Video::new(Pixel::RGB24, width, height);
+            let row = width as usize * 3;
+            for (i, pixels) in frames.iter().enumerate() {
+                let stride = rgb.stride(0);
+                let data = rgb.data_mut(0);
+                for (y, src) in pixels.chunks_exact(row).enumerate() {
+                    data[y * stride..y * stride + row].copy_from_slice(src);
+                }
+                // A fresh frame each time: the encoder may keep a reference to the last one.
+                let mut yuv = frame::Video::empty();
+                scaler.run(&rgb, &mut yuv)?;
+                yuv.set_pts(Some(i as i64));
+                enc.send_frame(&yuv)?;
+                drain(&mut enc, &mut output)?;
+            }
         }
-        // A fresh frame each time: the encoder may keep a reference to the last one.
-        let mut yuv = frame::Video::empty();
-        scaler.run(&rgb, &mut yuv)?;
-        yuv.set_pts(Some(i as i64));
-        enc.send_frame(&yuv)?;
-        drain(&mut enc, &mut output)?;
+        Frames::Codes12(frames) => {
+            let row = width as usize;
+            for (i, codes) in frames.iter().enumerate() {
+                let mut gray = frame::Video::new(Pixel::GRAY12LE, width, height);
+                let stride = gray.stride(0);
+                let data = gray.data_mut(0);
+                for (y, src) in codes.chunks_exact(row).enumerate() {
+                    for (x, c) in src.iter().enumerate() {
+                        data[y * stride + 2 * x..y * stride + 2 * x + 2].copy_from_slice(&c.to_le_bytes());
+                    }
+                }
+                gray.set_pts(Some(i as i64));
+                enc.send_frame(&gray)?;
+                drain(&mut enc, &mut output)?;
+            }
+        }
     }
     enc.send_eof()?;
     drain(&mut enc, &mut output)?;
@@ -606,6 +766,26 @@ mod tests {
     }
 
     #[test]
+    fn twelve_bit_codes_round_trip_exactly_as_lerobot_stores_depth() {
+        assert!(has_encoder("libx265"), "FFmpeg has no libx265 (Debian's libavcodec links it)");
+        // Every code of 12 bits somewhere, moving from frame to frame.
+        let frames: Vec<Vec<u16>> =
+            (0..6).map(|k| (0..W * H).map(|i| ((i * 37 + k * 411) % 4096) as u16).collect()).collect();
+        let path = temp_path("codes.mp4");
+        encode_codes(&path, W, H, 10, &frames, "libx265").unwrap();
+        let got = decode_codes(&path, &[0.0, 0.2, 0.5], 1e-4).unwrap();
+        assert_eq!((got.width, got.height), (W, H));
+        assert_eq!(got.frames, vec![frames[0].clone(), frames[2].clone(), frames[5].clone()], "lossless");
+        // An RGB video is not a depth video.
+        let (rgb, _) = test_video("not-codes");
+        let e = decode_codes(&rgb, &[0.0], 1e-4).unwrap_err().to_string();
+        assert!(e.contains("a depth video holds 12-bit codes"), "{e}");
+        assert!(encode_codes(&path, W, H, 10, &[vec![4096; W * H]], "libx265").is_err());
+        let _ = std::fs::remove_file(&path);
+        let _ = std::fs::remove_file(&rgb);
+    }
+
+    #[test]
     fn decodes_the_requested_frames() {
         assert!(ffmpeg_ready());
         let (path, frames) = test_video("decode");
@@ -637,7 +817,15 @@ mod tests {
             (stream.index(), stream.parameters(), stream.time_base())
         };
         let decoder_codec = find_decoder(params.id(), &name).unwrap();
-        let mut pass = Pass { input: &mut input, index, params, decoder_codec, time_base, path: &name };
+        let mut pass = Pass {
+            input: &mut input,
+            index,
+            params,
+            decoder_codec,
+            time_base,
+            path: &name,
+            output: Output::Rgb,
+        };
         // A seek past the request misses it, and tells where decoding started.
         match pass.run(&[0.2], 1e-4, Some(0.8)) {
             Err(Missed { error: VideoError::TimestampNotFound { .. }, first_time: Some(t0) }) => {
