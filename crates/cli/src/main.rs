@@ -117,6 +117,10 @@ enum DatasetCommand {
         /// Store the RGB cameras as mp4 (AV1) instead of PNG.
         #[arg(long)]
         video: bool,
+        /// Store depth as LeRobot 0.6 and later record a depth camera: 12-bit log-quantised
+        /// codes in a lossless HEVC mp4 (libx265) instead of 16-bit PNG millimetres.
+        #[arg(long)]
+        depth_video: bool,
         /// Feature names: ours (cameras with depth and poses), or the schema of a public LIBERO
         /// set: `openpi-libero` (LeRobot v2.0: image, wrist_image, state, actions) or
         /// `lerobot-libero` (v3.0: observation.images.image/image2, observation.state, action).
@@ -339,7 +343,17 @@ fn run(cli: Cli) -> Result<()> {
         Command::Dataset { command: DatasetCommand::Check { path } } => print!("{}", dataset::check(&path)?),
         Command::Dataset {
             command:
-                DatasetCommand::Generate { out, episodes, frames, image_size, version, seed, video, layout },
+                DatasetCommand::Generate {
+                    out,
+                    episodes,
+                    frames,
+                    image_size,
+                    version,
+                    seed,
+                    video,
+                    depth_video,
+                    layout,
+                },
         } => {
             use gaussvla_data::generate::Layout;
             let layout = match layout {
@@ -357,6 +371,7 @@ fn run(cli: Cli) -> Result<()> {
                 video,
                 semantic: None,
                 tiff_depth: false,
+                depth_video,
                 layout,
             };
             gaussvla_data::generate::write_dataset(&out, &spec)?;

@@ -44,6 +44,10 @@ pub struct GenerateSpec {
     /// Store depth as float32 TIFF in metres (LeRobot's depth images) instead of 16-bit PNG
     /// in millimetres.
     pub tiff_depth: bool,
+    /// Store depth as LeRobot 0.6 and later record a depth camera: an mp4 of 12-bit codes
+    /// (lossless HEVC, gray12le) under LeRobot's default log quantiser, flagged
+    /// `is_depth_map` with the quantiser's `video.depth_*` fields in its `info`.
+    pub depth_video: bool,
     /// Whose feature names the dataset uses (ours, or a public LIBERO set's schema).
     pub layout: Layout,
 }
@@ -138,6 +142,7 @@ impl Default for GenerateSpec {
             video: false,
             semantic: None,
             tiff_depth: false,
+            depth_video: false,
             layout: Layout::Gaussvla,
         }
     }
@@ -362,8 +367,11 @@ pub fn write_dataset(root: &Path, spec: &GenerateSpec) -> Result<()> {
 fn write_dataset_into(root: &Path, spec: &GenerateSpec) -> Result<()> {
     let layout = spec.layout;
     let (version, v30) = layout.version(&spec.version)?;
-    if !layout.is_ours() && (spec.video || spec.semantic.is_some() || spec.tiff_depth) {
+    if !layout.is_ours() && (spec.video || spec.semantic.is_some() || spec.tiff_depth || spec.depth_video) {
         return Err(DataError::Config("generate: the LIBERO layouts have PNG images only".into()));
+    }
+    if spec.tiff_depth && spec.depth_video {
+        return Err(DataError::Config("generate: depth is stored as TIFF or as video, not both".into()));
     }
     let cameras = layout.cameras();
     let ((state_key, state_dim), (action_key, action_dim)) = (layout.state(), layout.action());
@@ -421,6 +429,15 @@ fn write_dataset_into(root: &Path, spec: &GenerateSpec) -> Result<()> {
     if layout.is_ours() {
         for d in DEPTHS {
             features[d] = image_feature(true);
+            if spec.depth_video {
+                let mut info = crate::lerobot::DepthQuantization::LEROBOT_DEFAULT.to_info();
+                info["is_depth_map"] = serde_json::json!(true);
+                info["video.codec"] = serde_json::json!("hevc");
+                info["video.pix_fmt"] = serde_json::json!("gray12le");
+                info["depth_unit"] = serde_json::json!("mm");
+                features[d] = serde_json::json!({"dtype": "video", "shape": [s, s, 1],
+                    "names": ["height", "width", "channels"], "info": info});
+            }
         }
         for p in POSES {
             features[p] = vector(16, serde_json::Value::Null);
@@ -485,6 +502,9 @@ fn write_dataset_into(root: &Path, spec: &GenerateSpec) -> Result<()> {
     if spec.video {
         write_videos(root, spec, v30, &per_episode)?;
     }
+    if spec.depth_video {
+        write_depth_videos(root, spec, v30, &per_episode)?;
+    }
     let columns = |eps: &[EpisodeFrames]| {
         let images = |get: fn(&EpisodeFrames) -> &Vec<Vec<u8>>| -> ArrayRef {
             image_column(&eps.iter().flat_map(|e| get(e).iter().cloned()).collect::<Vec<_>>())
@@ -522,8 +542,10 @@ fn write_dataset_into(root: &Path, spec: &GenerateSpec) -> Result<()> {
         if layout.is_ours() {
             columns.insert(2, (POSES[0], float_list(&rows(|e| &e.poses[0]), 16)));
             columns.insert(3, (POSES[1], float_list(&rows(|e| &e.poses[1]), 16)));
-            columns.insert(4, (DEPTHS[0], images(|e| &e.depth[0])));
-            columns.insert(5, (DEPTHS[1], images(|e| &e.depth[1])));
+            if !spec.depth_video {
+                columns.insert(4, (DEPTHS[0], images(|e| &e.depth[0])));
+                columns.insert(5, (DEPTHS[1], images(|e| &e.depth[1])));
+            }
         }
         if !spec.video {
             columns.insert(2, (cameras[0], images(|e| &e.png[0])));
@@ -550,6 +572,13 @@ fn write_dataset_into(root: &Path, spec: &GenerateSpec) -> Result<()> {
                 table.push((VIDEO_CHUNK[c], int_column(vec![0; n])));
                 table.push((VIDEO_FILE[c], int_column(vec![0; n])));
                 table.push((VIDEO_FROM[c], starts.clone()));
+            }
+            if spec.depth_video {
+                for c in 0..2 {
+                    table.push((DEPTH_VIDEO_CHUNK[c], int_column(vec![0; n])));
+                    table.push((DEPTH_VIDEO_FILE[c], int_column(vec![0; n])));
+                    table.push((DEPTH_VIDEO_FROM[c], starts.clone()));
+                }
             }
         }
         write_parquet(&root.join("meta/episodes/chunk-000/file-000.parquet"), table)?;
@@ -612,4 +641,56 @@ fn write_videos(root: &Path, spec: &GenerateSpec, v30: bool, episodes: &[Episode
 #[cfg(not(feature = "video"))]
 fn write_videos(_root: &Path, _spec: &GenerateSpec, _v30: bool, _episodes: &[EpisodeFrames]) -> Result<()> {
     Err(DataError::Config("generate: video needs gaussvla-data built with the `video` feature".into()))
+}
+
+/// Episode-table columns of the depth videos' segments (v3.0).
+const DEPTH_VIDEO_CHUNK: [&str; 2] =
+    ["videos/observation.images.top_depth/chunk_index", "videos/observation.images.side_depth/chunk_index"];
+const DEPTH_VIDEO_FILE: [&str; 2] =
+    ["videos/observation.images.top_depth/file_index", "videos/observation.images.side_depth/file_index"];
+const DEPTH_VIDEO_FROM: [&str; 2] = [
+    "videos/observation.images.top_depth/from_timestamp",
+    "videos/observation.images.side_depth/from_timestamp",
+];
+
+/// The depth maps as LeRobot depth videos (12-bit codes of LeRobot's default quantiser,
+/// lossless HEVC), laid out as [`write_videos`] lays out the cameras.
+#[cfg(feature = "video")]
+fn write_depth_videos(root: &Path, spec: &GenerateSpec, v30: bool, episodes: &[EpisodeFrames]) -> Result<()> {
+    let quantization = crate::lerobot::DepthQuantization::LEROBOT_DEFAULT;
+    let codes = |png: &Vec<u8>| -> Result<Vec<u16>> {
+        let mm = image::load_from_memory(png)
+            .map_err(|e| DataError::Config(format!("generate: a rendered depth map: {e}")))?
+            .into_luma16()
+            .into_raw();
+        Ok(mm.into_iter().map(|d| quantization.code(f64::from(d) / 1000.0)).collect())
+    };
+    let s = spec.image_size;
+    for (c, key) in DEPTHS.iter().enumerate() {
+        let encode = |path: std::path::PathBuf, frames: Vec<Vec<u16>>| -> Result<()> {
+            std::fs::create_dir_all(path.parent().expect("has a parent")).map_err(io(&path))?;
+            Ok(crate::video::encode_codes(&path, s, s, spec.fps, &frames, "libx265")?)
+        };
+        if v30 {
+            let all =
+                episodes.iter().flat_map(|e| e.depth[c].iter().map(codes)).collect::<Result<Vec<_>>>()?;
+            encode(root.join(format!("videos/{key}/chunk-000/file-000.mp4")), all)?;
+        } else {
+            for (e, ep) in episodes.iter().enumerate() {
+                let frames = ep.depth[c].iter().map(codes).collect::<Result<Vec<_>>>()?;
+                encode(root.join(format!("videos/chunk-000/{key}/episode_{e:06}.mp4")), frames)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(not(feature = "video"))]
+fn write_depth_videos(
+    _root: &Path,
+    _spec: &GenerateSpec,
+    _v30: bool,
+    _episodes: &[EpisodeFrames],
+) -> Result<()> {
+    Err(DataError::Config("generate: depth video needs gaussvla-data built with the `video` feature".into()))
 }

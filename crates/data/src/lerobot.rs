@@ -34,6 +34,96 @@ pub struct FeatureInfo {
     /// LeRobot's v2.0 sets do).
     pub names: Vec<String>,
     pub is_depth_map: bool,
+    /// A depth-map video's quantiser (LeRobot 0.6 and later record depth as 12-bit codes).
+    pub depth_quantization: Option<DepthQuantization>,
+}
+
+/// The codes 0 … [`DepthQuantization::QMAX`] of a LeRobot depth video and the metres they
+/// stand for: `depth_min` at 0, `depth_max` at QMAX, log-spaced in depth + `shift` (LeRobot's
+/// default) or linear. From the feature's `info` in `info.json` (`video.depth_min`,
+/// `video.depth_max`, `video.shift`, `video.use_log`), LeRobot's defaults where absent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DepthQuantization {
+    pub depth_min: f64,
+    pub depth_max: f64,
+    pub shift: f64,
+    pub use_log: bool,
+}
+
+impl DepthQuantization {
+    /// 12-bit codes.
+    pub const QMAX: u16 = 4095;
+    /// LeRobot's defaults (`DepthEncoderConfig`).
+    pub const LEROBOT_DEFAULT: Self = Self { depth_min: 0.01, depth_max: 10.0, shift: 3.5, use_log: true };
+
+    /// From a feature's `info` object; errors say which field is wrong.
+    fn from_info(info: Option<&serde_json::Value>) -> std::result::Result<Self, String> {
+        let d = Self::LEROBOT_DEFAULT;
+        let number = |key: &str, default: f64| match info.and_then(|i| i.get(key)) {
+            None | Some(serde_json::Value::Null) => Ok(default),
+            Some(v) => v
+                .as_f64()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| format!("`info.{key}` must be a number, is {v}")),
+        };
+        let use_log = match info.and_then(|i| i.get("video.use_log")) {
+            None | Some(serde_json::Value::Null) => d.use_log,
+            Some(v) => {
+                v.as_bool().ok_or_else(|| format!("`info.video.use_log` must be true or false, is {v}"))?
+            }
+        };
+        let q = Self {
+            depth_min: number("video.depth_min", d.depth_min)?,
+            depth_max: number("video.depth_max", d.depth_max)?,
+            shift: number("video.shift", d.shift)?,
+            use_log,
+        };
+        if !(q.depth_min >= 0.0 && q.depth_min < q.depth_max) {
+            return Err(format!(
+                "`info.video.depth_min` ({}) must be at least 0 and below `info.video.depth_max` ({})",
+                q.depth_min, q.depth_max
+            ));
+        }
+        if q.use_log && q.depth_min + q.shift <= 0.0 {
+            return Err(format!(
+                "`info.video.depth_min` + `info.video.shift` ({} + {}) must be positive for log quantisation",
+                q.depth_min, q.shift
+            ));
+        }
+        Ok(q)
+    }
+
+    /// The code of a depth in metres (the nearest, clamped to 0 … QMAX), as LeRobot quantises
+    /// it when it records.
+    pub fn code(&self, metres: f64) -> u16 {
+        let norm = if self.use_log {
+            let (lo, hi) = ((self.depth_min + self.shift).ln(), (self.depth_max + self.shift).ln());
+            ((metres + self.shift).max(f64::MIN_POSITIVE).ln() - lo) / (hi - lo)
+        } else {
+            (metres - self.depth_min) / (self.depth_max - self.depth_min)
+        };
+        (norm * f64::from(Self::QMAX)).round().clamp(0.0, f64::from(Self::QMAX)) as u16
+    }
+
+    /// The quantiser's fields as LeRobot writes them into a depth video's `info`.
+    pub fn to_info(&self) -> serde_json::Value {
+        serde_json::json!({
+            "video.depth_min": self.depth_min, "video.depth_max": self.depth_max,
+            "video.shift": self.shift, "video.use_log": self.use_log,
+        })
+    }
+
+    /// The depth in metres of a code (above QMAX read as QMAX), as LeRobot dequantises it.
+    pub fn metres(&self, code: u16) -> f32 {
+        let norm = f64::from(code.min(Self::QMAX)) / f64::from(Self::QMAX);
+        let depth = if self.use_log {
+            let (lo, hi) = ((self.depth_min + self.shift).ln(), (self.depth_max + self.shift).ln());
+            (lo + norm * (hi - lo)).exp() - self.shift
+        } else {
+            self.depth_min + norm * (self.depth_max - self.depth_min)
+        };
+        depth.clamp(self.depth_min, self.depth_max) as f32
+    }
 }
 
 impl FeatureInfo {
@@ -205,7 +295,19 @@ impl DatasetInfo {
                     ))
                 }
             }
-            let is_depth_map = f.pointer("/info/is_depth_map").and_then(|b| b.as_bool()).unwrap_or(false);
+            // LeRobot flags depth as `info.is_depth_map`, or (earlier) `video.is_depth_map` in
+            // `info` or in `video_info`.
+            let is_depth_map =
+                ["/info/is_depth_map", "/info/video.is_depth_map", "/video_info/video.is_depth_map"]
+                    .iter()
+                    .any(|p| f.pointer(p).and_then(|b| b.as_bool()).unwrap_or(false));
+            let depth_quantization = match (is_depth_map, dtype) {
+                (true, "video") => Some(
+                    DepthQuantization::from_info(f.get("info"))
+                        .map_err(|e| err(&path, format!("depth video `{name}`: {e}")))?,
+                ),
+                _ => None,
+            };
             let names = match f.get("names") {
                 Some(serde_json::Value::Object(o)) if o.len() == 1 => {
                     o.values().next().and_then(|n| n.as_array())
@@ -217,8 +319,10 @@ impl DatasetInfo {
             let names = names
                 .and_then(|n| n.iter().map(|x| x.as_str().map(str::to_string)).collect::<Option<Vec<_>>>())
                 .unwrap_or_default();
-            features
-                .insert(name.clone(), FeatureInfo { dtype: dtype.to_string(), shape, names, is_depth_map });
+            features.insert(
+                name.clone(),
+                FeatureInfo { dtype: dtype.to_string(), shape, names, is_depth_map, depth_quantization },
+            );
         }
         Ok(Self {
             version,

@@ -20,5 +20,5 @@ pub mod video;
 
 pub use chunks::{ChunkPlan, Episode, EpisodeIndex};
 pub use error::{DataError, Result};
-pub use lerobot::{DatasetInfo, FeatureInfo, LeRobotDataset, Version};
+pub use lerobot::{DatasetInfo, DepthQuantization, FeatureInfo, LeRobotDataset, Version};
 pub use normalize::{FeatureStats, NormMode, Normalization, Normalizer, StatsAccumulator};

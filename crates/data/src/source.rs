@@ -15,9 +15,9 @@ use image::{ImageBuffer, Luma};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{
-    check_depth_range, check_intrinsics, decode_depth, decode_depth_units, decode_rgb, intrinsics_from_fovy,
-    pose_problem, prepare_rgb, sample_patch_depth, CameraSpec, IntrinsicsSource, Mat3, PoseSource,
-    TrainedCamera, TrainedCameras,
+    check_depth_range, check_intrinsics, decode_depth_units, decode_rgb, intrinsics_from_fovy, pose_problem,
+    prepare_rgb, sample_patch_depth, CameraSpec, IntrinsicsSource, Mat3, PoseSource, TrainedCamera,
+    TrainedCameras,
 };
 use crate::chunks::{ChunkPlan, Episode};
 use crate::error::{DataError, Result};
@@ -197,15 +197,69 @@ enum Stream {
     Images(ImageStore),
     /// mp4 segments per episode and the frames' timestamps within their episode.
     #[cfg(feature = "video")]
-    Video { segments: std::collections::BTreeMap<u64, crate::lerobot::VideoSegment>, timestamps: Vec<f32> },
+    Video { segments: Segments, timestamps: Vec<f32> },
     /// Semantic features per frame (P · d_s values each).
     Features(Vec<f32>),
+}
+
+/// The video segment of each episode, by episode index.
+#[cfg(feature = "video")]
+type Segments = std::collections::BTreeMap<u64, crate::lerobot::VideoSegment>;
+
+/// A camera's depth frames.
+enum DepthStore {
+    /// Encoded depth images per frame (16-bit PNG, TIFF …), in units of the camera's
+    /// `depth_scale`.
+    Images(ImageStore),
+    /// A LeRobot depth video (12-bit codes), dequantised to metres by its own quantiser; the
+    /// camera's `depth_scale` does not apply (it says what the sensor sends when served).
+    #[cfg(feature = "video")]
+    Video { segments: Segments, timestamps: Vec<f32>, quantization: crate::lerobot::DepthQuantization },
+}
+
+impl DepthStore {
+    /// The depth map of global frame `frame` (of `episode`) in metres, and whether it was
+    /// stored in integer units that the camera's `depth_scale` turned into metres.
+    fn metres(
+        &self,
+        dataset: &LeRobotDataset,
+        cam: &CameraSpec,
+        episode: Episode,
+        frame: usize,
+    ) -> Result<(crate::camera::DepthImage, bool)> {
+        let field = cam.depth.as_deref().unwrap_or_default();
+        let at = |m: String| frame_err(dataset, episode.index, frame, field, m);
+        match self {
+            DepthStore::Images(store) => {
+                decode_depth_units(&store.get(dataset, frame)?, cam.depth_scale).map_err(at)
+            }
+            #[cfg(feature = "video")]
+            DepthStore::Video { segments, timestamps, quantization } => {
+                let codes = decode_video_codes(
+                    &segments[&episode.index],
+                    timestamps[frame],
+                    dataset.info.fps,
+                    (episode, frame, field),
+                )?;
+                let (w, h) = (codes.width as u32, codes.height as u32);
+                let values = codes
+                    .frames
+                    .into_iter()
+                    .next()
+                    .unwrap_or_default()
+                    .into_iter()
+                    .map(|c| quantization.metres(c))
+                    .collect();
+                crate::camera::depth_map(w, h, values).map(|d| (d, false)).map_err(at)
+            }
+        }
+    }
 }
 
 struct CameraData {
     spec: CameraSpec,
     stream: Stream,
-    depth: Option<ImageStore>,
+    depth: Option<DepthStore>,
     /// K in pixels of the encoder's image: one for all frames, or one per frame.
     intrinsics: Vec<Mat3>,
     /// Camera-to-world poses (16 values each): one for all frames, one per frame, or none when
@@ -446,13 +500,11 @@ impl SampleSource {
         episode: Episode,
         frame: usize,
     ) -> Result<Option<ImageBuffer<Luma<f32>, Vec<f32>>>> {
-        match (&cam.depth, &cam.spec.depth) {
-            (Some(bytes), Some(feature)) => {
-                decode_depth(&bytes.get(&self.dataset, frame)?, cam.spec.depth_scale)
-                    .map(Some)
-                    .map_err(|m| self.field_err(episode, frame, feature, m))
+        match &cam.depth {
+            Some(store) => {
+                store.metres(&self.dataset, &cam.spec, episode, frame).map(|(depth, _)| Some(depth))
             }
-            _ => Ok(None),
+            None => Ok(None),
         }
     }
 
@@ -667,7 +719,10 @@ fn load_camera(
             if !f.is_depth_map {
                 return Err(stats_err(format!("{what}: depth feature `{d}` is not marked `is_depth_map`")));
             }
-            let store = read_images(dataset, d, (width, height), lazy)?;
+            let store = match f.depth_quantization {
+                Some(quantization) => depth_video(dataset, d, (width, height), quantization)?,
+                None => DepthStore::Images(read_images(dataset, d, (width, height), lazy)?),
+            };
             // One frame per episode sampled as training samples it, its depths range-checked
             // (a `depth_scale` wrong by 1000× fails here, before training).
             for e in dataset.episodes.episodes() {
@@ -777,16 +832,18 @@ fn frame_err(
 /// [`MAX_DEPTH_M`]: crate::camera::MAX_DEPTH_M
 fn patch_depth(
     dataset: &LeRobotDataset,
-    store: &ImageStore,
+    store: &DepthStore,
     cam: &CameraSpec,
     frame: usize,
     shape: &SampleShape,
 ) -> Result<Vec<f32>> {
     let field = cam.depth.as_deref().unwrap_or_default();
-    let episode = dataset.episodes.episode_of(frame).map_or(0, |e| e.index);
-    let at = |m: String| frame_err(dataset, episode, frame, field, m);
-    let (mut depth, integer) =
-        decode_depth_units(&store.get(dataset, frame)?, cam.depth_scale).map_err(at)?;
+    let episode = dataset.episodes.episode_of(frame).ok_or_else(|| DataError::Stats {
+        file: dataset.root.display().to_string(),
+        message: format!("frame {frame} lies in no episode"),
+    })?;
+    let at = |m: String| frame_err(dataset, episode.index, frame, field, m);
+    let (mut depth, integer) = store.metres(dataset, cam, *episode, frame)?;
     let patches = sample_patch_depth(&mut depth, cam.flip, shape.image_size, shape.patch_size).map_err(at)?;
     check_depth_range(&patches, integer, cam.depth_scale).map_err(at)?;
     Ok(patches)
@@ -808,20 +865,55 @@ fn decode_video_frame(
     fps: f64,
     (episode, frame, feature): (Episode, usize, &str),
 ) -> Result<image::RgbImage> {
-    let at = segment.from_timestamp + timestamp as f64;
-    let named = |message: String| DataError::Stats {
+    let frames =
+        decode_segment_at(segment, timestamp, fps, (episode, frame, feature), crate::video::decode_frames)?;
+    let raw = frames.frames.into_iter().next().unwrap_or_default();
+    image::RgbImage::from_raw(frames.width as u32, frames.height as u32, raw).ok_or_else(|| {
+        let message = format!("decoded frame at {timestamp} s has an inconsistent size");
+        segment_err(segment, (episode, frame, feature), message)
+    })
+}
+
+/// [`decode_video_frame`] for a depth video: the frame's 12-bit codes.
+#[cfg(feature = "video")]
+fn decode_video_codes(
+    segment: &crate::lerobot::VideoSegment,
+    timestamp: f32,
+    fps: f64,
+    at: (Episode, usize, &str),
+) -> Result<crate::video::CodeFrames> {
+    decode_segment_at(segment, timestamp, fps, at, crate::video::decode_codes)
+}
+
+#[cfg(feature = "video")]
+fn segment_err(
+    segment: &crate::lerobot::VideoSegment,
+    (episode, frame, feature): (Episode, usize, &str),
+    message: String,
+) -> DataError {
+    DataError::Stats {
         file: segment.file.display().to_string(),
         message: format!("episode {}, frame {frame}, field `{feature}`: {message}", episode.index),
-    };
-    let frames = crate::video::decode_frames(&segment.file, &[at], video_tolerance_s(fps)).map_err(|e| {
+    }
+}
+
+/// The frame at `timestamp` (within its episode) of an episode's segment through `decode`;
+/// errors name the file, episode, frame and feature.
+#[cfg(feature = "video")]
+fn decode_segment_at<T>(
+    segment: &crate::lerobot::VideoSegment,
+    timestamp: f32,
+    fps: f64,
+    at: (Episode, usize, &str),
+    decode: impl Fn(&std::path::Path, &[f64], f64) -> std::result::Result<T, crate::video::VideoError>,
+) -> Result<T> {
+    let time = segment.from_timestamp + timestamp as f64;
+    decode(&segment.file, &[time], video_tolerance_s(fps)).map_err(|e| {
         // A video error's message begins with the file, which `file` names already.
         let message = e.to_string();
         let file = format!("{}: ", segment.file.display());
-        named(message.strip_prefix(&file).map_or(message.clone(), str::to_string))
-    })?;
-    let raw = frames.frames.into_iter().next().unwrap_or_default();
-    image::RgbImage::from_raw(frames.width as u32, frames.height as u32, raw)
-        .ok_or_else(|| named(format!("decoded frame at {at} s has an inconsistent size")))
+        segment_err(segment, at, message.strip_prefix(&file).map_or(message.clone(), str::to_string))
+    })
 }
 
 /// What is wrong with the `timestamp` of frame `k` of an episode (seconds within it) for
@@ -851,6 +943,50 @@ fn timestamp_problem(k: usize, ts: f32, previous: Option<f32>, fps: f64) -> Opti
 /// size `info.json` gives (a missing, truncated or mis-sized file fails here, before training).
 #[cfg(feature = "video")]
 fn video_stream(dataset: &LeRobotDataset, feature: &str, expected: (usize, usize)) -> Result<Stream> {
+    let size = |seg: &crate::lerobot::VideoSegment, ts: f32, at: (Episode, usize, &str)| {
+        decode_video_frame(seg, ts, dataset.info.fps, at).map(|i| (i.width() as usize, i.height() as usize))
+    };
+    let (segments, timestamps) = checked_video(dataset, feature, expected, size)?;
+    Ok(Stream::Video { segments, timestamps })
+}
+
+/// A LeRobot depth video, checked as [`video_stream`] checks a camera's (its codes decoded
+/// at every episode's last frame).
+#[cfg(feature = "video")]
+fn depth_video(
+    dataset: &LeRobotDataset,
+    feature: &str,
+    expected: (usize, usize),
+    quantization: crate::lerobot::DepthQuantization,
+) -> Result<DepthStore> {
+    let size = |seg: &crate::lerobot::VideoSegment, ts: f32, at: (Episode, usize, &str)| {
+        decode_video_codes(seg, ts, dataset.info.fps, at).map(|c| (c.width, c.height))
+    };
+    let (segments, timestamps) = checked_video(dataset, feature, expected, size)?;
+    Ok(DepthStore::Video { segments, timestamps, quantization })
+}
+
+#[cfg(not(feature = "video"))]
+fn depth_video(
+    dataset: &LeRobotDataset,
+    feature: &str,
+    _expected: (usize, usize),
+    _quantization: crate::lerobot::DepthQuantization,
+) -> Result<DepthStore> {
+    Err(no_video(dataset, feature))
+}
+
+/// The segments and frame timestamps of video `feature`: every timestamp is its frame's time
+/// in the episode's segment ([`timestamp_problem`]), and every episode's segment decodes
+/// (`size`: the decoded frame's width and height) at its last frame, at the size `info.json`
+/// gives.
+#[cfg(feature = "video")]
+fn checked_video(
+    dataset: &LeRobotDataset,
+    feature: &str,
+    expected: (usize, usize),
+    size: impl Fn(&crate::lerobot::VideoSegment, f32, (Episode, usize, &str)) -> Result<(usize, usize)>,
+) -> Result<(Segments, Vec<f32>)> {
     let segments = dataset.video_segments(feature)?;
     let timestamps = dataset.read_feature("timestamp")?;
     let fps = dataset.info.fps;
@@ -874,33 +1010,34 @@ fn video_stream(dataset: &LeRobotDataset, feature: &str, expected: (usize, usize
     for e in dataset.episodes.episodes() {
         let seg = &segments[&e.index];
         let last = timestamps[e.to - 1];
-        let img = decode_video_frame(seg, last, fps, (*e, e.to - 1, feature))?;
-        if (img.width() as usize, img.height() as usize) != expected {
+        let (w, h) = size(seg, last, (*e, e.to - 1, feature))?;
+        if (w, h) != expected {
             return Err(DataError::Stats {
                 file: seg.file.display().to_string(),
                 message: format!(
-                    "episode {}, field `{feature}`: video is {}×{}, but info.json gives {}×{} (width × height)",
-                    e.index,
-                    img.width(),
-                    img.height(),
-                    expected.0,
-                    expected.1
+                    "episode {}, field `{feature}`: video is {w}×{h}, but info.json gives {}×{} (width × height)",
+                    e.index, expected.0, expected.1
                 ),
             });
         }
     }
-    Ok(Stream::Video { segments, timestamps })
+    Ok((segments, timestamps))
 }
 
 #[cfg(not(feature = "video"))]
 fn video_stream(dataset: &LeRobotDataset, feature: &str, _expected: (usize, usize)) -> Result<Stream> {
-    Err(DataError::Stats {
+    Err(no_video(dataset, feature))
+}
+
+#[cfg(not(feature = "video"))]
+fn no_video(dataset: &LeRobotDataset, feature: &str) -> DataError {
+    DataError::Stats {
         file: dataset.root.join("meta/info.json").display().to_string(),
         message: format!(
             "feature `{feature}` is a video, and this build has no video support (build gaussvla-data with \
              the `video` feature and FFmpeg's libraries)"
         ),
-    })
+    }
 }
 
 /// The (width, height) of an image or video feature, from its `info.json` shape.
@@ -918,8 +1055,11 @@ fn feature_size(dataset: &LeRobotDataset, feature: &str) -> Result<(usize, usize
 /// `info.json` gives.
 pub fn check_visual(dataset: &LeRobotDataset, feature: &str) -> Result<()> {
     let size = feature_size(dataset, feature)?;
-    match dataset.feature(feature)?.dtype.as_str() {
-        "video" => video_stream(dataset, feature, size).map(|_| ()),
+    let f = dataset.feature(feature)?;
+    match (f.dtype.as_str(), f.depth_quantization) {
+        // A depth video's codes, as training reads them.
+        ("video", Some(quantization)) => depth_video(dataset, feature, size, quantization).map(|_| ()),
+        ("video", None) => video_stream(dataset, feature, size).map(|_| ()),
         _ => read_images(dataset, feature, size, true).map(|_| ()),
     }
 }

@@ -494,6 +494,63 @@ fn video_cameras_decode_to_the_frames_png_stores() {
     }
 }
 
+#[test]
+fn lerobot_depth_videos_read_as_the_millimetres_they_quantise() {
+    // LeRobot 0.6 and later record a depth camera as 12-bit log-quantised codes in an HEVC
+    // video; read back, they are the depth maps to within a quantum (< 1 mm near 1 m).
+    for version in ["v3.0", "v2.1"] {
+        let png_root = fresh(&format!("depth-{version}"));
+        let video_root = fresh(&format!("depth-video-{version}"));
+        let gen = GenerateSpec {
+            episodes: 3,
+            frames: 6,
+            image_size: 64,
+            version: version.into(),
+            ..Default::default()
+        };
+        generate::write_dataset(&png_root, &gen).unwrap();
+        generate::write_dataset(&video_root, &GenerateSpec { video: true, depth_video: true, ..gen })
+            .unwrap();
+        let from_png = SampleSource::open(&spec(png_root), shape()).unwrap();
+        let from_video = SampleSource::open(&spec(video_root.clone()), shape()).unwrap();
+        let (mut worst, mut n) = (0f32, 0);
+        for t in 0..from_png.dataset.info.total_frames {
+            let (a, b) = (from_png.sample(t).unwrap(), from_video.sample(t).unwrap());
+            for (p, q) in a.depth.iter().zip(&b.depth) {
+                worst = worst.max((p - q).abs());
+                n += 1;
+            }
+            // The full maps, as the frozen depth encoder's pipeline reads them.
+            let (a, b) = (from_png.raw_frame(t).unwrap(), from_video.raw_frame(t).unwrap());
+            for (x, y) in a.depth.iter().zip(&b.depth) {
+                let (x, y) = (x.as_ref().unwrap(), y.as_ref().unwrap());
+                assert!(x.iter().zip(y.iter()).all(|(p, q)| (p - q).abs() < 1e-3), "{version} frame {t}");
+            }
+        }
+        assert!(
+            n > 0 && worst < 1e-3 && worst > 0.0,
+            "{version}: worst |png − video| = {worst} m over {n} patches"
+        );
+        // The quantiser is read from info.json: another depth_max reads other depths.
+        let info = video_root.join("meta/info.json");
+        let text = std::fs::read_to_string(&info).unwrap();
+        std::fs::write(&info, text.replace("\"video.depth_max\": 10.0", "\"video.depth_max\": 20.0"))
+            .unwrap();
+        let stretched = SampleSource::open(&spec(video_root.clone()), shape()).unwrap();
+        assert!(stretched.sample(0).unwrap().depth[0] > from_video.sample(0).unwrap().depth[0] + 0.1);
+        // A quantiser that maps nothing is named.
+        std::fs::write(&info, text.replace("\"video.depth_max\": 10.0", "\"video.depth_max\": 0.0")).unwrap();
+        let e = SampleSource::open(&spec(video_root.clone()), shape()).err().unwrap().to_string();
+        assert!(e.contains("_depth`: `info.video.depth_min` (0.01) must be at least 0 and below"), "{e}");
+        std::fs::write(&info, &text).unwrap();
+        // An RGB video given as a camera's depth is refused when the source opens.
+        let mut wrong = spec(video_root.clone());
+        wrong.cameras[0].depth = Some(CAMERAS[0].into());
+        let e = SampleSource::open(&wrong, shape()).err().unwrap().to_string();
+        assert!(e.contains("is not marked `is_depth_map`"), "{e}");
+    }
+}
+
 /// A generated v3.0 video dataset (3 episodes of 6 to 8 frames, 64 px).
 fn generated_video(tag: &str) -> PathBuf {
     let root = fresh(tag);
