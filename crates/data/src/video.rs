@@ -140,6 +140,10 @@ enum Output {
     Codes12,
 }
 
+/// How much earlier than the first timestamp a second seek lands, when the first one's
+/// decoding started past it (an open GOP).
+const OPEN_GOP_BACKOFF_S: f64 = 1.0;
+
 /// The decoded pixel formats whose plane 0 holds 12-bit codes (little-endian u16).
 const CODE12_FORMATS: [Pixel; 4] =
     [Pixel::GRAY12LE, Pixel::YUV420P12LE, Pixel::YUV422P12LE, Pixel::YUV444P12LE];
@@ -185,13 +189,23 @@ fn decode_as(
     let first = timestamps[0];
     let slack = fps.map_or(0.0, |fps| tolerance_s.min(0.49 / fps));
     let seek_to = (first + slack > 0.0).then_some(first + slack);
-    match pass.run(timestamps, tolerance_s, seek_to) {
-        // A seek that landed past the first timestamp (bad index): retry from the file's start.
-        Err(Missed { first_time: Some(t0), .. }) if seek_to.is_some() && t0 > first + tolerance_s => {
-            pass.run(timestamps, tolerance_s, None).map_err(|m| m.error)
-        }
-        result => result.map_err(|m| m.error),
+    let landed_past = |r: &Result<VideoFrames, Missed>| matches!(r, Err(Missed { first_time: Some(t0), .. }) if *t0 > first + tolerance_s);
+    let result = pass.run(timestamps, tolerance_s, seek_to);
+    if seek_to.is_none() || !landed_past(&result) {
+        return result.map_err(|m| m.error);
     }
+    // The first frame decoded after the seek lies past the first timestamp. In an open-GOP
+    // stream (HEVC's CRA keyframes, as x265 writes them by default: LeRobot's depth videos)
+    // the decoder shows no frame of the GOP it starts in, so a seek a second earlier finds it;
+    // a bad index needs the file's start.
+    let earlier = first + slack - OPEN_GOP_BACKOFF_S;
+    if earlier > 0.0 {
+        let result = pass.run(timestamps, tolerance_s, Some(earlier));
+        if !landed_past(&result) {
+            return result.map_err(|m| m.error);
+        }
+    }
+    pass.run(timestamps, tolerance_s, None).map_err(|m| m.error)
 }
 
 fn open_input(path: &Path, name: &str) -> Result<format::context::Input, VideoError> {
@@ -363,6 +377,8 @@ impl<'a> Matcher<'a> {
 
     /// Takes the frame in `cur`, at time `t`: resolves every request at or before `t`.
     fn offer(&mut self, t: f64) -> Result<(), VideoError> {
+        #[cfg(test)]
+        tests::DECODED.with(|n| n.set(n.get() + 1));
         self.first_time.get_or_insert(t);
         while let Some(&ts) = self.timestamps.get(self.next) {
             if ts > t {
@@ -717,6 +733,11 @@ fn write_mp4(
 mod tests {
     use super::*;
 
+    thread_local! {
+        /// Frames this thread's decoders have output.
+        pub(super) static DECODED: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+    }
+
     const W: usize = 64;
     const H: usize = 48;
     const SQUARE: usize = 12;
@@ -781,6 +802,14 @@ mod tests {
         let e = decode_codes(&rgb, &[0.0], 1e-4).unwrap_err().to_string();
         assert!(e.contains("a depth video holds 12-bit codes"), "{e}");
         assert!(encode_codes(&path, W, H, 10, &[vec![4096; W * H]], "libx265").is_err());
+        // x265's open GOPs: after a seek the decoder shows nothing of the GOP it lands in, so a
+        // B-frame is found by a second seek a second earlier, not by decoding from the start.
+        let frame = |k: usize| (0..W * H).map(|i| ((i * 37 + k * 411) % 4096) as u16).collect::<Vec<_>>();
+        encode_codes(&path, W, H, 10, &(0..120).map(frame).collect::<Vec<_>>(), "libx265").unwrap();
+        DECODED.with(|n| n.set(0));
+        assert_eq!(decode_codes(&path, &[10.1], 1e-4).unwrap().frames, vec![frame(101)]);
+        let decoded = DECODED.with(|n| n.get());
+        assert!(decoded < 30, "{decoded} frames decoded for frame 101");
         let _ = std::fs::remove_file(&path);
         let _ = std::fs::remove_file(&rgb);
     }
