@@ -511,6 +511,23 @@ pub fn encode_video(
     frames: &[Vec<u8>],
     codec: &str,
 ) -> Result<(), VideoError> {
+    let encoder_codec = checked_encoder(path, width, height, fps, codec)?;
+    let invalid = |reason: String| VideoError::InvalidInput { path: path.display().to_string(), reason };
+    if let Some((i, f)) = frames.iter().enumerate().find(|(_, f)| f.len() != width * height * 3) {
+        return Err(invalid(format!("frame {i} has {} bytes, expected {width}x{height}x3", f.len())));
+    }
+    write_atomic(path, width, height, fps, Frames::Rgb(frames), encoder_codec)
+}
+
+/// The named video encoder, after checking the frame size and rate an mp4 of `path` is asked
+/// for (FFmpeg initialised first).
+fn checked_encoder(
+    path: &Path,
+    width: usize,
+    height: usize,
+    fps: u32,
+    codec: &str,
+) -> Result<ff::Codec, VideoError> {
     let name = path.display().to_string();
     ensure_init(&name)?;
     let invalid = |reason: String| VideoError::InvalidInput { path: name.clone(), reason };
@@ -520,13 +537,9 @@ pub fn encode_video(
     if fps == 0 {
         return Err(invalid("fps must be positive".to_string()));
     }
-    if let Some((i, f)) = frames.iter().enumerate().find(|(_, f)| f.len() != width * height * 3) {
-        return Err(invalid(format!("frame {i} has {} bytes, expected {width}x{height}x3", f.len())));
-    }
-    let encoder_codec = ff::encoder::find_by_name(codec)
+    ff::encoder::find_by_name(codec)
         .filter(|c| c.is_encoder() && c.medium() == MediaType::Video)
-        .ok_or_else(|| VideoError::EncoderUnavailable { path: name.clone(), codec: codec.to_string() })?;
-    write_atomic(path, width, height, fps, Frames::Rgb(frames), encoder_codec)
+        .ok_or_else(|| VideoError::EncoderUnavailable { path: name.clone(), codec: codec.to_string() })
 }
 
 /// Writes an mp4 of 12-bit codes (0 … 4095, row-major per frame) in `gray12le`, losslessly, as
@@ -541,21 +554,14 @@ pub fn encode_codes(
     frames: &[Vec<u16>],
     codec: &str,
 ) -> Result<(), VideoError> {
-    let name = path.display().to_string();
-    ensure_init(&name)?;
-    let invalid = |reason: String| VideoError::InvalidInput { path: name.clone(), reason };
-    if width == 0 || height == 0 || width > 16384 || height > 16384 || fps == 0 {
-        return Err(invalid(format!("frame size {width}x{height} at {fps} fps is out of range")));
-    }
+    let encoder_codec = checked_encoder(path, width, height, fps, codec)?;
+    let invalid = |reason: String| VideoError::InvalidInput { path: path.display().to_string(), reason };
     if let Some((i, f)) = frames.iter().enumerate().find(|(_, f)| f.len() != width * height) {
         return Err(invalid(format!("frame {i} has {} codes, expected {width}x{height}", f.len())));
     }
     if let Some(c) = frames.iter().flatten().find(|c| **c > 4095) {
         return Err(invalid(format!("code {c} does not fit in 12 bits")));
     }
-    let encoder_codec = ff::encoder::find_by_name(codec)
-        .filter(|c| c.is_encoder() && c.medium() == MediaType::Video)
-        .ok_or_else(|| VideoError::EncoderUnavailable { path: name.clone(), codec: codec.to_string() })?;
     write_atomic(path, width, height, fps, Frames::Codes12(frames), encoder_codec)
 }
 

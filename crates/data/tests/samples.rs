@@ -451,20 +451,31 @@ fn camera_poses_come_from_the_data_config_and_are_checked() {
     );
 }
 
+/// The same generated dataset (3 episodes of 4 to 6 frames, 64 px, `version`) twice: with PNG
+/// images and depth, and as `video` makes it.
+fn png_and_video(
+    tag: &str,
+    version: &str,
+    video: impl Fn(GenerateSpec) -> GenerateSpec,
+) -> (PathBuf, PathBuf) {
+    let (png_root, video_root) = (fresh(&format!("{tag}-png")), fresh(tag));
+    let gen = GenerateSpec {
+        episodes: 3,
+        frames: 6,
+        image_size: 64,
+        version: version.into(),
+        ..Default::default()
+    };
+    generate::write_dataset(&png_root, &gen).unwrap();
+    generate::write_dataset(&video_root, &video(gen)).unwrap();
+    (png_root, video_root)
+}
+
 #[test]
 fn video_cameras_decode_to_the_frames_png_stores() {
     for version in ["v3.0", "v2.1"] {
-        let png_root = fresh(&format!("png-{version}"));
-        let video_root = fresh(&format!("video-{version}"));
-        let gen = GenerateSpec {
-            episodes: 3,
-            frames: 6,
-            image_size: 64,
-            version: version.into(),
-            ..Default::default()
-        };
-        generate::write_dataset(&png_root, &gen).unwrap();
-        generate::write_dataset(&video_root, &GenerateSpec { video: true, ..gen }).unwrap();
+        let (png_root, video_root) =
+            png_and_video(&format!("video-{version}"), version, |g| GenerateSpec { video: true, ..g });
         let from_png = SampleSource::open(&spec(png_root), shape()).unwrap();
         let from_video = SampleSource::open(&spec(video_root.clone()), shape()).unwrap();
         // Every frame of the last episode (a late segment of the shared v3.0 file).
@@ -499,18 +510,9 @@ fn lerobot_depth_videos_read_as_the_millimetres_they_quantise() {
     // LeRobot 0.6 and later record a depth camera as 12-bit log-quantised codes in an HEVC
     // video; read back, they are the depth maps to within a quantum (< 1 mm near 1 m).
     for version in ["v3.0", "v2.1"] {
-        let png_root = fresh(&format!("depth-{version}"));
-        let video_root = fresh(&format!("depth-video-{version}"));
-        let gen = GenerateSpec {
-            episodes: 3,
-            frames: 6,
-            image_size: 64,
-            version: version.into(),
-            ..Default::default()
-        };
-        generate::write_dataset(&png_root, &gen).unwrap();
-        generate::write_dataset(&video_root, &GenerateSpec { video: true, depth_video: true, ..gen })
-            .unwrap();
+        let (png_root, video_root) = png_and_video(&format!("depth-video-{version}"), version, |g| {
+            GenerateSpec { video: true, depth_video: true, ..g }
+        });
         let from_png = SampleSource::open(&spec(png_root), shape()).unwrap();
         let from_video = SampleSource::open(&spec(video_root.clone()), shape()).unwrap();
         let (mut worst, mut n) = (0f32, 0);
