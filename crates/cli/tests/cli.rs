@@ -323,7 +323,8 @@ fn generate_then_train_the_example_config_and_resume() {
     let e = fails(&gaussvla(&["train", "--config", dir.join("missing.toml").to_str().unwrap()]));
     assert!(e.contains("missing.toml"), "{e}");
 
-    // The same data with the cameras as AV1 video: checked, and trains from the same config.
+    // The same data as LeRobot 0.6 records it (the cameras as AV1 video, depth as 12-bit HEVC
+    // depth videos): checked, and trains from the same config.
     let videos = dir.join("demo-data-video");
     ok(&gaussvla(&[
         "dataset",
@@ -334,9 +335,15 @@ fn generate_then_train_the_example_config_and_resume() {
         "--frames",
         "6",
         "--video",
+        "--depth-video",
     ]));
     let check = ok(&gaussvla(&["dataset", "check", videos.to_str().unwrap()]));
-    assert!(check.contains("videos: 2 × 6 episodes decode") && check.contains("images: 2 × "), "{check}");
+    assert!(
+        check.contains("videos: 4 × 6 episodes decode")
+            && check.contains("observation.images.top_depth     video    [56, 56, 1] (depth map)")
+            && !check.contains("images: "),
+        "{check}"
+    );
     let text = std::fs::read_to_string(&config).unwrap();
     let video_config = dir.join("video.toml");
     std::fs::write(
