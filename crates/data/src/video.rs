@@ -821,6 +821,25 @@ mod tests {
     }
 
     #[test]
+    fn a_depth_video_made_by_lerobots_encoder_path_reads_exactly() {
+        // python/fixtures/make_depth_video.py: PyAV's libx265 with LeRobot 0.6's depth options
+        // (gray12le, lossless, a keyframe every 2 frames; I, P and B frames), 12 frames of
+        // 32 × 24 at 30 fps.
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot-depth.mp4");
+        let codes = |k: usize| {
+            (0..24 * 32).map(|i| ((97 * (i % 32) + 31 * (i / 32) + 257 * k) % 4096) as u16).collect::<Vec<_>>()
+        };
+        // Each frame alone (after a seek), and all of them in one pass.
+        for k in [0, 1, 5, 7, 10, 11] {
+            let got = decode_codes(&path, &[k as f64 / 30.0], 1e-4).unwrap();
+            assert_eq!((got.width, got.height), (32, 24));
+            assert!(got.frames[0] == codes(k), "frame {k}");
+        }
+        let all: Vec<f64> = (0..12).map(|k| k as f64 / 30.0).collect();
+        assert_eq!(decode_codes(&path, &all, 1e-4).unwrap().frames, (0..12).map(codes).collect::<Vec<_>>());
+    }
+
+    #[test]
     fn decodes_the_requested_frames() {
         assert!(ffmpeg_ready());
         let (path, frames) = test_video("decode");
