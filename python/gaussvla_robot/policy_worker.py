@@ -25,11 +25,17 @@ class PolicyWorker:
     """Runs one request at a time through openpi-client; reconnects with backoff, and refuses a
     reconnected server whose metadata (METADATA_KEYS) differs from the first one's."""
 
-    def __init__(self, connect, reconnect_s: float = 0.2):
+    def __init__(self, connect, reconnect_s: float = 0.2, connect_timeout_s: float = 5.0):
         """`connect()` returns an object with `infer(obs) -> dict` and
-        `get_server_metadata()` (openpi-client's `WebsocketClientPolicy`)."""
+        `get_server_metadata()` (openpi-client's `WebsocketClientPolicy`). A reconnection that
+        takes longer than `connect_timeout_s` is reported as an error and left to finish on its
+        own thread (openpi-client's connection has no timeout: it waits for a refusing server and
+        for the metadata of a server that accepted and stalled); a later request takes it up,
+        or starts another once it has taken three times as long."""
         self._connect = connect
         self._reconnect_s = reconnect_s
+        self._connect_timeout_s = connect_timeout_s
+        self._attempt = None  # (started, done event, result box) of the connection in progress
         self._requests = queue.Queue(maxsize=1)
         self._results = queue.Queue()
         self._policy = None
@@ -95,6 +101,34 @@ class PolicyWorker:
         self._stop.set()
         self.abandon()
 
+    def _reconnect(self):
+        """(policy, its metadata) of a new connection, waiting at most the connect timeout for
+        the attempt in progress (started here when there is none, or when the one there has
+        taken three timeouts); raises TimeoutError when it is not done by then."""
+        now = time.monotonic()
+        if self._attempt is None or now - self._attempt[0] > 3 * self._connect_timeout_s:
+            done, box = threading.Event(), {}
+
+            def attempt():
+                try:
+                    policy = self._connect()
+                    box["result"] = (policy, policy.get_server_metadata())
+                    if self._stop.is_set():
+                        self._close(policy)
+                except Exception as e:  # given to the request that takes this attempt up
+                    box["error"] = e
+                done.set()
+
+            threading.Thread(target=attempt, name="gaussvla-connect", daemon=True).start()
+            self._attempt = (now, done, box)
+        _, done, box = self._attempt
+        if not done.wait(self._connect_timeout_s):
+            raise TimeoutError(f"the server did not complete the connection within {self._connect_timeout_s:g} s")
+        self._attempt = None
+        if "error" in box:
+            raise box["error"]
+        return box["result"]
+
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
@@ -103,8 +137,8 @@ class PolicyWorker:
                 continue
             try:
                 if self._policy is None:
-                    policy = self._connect()
-                    changed = metadata_changes(self.metadata or {}, policy.get_server_metadata() or {})
+                    policy, metadata = self._reconnect()
+                    changed = metadata_changes(self.metadata or {}, metadata or {})
                     if changed:
                         self.metadata_mismatches += 1
                         self.last_error = (f"the reconnected server is not the one started with: its {', '.join(changed)} "

@@ -422,6 +422,73 @@ class ChunkTest(unittest.TestCase):
         self.assertEqual(metadata_changes(named, dict(named, action_names=["b", "a"], fps=30.0)), ["action_names", "fps"])
 
 
+class ReconnectTest(unittest.TestCase):
+    def test_a_reconnection_that_hangs_is_reported_and_taken_up_when_it_completes(self):
+        import threading
+
+        class P:
+            def __init__(self, fail=False):
+                self.fail = fail
+
+            def get_server_metadata(self):
+                return {"action_horizon": 2}
+
+            def infer(self, obs):
+                if self.fail:
+                    raise ConnectionResetError("dropped")
+                return {"actions": np.zeros((2, 3))}
+
+        release, connects = threading.Event(), []
+
+        def connect():
+            connects.append(time.monotonic())
+            if len(connects) == 1:
+                return P(fail=True)
+            release.wait()  # openpi-client's connection to a server that accepted and stalled
+            return P()
+
+        w = PolicyWorker(connect, reconnect_s=0.01, connect_timeout_s=0.2)
+        w.start()
+
+        def ask(i):
+            w.request({}, i)
+            deadline = time.monotonic() + 5
+            while (r := w.poll()) is None and time.monotonic() < deadline:
+                time.sleep(0.005)
+            return r
+
+        self.assertEqual(ask(0)[0], "error")  # the drop
+        started = time.monotonic()
+        r = ask(1)  # the reconnection hangs: an error after the timeout, not a silent wait
+        self.assertEqual(r[0], "error")
+        self.assertIn("did not complete the connection within 0.2 s", r[2])
+        self.assertLess(time.monotonic() - started, 1.0)
+        release.set()
+        r = ask(2)  # the same attempt, completed, is taken up
+        w.stop()
+        self.assertEqual(r[0].shape, (2, 3))
+        self.assertEqual(len(connects), 2)
+        # An attempt that never completes is given up after three timeouts and another started.
+        calls, hung = [], threading.Event()
+
+        def connect_again():
+            calls.append(time.monotonic())
+            if len(calls) == 1:
+                return P(fail=True)  # the first request drops
+            if len(calls) == 2:
+                hung.wait(60)  # the first reconnection never completes
+            return P()
+
+        w = PolicyWorker(connect_again, reconnect_s=0.01, connect_timeout_s=0.1)
+        w.start()
+        replies = [ask(i)[0] for i in range(6)]
+        w.stop()
+        hung.set()
+        self.assertEqual(len(calls), 3, "the hung attempt was replaced once")
+        self.assertEqual(replies[:2], ["error", "error"])
+        self.assertNotIsInstance(replies[-1], str)
+
+
 class TimingTest(unittest.TestCase):
     def test_a_slow_tick_is_not_caught_up_in_a_burst(self):
         clock = Clock()
