@@ -827,7 +827,9 @@ mod tests {
         // 32 × 24 at 30 fps.
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot-depth.mp4");
         let codes = |k: usize| {
-            (0..24 * 32).map(|i| ((97 * (i % 32) + 31 * (i / 32) + 257 * k) % 4096) as u16).collect::<Vec<_>>()
+            (0..24 * 32)
+                .map(|i| ((97 * (i % 32) + 31 * (i / 32) + 257 * k) % 4096) as u16)
+                .collect::<Vec<_>>()
         };
         // Each frame alone (after a seek), and all of them in one pass.
         for k in [0, 1, 5, 7, 10, 11] {
