@@ -29,7 +29,14 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from gaussvla_robot.chunking import ChunkSchedule  # noqa: E402
-from gaussvla_robot.contract import DEFAULT_RATE_HZ, ContractError, action_keys, check_state, control_rate  # noqa: E402
+from gaussvla_robot.contract import (  # noqa: E402
+    DEFAULT_RATE_HZ,
+    ContractError,
+    action_keys,
+    check_state,
+    control_rate,
+    robot_type_notes,
+)
 from gaussvla_robot.loop import MAX_RATE_HZ, MAX_STALE_TIMEOUT_S, ControlLoop  # noqa: E402
 from gaussvla_robot.observation import ObservationMapper  # noqa: E402
 from gaussvla_robot.policy_worker import PolicyWorker  # noqa: E402
@@ -77,6 +84,7 @@ def build(args, robot, connect):
         # The policy's action values onto the robot's keys by name, at the training data's rate.
         joints, notes = action_keys(metadata, motor_keys(robot), args.action_keys.split(",") if args.action_keys else None)
         rate_hz, rate_notes = control_rate(metadata, args.rate_hz, MAX_RATE_HZ)
+        notes += robot_type_notes(metadata, robot)
     except ContractError as e:
         raise SystemExit(f"run_robot.py: {e}")
     # Positions only: holding a velocity key (a mobile base's `x.vel`) at its measured value

@@ -8,7 +8,9 @@ of earlier versions give none):
 - the robot state the client sends (the joint positions, in the action's order) must be the
   state the policy was trained on;
 - the chunks are executed at the rate the demonstrations were recorded at (one action per
-  frame): faster would play the motions faster than demonstrated, and is refused."""
+  frame): faster would play the motions faster than demonstrated, and is refused;
+- a robot of another type than the recording's (`robot_type`) is named in a note (an SO-100
+  and an SO-101 share motor names and units, so it is not refused)."""
 
 # A rate within 1 % of the training fps counts as that fps.
 RATE_TOLERANCE = 0.01
@@ -91,3 +93,13 @@ def control_rate(metadata: dict, asked: float | None, max_rate_hz: float) -> tup
         notes.append(f"running at {asked:g} Hz, below the {fps:g} fps the policy's actions were recorded at: its "
                      f"motions play {fps / asked:.2g}× slower than demonstrated")
     return asked, notes
+
+
+def robot_type_notes(metadata: dict, robot) -> list:
+    """A note when the robot is not of the type the training data was recorded with."""
+    trained = metadata.get("robot_type")
+    here = getattr(robot, "robot_type", None) or getattr(robot, "name", None)
+    if trained is None or here is None or trained == here:
+        return []
+    return [f"the policy's data was recorded with a {trained} robot; this one is a {here}: check that its "
+            "motors, units and calibration are the recording's"]

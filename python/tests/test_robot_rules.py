@@ -261,6 +261,15 @@ class ContractTest(unittest.TestCase):
             worker, _, _ = run_robot.build(build_args(), robot, policy_of(dict(meta, state_names=meta["action_names"])))
         worker.stop()
 
+    def test_another_robot_type_than_the_recordings_is_named(self):
+        from gaussvla_robot.contract import robot_type_notes
+
+        robot = FakeRobot(FakeRobotConfig())
+        self.assertEqual(robot_type_notes(dict(METADATA, robot_type="gaussvla_fake"), robot), [])
+        self.assertEqual(robot_type_notes(METADATA, robot), [])
+        note = robot_type_notes(dict(METADATA, robot_type="so101_follower"), robot)
+        self.assertIn("recorded with a so101_follower robot; this one is a gaussvla_fake", note[0])
+
     def test_the_rate_is_the_training_fps_and_faster_is_refused(self):
         meta = dict(METADATA, fps=10.0)
         self.assertEqual(control_rate(meta, None, 100.0), (10.0, []))

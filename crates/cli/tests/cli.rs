@@ -276,7 +276,7 @@ fn generate_then_train_the_example_config_and_resume() {
         check.contains("observation.images.top")
             && check.contains("images: 4 × ")
             && check.contains("frames: headers decodable")
-            && check.contains(", robot generated")
+            && check.contains(", robot gaussvla_fake")
             && check.contains("[3] j0.pos, j1.pos, j2.pos"),
         "{check}"
     );

@@ -119,6 +119,10 @@ impl Layout {
     }
 }
 
+/// The `robot_type` of our layout: the robot of `python/run_robot.py --fake`, whose recordings
+/// the generated sets stand for (its joints name the actions).
+pub const FAKE_ROBOT_TYPE: &str = "gaussvla_fake";
+
 /// The instruction of the LIBERO layouts' episodes (one of LIBERO-Spatial's).
 pub const LIBERO_TASK: &str =
     "pick up the black bowl between the plate and the ramekin and place it on the plate";
@@ -460,7 +464,7 @@ fn write_dataset_into(root: &Path, spec: &GenerateSpec) -> Result<()> {
         }
     }
     let info = serde_json::json!({
-        "codebase_version": version, "robot_type": if layout.is_ours() { "generated" } else { "panda" },
+        "codebase_version": version, "robot_type": if layout.is_ours() { FAKE_ROBOT_TYPE } else { "panda" },
         "fps": spec.fps,
         "total_frames": total, "total_episodes": spec.episodes, "total_tasks": 1, "chunks_size": 1000,
         "data_path": data_path, "features": features,

@@ -301,7 +301,7 @@ fn a_model_with_proprioception_reads_the_state_the_request_carries() {
     let metadata = policy.metadata(1 << 20).to_string().replace(' ', "");
     for part in [
         "\"fps\":10",
-        "\"robot_type\":\"generated\"",
+        "\"robot_type\":\"gaussvla_fake\"",
         "\"action_names\":[\"j0.pos\",\"j1.pos\",\"j2.pos\"]",
         "\"state_names\":[\"x\",\"y\"]",
     ] {
