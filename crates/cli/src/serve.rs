@@ -197,6 +197,13 @@ pub fn serve(args: ServeArgs) -> Result<()> {
     let policy = if args.cuda_graph { policy.with_cuda_graphs()? } else { policy };
     let keys: Vec<String> = policy.observation.expected_keys().iter().map(|k| format!("  {k}")).collect();
     let (dir, h, d) = (policy.dir.clone(), policy.config.horizon, policy.config.action_dim);
+    // What robot clients map by and run at (the checkpoint's dataset.json).
+    let trained = policy.trained_dataset.as_ref().map(|t| {
+        let robot = t.robot_type.as_ref().map(|r| format!(" of a {r} robot")).unwrap_or_default();
+        let names =
+            t.action.names.as_ref().map(|n| format!("; actions {}", n.join(", "))).unwrap_or_default();
+        format!("trained on {} fps data{robot}{names}", t.fps)
+    });
     let keyed = key.is_some();
     let handle = gaussvla_serve::start(policy, addr, args.limits.config(!args.quiet, key)?)?;
     println!(
@@ -206,6 +213,9 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         if keyed { ", API key required" } else { "" },
         keys.join("\n")
     );
+    if let Some(trained) = trained {
+        println!("{trained}");
+    }
     if !handle.addr.ip().is_loopback() && !keyed {
         eprintln!("warning: --insecure: anyone who reaches {} can drive this policy", handle.addr);
     }

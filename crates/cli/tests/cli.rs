@@ -390,6 +390,10 @@ fn generate_then_train_the_example_config_and_resume() {
         status.success() && rest.contains("served 2 connections, 10 requests (0 bad, 0 non-finite refused)"),
         "{status:?}: {rest}"
     );
+    assert!(
+        rest.contains("trained on 10 fps data of a gaussvla_fake robot; actions j0.pos, j1.pos, j2.pos"),
+        "{rest}"
+    );
     // Closed by default: every interface without a key is refused before anything loads.
     let e = fails(&gaussvla(&["serve", "--checkpoint", run, "--host", "0.0.0.0", "--port", "0"]));
     assert!(e.contains("reachable from other machines") && e.contains("--insecure"), "{e}");
