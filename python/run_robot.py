@@ -82,7 +82,8 @@ def build(args, robot, connect):
     metadata = worker.start()
     try:
         # The policy's action values onto the robot's keys by name, at the training data's rate.
-        joints, notes = action_keys(metadata, motor_keys(robot), args.action_keys.split(",") if args.action_keys else None)
+        robot_keys = motor_keys(robot)
+        joints, notes = action_keys(metadata, robot_keys, args.action_keys.split(",") if args.action_keys else None)
         rate_hz, rate_notes = control_rate(metadata, args.rate_hz, MAX_RATE_HZ)
         notes += robot_type_notes(metadata, robot)
     except ContractError as e:
@@ -98,6 +99,11 @@ def build(args, robot, connect):
             f"run_robot.py: the policy's actions have {metadata['action_dim']} dimensions, the robot's action keys "
             f"{joints} {len(joints)}; name them in order with --action-keys"
         )
+    # A key the robot does not have (a typo in --action-keys) would fail at the first command.
+    unknown = [j for j in joints if j not in robot_keys]
+    if unknown:
+        raise SystemExit(f"run_robot.py: the robot has no action keys {unknown} (its keys: {robot_keys}); check "
+                         "--action-keys")
     try:
         check_state(metadata, joints)
     except ContractError as e:

@@ -249,6 +249,10 @@ class ContractTest(unittest.TestCase):
         robot.connect()
         with self.assertRaisesRegex(SystemExit, "the robot has no"):
             run_robot.build(build_args(), robot, policy_of(dict(METADATA, action_names=["x", "y", "z"])))
+        # A typo in --action-keys is refused at start, not at the first command.
+        with self.assertRaisesRegex(SystemExit, r"the robot has no action keys \['j9.pos'\]"), \
+                contextlib.redirect_stdout(io.StringIO()):
+            run_robot.build(build_args(action_keys="j0.pos,j1.pos,j9.pos"), robot, policy_of(METADATA))
         self.assertEqual(robot.sent, [])
 
     def test_the_state_sent_must_be_the_state_trained_on(self):
