@@ -559,6 +559,19 @@ fn write_dataset_into(root: &Path, spec: &GenerateSpec) -> Result<()> {
     };
     if v30 {
         write_parquet(&root.join("data/chunk-000/file-000.parquet"), columns(&per_episode))?;
+        // The episode table's segment columns of each video feature: the cameras', and the
+        // depth maps' when they are videos.
+        let depth_videos = if spec.depth_video { &DEPTHS[..] } else { &[] };
+        let video_columns: Vec<[String; 3]> = match layout.is_ours() {
+            true => CAMERAS
+                .iter()
+                .chain(depth_videos)
+                .map(|key| {
+                    ["chunk_index", "file_index", "from_timestamp"].map(|c| format!("videos/{key}/{c}"))
+                })
+                .collect(),
+            false => Vec::new(),
+        };
         let n = spec.episodes;
         let starts: ArrayRef = Arc::new(arrow_array::Float64Array::from(
             per_episode.iter().map(|e| e.from as f64 / spec.fps as f64).collect::<Vec<_>>(),
@@ -571,19 +584,10 @@ fn write_dataset_into(root: &Path, spec: &GenerateSpec) -> Result<()> {
             ("data/chunk_index", int_column(vec![0; n])),
             ("data/file_index", int_column(vec![0; n])),
         ];
-        if layout.is_ours() {
-            for c in 0..2 {
-                table.push((VIDEO_CHUNK[c], int_column(vec![0; n])));
-                table.push((VIDEO_FILE[c], int_column(vec![0; n])));
-                table.push((VIDEO_FROM[c], starts.clone()));
-            }
-            if spec.depth_video {
-                for c in 0..2 {
-                    table.push((DEPTH_VIDEO_CHUNK[c], int_column(vec![0; n])));
-                    table.push((DEPTH_VIDEO_FILE[c], int_column(vec![0; n])));
-                    table.push((DEPTH_VIDEO_FROM[c], starts.clone()));
-                }
-            }
+        for [chunk, file, from] in &video_columns {
+            table.push((chunk, int_column(vec![0; n])));
+            table.push((file, int_column(vec![0; n])));
+            table.push((from, starts.clone()));
         }
         write_parquet(&root.join("meta/episodes/chunk-000/file-000.parquet"), table)?;
         let task: ArrayRef = Arc::new(StringArray::from(vec![layout.task()]));
@@ -609,14 +613,6 @@ fn write_dataset_into(root: &Path, spec: &GenerateSpec) -> Result<()> {
     }
     Ok(())
 }
-
-/// Episode-table columns of the video segments of the two cameras (v3.0).
-const VIDEO_CHUNK: [&str; 2] =
-    ["videos/observation.images.top/chunk_index", "videos/observation.images.side/chunk_index"];
-const VIDEO_FILE: [&str; 2] =
-    ["videos/observation.images.top/file_index", "videos/observation.images.side/file_index"];
-const VIDEO_FROM: [&str; 2] =
-    ["videos/observation.images.top/from_timestamp", "videos/observation.images.side/from_timestamp"];
 
 /// The RGB cameras as mp4: one file per camera holding every episode (v3.0), or one per
 /// episode and camera (v2.1).
@@ -646,16 +642,6 @@ fn write_videos(root: &Path, spec: &GenerateSpec, v30: bool, episodes: &[Episode
 fn write_videos(_root: &Path, _spec: &GenerateSpec, _v30: bool, _episodes: &[EpisodeFrames]) -> Result<()> {
     Err(DataError::Config("generate: video needs gaussvla-data built with the `video` feature".into()))
 }
-
-/// Episode-table columns of the depth videos' segments (v3.0).
-const DEPTH_VIDEO_CHUNK: [&str; 2] =
-    ["videos/observation.images.top_depth/chunk_index", "videos/observation.images.side_depth/chunk_index"];
-const DEPTH_VIDEO_FILE: [&str; 2] =
-    ["videos/observation.images.top_depth/file_index", "videos/observation.images.side_depth/file_index"];
-const DEPTH_VIDEO_FROM: [&str; 2] = [
-    "videos/observation.images.top_depth/from_timestamp",
-    "videos/observation.images.side_depth/from_timestamp",
-];
 
 /// The depth maps as LeRobot depth videos (12-bit codes of LeRobot's default quantiser,
 /// lossless HEVC), laid out as [`write_videos`] lays out the cameras.

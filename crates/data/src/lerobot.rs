@@ -93,11 +93,16 @@ impl DepthQuantization {
         Ok(q)
     }
 
+    /// ln(depth_min + shift) and ln(depth_max + shift): the log quantiser's ends.
+    fn log_bounds(&self) -> (f64, f64) {
+        ((self.depth_min + self.shift).ln(), (self.depth_max + self.shift).ln())
+    }
+
     /// The code of a depth in metres (the nearest, clamped to 0 … QMAX), as LeRobot quantises
     /// it when it records.
     pub fn code(&self, metres: f64) -> u16 {
         let norm = if self.use_log {
-            let (lo, hi) = ((self.depth_min + self.shift).ln(), (self.depth_max + self.shift).ln());
+            let (lo, hi) = self.log_bounds();
             ((metres + self.shift).max(f64::MIN_POSITIVE).ln() - lo) / (hi - lo)
         } else {
             (metres - self.depth_min) / (self.depth_max - self.depth_min)
@@ -117,7 +122,7 @@ impl DepthQuantization {
     pub fn metres(&self, code: u16) -> f32 {
         let norm = f64::from(code.min(Self::QMAX)) / f64::from(Self::QMAX);
         let depth = if self.use_log {
-            let (lo, hi) = ((self.depth_min + self.shift).ln(), (self.depth_max + self.shift).ln());
+            let (lo, hi) = self.log_bounds();
             (lo + norm * (hi - lo)).exp() - self.shift
         } else {
             self.depth_min + norm * (self.depth_max - self.depth_min)

@@ -389,7 +389,7 @@ impl ServedPolicy {
             .into_iter()
             .map(|k| (Value::from(k.key.as_str()), k.to_value()))
             .collect();
-        let mut metadata = Value::Map(vec![
+        let mut entries = vec![
             (Value::from("server"), Value::from("gaussvla")),
             (Value::from("version"), Value::from(env!("CARGO_PKG_VERSION"))),
             (Value::from("checkpoint"), Value::from(self.dir.display().to_string())),
@@ -405,9 +405,9 @@ impl ServedPolicy {
             (Value::from("proprio_dim"), Value::from(cfg.proprio_dim as u64)),
             (Value::from("euler_steps"), Value::from(cfg.euler_steps as u64)),
             (Value::from("max_message_bytes"), Value::from(max_message_bytes as u64)),
-        ]);
+        ];
         // What a robot client maps by name and runs at (docs/serving.md#protocol).
-        if let (Value::Map(entries), Some(d)) = (&mut metadata, &self.trained_dataset) {
+        if let Some(d) = &self.trained_dataset {
             let names = |n: &Option<Vec<String>>| {
                 n.as_ref().map(|n| Value::Array(n.iter().map(|x| Value::from(x.as_str())).collect()))
             };
@@ -422,6 +422,6 @@ impl ServedPolicy {
                 entries.push((Value::from("state_names"), n));
             }
         }
-        metadata
+        Value::Map(entries)
     }
 }
