@@ -11,6 +11,7 @@ pub mod depth_anything;
 pub mod error;
 pub mod hub;
 pub mod language;
+pub mod pickle;
 pub mod pipeline;
 pub mod processor;
 pub mod random;

@@ -1,6 +1,7 @@
 //! Fuzzing on stable Rust of everything that reads what users and networks hand us: the
 //! server's request decoder and observation parser, the LeRobot metadata and parquet readers,
-//! the checkpoint loader and the training config ([`targets`]).
+//! the checkpoint loader, the training config and the encoders' PyTorch state-dict reader
+//! ([`targets`]).
 //!
 //! [`engine`] mutates seed inputs ([`mutate`]), runs each under `catch_unwind`, a watchdog
 //! (a hang stops the run with the input saved) and a counting allocator with a limit per input

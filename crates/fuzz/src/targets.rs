@@ -8,6 +8,7 @@
 //! | `parquet` | the same on a v3.0 set | its parquet files (data, episodes, tasks) |
 //! | `checkpoint` | `Checkpoint::load`, the policy built from it, `normalization.json` | the three files |
 //! | `config` | `TrainConfig::from_toml` and the model config it resolves | `train.toml` |
+//! | `state-dict` | `DepthEncoder::load` of a PyTorch `.pth` (the pickle reader, each tensor's storage, the name mapping) | the archive's entries |
 
 use std::path::{Path, PathBuf};
 
@@ -39,6 +40,7 @@ pub fn all(work: &Path) -> anyhow::Result<Vec<Box<dyn Target>>> {
         Box::new(Dataset::new("parquet", "v3.0", work, &["parquet"])?),
         Box::new(CheckpointFiles::new(work)?),
         Box::new(Config::new(work)),
+        Box::new(StateDict::new(work)?),
     ])
 }
 
@@ -72,10 +74,14 @@ fn unbundle(input: &[u8], count: usize) -> Vec<&[u8]> {
     files
 }
 
-/// A structure-aware mutation of a bundle: one of its files mutated as bytes.
-fn mutate_bundle(input: &[u8], count: usize, rng: &mut Rng) -> Vec<u8> {
+/// A structure-aware mutation of a bundle: one of its files mutated as bytes, the `favoured`
+/// one (if any) half the time, else one at random.
+fn mutate_bundle(input: &[u8], count: usize, favoured: Option<usize>, rng: &mut Rng) -> Vec<u8> {
     let mut files: Vec<Vec<u8>> = unbundle(input, count).into_iter().map(<[u8]>::to_vec).collect();
-    let i = rng.below(count);
+    let i = match favoured {
+        Some(f) if rng.below(2) == 0 => f,
+        _ => rng.below(count),
+    };
     let other = files[rng.below(count)].clone();
     files[i] = mutate(&files[i], &other, rng);
     bundle(&files)
@@ -512,7 +518,7 @@ impl Target for CheckpointFiles {
     }
 
     fn mutate(&self, input: &[u8], rng: &mut Rng) -> Option<Vec<u8>> {
-        Some(mutate_bundle(input, CHECKPOINT_FILES.len(), rng))
+        Some(mutate_bundle(input, CHECKPOINT_FILES.len(), None, rng))
     }
 
     fn max_len(&self) -> usize {
@@ -582,5 +588,79 @@ mod tests {
         let cut = unbundle(&b[..10], 3);
         assert_eq!(cut.len(), 3);
         assert_eq!(unbundle(&[], 2), vec![&[] as &[u8], &[]]);
+    }
+}
+
+/// A Depth-Anything-V2 checkpoint in the original repository's PyTorch format (the encoders'
+/// test fixture: a zip of the pickled state dict and one entry per storage), loaded with the
+/// `config.json` beside it. An input is the archive's entries, in the fixture's order; each run
+/// writes them as a zip of stored entries, so their checksums are always right and the readers
+/// behind the zip's see every mutation.
+struct StateDict {
+    dir: PathBuf,
+    names: Vec<String>,
+    seed: Vec<u8>,
+}
+
+const FIXTURE_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../encoders/tests/fixtures/depth-anything-v2-original");
+const STATE_DICT_FILE: &str = "depth_anything_v2_tiny.pth";
+
+impl StateDict {
+    fn new(work: &Path) -> anyhow::Result<Self> {
+        use std::io::Read;
+        let dir = work.join("state-dict");
+        std::fs::create_dir_all(&dir)?;
+        let fixture = Path::new(FIXTURE_DIR);
+        std::fs::copy(fixture.join("config.json"), dir.join("config.json"))?;
+        let mut archive = zip::ZipArchive::new(std::fs::File::open(fixture.join(STATE_DICT_FILE))?)?;
+        let (mut names, mut files) = (Vec::new(), Vec::new());
+        for i in 0..archive.len() {
+            let mut entry = archive.by_index(i)?;
+            let mut bytes = Vec::new();
+            entry.read_to_end(&mut bytes)?;
+            names.push(entry.name()?.to_string());
+            files.push(bytes);
+        }
+        anyhow::ensure!(files.len() < 256, "a bundle counts its files in one byte");
+        Ok(Self { dir, names, seed: bundle(&files) })
+    }
+}
+
+impl Target for StateDict {
+    fn name(&self) -> &'static str {
+        "state-dict"
+    }
+
+    fn seeds(&self) -> Vec<Vec<u8>> {
+        vec![self.seed.clone()]
+    }
+
+    fn run(&self, input: &[u8]) -> Result<(), String> {
+        use std::io::Write;
+        let path = self.dir.join(STATE_DICT_FILE);
+        let written = (|| -> zip::result::ZipResult<()> {
+            let mut zip = zip::ZipWriter::new(std::fs::File::create(&path)?);
+            let stored = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+            for (name, bytes) in self.names.iter().zip(unbundle(input, self.names.len())) {
+                zip.start_file(name.as_str(), stored)?;
+                zip.write_all(bytes)?;
+            }
+            zip.finish().map(|_| ())
+        })();
+        written.map_err(|e| format!("writing the archive: {e}"))?;
+        let path = path.to_str().ok_or("a scratch path that is not UTF-8")?;
+        gaussvla_encoders::DepthEncoder::load(path, candle_core::DType::F32, &Device::Cpu)
+            .map(|_| ())
+            .map_err(|e| e.to_string())
+    }
+
+    fn mutate(&self, input: &[u8], rng: &mut Rng) -> Option<Vec<u8>> {
+        // Half the mutations go to the pickle, where the shapes, strides and storage names are.
+        let pickle = self.names.iter().position(|n| n.ends_with("data.pkl"));
+        Some(mutate_bundle(input, self.names.len(), pickle, rng))
+    }
+
+    fn max_len(&self) -> usize {
+        4 << 20
     }
 }
