@@ -283,7 +283,8 @@ fn run(cli: Cli) -> Result<()> {
                 SaveDtype::F32 => DType::F32,
                 SaveDtype::Bf16 => DType::BF16,
             };
-            checkpoint::save(&out, &cfg, &weights, dtype)?;
+            // As a whole: an interrupted init over an existing checkpoint leaves it as it was.
+            checkpoint::write_dir_atomic(&out, |staged| checkpoint::save(staged, &cfg, &weights, dtype))?;
             let params: usize = weights.values().map(|t| t.elem_count()).sum();
             println!("wrote {} ({} parameters, {} tensors, {dtype:?})", out.display(), params, weights.len());
         }

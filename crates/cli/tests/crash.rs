@@ -119,3 +119,47 @@ fn a_run_killed_while_writing_a_checkpoint_resumes_from_the_previous_one() {
     assert_eq!(losses(&dir.join("run")), expected);
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// `gaussvla init` over an existing checkpoint, killed while writing each file and just before
+/// the directory is put in place, leaves the old checkpoint whole; finished, it replaces it whole.
+#[test]
+fn an_interrupted_init_leaves_the_old_checkpoint_whole() {
+    let root = std::env::temp_dir().join(format!("gaussvla-crash-init-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let ckpt = root.join("ckpt");
+    let ckpt_arg = ckpt.to_str().unwrap();
+    ok(&gaussvla(&["init", "--preset", "tiny", "--seed", "1", "--out", ckpt_arg], None));
+    let files = |dir: &Path| -> Vec<(String, Vec<u8>)> {
+        let mut files: Vec<_> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| {
+                let e = e.unwrap();
+                (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap())
+            })
+            .collect();
+        files.sort();
+        files
+    };
+    let before = files(&ckpt);
+    assert_eq!(before.len(), 2);
+    for point in
+        ["write-partial:model.safetensors", "write:model.safetensors", "write:config.json", "dir:ckpt"]
+    {
+        let out = gaussvla(
+            &["init", "--preset", "tiny", "--set", "d_model=64", "--seed", "2", "--out", ckpt_arg],
+            Some(point),
+        );
+        assert!(!out.status.success(), "{point}: the failpoint did not stop init");
+        assert!(files(&ckpt) == before, "{point}: the old checkpoint changed");
+    }
+    ok(&gaussvla(
+        &["init", "--preset", "tiny", "--set", "d_model=64", "--seed", "2", "--out", ckpt_arg],
+        None,
+    ));
+    let after = files(&ckpt);
+    assert_eq!(after.len(), 2);
+    assert!(after.iter().zip(&before).all(|(a, b)| a.0 == b.0 && a.1 != b.1), "not every file was replaced");
+    ok(&gaussvla(&["info", "--checkpoint", ckpt_arg], None));
+    let _ = std::fs::remove_dir_all(&root);
+}

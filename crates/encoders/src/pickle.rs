@@ -127,7 +127,7 @@ fn extend(target: &Obj, items: Vec<Obj>, pairs: bool) -> Result<(), String> {
     if c.sealed.get() {
         return Err("items added to a dict or list already inside another object".into());
     }
-    if pairs && items.len() % 2 != 0 {
+    if pairs && !items.len().is_multiple_of(2) {
         return Err("a dict given a key without a value".into());
     }
     let mut depth = c.depth.get();
@@ -152,7 +152,11 @@ struct Reader<'a> {
 impl<'a> Reader<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
         let end = self.at.checked_add(n).filter(|&e| e <= self.bytes.len()).ok_or_else(|| {
-            format!("{n} bytes asked for at byte {} of {}: the pickle is cut short", self.at, self.bytes.len())
+            format!(
+                "{n} bytes asked for at byte {} of {}: the pickle is cut short",
+                self.at,
+                self.bytes.len()
+            )
         })?;
         let taken = &self.bytes[self.at..end];
         self.at = end;
@@ -174,7 +178,8 @@ impl<'a> Reader<'a> {
     fn line(&mut self) -> Result<String, String> {
         let rest = &self.bytes[self.at..];
         let len = rest.iter().position(|&b| b == b'\n').ok_or("a GLOBAL name without its newline")?;
-        let text = std::str::from_utf8(&rest[..len]).map_err(|_| "a GLOBAL name that is not UTF-8")?.to_string();
+        let text =
+            std::str::from_utf8(&rest[..len]).map_err(|_| "a GLOBAL name that is not UTF-8")?.to_string();
         self.at += len + 1;
         Ok(text)
     }
@@ -275,7 +280,8 @@ fn unpickle(bytes: &[u8]) -> Result<Obj, String> {
             }
             b'X' => {
                 let len = r.u32()? as usize;
-                let text = std::str::from_utf8(r.take(len)?).map_err(|_| format!("a string at byte {at} that is not UTF-8"))?;
+                let text = std::str::from_utf8(r.take(len)?)
+                    .map_err(|_| format!("a string at byte {at} that is not UTF-8"))?;
                 m.push(Obj::Str(text.into()));
             }
             b'c' => {
@@ -337,7 +343,8 @@ fn unpickle(bytes: &[u8]) -> Result<Obj, String> {
             }
             b'h' | b'j' => {
                 let key = if op == b'h' { r.u8()?.into() } else { r.u32()? };
-                let obj = m.memo.get(&key).ok_or_else(|| format!("memo entry {key} read before it is written"))?;
+                let obj =
+                    m.memo.get(&key).ok_or_else(|| format!("memo entry {key} read before it is written"))?;
                 let obj = obj.clone();
                 m.push(obj);
             }
@@ -367,7 +374,9 @@ fn ints(obj: &Obj, what: &str) -> Result<Vec<usize>, String> {
 fn args(obj: &Obj, least: usize, what: &str) -> Result<Rc<[Obj]>, String> {
     match obj {
         Obj::Tuple(items, _) if items.len() >= least => Ok(items.clone()),
-        Obj::Tuple(items, _) => Err(format!("{what} has {} arguments; expected at least {least}", items.len())),
+        Obj::Tuple(items, _) => {
+            Err(format!("{what} has {} arguments; expected at least {least}", items.len()))
+        }
         other => Err(format!("{what}'s arguments are {}; expected a tuple", other.kind())),
     }
 }
@@ -380,7 +389,9 @@ fn storage_dtype(class: &str) -> Result<DType, String> {
         "BFloat16Storage" => DType::BF16,
         "ByteStorage" => DType::U8,
         "LongStorage" => DType::I64,
-        other => return Err(format!("storage type {other}; expected Float, Double, Half, BFloat16, Byte or Long")),
+        other => {
+            return Err(format!("storage type {other}; expected Float, Double, Half, BFloat16, Byte or Long"))
+        }
     })
 }
 
@@ -391,7 +402,9 @@ fn tensor_record(name: &str, value: &Obj) -> Result<Option<TensorRecord>, String
     match callable.global() {
         Some(("torch._utils", "_rebuild_parameter")) => {
             let a = args(call_args, 1, "_rebuild_parameter")?;
-            tensor_record(name, &a[0])?.ok_or_else(|| format!("a parameter of {}, not a tensor", a[0].kind())).map(Some)
+            tensor_record(name, &a[0])?
+                .ok_or_else(|| format!("a parameter of {}, not a tensor", a[0].kind()))
+                .map(Some)
         }
         Some(("torch._tensor", "_rebuild_from_type_v2")) => {
             let a = args(call_args, 3, "_rebuild_from_type_v2")?;
@@ -409,7 +422,12 @@ fn tensor_record(name: &str, value: &Obj) -> Result<Option<TensorRecord>, String
             }
             let dtype = match id[1].global() {
                 Some(("torch", class)) => storage_dtype(class)?,
-                _ => return Err(format!("the storage type is {}; expected a torch storage class", id[1].kind())),
+                _ => {
+                    return Err(format!(
+                        "the storage type is {}; expected a torch storage class",
+                        id[1].kind()
+                    ))
+                }
             };
             let Obj::Str(key) = &id[2] else {
                 return Err(format!("the storage key is {}; expected a string", id[2].kind()));
@@ -494,7 +512,10 @@ mod tests {
         let started = std::time::Instant::now();
         assert_eq!(refused(&doubling(60)), "the pickle holds a tuple; expected a state dict");
         assert!(started.elapsed().as_secs_f64() < 1.0);
-        assert_eq!(refused(&doubling(MAX_DEPTH as usize + 1)), format!("objects nested more than {MAX_DEPTH} deep"));
+        assert_eq!(
+            refused(&doubling(MAX_DEPTH as usize + 1)),
+            format!("objects nested more than {MAX_DEPTH} deep")
+        );
     }
 
     #[test]

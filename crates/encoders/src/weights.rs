@@ -106,7 +106,8 @@ fn read_state_dict(path: &Path, device: &Device) -> Result<HashMap<String, Tenso
     let mut archive = zip::ZipArchive::new(std::io::BufReader::new(file))
         .map_err(|e| bad(format!("not a PyTorch state dict (not a zip archive: {e})")))?;
     let names: Vec<String> = archive.file_names().flatten().map(|n| n.into_owned()).collect();
-    let pickles: Vec<&String> = names.iter().filter(|n| n.ends_with("/data.pkl") || *n == "data.pkl").collect();
+    let pickles: Vec<&String> =
+        names.iter().filter(|n| n.ends_with("/data.pkl") || *n == "data.pkl").collect();
     let [pickle_name] = pickles[..] else {
         return Err(bad(format!("{} `data.pkl` entries in the archive; expected one", pickles.len())));
     };
@@ -115,37 +116,45 @@ fn read_state_dict(path: &Path, device: &Device) -> Result<HashMap<String, Tenso
         let mut text = String::new();
         let _ = order.read_to_string(&mut text);
         if text.trim() != "little" {
-            return Err(bad(format!("`{dir}byteorder` is {:?}; only little-endian state dicts are read", text.trim())));
+            return Err(bad(format!(
+                "`{dir}byteorder` is {:?}; only little-endian state dicts are read",
+                text.trim()
+            )));
         }
     }
     let mut pickle = Vec::new();
     archive_entry(&mut archive, pickle_name, file_len)
         .and_then(|mut e| e.read_to_end(&mut pickle).map_err(|e| format!("`{pickle_name}`: {e}")))
         .map_err(&bad)?;
-    let records = crate::pickle::state_dict_records(&pickle).map_err(|e| bad(format!("`{pickle_name}`: {e}")))?;
+    let records =
+        crate::pickle::state_dict_records(&pickle).map_err(|e| bad(format!("`{pickle_name}`: {e}")))?;
     let mut tensors = HashMap::with_capacity(records.len());
     for record in records {
         let at = |m: String| bad(format!("tensor `{}`: {m}", record.name));
         let (shape, elem) = (&record.shape, record.dtype.size_in_bytes());
         let count = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
-        let end = count.and_then(|c| c.checked_add(record.offset)).filter(|&e| e <= record.storage_len).ok_or_else(|| {
-            at(format!(
-                "shape {shape:?} from value {} does not fit its storage `{}` of {} values",
-                record.offset, record.storage, record.storage_len
-            ))
-        })?;
+        let end = count
+            .and_then(|c| c.checked_add(record.offset))
+            .filter(|&e| e <= record.storage_len)
+            .ok_or_else(|| {
+                at(format!(
+                    "shape {shape:?} from value {} does not fit its storage `{}` of {} values",
+                    record.offset, record.storage, record.storage_len
+                ))
+            })?;
         let count = end - record.offset;
         // Row-major (C) order, or column-major (Fortran) order as some exporters write.
-        let row_major: Vec<usize> =
-            (0..shape.len()).map(|i| shape[i + 1..].iter().product()).collect();
+        let row_major: Vec<usize> = (0..shape.len()).map(|i| shape[i + 1..].iter().product()).collect();
         let column_major: Vec<usize> = (0..shape.len()).map(|i| shape[..i].iter().product()).collect();
-        let same = |strides: &[usize]| shape.iter().zip(strides.iter().zip(&record.stride)).all(|(&d, (s, t))| d <= 1 || s == t);
+        let same = |strides: &[usize]| {
+            shape.iter().zip(strides.iter().zip(&record.stride)).all(|(&d, (s, t))| d <= 1 || s == t)
+        };
         let fortran = !same(&row_major) && same(&column_major);
         if count > 0 && !same(&row_major) && !fortran {
             return Err(at(format!("strides {:?} for shape {shape:?} are not contiguous", record.stride)));
         }
         let name = format!("{dir}data/{}", record.storage);
-        let storage_bytes = record.storage_len.checked_mul(elem).unwrap_or(usize::MAX) as u64;
+        let storage_bytes = record.storage_len.saturating_mul(elem) as u64;
         let mut entry = archive_entry(&mut archive, &name, file_len).map_err(&at)?;
         if entry.size() < storage_bytes {
             return Err(at(format!(
@@ -162,7 +171,9 @@ fn read_state_dict(path: &Path, device: &Device) -> Result<HashMap<String, Tenso
         let tensor = if fortran {
             let reversed: Vec<usize> = shape.iter().rev().copied().collect();
             let order: Vec<usize> = (0..shape.len()).rev().collect();
-            Tensor::from_raw_buffer(&values, record.dtype, &reversed, &Device::Cpu)?.permute(order)?.contiguous()?
+            Tensor::from_raw_buffer(&values, record.dtype, &reversed, &Device::Cpu)?
+                .permute(order)?
+                .contiguous()?
         } else {
             Tensor::from_raw_buffer(&values, record.dtype, shape, &Device::Cpu)?
         };
@@ -202,7 +213,8 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join(name);
         let mut zip = zip::ZipWriter::new(std::fs::File::create(&path).unwrap());
-        let stored = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+        let stored =
+            zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
         for (entry, bytes) in &entries {
             zip.start_file(entry.as_str(), stored).unwrap();
             zip.write_all(bytes).unwrap();
@@ -255,7 +267,9 @@ mod tests {
             for name in mine {
                 let (want, have) = (&expected[name], &got[&name[file.len() + 1..]]);
                 assert_eq!((have.dims(), have.dtype()), (want.dims(), want.dtype()), "{name}");
-                let as_f64 = |t: &Tensor| t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+                let as_f64 = |t: &Tensor| {
+                    t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap()
+                };
                 assert_eq!(as_f64(have), as_f64(want), "{name}");
                 compared += 1;
             }
@@ -274,7 +288,10 @@ mod tests {
         });
         let err = read_tensors(&huge, &Device::Cpu).unwrap_err().to_string();
         assert!(err.contains("huge.pth") && err.contains("depth_head.projects.0.bias"), "{err}");
-        assert!(err.contains("shape [2147483647, 2147483647] from value 0 does not fit its storage `0` of 8"), "{err}");
+        assert!(
+            err.contains("shape [2147483647, 2147483647] from value 0 does not fit its storage `0` of 8"),
+            "{err}"
+        );
         // One value more than the storage holds.
         let long = edited("long.pth", |e| patch_pickle(e, FIRST_SHAPE, b"Q\x4b\x00\x4b\x09\x85q\x08"));
         let err = read_tensors(&long, &Device::Cpu).unwrap_err().to_string();

@@ -576,21 +576,6 @@ impl Target for Config {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn bundles_round_trip_and_cut_short_ones_still_split() {
-        let files = vec![b"abc".to_vec(), Vec::new(), vec![7; 300]];
-        let b = bundle(&files);
-        assert_eq!(unbundle(&b, 3), files.iter().map(Vec::as_slice).collect::<Vec<_>>());
-        let cut = unbundle(&b[..10], 3);
-        assert_eq!(cut.len(), 3);
-        assert_eq!(unbundle(&[], 2), vec![&[] as &[u8], &[]]);
-    }
-}
-
 /// A Depth-Anything-V2 checkpoint in the original repository's PyTorch format (the encoders'
 /// test fixture: a zip of the pickled state dict and one entry per storage), loaded with the
 /// `config.json` beside it. An input is the archive's entries, in the fixture's order; each run
@@ -602,7 +587,8 @@ struct StateDict {
     seed: Vec<u8>,
 }
 
-const FIXTURE_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../encoders/tests/fixtures/depth-anything-v2-original");
+const FIXTURE_DIR: &str =
+    concat!(env!("CARGO_MANIFEST_DIR"), "/../encoders/tests/fixtures/depth-anything-v2-original");
 const STATE_DICT_FILE: &str = "depth_anything_v2_tiny.pth";
 
 impl StateDict {
@@ -640,7 +626,8 @@ impl Target for StateDict {
         let path = self.dir.join(STATE_DICT_FILE);
         let written = (|| -> zip::result::ZipResult<()> {
             let mut zip = zip::ZipWriter::new(std::fs::File::create(&path)?);
-            let stored = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+            let stored =
+                zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
             for (name, bytes) in self.names.iter().zip(unbundle(input, self.names.len())) {
                 zip.start_file(name.as_str(), stored)?;
                 zip.write_all(bytes)?;
@@ -662,5 +649,20 @@ impl Target for StateDict {
 
     fn max_len(&self) -> usize {
         4 << 20
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bundles_round_trip_and_cut_short_ones_still_split() {
+        let files = vec![b"abc".to_vec(), Vec::new(), vec![7; 300]];
+        let b = bundle(&files);
+        assert_eq!(unbundle(&b, 3), files.iter().map(Vec::as_slice).collect::<Vec<_>>());
+        let cut = unbundle(&b[..10], 3);
+        assert_eq!(cut.len(), 3);
+        assert_eq!(unbundle(&[], 2), vec![&[] as &[u8], &[]]);
     }
 }

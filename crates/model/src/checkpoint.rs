@@ -49,6 +49,94 @@ pub fn sync_dir(dir: &Path) -> std::io::Result<()> {
     Ok(())
 }
 
+/// Puts the finished directory `staged` (a sibling of `dir`) at `dir`. An existing `dir` is
+/// exchanged with it in one step where the system can (Linux's `renameat2` with
+/// `RENAME_EXCHANGE`), so that `dir` always holds either all the old files or all the new ones;
+/// elsewhere it is moved aside first (for that moment `dir` is absent, never mixed). The old
+/// contents end at the returned path, for the caller to remove once nothing names them.
+pub fn replace_dir(staged: &Path, dir: &Path) -> std::io::Result<Option<PathBuf>> {
+    if !dir.exists() {
+        std::fs::rename(staged, dir)?;
+        return Ok(None);
+    }
+    #[cfg(target_os = "linux")]
+    if exchange(staged, dir).is_ok() {
+        return Ok(Some(staged.to_path_buf()));
+    }
+    let parent = dir.parent().unwrap_or_else(|| Path::new("."));
+    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("out");
+    let aside = parent.join(format!(".{name}.old-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&aside);
+    std::fs::rename(dir, &aside)?;
+    std::fs::rename(staged, dir)?;
+    Ok(Some(aside))
+}
+
+/// Swaps two paths in one step (fails where the filesystem or kernel lacks it).
+#[cfg(target_os = "linux")]
+fn exchange(a: &Path, b: &Path) -> std::io::Result<()> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = |p: &Path| {
+        std::ffi::CString::new(p.as_os_str().as_bytes())
+            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))
+    };
+    let (a, b) = (c(a)?, c(b)?);
+    // SAFETY: two NUL-terminated paths that live across the call.
+    let rc = unsafe {
+        libc::syscall(
+            libc::SYS_renameat2,
+            libc::AT_FDCWD,
+            a.as_ptr(),
+            libc::AT_FDCWD,
+            b.as_ptr(),
+            libc::RENAME_EXCHANGE,
+        )
+    };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
+/// Writes the directory `dir` as a whole: `write` fills a temporary sibling, flushed to the
+/// disk, which then replaces `dir` ([`replace_dir`]). A failure or crash before that leaves
+/// `dir` as it was.
+pub fn write_dir_atomic(dir: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let parent = match dir.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("out");
+    let staged = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+    let io = |path: &Path| {
+        let path = path.display().to_string();
+        move |e| ModelError::Io { path, error: e }
+    };
+    std::fs::create_dir_all(parent).map_err(io(parent))?;
+    let _ = std::fs::remove_dir_all(&staged);
+    std::fs::create_dir(&staged).map_err(io(&staged))?;
+    let result = write(&staged).and_then(|()| {
+        sync_dir(&staged).map_err(io(&staged))?;
+        failpoint::hit(&format!("dir:{name}"));
+        let old = replace_dir(&staged, dir).map_err(io(dir))?;
+        sync_dir(parent).map_err(io(parent))?;
+        Ok(old)
+    });
+    match result {
+        Ok(old) => {
+            if let Some(old) = old {
+                let _ = std::fs::remove_dir_all(old);
+            }
+            Ok(())
+        }
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&staged);
+            Err(e)
+        }
+    }
+}
+
 /// Writes text to `path` atomically.
 pub fn write_text_atomic(path: &Path, text: &str) -> Result<()> {
     write_atomic(path, |tmp| {

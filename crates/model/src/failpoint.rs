@@ -4,7 +4,8 @@
 //! in those tests), a point costs one load of a cached flag.
 //!
 //! Points: `write:FILE` (a file written to its temporary name, not yet renamed over FILE),
-//! `write-partial:FILE` (half of it written), `checkpoint:before-rename` (a checkpoint directory
+//! `write-partial:FILE` (half of it written), `dir:NAME` (a directory written whole by
+//! `checkpoint::write_dir_atomic`, complete under its temporary name), `checkpoint:before-rename` (a checkpoint directory
 //! complete under its temporary name), `checkpoint:before-latest` (renamed into place, `latest`
 //! not yet updated).
 

@@ -34,7 +34,7 @@ use gaussvla_data::source::{
 };
 use gaussvla_data::Episode;
 use gaussvla_encoders::pipeline::PolicyShape;
-use gaussvla_model::checkpoint::{sync_dir, write_text_atomic, Checkpoint};
+use gaussvla_model::checkpoint::{replace_dir, sync_dir, write_text_atomic, Checkpoint};
 use gaussvla_model::failpoint;
 use gaussvla_model::init::initial_weights;
 use gaussvla_model::{GaussVlaConfig, VisualTokens};
@@ -692,16 +692,14 @@ fn save_checkpoint(
     sync_dir(&tmp).map_err(io_err(&tmp))?;
     failpoint::hit("checkpoint:before-rename");
     // A checkpoint of this step from a run that stopped before updating `latest` (so `latest`
-    // names an earlier one) is moved aside, not deleted before its replacement is in place.
-    let old = checkpoints.join(format!(".{name}.old-{}", std::process::id()));
-    if dir.exists() {
-        std::fs::rename(&dir, &old).map_err(io_err(&dir))?;
-    }
-    std::fs::rename(&tmp, &dir).map_err(io_err(&dir))?;
+    // names an earlier one) is replaced as a whole, and removed only once `latest` is written.
+    let old = replace_dir(&tmp, &dir).map_err(io_err(&dir))?;
     sync_dir(checkpoints).map_err(io_err(checkpoints))?;
     failpoint::hit("checkpoint:before-latest");
     write_text_atomic(latest, &format!("{name}\n"))?;
-    let _ = std::fs::remove_dir_all(&old);
+    if let Some(old) = old {
+        let _ = std::fs::remove_dir_all(&old);
+    }
     Ok(dir)
 }
 
