@@ -8,6 +8,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# candle captures a backtrace in each error when RUST_BACKTRACE is set; resolving one costs up
+# to 155 MiB per input, which would swamp the memory figures (docs/fuzzing.md).
+export RUST_BACKTRACE=0
 ITERATIONS=${ITERATIONS:-1000000}
 TARGET=${TARGET:-all}
 SEED=${SEED:-0}

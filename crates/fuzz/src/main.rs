@@ -13,7 +13,7 @@ static ALLOC: alloc::Counting = alloc::Counting;
 #[derive(Parser)]
 #[command(about = "Fuzz GaussVLA's decoders and parsers: panics, hangs and memory per input")]
 struct Args {
-    /// `request`, `observation`, `metadata`, `parquet`, `checkpoint`, `config`, `state-dict`, or `all`.
+    /// `request`, `observation`, `metadata`, `parquet`, `checkpoint`, `config`, `served`, `state-dict`, or `all`.
     #[arg(long, default_value = "all")]
     target: String,
     /// Inputs per target.

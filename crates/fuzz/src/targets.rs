@@ -8,23 +8,26 @@
 //! | `parquet` | the same on a v3.0 set | its parquet files (data, episodes, tasks) |
 //! | `checkpoint` | `Checkpoint::load`, the policy built from it, `normalization.json` | the three files |
 //! | `config` | `TrainConfig::from_toml` and the model config it resolves | `train.toml` |
+//! | `served` | `ServedPolicy::load` of a training checkpoint, its metadata, one example request prepared | `config.json`, `train_config.toml`, `normalization.json`, `cameras.json`, `dataset.json` |
 //! | `state-dict` | `DepthEncoder::load` of a PyTorch `.pth` (the pickle reader, each tensor's storage, the name mapping) | the archive's entries |
 
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
-use gaussvla_data::camera::{CameraSpec, Flip};
+use gaussvla_data::camera::{CameraSpec, Flip, CAMERAS_FILE};
 use gaussvla_data::generate::{self, GenerateSpec};
 use gaussvla_data::normalize::{
     FeatureStats, NormMode, Normalization, Normalizer, StatsAccumulator, NORMALIZATION_FILE,
 };
-use gaussvla_data::source::{SampleShape, SemanticKind};
+use gaussvla_data::source::{SampleShape, SemanticKind, DATASET_FILE};
 use gaussvla_data::LeRobotDataset;
 use gaussvla_model::checkpoint::{Checkpoint, CONFIG_FILE, WEIGHTS_FILE};
 use gaussvla_serve::ndarray::NdArray;
 use gaussvla_serve::observation::ObservationSpec;
+use gaussvla_serve::runtime::ServedPolicy;
 use gaussvla_serve::server::decode_request;
 use gaussvla_train::config::TrainConfig;
+use gaussvla_train::run::{run, RunOptions, CONFIG_COPY};
 use rmpv::Value;
 
 use crate::engine::Target;
@@ -40,6 +43,7 @@ pub fn all(work: &Path) -> anyhow::Result<Vec<Box<dyn Target>>> {
         Box::new(Dataset::new("parquet", "v3.0", work, &["parquet"])?),
         Box::new(CheckpointFiles::new(work)?),
         Box::new(Config::new(work)),
+        Box::new(ServedCheckpoint::new(work)?),
         Box::new(StateDict::new(work)?),
     ])
 }
@@ -573,6 +577,78 @@ impl Target for Config {
 
     fn max_len(&self) -> usize {
         64 << 10
+    }
+}
+
+/// A checkpoint of `gaussvla train` (one step of the tiny model on a generated dataset) as the
+/// server loads it: its weights stay, and an input is the five text files that say how to serve
+/// them. Each run writes them, loads the policy, builds its metadata and prepares one example
+/// request.
+struct ServedCheckpoint {
+    dir: PathBuf,
+    seed: Vec<u8>,
+}
+
+const SERVED_FILES: [&str; 5] = [CONFIG_FILE, CONFIG_COPY, NORMALIZATION_FILE, CAMERAS_FILE, DATASET_FILE];
+
+impl ServedCheckpoint {
+    fn new(work: &Path) -> anyhow::Result<Self> {
+        let root = work.join("served");
+        let _ = std::fs::remove_dir_all(&root);
+        let data = root.join("data");
+        let spec = GenerateSpec { episodes: 3, frames: 4, image_size: 16, ..Default::default() };
+        generate::write_dataset(&data, &spec)?;
+        let example = concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/train-generated.toml");
+        let mut toml = std::fs::read_to_string(example)?;
+        for (from, to) in [
+            ("../runs/demo-data", data.to_str().ok_or_else(|| anyhow::anyhow!("a non-UTF-8 work path"))?),
+            ("../runs/demo", "run"),
+            ("steps = 300", "steps = 1"),
+            ("batch_size = 32", "batch_size = 2"),
+            ("val_every = 100", "val_every = 1"),
+            ("checkpoint_every = 100", "checkpoint_every = 1"),
+        ] {
+            anyhow::ensure!(toml.contains(from), "{example} no longer holds `{from}`");
+            toml = toml.replace(from, to);
+        }
+        let cfg = TrainConfig::from_toml(&toml, "train.toml", &root).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let summary = run(&cfg, &RunOptions { quiet: true, ..Default::default() })
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let dir =
+            summary.checkpoint.ok_or_else(|| anyhow::anyhow!("the one-step run wrote no checkpoint"))?;
+        let files: Vec<Vec<u8>> =
+            SERVED_FILES.iter().map(|f| std::fs::read(dir.join(f))).collect::<Result<_, _>>()?;
+        Ok(Self { dir, seed: bundle(&files) })
+    }
+}
+
+impl Target for ServedCheckpoint {
+    fn name(&self) -> &'static str {
+        "served"
+    }
+
+    fn seeds(&self) -> Vec<Vec<u8>> {
+        vec![self.seed.clone()]
+    }
+
+    fn run(&self, input: &[u8]) -> Result<(), String> {
+        for (name, bytes) in SERVED_FILES.iter().zip(unbundle(input, SERVED_FILES.len())) {
+            std::fs::write(self.dir.join(name), bytes).map_err(|e| e.to_string())?;
+        }
+        let policy =
+            ServedPolicy::load(&self.dir, 0, Some("pick up the square".into())).map_err(|e| e.to_string())?;
+        let _ = policy.metadata(1 << 20);
+        let request = policy.observation.example_request(16, "pick up the square", 1);
+        policy.observation.prepare(&request)?;
+        Ok(())
+    }
+
+    fn mutate(&self, input: &[u8], rng: &mut Rng) -> Option<Vec<u8>> {
+        Some(mutate_bundle(input, SERVED_FILES.len(), None, rng))
+    }
+
+    fn max_len(&self) -> usize {
+        1 << 20
     }
 }
 

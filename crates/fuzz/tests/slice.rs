@@ -32,7 +32,7 @@ fn every_target_survives_a_slice_of_mutated_inputs() {
         assert!(summary.max_input_bytes > 0, "the counting allocator saw nothing");
         lines.push(summary.line());
     }
-    assert_eq!(lines.len(), 7);
+    assert_eq!(lines.len(), 8);
     let _ = std::fs::remove_dir_all(&work);
 }
 
