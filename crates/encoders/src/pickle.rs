@@ -6,7 +6,8 @@
 //! each time the pickle refers back to it, so a few hundred bytes can ask for gigabytes. Here
 //! objects are shared, not copied, every length is checked against the bytes that remain, and
 //! nesting is bounded, so reading takes memory and time in proportion to the pickle's size.
-//! Only the opcodes `torch.save` writes (protocol 2) are understood; any other is refused.
+//! Only the opcodes `torch.save` writes (its default protocol 2, and protocol 4 with
+//! `pickle_protocol=4`) are understood; any other is refused.
 
 use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
@@ -175,6 +176,10 @@ impl<'a> Reader<'a> {
         Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
     }
 
+    fn u64(&mut self) -> Result<u64, String> {
+        Ok(u64::from_le_bytes(self.take(8)?.try_into().expect("8 bytes")))
+    }
+
     fn line(&mut self) -> Result<String, String> {
         let rest = &self.bytes[self.at..];
         let len = rest.iter().position(|&b| b == b'\n').ok_or("a GLOBAL name without its newline")?;
@@ -284,10 +289,33 @@ fn unpickle(bytes: &[u8]) -> Result<Obj, String> {
                     .map_err(|_| format!("a string at byte {at} that is not UTF-8"))?;
                 m.push(Obj::Str(text.into()));
             }
+            0x8c | 0x8d => {
+                // SHORT_BINUNICODE, BINUNICODE8 (protocol 4).
+                let len = if op == 0x8c {
+                    r.u8()? as usize
+                } else {
+                    usize::try_from(r.u64()?).unwrap_or(usize::MAX)
+                };
+                let text = std::str::from_utf8(r.take(len)?)
+                    .map_err(|_| format!("a string at byte {at} that is not UTF-8"))?;
+                m.push(Obj::Str(text.into()));
+            }
             b'c' => {
                 let module = r.line()?;
                 let name = r.line()?;
                 m.push(Obj::Global(Rc::new((module, name))));
+            }
+            0x93 => {
+                // STACK_GLOBAL (protocol 4): the module and the name as strings on the stack.
+                let (name, module) = (m.pop()?, m.pop()?);
+                let (Obj::Str(module), Obj::Str(name)) = (module, name) else {
+                    return Err(format!("STACK_GLOBAL at byte {at} without a module and a name"));
+                };
+                m.push(Obj::Global(Rc::new((module.to_string(), name.to_string()))));
+            }
+            0x95 => {
+                // FRAME (protocol 4): a length hint for buffered readers.
+                r.take(8)?;
             }
             b')' => m.push(tuple(Vec::new())?),
             b't' => {
@@ -336,8 +364,13 @@ fn unpickle(bytes: &[u8]) -> Result<Obj, String> {
                 let depth = id.contained()?;
                 m.push(Obj::PersId(Rc::new(id), depth));
             }
-            b'q' | b'r' => {
-                let key = if op == b'q' { r.u8()?.into() } else { r.u32()? };
+            b'q' | b'r' | 0x94 => {
+                // BINPUT, LONG_BINPUT, MEMOIZE (protocol 4: the next index).
+                let key = match op {
+                    b'q' => r.u8()?.into(),
+                    b'r' => r.u32()?,
+                    _ => u32::try_from(m.memo.len()).map_err(|_| "a memo of more than 2^32 entries")?,
+                };
                 let obj = m.top()?.clone();
                 m.memo.insert(key, obj);
             }

@@ -253,15 +253,16 @@ mod tests {
     }
 
     /// torch.save's own files (`python/fixtures/make_state_dict.py`): a module's state_dict (an
-    /// OrderedDict with `_metadata`, an int64 counter) and a dict of layouts (column-major,
+    /// OrderedDict with `_metadata`, an int64 counter; pickle protocols 2 and 4) and a dict of layouts (column-major,
     /// views at offsets into one storage, a Parameter, bf16, f16, 0-d, empty, an int entry).
     #[test]
     fn torch_saved_layouts_read_as_their_contiguous_copies() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/state-dict");
         let expected = read_tensors(&dir.join("expected.safetensors"), &Device::Cpu).unwrap();
         let mut compared = 0;
-        for file in ["module", "mixed"] {
+        for (file, prefix) in [("module", "module"), ("mixed", "mixed"), ("module-protocol4", "module")] {
             let got = read_tensors(&dir.join(format!("{file}.pth")), &Device::Cpu).unwrap();
+            let file = prefix;
             let mine: Vec<_> = expected.keys().filter(|k| k.starts_with(&format!("{file}."))).collect();
             assert_eq!(got.len(), mine.len(), "{file}: {:?}", got.keys().collect::<Vec<_>>());
             for name in mine {
@@ -274,7 +275,7 @@ mod tests {
                 compared += 1;
             }
         }
-        assert_eq!(compared, 17);
+        assert_eq!(compared, 26);
         let counter = read_tensors(&dir.join("module.pth"), &Device::Cpu).unwrap();
         assert_eq!(counter["2.num_batches_tracked"].dtype(), DType::I64);
     }

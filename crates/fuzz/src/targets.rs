@@ -656,7 +656,7 @@ impl Target for ServedCheckpoint {
 /// test fixture: a zip of the pickled state dict and one entry per storage), loaded with the
 /// `config.json` beside it. An input is the archive's entries, in the fixture's order; each run
 /// writes them as a zip of stored entries, so their checksums are always right and the readers
-/// behind the zip's see every mutation.
+/// behind the zip see every mutation.
 struct StateDict {
     dir: PathBuf,
     names: Vec<String>,
