@@ -284,7 +284,10 @@ fn run(cli: Cli) -> Result<()> {
                 SaveDtype::Bf16 => DType::BF16,
             };
             // As a whole: an interrupted init over an existing checkpoint leaves it as it was.
-            checkpoint::write_dir_atomic(&out, |staged| checkpoint::save(staged, &cfg, &weights, dtype))?;
+            let files = [checkpoint::CONFIG_FILE, checkpoint::WEIGHTS_FILE];
+            checkpoint::write_dir_atomic(&out, &files, |staged| {
+                checkpoint::save(staged, &cfg, &weights, dtype)
+            })?;
             let params: usize = weights.values().map(|t| t.elem_count()).sum();
             println!("wrote {} ({} parameters, {} tensors, {dtype:?})", out.display(), params, weights.len());
         }

@@ -161,5 +161,19 @@ fn an_interrupted_init_leaves_the_old_checkpoint_whole() {
     assert_eq!(after.len(), 2);
     assert!(after.iter().zip(&before).all(|(a, b)| a.0 == b.0 && a.1 != b.1), "not every file was replaced");
     ok(&gaussvla(&["info", "--checkpoint", ckpt_arg], None));
+    // A directory with other files in it is refused, not replaced: nothing is lost.
+    std::fs::write(ckpt.join("notes.txt"), "mine").unwrap();
+    let out = gaussvla(&["init", "--preset", "tiny", "--out", ckpt_arg], None);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains("holds files other than config.json and model.safetensors (notes.txt)"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read_to_string(ckpt.join("notes.txt")).unwrap(), "mine");
+    assert!(files(&ckpt).iter().filter(|f| f.0 != "notes.txt").eq(after.iter()));
+    let out = gaussvla(&["init", "--preset", "tiny", "--out", root.to_str().unwrap()], None);
+    assert!(!out.status.success(), "init over the folder holding the checkpoint");
+    assert!(ckpt.join("notes.txt").is_file());
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -101,18 +101,42 @@ fn exchange(a: &Path, b: &Path) -> std::io::Result<()> {
 
 /// Writes the directory `dir` as a whole: `write` fills a temporary sibling, flushed to the
 /// disk, which then replaces `dir` ([`replace_dir`]). A failure or crash before that leaves
-/// `dir` as it was.
-pub fn write_dir_atomic(dir: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let parent = match dir.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
-    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("out");
-    let staged = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+/// `dir` as it was. Since the old directory is removed, one that holds anything but the
+/// `owned` files (those `write` makes) is refused rather than replaced.
+pub fn write_dir_atomic(dir: &Path, owned: &[&str], write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let io = |path: &Path| {
         let path = path.display().to_string();
         move |e| ModelError::Io { path, error: e }
     };
+    let Some(name) = dir.file_name().and_then(|n| n.to_str()) else {
+        return Err(ModelError::Checkpoint(format!(
+            "{}: name the checkpoint directory itself (such as `ckpt`), not `.` or `..`",
+            dir.display()
+        )));
+    };
+    if dir.is_dir() {
+        let others: Vec<String> = std::fs::read_dir(dir)
+            .map_err(io(dir))?
+            .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+            .filter(|n| !owned.contains(&n.as_str()))
+            .collect();
+        if !others.is_empty() {
+            return Err(ModelError::Checkpoint(format!(
+                "{} holds files other than {} ({}); it is replaced as a whole, so name a new directory \
+                 or an earlier checkpoint of this kind",
+                dir.display(),
+                owned.join(" and "),
+                others.iter().take(5).cloned().collect::<Vec<_>>().join(", ")
+            )));
+        }
+    } else if dir.exists() {
+        return Err(ModelError::Checkpoint(format!("{} exists and is not a directory", dir.display())));
+    }
+    let parent = match dir.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let staged = parent.join(format!(".{name}.tmp-{}", std::process::id()));
     std::fs::create_dir_all(parent).map_err(io(parent))?;
     let _ = std::fs::remove_dir_all(&staged);
     std::fs::create_dir(&staged).map_err(io(&staged))?;
