@@ -7,10 +7,9 @@
 //!
 //! and `language.safetensors` with `language` (tasks, d_l) f32, one embedding per task of
 //! `meta/tasks`, plus `cache.json` describing what made them: the encoders, the cameras, the
-//! shapes, and the dataset — its path and what cheaply identifies its content
-//! ([`DatasetContent`]: episodes, frames, the sizes of its files and the modification time of
-//! `meta/info.json`), so that a dataset regenerated at the same path is not served stale
-//! features. Shards are memory-mapped and read one frame at a time, every value checked finite
+//! shapes, and the dataset's content ([`DatasetContent`]: episodes, frames, a hash of its
+//! metadata and the sizes of its data and video files), so that a dataset regenerated at the
+//! same path is not served stale features, and a dataset copied elsewhere keeps its cache. Shards are memory-mapped and read one frame at a time, every value checked finite
 //! (a damaged shard is named with the episode and frame); each is written atomically, so an
 //! interrupted build resumes at the first episode without a shard.
 
@@ -23,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::chunks::Episode;
 use crate::error::{DataError, Result};
-use crate::files::write_atomic;
+use crate::files::{fnv1a, write_atomic, FNV1A_START};
 use crate::lerobot::LeRobotDataset;
 
 pub const MANIFEST_FILE: &str = "cache.json";
@@ -34,17 +33,27 @@ pub const LANGUAGE_FILE: &str = "language.safetensors";
 pub struct CacheManifest {
     /// The encoders, as configured (paths or repository ids).
     pub encoders: serde_json::Value,
-    /// The dataset's directory.
+    /// The dataset's directory when the cache was made (for the reader: a cache follows its
+    /// dataset's content, not its path).
     pub dataset: PathBuf,
     /// What identifies the dataset's content (`None` in the manifests of older builds, which
-    /// therefore match no dataset).
-    #[serde(default)]
+    /// recorded none or recorded it otherwise, and therefore match no dataset).
+    #[serde(default, deserialize_with = "content_if_current")]
     pub dataset_content: Option<DatasetContent>,
     /// The data config's cameras (image, flip, depth features).
     pub cameras: serde_json::Value,
     pub num_patches: usize,
     pub d_sem: usize,
     pub d_lang: usize,
+}
+
+/// A manifest's dataset content, `None` when it is not in this build's form (a cache of an
+/// earlier build, which recorded `meta/info.json`'s modification time instead of a hash).
+fn content_if_current<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<Option<DatasetContent>, D::Error> {
+    let value = Option::<serde_json::Value>::deserialize(d)?;
+    Ok(value.and_then(|v| serde_json::from_value(v).ok()))
 }
 
 impl CacheManifest {
@@ -54,13 +63,6 @@ impl CacheManifest {
         let mut out = Vec::new();
         if self.encoders != expected.encoders {
             out.push("other encoders".to_string());
-        }
-        if self.dataset != expected.dataset {
-            out.push(format!(
-                "another dataset ({}, not {})",
-                self.dataset.display(),
-                expected.dataset.display()
-            ));
         }
         match (&self.dataset_content, &expected.dataset_content) {
             (a, b) if a == b => {}
@@ -94,18 +96,20 @@ impl CacheManifest {
     }
 }
 
-/// What cheaply identifies a dataset's content: a dataset regenerated, extended or edited at
-/// the same path changes at least one of these (read from file metadata, not the files).
+/// What identifies a dataset's content, wherever it lies: a dataset regenerated, extended or
+/// edited changes at least one of these. Its metadata (`meta/`: `info.json`, the episodes with
+/// their per-episode statistics, the tasks) is small and hashed whole; the data and video files,
+/// which can be gigabytes, count by their sizes. Neither the path nor any timestamp is part of
+/// it, so a dataset copied elsewhere (with or without its timestamps) keeps its cache.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DatasetContent {
     pub total_episodes: usize,
     pub total_frames: usize,
-    /// Bytes of `meta/info.json`.
-    pub info_bytes: u64,
-    /// Modification time of `meta/info.json`, in nanoseconds since the Unix epoch (0 where the
-    /// file system keeps none).
-    pub info_modified_ns: u64,
+    /// FNV-1a (64-bit, hex) of every file under `meta/`: its path there, its length, its bytes.
+    pub meta_fnv1a: String,
+    /// Bytes of the files under `meta/`.
+    pub meta_bytes: u64,
     /// Bytes of the data (parquet) files.
     pub data_bytes: u64,
     /// Bytes of the files under `videos/` (0 without).
@@ -115,19 +119,12 @@ pub struct DatasetContent {
 impl DatasetContent {
     /// The content of an opened dataset.
     pub fn of(dataset: &LeRobotDataset) -> Result<Self> {
-        let info = dataset.root.join("meta").join("info.json");
-        let meta = std::fs::metadata(&info)
-            .map_err(|e| DataError::Io { path: info.display().to_string(), error: e })?;
-        let info_modified_ns = meta
-            .modified()
-            .ok()
-            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
-            .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX));
+        let (meta_fnv1a, meta_bytes) = meta_fingerprint(&dataset.root.join("meta"))?;
         Ok(Self {
             total_episodes: dataset.episodes.episodes().len(),
             total_frames: dataset.episodes.total_frames(),
-            info_bytes: meta.len(),
-            info_modified_ns,
+            meta_fnv1a,
+            meta_bytes,
             data_bytes: dataset.data_bytes(),
             video_bytes: bytes_under(&dataset.root.join("videos"), 0)?,
         })
@@ -135,15 +132,52 @@ impl DatasetContent {
 
     fn describe(&self) -> String {
         format!(
-            "{} episodes, {} frames, {} data bytes, {} video bytes, meta/info.json of {} bytes modified at {} ns",
+            "{} episodes, {} frames, {} data bytes, {} video bytes, meta/ of {} bytes hashing to {}",
             self.total_episodes,
             self.total_frames,
             self.data_bytes,
             self.video_bytes,
-            self.info_bytes,
-            self.info_modified_ns
+            self.meta_bytes,
+            self.meta_fnv1a
         )
     }
+}
+
+/// The hash (FNV-1a 64, hex) and byte count of the files under `meta`, in sorted order, each
+/// as its relative path, its length and its bytes.
+fn meta_fingerprint(meta: &Path) -> Result<(String, u64)> {
+    let mut files = Vec::new();
+    files_under(meta, meta, 0, &mut files)?;
+    files.sort();
+    let (mut hash, mut total) = (FNV1A_START, 0u64);
+    for relative in &files {
+        let path = meta.join(relative);
+        let bytes =
+            std::fs::read(&path).map_err(|e| DataError::Io { path: path.display().to_string(), error: e })?;
+        hash = fnv1a(hash, relative.to_string_lossy().as_bytes());
+        hash = fnv1a(hash, &(bytes.len() as u64).to_le_bytes());
+        hash = fnv1a(hash, &bytes);
+        total += bytes.len() as u64;
+    }
+    Ok((format!("{hash:016x}"), total))
+}
+
+/// The files under `dir` (relative to `root`), to a bounded depth.
+fn files_under(root: &Path, dir: &Path, depth: usize, out: &mut Vec<PathBuf>) -> Result<()> {
+    let io = |e| DataError::Io { path: dir.display().to_string(), error: e };
+    for entry in std::fs::read_dir(dir).map_err(io)? {
+        let path = entry.map_err(io)?.path();
+        let meta = std::fs::metadata(&path)
+            .map_err(|e| DataError::Io { path: path.display().to_string(), error: e })?;
+        if meta.is_dir() {
+            if depth < 8 {
+                files_under(root, &path, depth + 1, out)?;
+            }
+        } else {
+            out.push(path.strip_prefix(root).unwrap_or(&path).to_path_buf());
+        }
+    }
+    Ok(())
 }
 
 /// Bytes of the files under `dir` (0 when it does not exist), to a bounded depth.
@@ -483,8 +517,8 @@ mod tests {
             dataset_content: Some(DatasetContent {
                 total_episodes: 2,
                 total_frames: 10,
-                info_bytes: 100,
-                info_modified_ns: 5,
+                meta_fnv1a: "0123456789abcdef".into(),
+                meta_bytes: 100,
                 data_bytes: 1000,
                 video_bytes: 0,
             }),
@@ -520,6 +554,19 @@ mod tests {
         let diff = found.differences(&manifest);
         assert_eq!(diff.len(), 1, "{diff:?}");
         assert!(diff[0].contains("a dataset whose content it did not record"), "{diff:?}");
+        // One of the build before (the modification time of meta/info.json, no hash): the same.
+        let content = old.as_object_mut().unwrap();
+        content.insert(
+            "dataset_content".into(),
+            serde_json::json!({"total_episodes": 2, "total_frames": 10, "info_bytes": 100,
+                               "info_modified_ns": 5, "data_bytes": 1000, "video_bytes": 0}),
+        );
+        std::fs::write(&path, old.to_string()).unwrap();
+        assert_eq!(read_manifest(&dir).unwrap().unwrap().dataset_content, None);
+        // The dataset's path is recorded but does not decide: a moved dataset keeps its cache.
+        let mut moved = manifest.clone();
+        moved.dataset = dir.join("elsewhere");
+        assert!(manifest.differences(&moved).is_empty());
         assert!(manifest.differences(&manifest).is_empty());
         let mut regenerated = manifest.clone();
         regenerated.dataset_content.as_mut().unwrap().total_episodes = 3;
@@ -542,8 +589,20 @@ mod tests {
         crate::generate::write_dataset(&root, &spec).unwrap();
         let first = DatasetContent::of(&LeRobotDataset::open(&root).unwrap()).unwrap();
         assert_eq!((first.total_episodes, first.video_bytes), (3, 0));
-        assert!(first.total_frames >= 9 && first.data_bytes > 0 && first.info_bytes > 0, "{first:?}");
+        assert!(first.total_frames >= 9 && first.data_bytes > 0 && first.meta_bytes > 0, "{first:?}");
         assert_eq!(DatasetContent::of(&LeRobotDataset::open(&root).unwrap()).unwrap(), first, "stable");
+        // Copied elsewhere, every file written anew (new timestamps): the same content.
+        let copy = dir.join("copy");
+        crate::files::copy_tree(&root, &copy).unwrap();
+        assert_eq!(DatasetContent::of(&LeRobotDataset::open(&copy).unwrap()).unwrap(), first, "a copy");
+        // One byte of the metadata changed: another fingerprint.
+        let info = copy.join("meta/info.json");
+        let mut bytes = std::fs::read(&info).unwrap();
+        let at = bytes.iter().position(|&b| b == b':').unwrap();
+        bytes.insert(at + 1, b' ');
+        std::fs::write(&info, &bytes).unwrap();
+        let (edited, _) = meta_fingerprint(&copy.join("meta")).unwrap();
+        assert_ne!(edited, first.meta_fnv1a, "an edited metadata file");
         // The same path, regenerated (another seed, then more episodes): another content.
         std::fs::remove_dir_all(&root).unwrap();
         crate::generate::write_dataset(&root, &crate::generate::GenerateSpec { seed: 9, ..spec.clone() })

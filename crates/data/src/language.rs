@@ -8,10 +8,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 /// FNV-1a (64-bit) of the instruction with surrounding white space removed and lower-cased.
 fn text_hash(text: &str) -> u64 {
-    text.trim()
-        .to_lowercase()
-        .bytes()
-        .fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+    crate::files::fnv1a(crate::files::FNV1A_START, text.trim().to_lowercase().as_bytes())
 }
 
 /// The `d_lang` embedding of an instruction: deterministic in the text, N(0, 1) entries.

@@ -169,11 +169,7 @@ fn depth_anything_original_naming_loads_onto_the_same_modules() {
 }
 
 fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
-    }
+    gaussvla_data::files::copy_tree(from, to).unwrap();
 }
 
 #[test]

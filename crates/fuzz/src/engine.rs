@@ -13,6 +13,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use gaussvla_data::files::{fnv1a, FNV1A_START};
+
 use crate::alloc;
 use crate::coverage;
 use crate::mutate::{mutate, Rng};
@@ -116,7 +118,7 @@ fn outcome_kind(result: &Result<(), String>) -> u64 {
         Ok(()) => "ok",
         Err(e) => e.as_str(),
     };
-    let mut hash = 0xcbf29ce484222325u64;
+    let mut hash = FNV1A_START;
     let mut last_digit = false;
     for b in text.bytes().take(160) {
         let digit = b.is_ascii_digit();
@@ -124,7 +126,7 @@ fn outcome_kind(result: &Result<(), String>) -> u64 {
             continue;
         }
         last_digit = digit;
-        hash = (hash ^ if digit { b'#' } else { b } as u64).wrapping_mul(0x100000001b3);
+        hash = fnv1a(hash, &[if digit { b'#' } else { b }]);
     }
     hash
 }
@@ -152,7 +154,7 @@ fn install_panic_hook() {
 }
 
 fn save(out: &Path, target: &str, kind: &str, input: &[u8]) -> PathBuf {
-    let hash = input.iter().fold(0xcbf29ce484222325u64, |h, b| (h ^ *b as u64).wrapping_mul(0x100000001b3));
+    let hash = fnv1a(FNV1A_START, input);
     let path = out.join(format!("{target}-{kind}-{hash:016x}"));
     let _ = std::fs::create_dir_all(out);
     let _ = std::fs::write(&path, input);

@@ -347,20 +347,6 @@ fn files_under(root: &Path, exts: &[&str], out: &mut Vec<PathBuf>) -> std::io::R
     Ok(())
 }
 
-fn copy_dir(from: &Path, to: &Path) -> std::io::Result<()> {
-    std::fs::create_dir_all(to)?;
-    for entry in std::fs::read_dir(from)? {
-        let entry = entry?;
-        let target = to.join(entry.file_name());
-        if entry.path().is_dir() {
-            copy_dir(&entry.path(), &target)?;
-        } else {
-            std::fs::copy(entry.path(), target)?;
-        }
-    }
-    Ok(())
-}
-
 impl Dataset {
     fn new(name: &'static str, version: &str, work: &Path, exts: &[&str]) -> anyhow::Result<Self> {
         let pristine = work.join(format!("{name}-pristine"));
@@ -375,7 +361,7 @@ impl Dataset {
             ..Default::default()
         };
         generate::write_dataset(&pristine, &spec)?;
-        copy_dir(&pristine, &copy)?;
+        gaussvla_data::files::copy_tree(&pristine, &copy)?;
         let mut files = Vec::new();
         files_under(&pristine, exts, &mut files)?;
         files.sort();

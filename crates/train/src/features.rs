@@ -4,9 +4,10 @@
 //! interrupted build resumes where it stopped.
 //!
 //! A cache is reused only under its manifest (`cache.json`): one that records other encoders,
-//! cameras, shapes or another dataset — another path, or the same path whose content
-//! ([`DatasetContent`]) changed since the cache was built — is refused, naming the file; so is a
-//! manifest that exists but cannot be read or parsed, and shards with no manifest beside them.
+//! cameras, shapes or a dataset of other content ([`DatasetContent`]: regenerated, extended or
+//! edited since the cache was built; where the dataset lies does not matter) is refused, naming
+//! the file; so is a manifest that exists but cannot be read or parsed, and shards with no
+//! manifest beside them.
 //! Nothing is deleted: the message says to delete the cache directory (it is then rebuilt) or
 //! to set `train.feature_cache` to another one.
 
@@ -56,14 +57,13 @@ pub fn build_cache(
     let io = |e: std::io::Error| RunError(format!("{}: {e}", dir.display()));
     let manifest_path = dir.join(feature_cache::MANIFEST_FILE);
     let has_manifest = match feature_cache::read_manifest(dir)? {
-        Some(found) if &found != expected => {
+        // Every field but the dataset's path, which it records for the reader only.
+        Some(found) if !found.differences(expected).is_empty() => {
             return Err(RunError(format!(
                 "{}: this feature cache does not fit this run: it was made from {} ({}); delete it or set \
                  train.feature_cache to another directory",
                 dir.display(),
-                Some(found.differences(expected).join(", "))
-                    .filter(|d| !d.is_empty())
-                    .unwrap_or_else(|| "other settings".into()),
+                found.differences(expected).join(", "),
                 manifest_path.display()
             )))
         }

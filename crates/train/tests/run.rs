@@ -399,6 +399,16 @@ fn the_feature_cache_refuses_a_damaged_manifest_a_changed_dataset_and_nan_shards
     drop(source);
     std::fs::write(&shard, &shard_bytes).unwrap();
 
+    // The dataset copied elsewhere (new timestamps) and trained from there: the same content,
+    // so the cache is reused as it is (no shard rewritten, the manifest unchanged).
+    let copy = dir.join("copy");
+    gaussvla_data::files::copy_tree(&data, &copy).unwrap();
+    let mut moved = cfg.clone();
+    moved.data.root = copy.clone();
+    open_source(&moved, &model_cfg, &opts).unwrap();
+    assert_eq!(std::fs::read(&shard).unwrap(), shard_bytes);
+    assert_eq!(std::fs::read_to_string(&manifest).unwrap(), good);
+
     // The dataset regenerated at the same path (another seed: the same episodes and frames):
     // the cache is refused, the change named.
     std::fs::remove_dir_all(&data).unwrap();
