@@ -126,7 +126,7 @@ impl DatasetContent {
             meta_fnv1a,
             meta_bytes,
             data_bytes: dataset.data_bytes(),
-            video_bytes: bytes_under(&dataset.root.join("videos"), 0)?,
+            video_bytes: bytes_under(&dataset.root.join("videos"))?,
         })
     }
 
@@ -180,28 +180,20 @@ fn files_under(root: &Path, dir: &Path, depth: usize, out: &mut Vec<PathBuf>) ->
     Ok(())
 }
 
-/// Bytes of the files under `dir` (0 when it does not exist), to a bounded depth.
-fn bytes_under(dir: &Path, depth: usize) -> Result<u64> {
-    let io = |e| DataError::Io { path: dir.display().to_string(), error: e };
-    let entries = match std::fs::read_dir(dir) {
-        Ok(entries) => entries,
-        Err(e) if depth == 0 && e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
-        Err(e) => return Err(io(e)),
-    };
-    let mut total = 0u64;
-    for entry in entries {
-        let path = entry.map_err(io)?.path();
-        let meta = std::fs::metadata(&path)
-            .map_err(|e| DataError::Io { path: path.display().to_string(), error: e })?;
-        if meta.is_dir() {
-            if depth < 8 {
-                total = total.saturating_add(bytes_under(&path, depth + 1)?);
-            }
-        } else {
-            total = total.saturating_add(meta.len());
-        }
+/// Bytes of the files under `dir` (0 when it does not exist), to the depth [`files_under`] walks.
+fn bytes_under(dir: &Path) -> Result<u64> {
+    if !dir.exists() {
+        return Ok(0);
     }
-    Ok(total)
+    let mut files = Vec::new();
+    files_under(dir, dir, 0, &mut files)?;
+    files.iter().try_fold(0u64, |total, relative| {
+        let path = dir.join(relative);
+        let len = std::fs::metadata(&path)
+            .map_err(|e| DataError::Io { path: path.display().to_string(), error: e })?
+            .len();
+        Ok(total.saturating_add(len))
+    })
 }
 
 /// The shard of episode `index` under `dir`.

@@ -132,25 +132,22 @@ fn read_state_dict(path: &Path, device: &Device) -> Result<HashMap<String, Tenso
     for record in records {
         let at = |m: String| bad(format!("tensor `{}`: {m}", record.name));
         let (shape, elem) = (&record.shape, record.dtype.size_in_bytes());
-        let count = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
-        let end = count
-            .and_then(|c| c.checked_add(record.offset))
-            .filter(|&e| e <= record.storage_len)
+        let count = shape
+            .iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))
+            .filter(|c| c.checked_add(record.offset).is_some_and(|end| end <= record.storage_len))
             .ok_or_else(|| {
                 at(format!(
                     "shape {shape:?} from value {} does not fit its storage `{}` of {} values",
                     record.offset, record.storage, record.storage_len
                 ))
             })?;
-        let count = end - record.offset;
-        // Row-major (C) order, or column-major (Fortran) order as some exporters write.
-        let row_major: Vec<usize> = (0..shape.len()).map(|i| shape[i + 1..].iter().product()).collect();
-        let column_major: Vec<usize> = (0..shape.len()).map(|i| shape[..i].iter().product()).collect();
-        let same = |strides: &[usize]| {
-            shape.iter().zip(strides.iter().zip(&record.stride)).all(|(&d, (s, t))| d <= 1 || s == t)
-        };
-        let fortran = !same(&row_major) && same(&column_major);
-        if count > 0 && !same(&row_major) && !fortran {
+        // Row-major (C) order, or column-major (Fortran) order as some exporters write. (With
+        // count > 0 every partial product of the dims fits, so the checks cannot overflow.)
+        let dims = candle_core::Shape::from(shape.clone());
+        let fortran =
+            count > 0 && !dims.is_contiguous(&record.stride) && dims.is_fortran_contiguous(&record.stride);
+        if count > 0 && !dims.is_contiguous(&record.stride) && !fortran {
             return Err(at(format!("strides {:?} for shape {shape:?} are not contiguous", record.stride)));
         }
         let name = format!("{dir}data/{}", record.storage);

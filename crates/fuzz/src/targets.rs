@@ -78,6 +78,14 @@ fn unbundle(input: &[u8], count: usize) -> Vec<&[u8]> {
     files
 }
 
+/// Writes the files of a [`bundle`] into `dir` under `names`.
+fn write_bundle(dir: &Path, names: &[&str], input: &[u8]) -> Result<(), String> {
+    for (name, bytes) in names.iter().zip(unbundle(input, names.len())) {
+        std::fs::write(dir.join(name), bytes).map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
 /// A structure-aware mutation of a bundle: one of its files mutated as bytes, the `favoured`
 /// one (if any) half the time, else one at random.
 fn mutate_bundle(input: &[u8], count: usize, favoured: Option<usize>, rng: &mut Rng) -> Vec<u8> {
@@ -495,9 +503,7 @@ impl Target for CheckpointFiles {
     }
 
     fn run(&self, input: &[u8]) -> Result<(), String> {
-        for (name, bytes) in CHECKPOINT_FILES.iter().zip(unbundle(input, CHECKPOINT_FILES.len())) {
-            std::fs::write(self.work.join(name), bytes).map_err(|e| e.to_string())?;
-        }
+        write_bundle(&self.work, &CHECKPOINT_FILES, input)?;
         let ckpt = Checkpoint::load(&self.work, &Device::Cpu).map_err(|e| e.to_string())?;
         ckpt.policy(&Device::Cpu).map_err(|e| e.to_string())?;
         let norm = Normalization::load(&self.work.join(NORMALIZATION_FILE)).map_err(|e| e.to_string())?;
@@ -618,9 +624,7 @@ impl Target for ServedCheckpoint {
     }
 
     fn run(&self, input: &[u8]) -> Result<(), String> {
-        for (name, bytes) in SERVED_FILES.iter().zip(unbundle(input, SERVED_FILES.len())) {
-            std::fs::write(self.dir.join(name), bytes).map_err(|e| e.to_string())?;
-        }
+        write_bundle(&self.dir, &SERVED_FILES, input)?;
         let policy =
             ServedPolicy::load(&self.dir, 0, Some("pick up the square".into())).map_err(|e| e.to_string())?;
         let _ = policy.metadata(1 << 20);

@@ -17,13 +17,19 @@ use crate::policy::GaussVla;
 pub const WEIGHTS_FILE: &str = "model.safetensors";
 pub const CONFIG_FILE: &str = "config.json";
 
+/// `.NAME.TAG-PID` beside `path` (named NAME): this process's temporary or set-aside copy of it.
+pub fn sibling(path: &Path, tag: &str) -> PathBuf {
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");
+    path.with_file_name(format!(".{name}.{tag}-{}", std::process::id()))
+}
+
 /// Writes `path` through a temporary file in the same directory, flushed to the disk, then a
 /// rename: readers see the old file or the new one, never a partial one, even after a crash or
 /// a power loss.
 pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let dir = path.parent().unwrap_or_else(|| Path::new("."));
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let tmp = sibling(path, "tmp");
     let io = |e| ModelError::Io { path: path.display().to_string(), error: e };
     let result = write(&tmp).and_then(|()| {
         if failpoint::triggered(&format!("write-partial:{name}")) {
@@ -63,9 +69,7 @@ pub fn replace_dir(staged: &Path, dir: &Path) -> std::io::Result<Option<PathBuf>
     if exchange(staged, dir).is_ok() {
         return Ok(Some(staged.to_path_buf()));
     }
-    let parent = dir.parent().unwrap_or_else(|| Path::new("."));
-    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("out");
-    let aside = parent.join(format!(".{name}.old-{}", std::process::id()));
+    let aside = sibling(dir, "old");
     let _ = std::fs::remove_dir_all(&aside);
     std::fs::rename(dir, &aside)?;
     std::fs::rename(staged, dir)?;
@@ -136,7 +140,7 @@ pub fn write_dir_atomic(dir: &Path, owned: &[&str], write: impl FnOnce(&Path) ->
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
     };
-    let staged = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+    let staged = sibling(dir, "tmp");
     std::fs::create_dir_all(parent).map_err(io(parent))?;
     let _ = std::fs::remove_dir_all(&staged);
     std::fs::create_dir(&staged).map_err(io(&staged))?;

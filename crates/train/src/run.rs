@@ -34,7 +34,7 @@ use gaussvla_data::source::{
 };
 use gaussvla_data::Episode;
 use gaussvla_encoders::pipeline::PolicyShape;
-use gaussvla_model::checkpoint::{replace_dir, sync_dir, write_text_atomic, Checkpoint};
+use gaussvla_model::checkpoint::{replace_dir, sibling, sync_dir, write_text_atomic, Checkpoint};
 use gaussvla_model::failpoint;
 use gaussvla_model::init::initial_weights;
 use gaussvla_model::{GaussVlaConfig, VisualTokens};
@@ -679,7 +679,7 @@ fn save_checkpoint(
     }
     let name = format!("step-{step:07}");
     let dir = checkpoints.join(&name);
-    let tmp = checkpoints.join(format!(".{name}.tmp-{}", std::process::id()));
+    let tmp = sibling(&dir, "tmp");
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
     trainer.write(&tmp)?; // finite: checked above
