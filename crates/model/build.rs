@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-const KERNELS: [&str; 6] = ["scan", "conv", "norm", "softmax", "adamw", "linear"];
+const KERNELS: [&str; 7] = ["scan", "conv", "norm", "softmax", "gelu", "adamw", "linear"];
 
 fn main() {
     println!("cargo:rerun-if-changed=build.rs");

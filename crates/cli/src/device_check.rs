@@ -1,8 +1,8 @@
 //! `gaussvla device-check` (hidden): the GPU path against the CPU, the tool behind
 //! scripts/device-check.sh (docs/gpu.md).
 //!
-//! 1. every fused op (selective scan, causal conv, LayerNorm, RMSNorm, softmax, the trainable
-//!    linear, the AdamW update) on random inputs, forward and every input gradient, against
+//! 1. every fused op (selective scan, causal conv, LayerNorm, RMSNorm, softmax, GELU, the
+//!    trainable linear, the AdamW update) on random inputs, forward and every input gradient, against
 //!    the CPU op: f32 to 1e-4 of max(1, max |CPU|); bf16 inputs (computed in f32 inside the
 //!    ops) against the CPU's f32 to a stated tolerance;
 //! 2. the `tiny` and `paper` policies from the same weights and inputs on both devices: the
@@ -242,6 +242,10 @@ fn check_ops(report: &mut Report, dev: &Device) -> Result<()> {
     let softmax: &OpFn = &|v| ops::softmax_last_dim(&v[0]);
     for shape in [[4, 7, 33], [8, 16, 272]] {
         op_case(report, dev, &format!("softmax {shape:?}"), &[(randn(&shape, 19)? * 3.0)?], softmax, true);
+    }
+    let gelu: &OpFn = &|v| ops::gelu(&v[0]);
+    for shape in [[3, 5, 7], [544, 2048]] {
+        op_case(report, dev, &format!("GELU {shape:?}"), &[(randn(&shape, 60)? * 3.0)?], gelu, true);
     }
     let linear: &OpFn = &|v| ops::linear::linear_2d(&v[0], &v[1], Some(&v[2]));
     op_case(

@@ -154,7 +154,7 @@ impl Ffn {
 
 impl Module for Ffn {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        self.fc2.forward(&ops::gelu(&self.fc1.forward(x)?)?)
     }
 }
 

@@ -24,5 +24,5 @@ fn cuda_kernels_match_sequential_references_in_emulation() {
     let _ = std::fs::remove_file(&exe);
     let stdout = String::from_utf8_lossy(&run.stdout);
     assert!(run.status.success(), "emulated kernels differ from their references:\n{stdout}");
-    assert!(stdout.contains("all checks passed") && stdout.matches("ok ").count() >= 28, "{stdout}");
+    assert!(stdout.contains("all checks passed") && stdout.matches("ok ").count() >= 32, "{stdout}");
 }

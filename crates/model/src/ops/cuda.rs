@@ -25,6 +25,7 @@ const SCAN: &str = ptx!("scan");
 const CONV: &str = ptx!("conv");
 const NORM: &str = ptx!("norm");
 const SOFTMAX: &str = ptx!("softmax");
+const GELU: &str = ptx!("gelu");
 const ADAMW: &str = ptx!("adamw");
 const LINEAR: &str = ptx!("linear");
 
@@ -35,6 +36,7 @@ fn ptx(module: Module) -> &'static str {
         Module::Conv => CONV,
         Module::Norm => NORM,
         Module::Softmax => SOFTMAX,
+        Module::Gelu => GELU,
         Module::Linear => LINEAR,
         Module::Adamw => ADAMW,
     }
@@ -227,6 +229,16 @@ pub(crate) fn softmax_bwd(
     dim: usize,
 ) -> Result<CudaStorage> {
     Ok(run_op(&[y, grad], |i| launch::softmax_bwd(arity(i)?, dim))?.0)
+}
+
+/// GELU, elementwise.
+pub(crate) fn gelu_fwd(x: (&CudaStorage, &Layout)) -> Result<CudaStorage> {
+    Ok(run_op(&[x], |i| launch::gelu_fwd(arity(i)?))?.0)
+}
+
+/// GELU backward from the input `x` and the gradient of the output.
+pub(crate) fn gelu_bwd(x: (&CudaStorage, &Layout), grad: (&CudaStorage, &Layout)) -> Result<CudaStorage> {
+    Ok(run_op(&[x, grad], |i| launch::gelu_bwd(arity(i)?))?.0)
 }
 
 /// The trainable linear: y (rows, out) = x (rows, in) · Wᵀ (+ b).

@@ -24,7 +24,7 @@ pub fn cxx_compiler() -> Option<&'static str> {
 }
 
 /// The sources the emulator is compiled from (it `#include`s the rest).
-const SOURCES: [&str; 8] = [
+const SOURCES: [&str; 9] = [
     "tests/cuda_emulation/plan.cpp",
     "tests/cuda_emulation/emu.h",
     "src/ops/cuda/common.cuh",
@@ -32,6 +32,7 @@ const SOURCES: [&str; 8] = [
     "src/ops/cuda/conv.cu",
     "src/ops/cuda/norm.cu",
     "src/ops/cuda/softmax.cu",
+    "src/ops/cuda/gelu.cu",
     "src/ops/cuda/linear.cu",
 ];
 

@@ -65,6 +65,7 @@ pub enum Module {
     Conv,
     Norm,
     Softmax,
+    Gelu,
     Linear,
     Adamw,
 }
@@ -77,6 +78,7 @@ impl Module {
             Module::Conv => "gaussvla_conv",
             Module::Norm => "gaussvla_norm",
             Module::Softmax => "gaussvla_softmax",
+            Module::Gelu => "gaussvla_gelu",
             Module::Linear => "gaussvla_linear",
             Module::Adamw => "gaussvla_adamw",
         }
@@ -720,6 +722,43 @@ pub fn softmax_bwd(inputs: &[Input; 2], dim: usize) -> Result<Plan> {
     Ok(plan)
 }
 
+/// GELU of input x, elementwise.
+pub fn gelu_fwd(inputs: &[Input; 1]) -> Result<Plan> {
+    const OP: &str = "gelu";
+    let mut plan = Plan::new(OP);
+    let x = contiguous(inputs, 0, OP)?;
+    let y = plan.alloc(x.len);
+    plan.result = Some(x.len);
+    if x.len > 0 {
+        plan.kernel(
+            Module::Gelu,
+            "gelu_fwd",
+            elementwise(x.len),
+            vec![Arg::Ptr(x), Arg::Ptr(y), Arg::Size(x.len)],
+        );
+    }
+    Ok(plan)
+}
+
+/// GELU backward from inputs x (the op's input) and the gradient of its output.
+pub fn gelu_bwd(inputs: &[Input; 2]) -> Result<Plan> {
+    const OP: &str = "gelu_bwd";
+    let mut plan = Plan::new(OP);
+    let x = contiguous(inputs, 0, OP)?;
+    let g = contiguous_of(inputs, 1, x.len, "the gradient", OP)?;
+    let dx = plan.alloc(x.len);
+    plan.result = Some(x.len);
+    if x.len > 0 {
+        plan.kernel(
+            Module::Gelu,
+            "gelu_bwd",
+            elementwise(x.len),
+            vec![Arg::Ptr(x), Arg::Ptr(g), Arg::Ptr(dx), Arg::Size(x.len)],
+        );
+    }
+    Ok(plan)
+}
+
 /// The trainable linear from inputs x (rows, in), W (out, in) and, when given, b (out): y
 /// (rows, out) = x·Wᵀ (+ b), the bias broadcast into y first and the product accumulated onto
 /// it.
@@ -892,6 +931,10 @@ mod tests {
         let attn_len = attn.iter().product();
         with_inputs([&attn], |i| softmax_fwd(i, 512))?.check(&[attn_len])?;
         with_inputs([&attn, &attn], |i| softmax_bwd(i, 512))?.check(&[attn_len, attn_len])?;
+        // The FFN's hidden activations of the backbone-width blocks (4 · 512 wide).
+        let hidden = [rows, 2048];
+        with_inputs([&hidden], gelu_fwd)?.check(&[rows * 2048])?;
+        with_inputs([&hidden, &hidden], gelu_bwd)?.check(&[rows * 2048, rows * 2048])?;
         let patches = b * 512;
         with_inputs([&[patches, 1152], &[512, 1152], &[512]], |i| linear_fwd(i))?.check(&[
             patches * 1152,

@@ -50,6 +50,7 @@ pub mod copy;
 pub mod cuda;
 #[doc(hidden)]
 pub mod emulation;
+pub mod gelu;
 pub mod launch;
 pub mod linear;
 pub mod matmul;
@@ -64,6 +65,7 @@ use candle_core::{bail, CpuStorage, Layout, Result, Shape, Tensor};
 
 pub use conv::causal_depthwise_conv1d;
 pub use copy::copy_into;
+pub use gelu::gelu;
 pub use matmul::matmul;
 pub use norm::{layer_norm, rms_norm};
 pub use scan::selective_scan;
@@ -288,6 +290,29 @@ pub fn fast_exp(x: f32) -> f32 {
     p * f32::from_bits((n + BIAS).to_bits() << 23)
 }
 
+/// erf(x) for f32, branch-free so that loops over it vectorise: x·P(x²)/Q(x²) on x clamped to
+/// [−4, 4] (where erf is 1 to f32 precision), a rational approximation of degrees 13 and 8
+/// (the one XLA and Eigen use); absolute error ≲ 4e-7, largest near |x| = 3.9 where erf is
+/// within 1e-7 of 1 (`fast_erf_matches_f64`).
+#[inline(always)]
+pub fn fast_erf(x: f32) -> f32 {
+    let x = x.clamp(-4.0, 4.0);
+    let x2 = x * x;
+    let p = -2.726_142_3e-10_f32;
+    let p = p * x2 + 2.770_681_4e-8;
+    let p = p * x2 + -2.101_024e-6;
+    let p = p * x2 + -5.692_506_4e-5;
+    let p = p * x2 + -7.349_906_3e-4;
+    let p = p * x2 + -2.954_6e-3;
+    let p = p * x2 + -1.609_603_3e-2;
+    let q = -1.456_607_2e-5_f32;
+    let q = q * x2 + -2.133_740_6e-4;
+    let q = q * x2 + -1.682_827e-3;
+    let q = q * x2 + -7.373_329e-3;
+    let q = q * x2 + -1.426_474e-2;
+    x * p / q
+}
+
 /// ln(1 + y) for y in [0, 1]: 2·atanh(z) with z = y/(2 + y) ≤ ⅓; relative error ≲ 1e-7.
 #[inline(always)]
 pub fn fast_ln_1p_unit(y: f32) -> f32 {
@@ -380,6 +405,23 @@ mod tests {
         let tiny = fast_exp(-1000.0);
         assert!(tiny.is_finite() && tiny < 1e-37);
         assert!(fast_exp(1000.0).is_finite());
+    }
+
+    #[test]
+    fn fast_erf_matches_f64() {
+        let mut worst = 0f64;
+        let mut x = -6.0f32;
+        while x < 6.0 {
+            let want = candle_core::cpu::erf::erf_f64(x as f64);
+            worst = worst.max((fast_erf(x) as f64 - want).abs());
+            x += 0.000_37;
+        }
+        assert!(worst < 4e-7, "worst absolute error {worst}");
+        // Odd, exact at 0, saturated and finite far out, NaN through.
+        assert_eq!(fast_erf(0.0), 0.0);
+        assert_eq!(fast_erf(-1.5), -fast_erf(1.5));
+        assert_eq!((fast_erf(1e30), fast_erf(f32::NEG_INFINITY)), (fast_erf(4.0), -fast_erf(4.0)));
+        assert!(fast_erf(f32::NAN).is_nan());
     }
 
     #[test]

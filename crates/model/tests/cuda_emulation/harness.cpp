@@ -15,6 +15,7 @@
 
 #include "../../src/ops/cuda/adamw.cu"
 #include "../../src/ops/cuda/conv.cu"
+#include "../../src/ops/cuda/gelu.cu"
 #include "../../src/ops/cuda/linear.cu"
 #include "../../src/ops/cuda/norm.cu"
 #include "../../src/ops/cuda/scan.cu"
@@ -288,6 +289,24 @@ static void test_softmax(int rows, int dim) {
     check("softmax_bwd " + tag, dx, dx_ref);
 }
 
+// ---- GELU (ops/gelu.rs), in double precision for the reference ----
+
+static void test_gelu(size_t n) {
+    Vec x = randn(n, 3.f), g = randn(n), y_ref(n), dx_ref(n);
+    for (size_t i = 0; i < n; ++i) {
+        const double v = x[i], cdf = 0.5 * (1.0 + erf(v / sqrt(2.0))), pdf = exp(-0.5 * v * v) / sqrt(2.0 * M_PI);
+        y_ref[i] = (float)(v * cdf);
+        dx_ref[i] = (float)(g[i] * (cdf + v * pdf));
+    }
+    // Fewer threads than elements: the grid-stride loop covers the rest.
+    const dim3 grid{(unsigned)((n + 1023) / 1024), 1, 1}, block{256, 1, 1};
+    Vec y(n, 0.f), dx(n, 0.f);
+    emu_launch(grid, block, 0, [&] { gelu_fwd(x.data(), y.data(), n); });
+    check("gelu_fwd " + std::to_string(n), y, y_ref);
+    emu_launch(grid, block, 0, [&] { gelu_bwd(x.data(), g.data(), dx.data(), n); });
+    check("gelu_bwd " + std::to_string(n), dx, dx_ref);
+}
+
 // ---- AdamW (train/src/adamw.rs) and the linear's bias helpers (ops/linear.rs) ----
 
 static void test_adamw_and_linear() {
@@ -331,6 +350,8 @@ int main() {
     test_norms(300, 1152);
     test_softmax(13, 33);
     test_softmax(9, 272);
+    test_gelu(1);
+    test_gelu(5000);
     test_adamw_and_linear();
     if (failures) {
         printf("%d checks failed\n", failures);

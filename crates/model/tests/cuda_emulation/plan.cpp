@@ -31,6 +31,7 @@
 
 #include "../../src/ops/cuda/adamw.cu"
 #include "../../src/ops/cuda/conv.cu"
+#include "../../src/ops/cuda/gelu.cu"
 #include "../../src/ops/cuda/linear.cu"
 #include "../../src/ops/cuda/norm.cu"
 #include "../../src/ops/cuda/scan.cu"
@@ -147,6 +148,8 @@ static const std::map<std::string, Entry>& kernels() {
         {"rms_norm_bwd_w", entry(rms_norm_bwd_w)},
         {"softmax_fwd", entry(softmax_fwd)},
         {"softmax_bwd", entry(softmax_bwd)},
+        {"gelu_fwd", entry(gelu_fwd)},
+        {"gelu_bwd", entry(gelu_bwd)},
         {"linear_bias_rows", entry(linear_bias_rows)},
         {"linear_bias_grad", entry(linear_bias_grad)},
         {"adamw_update", entry(adamw_update)},
