@@ -244,7 +244,7 @@ fn check_ops(report: &mut Report, dev: &Device) -> Result<()> {
         op_case(report, dev, &format!("softmax {shape:?}"), &[(randn(&shape, 19)? * 3.0)?], softmax, true);
     }
     let gelu: &OpFn = &|v| ops::gelu(&v[0]);
-    for shape in [[3, 5, 7], [544, 2048]] {
+    for shape in [[3, 5, 7], [2, 272, 2048]] {
         op_case(report, dev, &format!("GELU {shape:?}"), &[(randn(&shape, 60)? * 3.0)?], gelu, true);
     }
     let linear: &OpFn = &|v| ops::linear::linear_2d(&v[0], &v[1], Some(&v[2]));
