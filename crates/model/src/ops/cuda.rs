@@ -231,14 +231,10 @@ pub(crate) fn softmax_bwd(
     Ok(run_op(&[y, grad], |i| launch::softmax_bwd(arity(i)?, dim))?.0)
 }
 
-/// GELU, elementwise.
-pub(crate) fn gelu_fwd(x: (&CudaStorage, &Layout)) -> Result<CudaStorage> {
-    Ok(run_op(&[x], |i| launch::gelu_fwd(arity(i)?))?.0)
-}
-
-/// GELU backward from the input `x` and the gradient of the output.
-pub(crate) fn gelu_bwd(x: (&CudaStorage, &Layout), grad: (&CudaStorage, &Layout)) -> Result<CudaStorage> {
-    Ok(run_op(&[x, grad], |i| launch::gelu_bwd(arity(i)?))?.0)
+/// GELU of `operands[0]` elementwise, or with the gradient of its output as `operands[1]`,
+/// its backward.
+pub(crate) fn gelu(operands: &[(&CudaStorage, &Layout)]) -> Result<CudaStorage> {
+    Ok(run_op(operands, launch::gelu)?.0)
 }
 
 /// The trainable linear: y (rows, out) = x (rows, in) · Wᵀ (+ b).

@@ -47,7 +47,7 @@ impl CustomOp1 for GeluOp {
         s: &candle_core::CudaStorage,
         l: &Layout,
     ) -> Result<(candle_core::CudaStorage, Shape)> {
-        Ok((super::cuda::gelu_fwd((s, l))?, l.shape().clone()))
+        Ok((super::cuda::gelu(&[(s, l)])?, l.shape().clone()))
     }
 
     fn bwd(&self, x: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -98,7 +98,7 @@ impl CustomOp2 for GeluBwd {
         gs: &candle_core::CudaStorage,
         gl: &Layout,
     ) -> Result<(candle_core::CudaStorage, Shape)> {
-        Ok((super::cuda::gelu_bwd((xs, xl), (gs, gl))?, xl.shape().clone()))
+        Ok((super::cuda::gelu(&[(xs, xl), (gs, gl)])?, xl.shape().clone()))
     }
 }
 
@@ -122,20 +122,12 @@ mod tests {
     /// What the GPU would launch (ops/launch.rs), in emulation, against this CPU op.
     #[test]
     fn cuda_launch_plans_match_the_cpu_op_in_emulation() -> Result<()> {
-        use crate::ops::launch;
-        use crate::ops::launch::arity;
-        use crate::ops::testing::assert_plan_matches;
-        let dev = Device::Cpu;
-        for shape in [(4, 7, 33), (1, 1, 1), (3, 130, 257)] {
-            let x = (Tensor::randn(0f32, 1., shape, &dev)? * 3.)?;
-            let at = |what: &'static str| move |e| candle_core::Error::Msg(format!("{what} {shape:?}: {e}"));
-            let y = x.apply_op1_no_bwd(&GeluOp)?;
-            assert_plan_matches(&[&x], |i| launch::gelu_fwd(arity(i)?), &y).map_err(at("forward"))?;
-            let g = Tensor::randn(0f32, 1., shape, &dev)?;
-            let want = x.apply_op2_no_bwd(&g, &GeluBwd)?;
-            assert_plan_matches(&[&x, &g], |i| launch::gelu_bwd(arity(i)?), &want).map_err(at("backward"))?;
-        }
-        Ok(())
+        use crate::ops::launch::gelu as plan;
+        use crate::ops::testing::{assert_plan_matches, for_random_inputs};
+        for_random_inputs(&[(4, 7, 33), (1, 1, 1), (3, 130, 257)], |x, g| {
+            assert_plan_matches(&[x], plan, &x.apply_op1_no_bwd(&GeluOp)?)?;
+            assert_plan_matches(&[x, g], plan, &x.apply_op2_no_bwd(g, &GeluBwd)?)
+        })
     }
 
     /// Value and gradient against candle's `gelu_erf` (whose erf is libm's), over the range

@@ -722,39 +722,24 @@ pub fn softmax_bwd(inputs: &[Input; 2], dim: usize) -> Result<Plan> {
     Ok(plan)
 }
 
-/// GELU of input x, elementwise.
-pub fn gelu_fwd(inputs: &[Input; 1]) -> Result<Plan> {
-    const OP: &str = "gelu";
-    let mut plan = Plan::new(OP);
-    let x = contiguous(inputs, 0, OP)?;
-    let y = plan.alloc(x.len);
-    plan.result = Some(x.len);
-    if x.len > 0 {
-        plan.kernel(
-            Module::Gelu,
-            "gelu_fwd",
-            elementwise(x.len),
-            vec![Arg::Ptr(x), Arg::Ptr(y), Arg::Size(x.len)],
-        );
+/// GELU of input x elementwise, or, with the gradient of its output as a second input, its
+/// backward.
+pub fn gelu(inputs: &[Input]) -> Result<Plan> {
+    let (op, kernel) = match inputs.len() {
+        1 => ("gelu", "gelu_fwd"),
+        2 => ("gelu_bwd", "gelu_bwd"),
+        n => bail!("gelu: expects 1 or 2 inputs, got {n}"),
+    };
+    let mut plan = Plan::new(op);
+    let x = contiguous(inputs, 0, op)?;
+    let mut args = vec![Arg::Ptr(x)];
+    if inputs.len() == 2 {
+        args.push(Arg::Ptr(contiguous_of(inputs, 1, x.len, "the gradient", op)?));
     }
-    Ok(plan)
-}
-
-/// GELU backward from inputs x (the op's input) and the gradient of its output.
-pub fn gelu_bwd(inputs: &[Input; 2]) -> Result<Plan> {
-    const OP: &str = "gelu_bwd";
-    let mut plan = Plan::new(OP);
-    let x = contiguous(inputs, 0, OP)?;
-    let g = contiguous_of(inputs, 1, x.len, "the gradient", OP)?;
-    let dx = plan.alloc(x.len);
+    args.extend([Arg::Ptr(plan.alloc(x.len)), Arg::Size(x.len)]);
     plan.result = Some(x.len);
     if x.len > 0 {
-        plan.kernel(
-            Module::Gelu,
-            "gelu_bwd",
-            elementwise(x.len),
-            vec![Arg::Ptr(x), Arg::Ptr(g), Arg::Ptr(dx), Arg::Size(x.len)],
-        );
+        plan.kernel(Module::Gelu, kernel, elementwise(x.len), args);
     }
     Ok(plan)
 }
@@ -933,8 +918,8 @@ mod tests {
         with_inputs([&attn, &attn], |i| softmax_bwd(i, 512))?.check(&[attn_len, attn_len])?;
         // The FFN's hidden activations of the backbone-width blocks (4 · 512 wide).
         let hidden = [rows, 2048];
-        with_inputs([&hidden], gelu_fwd)?.check(&[rows * 2048])?;
-        with_inputs([&hidden, &hidden], gelu_bwd)?.check(&[rows * 2048, rows * 2048])?;
+        with_inputs([&hidden], |i| gelu(i))?.check(&[rows * 2048])?;
+        with_inputs([&hidden, &hidden], |i| gelu(i))?.check(&[rows * 2048, rows * 2048])?;
         let patches = b * 512;
         with_inputs([&[patches, 1152], &[512, 1152], &[512]], |i| linear_fwd(i))?.check(&[
             patches * 1152,

@@ -114,20 +114,14 @@ mod tests {
     fn cuda_launch_plans_match_the_cpu_op_in_emulation() -> Result<()> {
         use crate::ops::launch;
         use crate::ops::launch::arity;
-        use crate::ops::testing::assert_plan_matches;
-        let dev = Device::Cpu;
-        for shape in [(4, 7, 33), (2, 3, 5), (1, 9, 272)] {
-            let x = (Tensor::randn(0f32, 1., shape, &dev)? * 3.)?;
-            let dim = shape.2;
+        use crate::ops::testing::{assert_plan_matches, for_random_inputs};
+        for_random_inputs(&[(4, 7, 33), (2, 3, 5), (1, 9, 272)], |x, g| {
+            let dim = x.dims()[2];
             let y = x.apply_op1_no_bwd(&SoftmaxOp)?;
-            let at = |what: &'static str| move |e| candle_core::Error::Msg(format!("{what} {shape:?}: {e}"));
-            assert_plan_matches(&[&x], |i| launch::softmax_fwd(arity(i)?, dim), &y).map_err(at("forward"))?;
-            let g = Tensor::randn(0f32, 1., shape, &dev)?;
-            let want = y.apply_op2_no_bwd(&g, &SoftmaxBwd)?;
-            assert_plan_matches(&[&y, &g], |i| launch::softmax_bwd(arity(i)?, dim), &want)
-                .map_err(at("backward"))?;
-        }
-        Ok(())
+            assert_plan_matches(&[x], |i| launch::softmax_fwd(arity(i)?, dim), &y)?;
+            let want = y.apply_op2_no_bwd(g, &SoftmaxBwd)?;
+            assert_plan_matches(&[&y, g], |i| launch::softmax_bwd(arity(i)?, dim), &want)
+        })
     }
 
     #[test]

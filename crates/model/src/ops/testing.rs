@@ -1,6 +1,6 @@
 //! Helpers for the kernel tests.
 
-use candle_core::{bail, Result, Tensor, Var};
+use candle_core::{bail, Device, Result, Tensor, Var};
 
 use super::launch::{Input, Plan};
 
@@ -42,4 +42,18 @@ pub fn assert_plan_matches(
         bail!("the plan's result holds {} values, the CPU op's {}", got.len(), want.elem_count());
     }
     assert_close(&Tensor::from_vec(got, want.shape(), want.device())?, want, 1e-4)
+}
+
+/// `check(x, g)` on the CPU for x ~ 3·N(0, 1) and g ~ N(0, 1) of each shape (an op's input and
+/// the gradient of its output), its error prefixed with the shape.
+pub fn for_random_inputs(
+    shapes: &[(usize, usize, usize)],
+    check: impl Fn(&Tensor, &Tensor) -> Result<()>,
+) -> Result<()> {
+    for &shape in shapes {
+        let x = (Tensor::randn(0f32, 1., shape, &Device::Cpu)? * 3.)?;
+        let g = Tensor::randn(0f32, 1., shape, &Device::Cpu)?;
+        check(&x, &g).map_err(|e| candle_core::Error::Msg(format!("{shape:?}: {e}")))?;
+    }
+    Ok(())
 }
