@@ -33,7 +33,7 @@ pub struct BenchArgs {
     /// Batch size of the training-step benchmark.
     #[arg(long, default_value_t = 8)]
     train_batch: usize,
-    /// Which benchmarks to run (comma-separated): gemm, sample, train, scan; `encoders` (the
+    /// Which benchmarks to run (comma-separated): gemm, sample, train, scan, gelu; `encoders` (the
     /// frozen encoders at their released sizes); `e2e` (one control step: two camera frames
     /// through SigLIP and Depth-Anything-V2 ViT-L, then sampling; the paper's shapes);
     /// `loader` (needs --train-config) times the data loader alone and training steps on its
@@ -472,6 +472,42 @@ pub fn run(args: BenchArgs, device: &Device) -> Result<()> {
             }
             None => writeln!(md)?,
         }
+        print!("{}", &md[start..]);
+    }
+
+    if wants("gelu") {
+        let start = md.len();
+        // The FFN's hidden activations at the training batch: B·L rows of ffn_mult · d_model.
+        let (rows, width) = (args.train_batch * cfg.seq_len(), cfg.ffn_mult * cfg.d_model);
+        let x = Var::from_tensor(&(random_normal(&[rows, width], 8, device)? * 2.0)?)?;
+        let coeff = random_normal(&[rows, width], 9, device)?;
+        let run = |fused: bool| -> Result<()> {
+            let y = if fused { gaussvla_model::ops::gelu(&x)? } else { x.gelu_erf()? };
+            (y * &coeff)?.sum_all()?.backward()?;
+            device.synchronize()?;
+            Ok(())
+        };
+        // Interleaved, so that both see the same machine.
+        let (mut fused, mut candle) = (Vec::new(), Vec::new());
+        run(true)?;
+        run(false)?;
+        for _ in 0..iters {
+            for (is_fused, samples) in [(true, &mut fused), (false, &mut candle)] {
+                let t0 = Instant::now();
+                run(is_fused)?;
+                samples.push(t0.elapsed().as_secs_f64());
+            }
+        }
+        let (fused, candle) = (median(fused), median(candle));
+        writeln!(md, "### GELU (erf), forward + backward: {rows} × {width}\n")?;
+        writeln!(md, "| variant | median ms |\n|---|---|")?;
+        writeln!(
+            md,
+            "| fused op (`ops::gelu`) | {:.1} |\n| candle's `gelu_erf` and its autograd | {:.1} |",
+            fused * 1e3,
+            candle * 1e3
+        )?;
+        writeln!(md, "\nThe fused op is {:.1}× faster.\n", candle / fused)?;
         print!("{}", &md[start..]);
     }
 
