@@ -1,4 +1,4 @@
-//! GELU, the exact (erf) form that MODEL.md fixes, fused, with backward.
+//! GELU, the exact (erf) form the model uses (docs/model.md), fused, with backward.
 //!
 //! candle's `gelu_erf` computes erf with a scalar library call, and its backward is eleven
 //! tensor ops, each a pass over the activations with its own allocation; here each direction
