@@ -17,13 +17,13 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
     // bf16 or f16 inference on CUDA: candle's kernel is one launch where the fused op and its
     // casts make three (10-step sampling runs dozens of GELUs). It computes Φ(x) in f32 and
     // multiplies by x in bf16: one rounding more than the fused op's, within bf16's own.
-    if x.device().is_cuda() && x.dtype() != candle_core::DType::F32 && !x.track_op() {
-        return x.gelu_erf();
-    }
-    if let Some(dtype) = super::fused_dtype(x) {
-        super::f32_of(x)?.contiguous()?.apply_op1(GeluOp)?.to_dtype(dtype)
-    } else {
-        x.gelu_erf()
+    let half_inference_on_cuda =
+        x.device().is_cuda() && x.dtype() != candle_core::DType::F32 && !x.track_op();
+    match super::fused_dtype(x) {
+        Some(dtype) if !half_inference_on_cuda => {
+            super::f32_of(x)?.contiguous()?.apply_op1(GeluOp)?.to_dtype(dtype)
+        }
+        _ => x.gelu_erf(),
     }
 }
 
