@@ -8,10 +8,12 @@ the per-seed rates show). Reads RUNS/NAME/eval/results.json as python/eval_metaw
 it (or python/eval_libero.py: `--eval eval-position` reads RUNS/NAME/eval-position/), NAME being
 the variant for seed 0 and VARIANT-seedS otherwise (as scripts/metaworld.sh and scripts/libero.sh).
 With `--by group` the rows are the difficulty groups (MT50: easy, medium, hard, very_hard),
-each with its difference from the first variant.
+each with its difference from the first variant. `--plot PNG` also draws the table: per row
+one bar per variant with its Wilson interval, and the pooled rates last.
 
 Example:
-    python compare_variants.py --runs ../runs/metaworld --variants gst,flat2d,nodacot --seeds 0,1
+    python compare_variants.py --runs ../runs/metaworld --variants gst,flat2d,nodacot --seeds 0,1 \\
+        --plot ../runs/metaworld/compare.png
 """
 
 from __future__ import annotations
@@ -22,7 +24,10 @@ import math
 import sys
 from pathlib import Path
 
+from gaussvla_sim.plot import bar_chart
 from gaussvla_sim.stats import wilson_interval, write_text_atomic
+
+COLOURS = ["#1f5fa8", "#c0392b", "#117a65", "#7d3c98", "#b9770e", "#5d6d7e"]
 
 
 def newcombe_difference(s1: int, n1: int, s2: int, n2: int, z: float = 1.96) -> tuple[float, float, float]:
@@ -49,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval", default="eval", help="each run's subdirectory holding results.json (default eval)")
     p.add_argument("--out", type=Path, help="also write the table here (markdown)")
     p.add_argument("--by", choices=["task", "group"], default="task", help="rows per task (default) or per difficulty group")
+    p.add_argument("--plot", type=Path, help="also draw the table as a bar chart (PNG)")
+    p.add_argument("--title", help="the chart's title (default: the variants and the evaluation)")
     args = p.parse_args(argv)
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -101,6 +108,20 @@ def main(argv: list[str] | None = None) -> int:
     print(text, end="")
     if args.out:
         write_text_atomic(args.out, text)
+    if args.plot:
+        def bar(successes: int, episodes: int) -> tuple[float, float, float]:
+            lo, hi = wilson_interval(successes, episodes)
+            return 100 * successes / episodes, 100 * lo, 100 * hi
+
+        names = [f"task {t}" if t.isdigit() else t for t in rows] + ["all"]
+        series = [(v, COLOURS[i % len(COLOURS)], [bar(*pooled(v, t)) for t in rows] + [bar(*pooled(v))])
+                  for i, v in enumerate(variants)]
+        episodes = sorted({pooled(v, t)[1] for v in variants for t in rows})
+        per_row = f"{episodes[0]}" if len(episodes) == 1 else f"{episodes[0]}–{episodes[-1]}"
+        title = args.title or f"{' vs '.join(variants)}: success per {args.by} ({args.eval})"
+        caption = (f"{per_row} episodes per {args.by}{' over seeds ' + ', '.join(map(str, seeds)) if len(seeds) > 1 else ''}"
+                   "; all: pooled; error bars: 95% Wilson intervals")
+        print(f"wrote {bar_chart(names, series, args.plot, title, caption)}")
     return 0
 
 

@@ -15,8 +15,7 @@ markdown table also gives the run's rate pooled over all its episodes (task-weig
 task has the same number of episodes) with its Wilson interval, labelled as such.
 
 eval_metaworld.py calls this itself (DIR/mt50.png and DIR/mt50.md) when a complete evaluation
-covers all four groups. Uses only Pillow (DejaVu Sans if the system has it, else Pillow's
-built-in font).
+covers all four groups. Draws with Pillow alone (gaussvla_sim/plot.py).
 
 Example:
     python plot_mt50.py ours=../runs/mt50/gst/eval/results.json flat2d=../runs/mt50/flat2d/eval/results.json \\
@@ -30,9 +29,8 @@ import json
 import sys
 from pathlib import Path
 
-from PIL import Image, ImageDraw, ImageFont
-
-from gaussvla_sim.stats import write_atomic, write_text_atomic
+from gaussvla_sim.plot import DEFAULT_SIZE, bar_chart
+from gaussvla_sim.stats import write_text_atomic
 from gaussvla_sim.tasks import GROUPS as TASK_GROUPS
 from gaussvla_sim.tasks import tasks_of_group
 
@@ -48,7 +46,6 @@ PAPER_TABLE2 = {
 }
 RUN_COLOURS = ["#1f5fa8", "#c0392b", "#7d3c98", "#117a65", "#b9770e"]
 PAPER_COLOURS = ["#9cc3e6", "#f0b27a", "#82c99a", "#b3b3b3"]
-DEFAULT_SIZE = (1200, 640)
 
 
 def run_row(results: dict) -> dict:
@@ -102,122 +99,20 @@ def markdown_table(runs: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
-def _font(size: int, bold: bool = False) -> ImageFont.FreeTypeFont:
-    for name in (("DejaVuSans-Bold.ttf",) if bold else ()) + ("DejaVuSans.ttf",):
-        for path in (name, f"/usr/share/fonts/truetype/dejavu/{name}"):
-            try:
-                return ImageFont.truetype(path, size)
-            except OSError:
-                pass
-    return ImageFont.load_default(size=size)
-
-
-def _has_glyph(font, ch: str) -> bool:
-    """Whether `font` draws `ch` differently from a code point no font has (its "missing" box)."""
-    return bytes(font.getmask(ch)) != bytes(font.getmask("\ue000")) or font.getbbox(ch) != font.getbbox("\ue000")
-
-
 def draw_chart(runs: list[tuple[str, dict]], out: Path, size: tuple[int, int] = DEFAULT_SIZE,
                title: str = "Meta-World MT50: success rate by difficulty group") -> Path:
     """Grouped bars: per category (the four groups and the average) one bar per run (with its
     95% interval) and per paper row; writes the PNG to `out`."""
-    width, height = size
-    scale = height / DEFAULT_SIZE[1]
-    f_title, f_axis, f_tick, f_value = (_font(round(s * scale), b) for s, b in ((22, True), (17, False), (15, False), (11, False)))
-    fix = (lambda s: s) if _has_glyph(f_tick, "π") else (lambda s: s.replace("π", "pi"))
-    series = [(label, RUN_COLOURS[i % len(RUN_COLOURS)], row, True) for i, (label, row) in enumerate(runs)]
-    series += [(label, PAPER_COLOURS[i % len(PAPER_COLOURS)], paper, False)
-               for i, (label, paper) in enumerate(PAPER_TABLE2.items())]
-
-    image = Image.new("RGB", (width, height), "white")
-    draw = ImageDraw.Draw(image)
-    # Title, then the legend in rows under it.
-    y = round(12 * scale)
-    tw = draw.textlength(title, font=f_title)
-    draw.text(((width - tw) / 2, y), title, font=f_title, fill="black")
-    y += round(36 * scale)
-    swatch = round(14 * scale)
-    items = [(fix(label), colour) for label, colour, _, _ in series]
-    item_w = [swatch + 6 + draw.textlength(t, font=f_tick) + round(24 * scale) for t, _ in items]
-    rows, current, current_w = [], [], 0.0
-    for item, w in zip(items, item_w):
-        if current and current_w + w > width - 40:
-            rows.append((current, current_w))
-            current, current_w = [], 0.0
-        current.append((item, w))
-        current_w += w
-    rows.append((current, current_w))
-    for row_items, row_w in rows:
-        x = (width - row_w) / 2
-        for (text, colour), w in row_items:
-            draw.rectangle([x, y + 2, x + swatch, y + 2 + swatch], fill=colour, outline="#333333")
-            draw.text((x + swatch + 6, y), text, font=f_tick, fill="black")
-            x += w
-        y += round(24 * scale)
-
-    # Plot area.
-    left, right = round(86 * scale), width - round(24 * scale)
-    top, bottom = y + round(14 * scale), height - round(70 * scale)
-    ax_h = bottom - top
-
-    def y_of(percent: float) -> float:
-        return bottom - ax_h * max(0.0, min(100.0, percent)) / 100.0
-
-    for p in range(0, 101, 10):
-        yy = y_of(p)
-        draw.line([(left, yy), (right, yy)], fill="#dddddd" if p else "black", width=1)
-        if p % 20 == 0:
-            label = str(p)
-            draw.text((left - 8 - draw.textlength(label, font=f_tick), yy - f_tick.size * 0.6), label, font=f_tick,
-                      fill="black")
-            draw.line([(left - 5, yy), (left, yy)], fill="black")
-    draw.line([(left, top), (left, bottom)], fill="black")
-    # The y axis label, turned by 90°.
-    text = "success rate (%)"
-    tw, th = int(draw.textlength(text, font=f_axis)) + 4, f_axis.size + 8
-    label_img = Image.new("RGB", (tw, th), "white")
-    ImageDraw.Draw(label_img).text((2, 2), text, font=f_axis, fill="black")
-    label_img = label_img.rotate(90, expand=True)
-    image.paste(label_img, (round(14 * scale), round(top + (ax_h - label_img.height) / 2)))
-
     categories = list(GROUPS) + ["average"]
-    slot = (right - left) / len(categories)
-    bar_w = slot * 0.84 / len(series)
-    for c, cat in enumerate(categories):
-        x0 = left + c * slot + slot * 0.08
-        for s, (label, colour, values, is_run) in enumerate(series):
-            if is_run:
-                v = values["average"] if cat == "average" else values["groups"].get(cat)
-                rate, lo, hi = (None, None, None) if v is None else v[:3]
-            else:
-                rate, lo, hi = values[cat], None, None
-            if rate is None:
-                continue
-            bx = x0 + s * bar_w
-            draw.rectangle([bx + 1, y_of(rate), bx + bar_w - 1, bottom], fill=colour, outline="#333333")
-            mid = bx + bar_w / 2
-            value_top = y_of(rate)
-            if lo is not None:
-                cap = max(2.0, bar_w * 0.22)
-                for yy in (y_of(lo), y_of(hi)):
-                    draw.line([(mid - cap, yy), (mid + cap, yy)], fill="black", width=max(1, round(1.5 * scale)))
-                draw.line([(mid, y_of(lo)), (mid, y_of(hi))], fill="black", width=max(1, round(1.5 * scale)))
-                value_top = min(value_top, y_of(hi))
-            text = f"{rate:.1f}" if rate < 99.95 else "100"
-            tw = draw.textlength(text, font=f_value)
-            draw.text((mid - tw / 2, value_top - f_value.size - 3), text, font=f_value, fill="#222222")
-        name = f"{GROUP_LABELS[cat]} ({len(tasks_of_group(cat))} tasks)" if cat in GROUP_LABELS else "average (mean of groups)"
-        tw = draw.textlength(name, font=f_tick)
-        draw.text((left + (c + 0.5) * slot - tw / 2, bottom + 8), name, font=f_tick, fill="black")
-        if c:
-            xx = left + c * slot
-            draw.line([(xx, bottom), (xx, bottom + 5)], fill="black")
-    text = "difficulty group (LeRobot's split); error bars: 95% Wilson intervals (average: mean of the groups' bounds)"
-    tw = draw.textlength(text, font=f_axis)
-    draw.text(((left + right - tw) / 2, bottom + round(36 * scale)), text, font=f_axis, fill="black")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    return write_atomic(out, image.save)
+    series = []
+    for i, (label, row) in enumerate(runs):
+        bars = [row["average"] if cat == "average" else row["groups"].get(cat) for cat in categories]
+        series.append((label, RUN_COLOURS[i % len(RUN_COLOURS)], [None if b is None else b[:3] for b in bars]))
+    for i, (label, paper) in enumerate(PAPER_TABLE2.items()):
+        series.append((label, PAPER_COLOURS[i % len(PAPER_COLOURS)], [(paper[cat], None, None) for cat in categories]))
+    names = [f"{GROUP_LABELS[g]} ({len(tasks_of_group(g))} tasks)" for g in GROUPS] + ["average (mean of groups)"]
+    caption = "difficulty group (LeRobot's split); error bars: 95% Wilson intervals (average: mean of the groups' bounds)"
+    return bar_chart(names, series, out, title, caption, size)
 
 
 def covers_all_groups(results: dict) -> bool:

@@ -9,7 +9,8 @@
 #   4. training of a small GaussVLA per variant (examples/train-libero-demos.toml);
 #   5. per variant, `gaussvla serve` and python/eval_libero.py: the suite from its fixed initial
 #      states, then each of PERTURBATIONS (LIBERO-PRO), normalised by the suite's rate;
-#   6. the tables: OUT/compare-EVAL.md per evaluation, gst against flat2d with intervals.
+#   6. the tables: OUT/compare-EVAL.md per evaluation, gst against flat2d with intervals, and
+#      their charts (OUT/compare-EVAL.png).
 # Every stage is resumable: the generator keeps finished tasks, training resumes from its newest
 # checkpoint, the evaluator keeps finished tasks (--resume). Rerun the same command after a stop.
 #
@@ -151,7 +152,7 @@ if (( ${#names[@]} > 1 )); then
     echo "### $evaluation"
     runs_abs=$(realpath "$OUT")
     (cd python && $PY compare_variants.py --runs "$runs_abs" --variants "$joined" --eval "$sub" \
-      --out "$runs_abs/compare-$sub.md")
+      --out "$runs_abs/compare-$sub.md" --plot "$runs_abs/compare-$sub.png")
   done
 fi
 stage "done in $(( $(date +%s) - start )) s"

@@ -411,6 +411,35 @@ class CompareTest(unittest.TestCase):
             self.assertIn("  - hard: -50.0%", text)
             self.assertIn("  - medium: +0.0%", text)
 
+    def test_chart_of_tasks_has_each_variants_bars(self):
+        import contextlib
+
+        import compare_variants
+        from PIL import Image
+
+        with tempfile.TemporaryDirectory() as tmp:
+            # b succeeds on every episode, a on half: b's bars are taller, in every task.
+            for name, rates in [("a", {"easy": 0.5, "medium": 0.5}), ("b", {"easy": 1.0, "medium": 1.0})]:
+                (Path(tmp) / name / "eval").mkdir(parents=True)
+                (Path(tmp) / name / "eval" / "results.json").write_text(json.dumps(synthetic_results(rates)))
+            png = Path(tmp) / "charts" / "cmp.png"
+            with contextlib.redirect_stdout(io.StringIO()):
+                code = compare_variants.main(["--runs", tmp, "--variants", "a,b", "--plot", str(png)])
+            self.assertEqual(code, 0)
+            with Image.open(png) as image:
+                self.assertEqual((image.format, image.size), ("PNG", (1200, 640)))
+                pixels = np.asarray(image.convert("RGB"))
+
+        def bar_pixels(colour: str) -> int:
+            rgb = tuple(int(colour[i:i + 2], 16) for i in (1, 3, 5))
+            return int(np.all(pixels == rgb, axis=2).sum())
+
+        a, b = bar_pixels(compare_variants.COLOURS[0]), bar_pixels(compare_variants.COLOURS[1])
+        self.assertGreater(a, 1000)
+        # Twice the rate: about twice the area (the legend's swatches are the same for both).
+        self.assertGreater(b, 1.6 * a)
+        self.assertLess(b, 2.4 * a)
+
 
 class CameraShiftTableTest(unittest.TestCase):
     def test_rates_changes_and_differences(self):
