@@ -13,7 +13,7 @@ one bar per variant with its Wilson interval, and the pooled rates last.
 
 Example:
     python compare_variants.py --runs ../runs/metaworld --variants gst,flat2d,nodacot --seeds 0,1 \\
-        --plot ../runs/metaworld/compare.png
+        --plot ../runs/metaworld/comparison.png
 """
 
 from __future__ import annotations
@@ -24,10 +24,9 @@ import math
 import sys
 from pathlib import Path
 
+from gaussvla_sim.plot import RUN_COLOURS as COLOURS
 from gaussvla_sim.plot import bar_chart
 from gaussvla_sim.stats import wilson_interval, write_text_atomic
-
-COLOURS = ["#1f5fa8", "#c0392b", "#117a65", "#7d3c98", "#b9770e", "#5d6d7e"]
 
 
 def newcombe_difference(s1: int, n1: int, s2: int, n2: int, z: float = 1.96) -> tuple[float, float, float]:

@@ -29,7 +29,7 @@ import json
 import sys
 from pathlib import Path
 
-from gaussvla_sim.plot import DEFAULT_SIZE, bar_chart
+from gaussvla_sim.plot import DEFAULT_SIZE, RUN_COLOURS, bar_chart
 from gaussvla_sim.stats import write_text_atomic
 from gaussvla_sim.tasks import GROUPS as TASK_GROUPS
 from gaussvla_sim.tasks import tasks_of_group
@@ -44,7 +44,6 @@ PAPER_TABLE2 = {
     "DP (paper)": {"easy": 83.6, "medium": 31.1, "hard": 9.0, "very_hard": 26.6, "average": 37.6},
     "TinyVLA (paper)": {"easy": 77.6, "medium": 21.5, "hard": 11.4, "very_hard": 15.8, "average": 31.6},
 }
-RUN_COLOURS = ["#1f5fa8", "#c0392b", "#7d3c98", "#117a65", "#b9770e"]
 PAPER_COLOURS = ["#9cc3e6", "#f0b27a", "#82c99a", "#b3b3b3"]
 
 

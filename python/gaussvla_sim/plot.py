@@ -16,6 +16,9 @@ from gaussvla_sim.stats import write_atomic
 Bar = Optional[tuple[float, Optional[float], Optional[float]]]
 
 DEFAULT_SIZE = (1200, 640)
+# Colours of measured runs (a chart's first series first); plot_mt50.py draws the paper's rows
+# in paler ones of its own.
+RUN_COLOURS = ["#1f5fa8", "#c0392b", "#7d3c98", "#117a65", "#b9770e"]
 
 
 def font(size: int, bold: bool = False) -> ImageFont.FreeTypeFont:
@@ -33,13 +36,13 @@ def has_glyph(f, ch: str) -> bool:
     return bytes(f.getmask(ch)) != bytes(f.getmask("\ue000")) or f.getbbox(ch) != f.getbbox("\ue000")
 
 
-def _turned(text: str, f, angle: int) -> Image.Image:
-    """`text` drawn black on white, turned by `angle` degrees (counter-clockwise)."""
+def _upright(text: str, f) -> Image.Image:
+    """`text` drawn black on white, turned by 90° to read upwards."""
     probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
     w, h = int(probe.textlength(text, font=f)) + 4, f.size + 8
     img = Image.new("RGB", (w, h), "white")
     ImageDraw.Draw(img).text((2, 2), text, font=f, fill="black")
-    return img.rotate(angle, expand=True, fillcolor="white")
+    return img.rotate(90, expand=True, fillcolor="white")
 
 
 def bar_chart(categories: Sequence[str], series: Sequence[tuple[str, str, Sequence[Bar]]], out: Path,
@@ -88,7 +91,7 @@ def bar_chart(categories: Sequence[str], series: Sequence[tuple[str, str, Sequen
     slot = (right - left) / len(categories)
     names = [fix(c) for c in categories]
     upright = max(draw.textlength(n, font=f_tick) for n in names) > slot * 0.95
-    name_images = [_turned(n, f_tick, 90) for n in names] if upright else []
+    name_images = [_upright(n, f_tick) for n in names] if upright else []
     names_h = max(i.height for i in name_images) if upright else f_tick.size + 8
     top = y + round(14 * scale)
     bottom = height - names_h - round(48 * scale)
@@ -108,7 +111,7 @@ def bar_chart(categories: Sequence[str], series: Sequence[tuple[str, str, Sequen
                       fill="black")
             draw.line([(left - 5, yy), (left, yy)], fill="black")
     draw.line([(left, top), (left, bottom)], fill="black")
-    label_img = _turned(value_label, f_axis, 90)
+    label_img = _upright(value_label, f_axis)
     image.paste(label_img, (round(14 * scale), round(top + (ax_h - label_img.height) / 2)))
 
     bar_w = slot * 0.84 / max(1, len(series))
