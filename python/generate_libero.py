@@ -1,7 +1,10 @@
 #!/usr/bin/env python3
-"""Generates a LeRobot v3.0 dataset of LIBERO demonstrations by the scripted pick-and-place
-expert (gaussvla_sim/libero_expert.py), with the keys and units of LeRobot's public LIBERO set
-plus depth. Runs in python/.venv-libero (setup.sh --libero).
+"""Generates a LeRobot v3.0 dataset of LIBERO demonstrations by the scripted experts
+(gaussvla_sim/libero_expert.py: pick-and-place, pushing, turning a knob), with the keys and
+units of LeRobot's public LIBERO set plus depth. Runs in python/.venv-libero (setup.sh --libero).
+The experts solve every task of LIBERO-Spatial and LIBERO-Object and 7 of LIBERO-Goal's 10; a
+task whose goal they cannot solve (a drawer to open, the wine rack) is skipped with the reason,
+and is recorded as such in meta/gaussvla_generation.json.
 
 Each frame stores:
     observation.images.image          uint8 PNG (S, S, 3)  agent view, upright (as the public sets)
@@ -52,7 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from gaussvla_sim.libero_env import FPS, SUITES, LiberoTask, camera_info, libero_state, suite_tasks, task_text
-from gaussvla_sim.libero_expert import PickPlaceExpert
+from gaussvla_sim.libero_expert import Expert, expert_for
 from gaussvla_sim.lerobot_writer import create_writer, encode_png, rgbd_features, vector_feature
 from gaussvla_sim.stats import rate_entry
 from gaussvla_sim.observation import DEPTH_SCALE, MAX_DEPTH_M, STATE_KEY, depth_key, depth_to_millimetres, image_key
@@ -66,8 +69,9 @@ MAX_ATTEMPTS_PER_EPISODE = 3
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--suite", required=True, choices=["libero_spatial", "libero_object"],
-                   help="the suite whose pick-and-place tasks the expert solves")
+    p.add_argument("--suite", required=True, choices=["libero_spatial", "libero_object", "libero_goal"],
+                   help="the suite whose tasks the expert solves (libero_goal: 7 of its 10, the others are "
+                        "skipped with the reason)")
     p.add_argument("--tasks", default="all", help="comma-separated task ids, or all (default)")
     p.add_argument("--episodes-per-task", type=int, default=20, help="successful episodes per task (default 20)")
     p.add_argument("--seed", type=int, default=1000, help="seed of each task's first attempt (default 1000)")
@@ -96,7 +100,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def record_episode(sim: LiberoTask, expert: PickPlaceExpert, seed: int, args: argparse.Namespace) -> dict:
+def record_episode(sim: LiberoTask, expert: Expert, seed: int, args: argparse.Namespace) -> dict:
     """One attempt of the expert from the placement of `seed`: its frames (encoded images,
     states, actions) and whether and when it succeeded."""
     obs = sim.reset_random(seed)
@@ -188,7 +192,12 @@ def run_task(job: tuple[int, argparse.Namespace]) -> dict:
     name, instruction = task_text(args.suite, task_id)
     if more():
         with LiberoTask(args.suite, task_id, args.image_size) as sim:
-            expert = PickPlaceExpert(sim)
+            try:
+                expert = expert_for(sim)
+            except ValueError as refusal:  # a goal the expert cannot solve: no demonstrations
+                print(f"task {task_id:>2}: skipped: {refusal}", flush=True)
+                return {"task_id": task_id, "instruction": instruction, "name": name, "kept": [], "attempts": [],
+                        "wall_s": time.perf_counter() - started, "refused": str(refusal)}
             while more():
                 seed = args.seed + len(attempts)
                 t0 = time.perf_counter()
@@ -265,6 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     per_task, attempts = {}, []
     try:
         for result in task_results(args):  # in task order, so the dataset does not depend on --workers
+            if "refused" in result:
+                per_task[str(result["task_id"])] = {"instruction": result["instruction"], "refused": result["refused"]}
+                continue
             indices = [writer.add_episode(result["instruction"], {"action": ep["action"], STATE_KEY: ep["state"]},
                                           ep["images"]) for ep in result["kept"]]
             tries = result["attempts"]
@@ -283,7 +295,11 @@ def main(argv: list[str] | None = None) -> int:
         wall = time.perf_counter() - started
         if not writer.episodes:
             writer.abort()
-            print(f"error: the expert succeeded in none of {len(attempts)} attempts; nothing written", file=sys.stderr)
+            if not attempts:
+                print(f"error: the experts solve none of the tasks {args.tasks} (skipped above); nothing written",
+                      file=sys.stderr)
+            else:
+                print(f"error: the expert succeeded in none of {len(attempts)} attempts; nothing written", file=sys.stderr)
             return 1
         recorded = sum(a["steps"] for a in attempts)
         camera_meta = {
@@ -294,10 +310,10 @@ def main(argv: list[str] | None = None) -> int:
                       "note": "planar depth from MuJoCo's z-buffer, turned upright as the images"},
         }
         settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+        task_s = sum(t.get("wall_s", 0.0) for t in per_task.values())
         generation = {"settings": settings, "per_task": per_task, "attempts": attempts,
                       "timing": {"wall_s": wall, "frames_kept": writer.total_frames, "frames_recorded": recorded,
-                                 "task_s": sum(t["wall_s"] for t in per_task.values()),
-                                 "task_s_per_recorded_frame": sum(t["wall_s"] for t in per_task.values()) / recorded}}
+                                 "task_s": task_s, "task_s_per_recorded_frame": task_s / recorded}}
         root = writer.finish({"gaussvla_cameras.json": camera_meta, "gaussvla_generation.json": generation})
     except BaseException:
         writer.abort()
@@ -308,6 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nwrote {root}: {len(writer.episodes)} episodes, {writer.total_frames} frames, {size_mb:.1f} MB")
     print("expert success (successes/attempts):")
     for tid, s in per_task.items():
+        if "refused" in s:
+            print(f"  task {tid:>2} SKIPPED  {s['instruction']}: {s['refused']}")
+            continue
         print(f"  task {tid:>2} {s['successes']}/{s['attempts']} ({100 * s['expert_success_rate']:.0f}%), kept {s['kept']}"
               f"{'  GAVE UP' if s['gave_up'] else ''}  {s['instruction']}")
     task_s = generation["timing"]["task_s"]

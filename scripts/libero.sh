@@ -17,13 +17,14 @@
 #   scripts/libero.sh                                   # defaults below
 #   VARIANTS=gst EVAL_EPISODES=2 scripts/libero.sh      # a quicker look
 #
-# Settings (environment): SUITE (libero_spatial | libero_object), EPISODES (demonstrations per
+# Settings (environment): SUITE (libero_spatial | libero_object | libero_goal: the 7 of its 10
+# tasks the experts solve), EPISODES (demonstrations per
 # task, 10), DEMO_TASKS (task ids with demonstrations, all), IMAGE_SIZE (128), WORKERS
 # (simulator processes for the demonstrations, 2), STEPS (training steps, 6000), VARIANTS
 # (comma-separated: gst, flat2d, nodacot; default gst,flat2d), PROPRIO (1: the 8-D state as a
 # token, runs named VARIANT-proprio; 0: images only), SEED (training seed), EVAL_EPISODES
 # (per task, 5; openpi uses 50), PERTURBATION_EPISODES (per task under each perturbation; EVAL_EPISODES),
-# EVAL_TASKS (task ids or all), PERTURBATIONS (comma-separated LIBERO-PRO
+# EVAL_TASKS (task ids or all; default the tasks the dataset has demonstrations of), PERTURBATIONS (comma-separated LIBERO-PRO
 # perturbations, default position,object; empty for none), REPLAN (actions executed per
 # request, 5), EVAL_MAX_STEPS (per episode; default the suite's, openpi's), OUT (runs/libero),
 # DATA (OUT/data), PORT (8777), TRAIN_CONFIG (examples/train-libero-demos.toml), GAUSSVLA_BIN
@@ -43,7 +44,6 @@ PROPRIO=${PROPRIO:-1}
 SEED=${SEED:-0}
 EVAL_EPISODES=${EVAL_EPISODES:-5}
 PERTURBATION_EPISODES=${PERTURBATION_EPISODES:-$EVAL_EPISODES}
-EVAL_TASKS=${EVAL_TASKS:-all}
 PERTURBATIONS=${PERTURBATIONS-position,object}
 REPLAN=${REPLAN:-5}
 max_steps=()
@@ -74,6 +74,13 @@ fi
 mkdir -p "$OUT"
 $BIN dataset check "$DATA" > "$OUT/dataset-check.txt"
 sed -n 1p "$OUT/dataset-check.txt"
+# By default the evaluation covers the tasks with demonstrations (the experts skip some of
+# LIBERO-Goal's; DEMO_TASKS may name fewer).
+[[ -n ${EVAL_TASKS:-} ]] || EVAL_TASKS=$($PY -c '
+import json, sys
+tasks = json.load(open(sys.argv[1]))["per_task"]
+print(",".join(t for t, s in tasks.items() if s.get("kept")))' "$DATA/meta/gaussvla_generation.json")
+echo "evaluating tasks $EVAL_TASKS"
 
 evaluations=("$SUITE")
 IFS=, read -ra perturbations <<< "$PERTURBATIONS"

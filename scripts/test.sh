@@ -159,7 +159,7 @@ echo "== LIBERO experiment smoke run (scripts/libero.sh: one expert demonstratio
 echo "   training steps with the robot state, one 10-step episode unperturbed and under LIBERO-PRO's"
 echo "   position perturbation)"
 GAUSSVLA_BIN=target/debug/gaussvla DEMO_TASKS=0 EPISODES=1 IMAGE_SIZE=32 WORKERS=1 STEPS=10 VARIANTS=gst \
-  EVAL_TASKS=0 EVAL_EPISODES=1 EVAL_MAX_STEPS=10 PERTURBATIONS=position OUT="$smoke/libero-experiment" \
+  EVAL_EPISODES=1 EVAL_MAX_STEPS=10 PERTURBATIONS=position OUT="$smoke/libero-experiment" \
   PORT=18768 scripts/libero.sh
 python3 - "$smoke/libero-experiment" <<'PY'
 import json, sys
@@ -170,6 +170,8 @@ info = json.load(open(f"{out}/data/meta/info.json"))
 assert {"observation.images.image", "observation.images.image2_depth", "observation.state", "action"} <= set(info["features"])
 base = json.load(open(f"{out}/gst-proprio/eval/results.json"))
 moved = json.load(open(f"{out}/gst-proprio/eval-position/results.json"))
+# The evaluation covers the demonstrated task only (EVAL_TASKS's default).
+assert list(base["per_task"]) == ["0"], list(base["per_task"])
 assert base["complete"] and moved["complete"] and moved["settings"]["perturbation"] == "position", moved["settings"]
 assert "normalised_to" in moved["overall"] and base["server_metadata"]["cameras"][0]["reads_depth"]
 assert base["server_metadata"]["proprio_dim"] == 8, "libero.sh trains with the robot state by default"

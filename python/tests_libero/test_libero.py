@@ -17,7 +17,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import generate_libero  # noqa: E402
 from gaussvla_sim.libero_env import LiberoTask  # noqa: E402
-from gaussvla_sim.libero_expert import PickPlaceExpert, footprint_top, yaw_of  # noqa: E402
+from gaussvla_sim.libero_expert import (DrawerExpert, KnobExpert, PickPlaceExpert, PushExpert, expert_for,  # noqa: E402
+                                        footprint_top, yaw_of)
 from gaussvla_sim.lerobot_writer import encode_png  # noqa: E402
 
 
@@ -45,7 +46,7 @@ class GraspRetry(unittest.TestCase):
         """An expert in its descent with two ranked grasps (no simulator: its state set by
         hand), and an observation with the hand above the first grasp point."""
         expert = PickPlaceExpert.__new__(PickPlaceExpert)
-        expert.object, expert.target, expert.relation = "bowl_1", "plate_1", "on"
+        expert.object, expert.target, expert.relation, expert.target_site = "bowl_1", "plate_1", "on", None
         expert.object_top, expert.object_height, expert.object_bottom, expert.target_top = 0.06, 0.06, 0.9, 0.91
         expert.ranked_grasps = [(1, np.array([0.0, 0.047, 0.032])), (0, np.array([0.047, 0.0, 0.032]))]
         expert.use_grasp(0)
@@ -69,6 +70,20 @@ class GraspRetry(unittest.TestCase):
             expert.action(obs)
         self.assertEqual((expert.phase_name, expert.grasp_rank, expert.retries), ("close", 1, 1))
 
+    def test_a_descent_stopped_by_the_items_own_top_closes(self):
+        expert, obs = self.expert_descending()
+        # A bottle 15.7 cm tall, grasped 4.5 cm below its top: the palm (3 cm above the grip
+        # site) meets its top 1.4 cm short of the grasp point, and the push moved the hand 1 cm.
+        expert.object_top = expert.object_height = 0.157
+        expert.ranked_grasps = [(0, np.array([0.0, 0.0, 0.112])), (1, np.array([0.0, 0.0, 0.112]))]
+        expert.use_grasp(0)
+        expert.phase = 1
+        top = obs["bowl_1_pos"][2] + expert.object_top
+        obs["robot0_eef_pos"] = obs["bowl_1_pos"] + [0.01, 0.0, 0.0] + [0.0, 0.0, top - 0.03 - obs["bowl_1_pos"][2]]
+        for _ in range(30):
+            expert.action(obs)
+        self.assertEqual((expert.phase_name, expert.grasp_rank, expert.retries), ("close", 0, 0))
+
     def test_a_descent_that_reaches_its_point_closes(self):
         expert, obs = self.expert_descending()
         obs["robot0_eef_pos"] = obs["bowl_1_pos"] + expert.grasp + [0.0, 0.0, 0.004]
@@ -76,21 +91,62 @@ class GraspRetry(unittest.TestCase):
         self.assertEqual((expert.phase_name, expert.grasp_rank, expert.retries), ("close", 0, 0))
 
 
-class Refusal(unittest.TestCase):
-    def test_a_goal_other_than_one_pick_and_place_is_refused(self):
-        # libero_goal task 0 opens a drawer: no `on`/`in` goal of one object.
-        with LiberoTask("libero_goal", 0, 32) as sim:
-            goal = sim.env.env.parsed_problem["goal_state"]
-            self.assertNotIn(goal[0][0], ("on", "in"), f"libero_goal task 0 became a pick-and-place: {goal}")
-            with self.assertRaisesRegex(ValueError, "libero_goal task 0 .* the expert solves one `on`/`in` goal"):
-                PickPlaceExpert(sim)
+class KnobGeometry(unittest.TestCase):
+    def knob(self, spin: float) -> KnobExpert:
+        """A knob expert (no simulator) whose hinge at the origin has turned by `turned` radians
+        since reset, its arm pointing along -x at reset, "on" counter-clockwise (spin +1) or
+        clockwise (-1)."""
+        expert = KnobExpert.__new__(KnobExpert)
+        expert.centre, expert.arm_angle, expert.start = np.zeros(3), np.pi, 0.0
+        expert.sense, expert.spin = 1.0, spin
+        expert.turned = 0.0
+        expert.joint_position = lambda: expert.turned
+        return expert
+
+    def test_the_fingers_start_behind_the_arm_and_lead_it_round(self):
+        from gaussvla_sim.libero_expert import KNOB_BEHIND, KNOB_RADIUS_M
+        expert = self.knob(spin=1.0)
+        start = expert._finger_point(0.0)
+        self.assertAlmostEqual(float(np.linalg.norm(start)), KNOB_RADIUS_M)
+        # Counter-clockwise turns the -x arm towards -y: the fingers start on its +y side.
+        self.assertAlmostEqual(float(np.arctan2(start[1], start[0])), np.pi - KNOB_BEHIND)
+        expert.turned = 0.3  # the arm has turned 0.3 rad: the fingers follow it round
+        moved = expert._finger_point(0.0)
+        self.assertAlmostEqual(float(np.arctan2(moved[1], moved[0])), np.pi - KNOB_BEHIND + 0.3)
+        self.assertAlmostEqual(expert.arm_now(), np.pi + 0.3)
+        # Clockwise "on": the other side.
+        self.assertLess(self.knob(spin=-1.0)._finger_point(0.0)[1], 0.0)
+
+
+class Experts(unittest.TestCase):
+    """Which expert each LIBERO-Goal task gets, and the reasons of those it refuses."""
+
+    def test_each_goal_gets_its_expert_or_a_reason(self):
+        kinds = {0: DrawerExpert, 1: PickPlaceExpert, 2: PickPlaceExpert, 4: PickPlaceExpert, 5: PushExpert, 6: PickPlaceExpert,
+                 7: KnobExpert, 8: PickPlaceExpert}
+        refusals = {3: "reaches over the bowl beside it",
+                    9: "is tilted \\(a rack\\)"}
+        for task, kind in kinds.items():
+            with self.subTest(task=task), LiberoTask("libero_goal", task, 32) as sim:
+                self.assertIsInstance(expert_for(sim), kind)
+        for task, reason in refusals.items():
+            with self.subTest(task=task), LiberoTask("libero_goal", task, 32) as sim:
+                with self.assertRaisesRegex(ValueError, f"libero_goal task {task} .*{reason}"):
+                    expert_for(sim)
+        # LIBERO-Spatial and LIBERO-Object stay pick-and-place (a bowl onto the plate, an item
+        # into the basket: bodies, not regions).
+        for suite in ("libero_spatial", "libero_object"):
+            with self.subTest(suite=suite), LiberoTask(suite, 0, 32) as sim:
+                expert = expert_for(sim)
+                self.assertIsInstance(expert, PickPlaceExpert)
+                self.assertIsNone(expert.target_site)
 
 
 class FakeTask:
     """A stand-in for LiberoTask (no simulator): generate_libero only enters and leaves it."""
 
-    def __init__(self, *args, **kwargs) -> None:
-        pass
+    def __init__(self, suite: str, task_id: int, *args, **kwargs) -> None:
+        self.task_id = task_id
 
     def __enter__(self) -> "FakeTask":
         return self
@@ -127,9 +183,14 @@ def fake_recorder(calls: list, stop_at: int | None = None, fail_seeds: tuple = (
     return record_episode
 
 
-def fakes(recorder):
-    return mock.patch.multiple(generate_libero, LiberoTask=FakeTask, PickPlaceExpert=FakeExpert,
-                               record_episode=recorder)
+def fakes(recorder, refused: tuple = ()):
+    """generate_libero with no simulator: `recorder` for record_episode, an expert for every
+    task but those in `refused`, whose goals are refused."""
+    def expert_for(sim: FakeTask) -> FakeExpert:
+        if sim.task_id in refused:
+            raise ValueError(f"task {sim.task_id}: a goal the experts do not solve")
+        return FakeExpert(sim)
+    return mock.patch.multiple(generate_libero, LiberoTask=FakeTask, expert_for=expert_for, record_episode=recorder)
 
 
 class Resumption(unittest.TestCase):
@@ -161,6 +222,24 @@ class Resumption(unittest.TestCase):
             self.assertEqual(generation["per_task"]["0"]["successes"], 2)
             self.assertEqual(generation["per_task"]["1"]["seeds"], [1000, 1002])
             self.assertEqual(generation["per_task"]["1"]["successes"], 2)
+
+    def test_a_task_whose_goal_is_refused_is_skipped_with_the_reason(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "demos"
+            argv = ["--suite", "libero_goal", "--tasks", "0,1,2", "--episodes-per-task", "1",
+                    "--image-size", "16", "--out", str(out)]
+            calls: list[int] = []
+            with fakes(fake_recorder(calls), refused=(1,)):
+                self.assertEqual(generate_libero.main(argv), 0)
+            self.assertEqual(calls, [1000, 1000], "tasks 0 and 2 simulated, 1 not")
+            generation = json.loads((out / "meta/gaussvla_generation.json").read_text())
+            self.assertEqual(generation["per_task"]["1"]["refused"], "task 1: a goal the experts do not solve")
+            self.assertEqual([generation["per_task"][t]["kept"] for t in ("0", "2")], [1, 1])
+            info = json.loads((out / "meta/info.json").read_text())
+            self.assertEqual(info["total_episodes"], 2)
+            # Refused everywhere: nothing to write, and an error.
+            with fakes(fake_recorder(calls), refused=(0, 1, 2)):
+                self.assertEqual(generate_libero.main(argv[:-1] + [str(Path(tmp) / "none")]), 1)
 
     def test_attempts_made_with_other_settings_are_simulated_again(self):
         with tempfile.TemporaryDirectory() as tmp:
