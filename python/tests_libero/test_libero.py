@@ -142,6 +142,26 @@ class Experts(unittest.TestCase):
                 self.assertIsNone(expert.target_site)
 
 
+class NewMotions(unittest.TestCase):
+    """The experts written for LIBERO-Goal solve their task from one placement (seed 1000 at
+    32², as measured in docs/experiments/libero.md): the drawer opened, the stove turned on,
+    the plate pushed (about 20 s of simulation each)."""
+
+    def test_the_drawer_knob_and_push_experts_reach_their_goals(self):
+        from gaussvla_sim.libero_env import SUITES
+        for task, kind in ((0, DrawerExpert), (7, KnobExpert), (5, PushExpert)):
+            with self.subTest(task=task), LiberoTask("libero_goal", task, 32) as sim:
+                expert = expert_for(sim)
+                self.assertIsInstance(expert, kind)
+                obs = sim.reset_random(1000)
+                expert.reset(obs)
+                for step in range(SUITES["libero_goal"]):
+                    obs, success = sim.step(expert.action(obs))
+                    if success:
+                        break
+                self.assertTrue(success, f"task {task} not solved; the expert ended in phase {expert.phase_name}")
+
+
 class FakeTask:
     """A stand-in for LiberoTask (no simulator): generate_libero only enters and leaves it."""
 
