@@ -75,6 +75,16 @@ GRASP_MARGIN_M = 0.015
 CLOSE_STEPS = 15
 # Proportional gain of the position error (metres) to the action (±1 = the controller's ±5 cm).
 GAIN = 12.0
+PHASES = ("above", "descend", "close", "lift", "carry", "lower", "release")
+# Steps after which a phase moves on even if its point is not reached.
+PHASE_LIMITS = {"above": 60, "descend": 30, "lift": 40, "carry": 60, "lower": 25}
+# A descent ending farther than this (metres) from its grasp point retries the next grasp.
+RETRY_SHORTFALL_M = 0.015
+# Height (metres) of the hand's palm above the grip site: a descent stopped by the item's own
+# top on the palm (a tall bottle's neck) closes where it is instead of retrying.
+PALM_CLEARANCE_M = 0.03
+# Distance (metres) at which a phase's point counts as reached.
+TOLERANCE_M = {"above": 0.01, "descend": 0.006, "lift": 0.02, "carry": 0.01, "lower": 0.01}
 # Pushing (PushExpert): the grip site's height above the item's base, the gap behind its rim
 # before the push, how far into the rim the push aims, the height it comes in at, and the
 # distance (metres) of the item's origin from the region's centre that ends it.
@@ -92,22 +102,13 @@ KNOB_LEAD = 0.5
 KNOB_TARGET = 0.7
 KNOB_CLEARANCE_M = 0.04
 # Opening a drawer (DrawerExpert): how far (metres) in front of the handle the level hand
-# stops before reaching for it, how far ahead of the bar the pull aims, and the gain of the
-# rotation error (radians) to the rotation action (±1 = the controller's ±0.5 rad).
+# stops before reaching for it, how far ahead of the bar the pull aims, how far short of the
+# slide's end the drawer counts as fully open, and the gain of the rotation error (radians) to
+# the rotation action (±1 = the controller's ±0.5 rad).
 DRAWER_STANDOFF_M = 0.08
 DRAWER_LEAD_M = 0.05
 DRAWER_SLACK_M = 0.005
 ROTATION_GAIN = 1.0
-PHASES = ("above", "descend", "close", "lift", "carry", "lower", "release")
-# Steps after which a phase moves on even if its point is not reached.
-PHASE_LIMITS = {"above": 60, "descend": 30, "lift": 40, "carry": 60, "lower": 25}
-# A descent ending farther than this (metres) from its grasp point retries the next grasp.
-RETRY_SHORTFALL_M = 0.015
-# Height (metres) of the hand's palm above the grip site: a descent stopped by the item's own
-# top on the palm (a tall bottle's neck) closes where it is instead of retrying.
-PALM_CLEARANCE_M = 0.03
-# Distance (metres) at which a phase's point counts as reached.
-TOLERANCE_M = {"above": 0.01, "descend": 0.006, "lift": 0.02, "carry": 0.01, "lower": 0.01}
 
 
 def geom_bounds(model, data, geom: int) -> tuple[np.ndarray, np.ndarray]:
