@@ -58,7 +58,7 @@ if ! out=$(cd python && .venv/bin/python -m unittest discover -s tests 2>&1); th
   exit 1
 fi
 echo "$out" | tail -n 3
-if grep -q "skipped" <<< "$out"; then
+if grep -qE "skipped=[0-9]+" <<< "$out"; then
   echo "test.sh: python tests were skipped; the full venv (python/setup.sh) should run them all" >&2
   exit 1
 fi
@@ -150,7 +150,7 @@ if ! out=$(cd python && .venv-libero/bin/python -m unittest discover -s tests_li
   exit 1
 fi
 echo "$out" | tail -n 3
-if grep -q "skipped" <<< "$out"; then
+if grep -qE "skipped=[0-9]+" <<< "$out"; then  # unittest's count, not the generator's "skipped:" lines
   echo "test.sh: LIBERO tests were skipped" >&2
   exit 1
 fi
