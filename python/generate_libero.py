@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
 """Generates a LeRobot v3.0 dataset of LIBERO demonstrations by the scripted experts
-(gaussvla_sim/libero_expert.py: pick-and-place, pushing, turning a knob), with the keys and
-units of LeRobot's public LIBERO set plus depth. Runs in python/.venv-libero (setup.sh --libero).
-The experts solve every task of LIBERO-Spatial and LIBERO-Object and 7 of LIBERO-Goal's 10; a
-task whose goal they cannot solve (a drawer to open, the wine rack) is skipped with the reason,
-and is recorded as such in meta/gaussvla_generation.json.
+(gaussvla_sim/libero_expert.py: pick-and-place, pushing, turning a knob, opening a drawer),
+with the keys and units of LeRobot's public LIBERO set plus depth. Runs in python/.venv-libero
+(setup.sh --libero). The experts solve every task of LIBERO-Spatial and LIBERO-Object and 8 of
+LIBERO-Goal's 10; a task whose goal they cannot solve (the bowl into the top drawer, the wine
+rack) is skipped with the reason, and is recorded as such in meta/gaussvla_generation.json.
 
 Each frame stores:
     observation.images.image          uint8 PNG (S, S, 3)  agent view, upright (as the public sets)
@@ -70,7 +70,7 @@ MAX_ATTEMPTS_PER_EPISODE = 3
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suite", required=True, choices=["libero_spatial", "libero_object", "libero_goal"],
-                   help="the suite whose tasks the expert solves (libero_goal: 7 of its 10, the others are "
+                   help="the suite whose tasks the expert solves (libero_goal: 8 of its 10, the others are "
                         "skipped with the reason)")
     p.add_argument("--tasks", default="all", help="comma-separated task ids, or all (default)")
     p.add_argument("--episodes-per-task", type=int, default=20, help="successful episodes per task (default 20)")

@@ -17,7 +17,7 @@
 #   scripts/libero.sh                                   # defaults below
 #   VARIANTS=gst EVAL_EPISODES=2 scripts/libero.sh      # a quicker look
 #
-# Settings (environment): SUITE (libero_spatial | libero_object | libero_goal: the 7 of its 10
+# Settings (environment): SUITE (libero_spatial | libero_object | libero_goal: the 8 of its 10
 # tasks the experts solve), EPISODES (demonstrations per
 # task, 10), DEMO_TASKS (task ids with demonstrations, all), IMAGE_SIZE (128), WORKERS
 # (simulator processes for the demonstrations, 2), STEPS (training steps, 6000), VARIANTS
