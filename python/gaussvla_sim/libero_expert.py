@@ -480,7 +480,6 @@ class KnobExpert(ScriptedExpert):
         if len(hinges) != 1:
             raise refusal(sim, f"`{fixture}` has {len(hinges)} hinges, the expert turns one")
         super().__init__(sim, joint=hinges[0])
-        self.fixture = fixture
 
     def reset(self, obs: dict) -> None:
         model, data = self.sim.env.env.sim.model, self.sim.env.env.sim.data
@@ -574,7 +573,7 @@ class DrawerExpert(ScriptedExpert):
         if site is None or not site.joints:
             raise refusal(sim, f"`{region}` is not a drawer (a region with a slide joint)")
         super().__init__(sim, joint=env.sim.model.joint(site.joints[0]).id)
-        self.region, self.cabinet = region, env.get_object(site.parent_name)
+        self.cabinet = env.get_object(site.parent_name)
 
     def reset(self, obs: dict) -> None:
         model, data = self.sim.env.env.sim.model, self.sim.env.env.sim.data
