@@ -208,6 +208,12 @@ class ScriptedExpert:
         data, model = self.sim.env.env.sim.data, self.sim.env.env.sim.model
         return float(data.qpos[model.jnt_qposadr[self.joint]])
 
+    def settled(self, error: np.ndarray, tolerance: float, turned: bool = True) -> bool:
+        """Whether a phase that moves to a point ends: the point within `tolerance` (metres)
+        and the hand `turned`, or the phase's step limit (LIMITS) run out."""
+        reached = np.linalg.norm(error) < tolerance and turned
+        return bool(reached or self.steps_in_phase >= self.LIMITS[self.phase_name])
+
     def next_phase_if(self, done: bool) -> None:
         if done:
             self.phase, self.steps_in_phase = self.phase + 1, 0
@@ -452,8 +458,7 @@ class PushExpert(ScriptedExpert):
         elif name == "up":
             done = False
         else:
-            reached = np.linalg.norm(error) < 0.01 and (name != "behind" or abs(yaw_error) < YAW_TOLERANCE)
-            done = reached or self.steps_in_phase >= self.LIMITS[name]
+            done = self.settled(error, 0.01, turned=name != "behind" or abs(yaw_error) < YAW_TOLERANCE)
         self.next_phase_if(done)
         return action
 
@@ -538,8 +543,7 @@ class KnobExpert(ScriptedExpert):
         elif name == "up":
             done = False
         else:
-            reached = np.linalg.norm(error) < 0.008 and (name != "above" or abs(yaw_error) < YAW_TOLERANCE)
-            done = reached or self.steps_in_phase >= self.LIMITS[name]
+            done = self.settled(error, 0.008, turned=name != "above" or abs(yaw_error) < YAW_TOLERANCE)
         self.next_phase_if(done)
         return action
 
@@ -626,7 +630,7 @@ class DrawerExpert(ScriptedExpert):
         elif name == "release":
             done = False
         else:
-            done = (np.linalg.norm(error) < 0.008 and np.linalg.norm(turn) < 0.05) or self.steps_in_phase >= self.LIMITS[name]
+            done = self.settled(error, 0.008, turned=np.linalg.norm(turn) < 0.05)
         self.next_phase_if(done)
         return action
 
